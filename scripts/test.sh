@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The project's test command: installs missing system packages, then runs every test
+# (unit + end-to-end through the real binary, on real MuJoCo and HDF5).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh --deps-only
+cargo test --release --locked "$@"

@@ -1,0 +1,46 @@
+use clap::Subcommand;
+
+use crate::env::bench::bench_env;
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// HalfCheetah env steps/s against the raw `mj_step` rate, in one process on one thread.
+    Env {
+        /// Env steps per repetition (raw loop: 5× as many `mj_step`s).
+        #[arg(long, default_value_t = 200_000)]
+        steps: usize,
+        /// Repetitions; the best rate of each loop is reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(c: BenchCommand) -> anyhow::Result<()> {
+    match c {
+        BenchCommand::Env {
+            steps,
+            repeats,
+            json,
+        } => {
+            let r = bench_env(steps, repeats)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "raw mj_step:     {:>10.0} steps/s  (= {:.0} env-step equivalents/s)",
+                    r.raw_mj_steps_per_s,
+                    r.raw_mj_steps_per_s / 5.0
+                );
+                println!("HalfCheetah env: {:>10.0} env steps/s", r.env_steps_per_s);
+                println!(
+                    "env / raw:       {:>10.3}  (target >= 0.95)",
+                    r.env_over_raw
+                );
+            }
+            Ok(())
+        }
+    }
+}

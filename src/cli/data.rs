@@ -1,0 +1,153 @@
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::Subcommand;
+
+use crate::data::combine::{CombineSpec, combine};
+use crate::data::hdf5_io;
+use crate::data::verify::verify;
+
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// Rows, episodes, domains and per-domain episode returns of a dataset.
+    Info {
+        /// Dataset file (ours or D4RL's).
+        file: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Re-simulate every transition from its recorded state and report the largest deviation
+    /// of next_observations and rewards; exits non-zero above the tolerance.
+    Verify {
+        /// Dataset file with `infos/qpos` and `infos/qvel`.
+        file: PathBuf,
+        /// Largest allowed deviation |recorded − simulated| / max(1, |simulated|).
+        #[arg(long, default_value_t = 1e-6)]
+        tol: f64,
+        /// Worker threads.
+        #[arg(long, default_value_t = super::default_threads())]
+        threads: usize,
+    },
+    /// Combine parts of datasets into one multi-domain file.
+    Combine {
+        /// Output file (written atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Name stored as the combined set's demonstrator (default: the output's file stem).
+        #[arg(long)]
+        name: Option<String>,
+        /// Parts, each `PATH[:episodes=E,steps=S,domain=D,name=NAME]`: the first E episodes of
+        /// PATH, each cut to its first S steps, labelled domain D.
+        #[arg(required = true)]
+        specs: Vec<String>,
+    },
+}
+
+pub fn run(c: DataCommand) -> anyhow::Result<()> {
+    match c {
+        DataCommand::Info { file, json } => {
+            let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let stats = ds.domain_stats();
+            if json {
+                let v = serde_json::json!({
+                    "file": file, "rows": ds.len(), "episodes": ds.episodes().len(),
+                    "metadata": ds.metadata, "domains": stats,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+                return Ok(());
+            }
+            let m = &ds.metadata;
+            println!("{}", file.display());
+            println!(
+                "  rows {}  episodes {}  domains {}",
+                ds.len(),
+                ds.episodes().len(),
+                stats.len()
+            );
+            println!(
+                "  demonstrator {:?}  algorithm {:?}  training steps {}  seed {}  tool {:?}",
+                m.demonstrator, m.algorithm, m.training_steps, m.seed, m.tool_version
+            );
+            println!(
+                "  state recorded (infos/qpos, infos/qvel): {}",
+                ds.qpos.is_some()
+            );
+            println!();
+            println!(
+                "| domain | name | rows | episodes | mean len | return mean | std | min | max |"
+            );
+            println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|");
+            for s in stats {
+                println!(
+                    "| {} | {} | {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} |",
+                    s.domain,
+                    s.name,
+                    s.rows,
+                    s.episodes,
+                    s.episode_length_mean,
+                    s.return_mean,
+                    s.return_std,
+                    s.return_min,
+                    s.return_max
+                );
+            }
+            Ok(())
+        }
+        DataCommand::Verify { file, tol, threads } => {
+            let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let r = verify(&ds, &file, threads)
+                .with_context(|| format!("verifying {}", file.display()))?;
+            println!("{}: {} rows re-simulated", file.display(), r.rows);
+            println!(
+                "  next_observations  max deviation {:.3e} (row {})",
+                r.max_next_obs_dev, r.worst_next_obs_row
+            );
+            println!(
+                "  rewards            max deviation {:.3e} (row {})",
+                r.max_reward_dev, r.worst_reward_row
+            );
+            println!(
+                "  observations vs recorded state   {:.3e}",
+                r.max_obs_state_dev
+            );
+            println!(
+                "  next_obs[i] vs obs[i+1] in episodes {:.3e}",
+                r.max_chain_dev
+            );
+            if !(r.max_dev() <= tol) {
+                bail!(
+                    "{}: deviation {:.3e} exceeds --tol {tol:e}",
+                    file.display(),
+                    r.max_dev()
+                );
+            }
+            println!("  ok (tolerance {tol:e})");
+            Ok(())
+        }
+        DataCommand::Combine { out, name, specs } => {
+            let specs: Vec<CombineSpec> =
+                specs.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
+            let name = name.unwrap_or_else(|| {
+                out.file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default()
+            });
+            let ds = combine(&specs, &name)?;
+            hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "wrote {} ({} rows, {} episodes)",
+                out.display(),
+                ds.len(),
+                ds.episodes().len()
+            );
+            for s in ds.domain_stats() {
+                println!(
+                    "  domain {} {:<28} {:>7} rows {:>4} episodes  return {:.1}",
+                    s.domain, s.name, s.rows, s.episodes, s.return_mean
+                );
+            }
+            Ok(())
+        }
+    }
+}

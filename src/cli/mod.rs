@@ -1,0 +1,105 @@
+//! The command line: argv → library calls → files. Adds context to library errors; holds no
+//! logic of its own beyond formatting.
+mod bench;
+mod collect;
+mod data;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Offline model-based RL (MOPO) with Risk-Extrapolated dynamics ensembles on MuJoCo
+/// HalfCheetah.
+#[derive(Debug, Parser)]
+#[command(name = "mopo-rex", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Roll a demonstrator in HalfCheetah and write a D4RL-layout HDF5 dataset.
+    Collect(collect::CollectArgs),
+    /// Inspect, check and combine dataset files.
+    #[command(subcommand)]
+    Data(data::DataCommand),
+    /// Measure throughput.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Default worker count: the machine's cores.
+pub(crate) fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Collect(a) => collect::run(a),
+        Command::Data(c) => data::run(c),
+        Command::Bench(c) => bench::run(c),
+    }
+}
+
+/// Entry point of the binary: 0 on success, 1 on a failed run, 2 on a usage error (clap).
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_well_formed_and_every_flag_is_documented() {
+        Cli::command().debug_assert();
+        fn walk(cmd: &clap::Command) {
+            for a in cmd.get_arguments() {
+                let id = a.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                assert!(
+                    a.get_help().is_some(),
+                    "flag `{id}` of `{}` has no doc",
+                    cmd.get_name()
+                );
+            }
+            for s in cmd.get_subcommands() {
+                walk(s);
+            }
+        }
+        walk(&Cli::command());
+    }
+
+    #[test]
+    fn parses_collect() {
+        let c = Cli::try_parse_from([
+            "mopo-rex",
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "3",
+            "--steps-per-episode",
+            "10",
+            "--seed",
+            "1",
+            "--out",
+            "x.h5",
+        ])
+        .unwrap();
+        assert!(matches!(c.command, Command::Collect(_)));
+    }
+}

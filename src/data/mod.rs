@@ -1,0 +1,10 @@
+//! Stage 2 — offline data: the in-memory [`Dataset`], its HDF5 file format (D4RL layout),
+//! collection with a behaviour policy, combination into multi-demonstrator sets, and
+//! re-simulation checks. Uses `env`; knows nothing of learning.
+pub mod collect;
+pub mod combine;
+pub mod dataset;
+pub mod hdf5_io;
+pub mod verify;
+
+pub use dataset::{DataError, Dataset, DomainStats, Metadata};

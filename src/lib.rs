@@ -1,0 +1,10 @@
+//! mopo-rex: offline model-based RL with Risk-Extrapolated dynamics, in one process.
+//!
+//! Data flows one way: [`env`] (MuJoCo HalfCheetah) → [`data`] (D4RL-layout HDF5 datasets,
+//! collection, combination, verification) → dynamics → policy → eval. The `mopo-rex` binary is a
+//! thin CLI ([`cli`]) over this library.
+pub mod cli;
+pub mod data;
+pub mod env;
+pub mod fsutil;
+pub mod rng;

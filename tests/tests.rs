@@ -1,0 +1,5 @@
+//! End-to-end tests: the real binary on real MuJoCo and real HDF5 files, at tiny sizes.
+mod util;
+
+mod data_cli;
+mod dataset_files;
