@@ -7,4 +7,7 @@ pub mod cli;
 pub mod data;
 pub mod env;
 pub mod fsutil;
+pub mod nn;
+pub mod policy;
 pub mod rng;
+pub mod store;

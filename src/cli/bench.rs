@@ -1,6 +1,7 @@
 use clap::Subcommand;
 
 use crate::env::bench::bench_env;
+use crate::policy::bench::bench_sac_update;
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -12,6 +13,18 @@ pub enum BenchCommand {
         /// Repetitions; the best rate of each loop is reported.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// One SAC update (critic + actor + α + Polyak, batch 256, 256×256 nets), median ms.
+    Sac {
+        /// Timed updates.
+        #[arg(long, default_value_t = 2000)]
+        updates: usize,
+        /// Untimed warm-up updates.
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -38,6 +51,22 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 println!(
                     "env / raw:       {:>10.3}  (target >= 0.95)",
                     r.env_over_raw
+                );
+            }
+            Ok(())
+        }
+        BenchCommand::Sac {
+            updates,
+            warmup,
+            json,
+        } => {
+            let r = bench_sac_update(updates, warmup);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, 1 thread)",
+                    r.median_ms, r.mean_ms, r.p10_ms, r.p90_ms, r.updates
                 );
             }
             Ok(())

@@ -1,0 +1,462 @@
+//! An ensemble of E multilayer perceptrons evaluated as one batched computation: weights
+//! `[E, in, out]`, biases `[E, out]`, one GEMM per member per layer with the bias folded into
+//! the product and the activation applied in the same pass. E = 1 is a plain MLP (the actor),
+//! E = 2 the twin critics, E = 7 the dynamics ensemble.
+//!
+//! All parameters live in one flat vector (layer by layer: W then b), so optimisers, Polyak
+//! averaging, checkpoints and weight decay all work on slices. Gradients use the same layout.
+use serde::{Deserialize, Serialize};
+
+use super::gemm::matmul;
+use crate::rng::Rng;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Relu,
+    /// x·sigmoid(x) (MOPO's dynamics model).
+    Swish,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnsembleMlp {
+    pub members: usize,
+    /// Layer widths `[in, hidden…, out]`.
+    pub sizes: Vec<usize>,
+    pub activation: Activation,
+    pub params: Vec<f32>,
+    /// (weight offset, bias offset) of each layer.
+    offsets: Vec<(usize, usize)>,
+}
+
+/// Activations kept by [`EnsembleMlp::forward`] for the backward pass. Reused across calls.
+#[derive(Clone, Debug, Default)]
+pub struct Cache {
+    batch: usize,
+    shared: bool,
+    /// `acts[l]` is the input of layer l (`[B, in]` when shared at l = 0, else `[E, B, in]`);
+    /// `acts[L]` is the output `[E, B, out]`.
+    acts: Vec<Vec<f32>>,
+    /// Pre-activations of hidden layers (kept for swish only).
+    pre: Vec<Vec<f32>>,
+    d_a: Vec<f32>,
+    d_b: Vec<f32>,
+}
+
+impl Cache {
+    /// The output of the last forward pass, `[E, B, out]`.
+    pub fn output(&self) -> &[f32] {
+        self.acts.last().map(|v| &v[..]).unwrap_or(&[])
+    }
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+impl EnsembleMlp {
+    /// All-zero parameters; call an `init_*` method.
+    pub fn new(members: usize, sizes: &[usize], activation: Activation) -> EnsembleMlp {
+        assert!(sizes.len() >= 2 && members >= 1);
+        let mut offsets = Vec::new();
+        let mut off = 0;
+        for w in sizes.windows(2) {
+            let w_off = off;
+            off += members * w[0] * w[1];
+            offsets.push((w_off, off));
+            off += members * w[1];
+        }
+        EnsembleMlp {
+            members,
+            sizes: sizes.to_vec(),
+            activation,
+            params: vec![0.0; off],
+            offsets,
+        }
+    }
+
+    pub fn n_layers(&self) -> usize {
+        self.sizes.len() - 1
+    }
+    pub fn in_dim(&self) -> usize {
+        self.sizes[0]
+    }
+    pub fn out_dim(&self) -> usize {
+        *self.sizes.last().unwrap()
+    }
+
+    /// Range of layer l's weights (all members) in `params`.
+    pub fn weight_range(&self, l: usize) -> std::ops::Range<usize> {
+        self.offsets[l].0..self.offsets[l].1
+    }
+    /// Range of layer l's biases (all members) in `params`.
+    pub fn bias_range(&self, l: usize) -> std::ops::Range<usize> {
+        let b = self.offsets[l].1;
+        b..b + self.members * self.sizes[l + 1]
+    }
+    /// Range of member e's weights of layer l.
+    fn w_member(&self, l: usize, e: usize) -> std::ops::Range<usize> {
+        let n = self.sizes[l] * self.sizes[l + 1];
+        let s = self.offsets[l].0 + e * n;
+        s..s + n
+    }
+    fn b_member(&self, l: usize, e: usize) -> std::ops::Range<usize> {
+        let n = self.sizes[l + 1];
+        let s = self.offsets[l].1 + e * n;
+        s..s + n
+    }
+
+    /// Glorot-uniform weights, zero biases (Keras Dense defaults, as softlearning).
+    pub fn init_glorot_uniform(&mut self, rng: &mut Rng) {
+        for l in 0..self.n_layers() {
+            let limit = (6.0 / (self.sizes[l] + self.sizes[l + 1]) as f64).sqrt();
+            for i in self.weight_range(l) {
+                self.params[i] = rng.uniform_range(-limit, limit) as f32;
+            }
+            for i in self.bias_range(l) {
+                self.params[i] = 0.0;
+            }
+        }
+    }
+
+    /// Truncated normal (±2σ) with σ = 1/(2√fan_in), zero biases (MOPO's dynamics init).
+    pub fn init_truncated_normal(&mut self, rng: &mut Rng) {
+        for l in 0..self.n_layers() {
+            let std = 1.0 / (2.0 * (self.sizes[l] as f64).sqrt());
+            for i in self.weight_range(l) {
+                let z = loop {
+                    let z = rng.normal();
+                    if z.abs() <= 2.0 {
+                        break z;
+                    }
+                };
+                self.params[i] = (z * std) as f32;
+            }
+            for i in self.bias_range(l) {
+                self.params[i] = 0.0;
+            }
+        }
+    }
+
+    /// Forward pass of all members. `input` is `[B, in]` fed to every member when `shared`,
+    /// else `[E, B, in]`. The output `[E, B, out]` is `cache.output()`.
+    pub fn forward(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
+        let (e_n, nl) = (self.members, self.n_layers());
+        let in_len = if shared {
+            batch * self.in_dim()
+        } else {
+            e_n * batch * self.in_dim()
+        };
+        assert_eq!(
+            input.len(),
+            in_len,
+            "EnsembleMlp::forward: input is not {}×{batch}×{}",
+            if shared { 1 } else { e_n },
+            self.in_dim()
+        );
+        cache.batch = batch;
+        cache.shared = shared;
+        cache.acts.resize_with(nl + 1, Vec::new);
+        cache.pre.resize_with(nl, Vec::new);
+        cache.acts[0].clear();
+        cache.acts[0].extend_from_slice(input);
+        for l in 0..nl {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let (head, tail) = cache.acts.split_at_mut(l + 1);
+            let x = &head[l];
+            let y = &mut tail[0];
+            y.resize(e_n * batch * dout, 0.0);
+            for e in 0..e_n {
+                let xe = if l == 0 && shared {
+                    &x[..]
+                } else {
+                    &x[e * batch * din..(e + 1) * batch * din]
+                };
+                let ye = &mut y[e * batch * dout..(e + 1) * batch * dout];
+                let b = &self.params[self.b_member(l, e)];
+                for row in ye.chunks_exact_mut(dout) {
+                    row.copy_from_slice(b);
+                }
+                matmul(
+                    ye,
+                    xe,
+                    false,
+                    &self.params[self.w_member(l, e)],
+                    false,
+                    batch,
+                    dout,
+                    din,
+                    true,
+                );
+            }
+            if l + 1 < nl {
+                match self.activation {
+                    Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+                    Activation::Swish => {
+                        let p = &mut cache.pre[l];
+                        p.clear();
+                        p.extend_from_slice(y);
+                        y.iter_mut().for_each(|v| *v *= sigmoid(*v));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Backward pass through the last `forward`. `d_out` is dLoss/dOutput `[E, B, out]`.
+    /// Parameter gradients are added into `grads` (same layout as `params`) when given;
+    /// dLoss/dInput is added into `d_input` (`[B, in]` when the input was shared, summed over
+    /// members; else `[E, B, in]`) when given.
+    pub fn backward(
+        &self,
+        cache: &mut Cache,
+        d_out: &[f32],
+        mut grads: Option<&mut [f32]>,
+        d_input: Option<&mut [f32]>,
+    ) {
+        let (e_n, nl, batch) = (self.members, self.n_layers(), cache.batch);
+        assert_eq!(
+            d_out.len(),
+            e_n * batch * self.out_dim(),
+            "EnsembleMlp::backward: d_out has the wrong size"
+        );
+        let mut d = std::mem::take(&mut cache.d_a);
+        let mut dx = std::mem::take(&mut cache.d_b);
+        d.clear();
+        d.extend_from_slice(d_out);
+        let want_input = d_input.is_some();
+        for l in (0..nl).rev() {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let x = &cache.acts[l];
+            if let Some(g) = grads.as_deref_mut() {
+                for e in 0..e_n {
+                    let de = &d[e * batch * dout..(e + 1) * batch * dout];
+                    let xe = if l == 0 && cache.shared {
+                        &x[..]
+                    } else {
+                        &x[e * batch * din..(e + 1) * batch * din]
+                    };
+                    matmul(
+                        &mut g[self.w_member(l, e)],
+                        xe,
+                        true,
+                        de,
+                        false,
+                        din,
+                        dout,
+                        batch,
+                        true,
+                    );
+                    let gb = &mut g[self.b_member(l, e)];
+                    for row in de.chunks_exact(dout) {
+                        for (a, &b) in gb.iter_mut().zip(row) {
+                            *a += b;
+                        }
+                    }
+                }
+            }
+            if l == 0 && !want_input {
+                break;
+            }
+            dx.resize(e_n * batch * din, 0.0);
+            for e in 0..e_n {
+                let de = &d[e * batch * dout..(e + 1) * batch * dout];
+                let dxe = &mut dx[e * batch * din..(e + 1) * batch * din];
+                matmul(
+                    dxe,
+                    de,
+                    false,
+                    &self.params[self.w_member(l, e)],
+                    true,
+                    batch,
+                    din,
+                    dout,
+                    false,
+                );
+            }
+            if l > 0 {
+                // Through the activation of hidden layer l − 1, whose output is acts[l].
+                match self.activation {
+                    Activation::Relu => {
+                        // Branch-free so that it vectorises.
+                        for (g, &y) in dx.iter_mut().zip(&cache.acts[l]) {
+                            *g = if y > 0.0 { *g } else { 0.0 };
+                        }
+                    }
+                    Activation::Swish => {
+                        for (g, &z) in dx.iter_mut().zip(&cache.pre[l - 1]) {
+                            let s = sigmoid(z);
+                            *g *= s * (1.0 + z * (1.0 - s));
+                        }
+                    }
+                }
+                std::mem::swap(&mut d, &mut dx);
+            }
+        }
+        if let Some(di) = d_input {
+            let n = batch * self.in_dim();
+            if cache.shared {
+                assert_eq!(di.len(), n);
+                for e in 0..e_n {
+                    for (a, &b) in di.iter_mut().zip(&dx[e * n..(e + 1) * n]) {
+                        *a += b;
+                    }
+                }
+            } else {
+                assert_eq!(di.len(), e_n * n);
+                for (a, &b) in di.iter_mut().zip(&dx[..e_n * n]) {
+                    *a += b;
+                }
+            }
+        }
+        cache.d_a = d;
+        cache.d_b = dx;
+    }
+
+    /// Inference over many rows without keeping a graph: rows are processed in chunks so
+    /// memory stays bounded. `input` as in [`forward`](Self::forward); returns `[E, B, out]`.
+    pub fn predict(&self, input: &[f32], shared: bool, batch: usize, chunk: usize) -> Vec<f32> {
+        let (e_n, din, dout) = (self.members, self.in_dim(), self.out_dim());
+        let chunk = chunk.max(1);
+        let mut out = vec![0.0; e_n * batch * dout];
+        let mut cache = Cache::default();
+        let mut gathered = Vec::new();
+        let mut r0 = 0;
+        while r0 < batch {
+            let r1 = (r0 + chunk).min(batch);
+            let rows = r1 - r0;
+            if shared {
+                self.forward(&input[r0 * din..r1 * din], true, rows, &mut cache);
+            } else {
+                gathered.clear();
+                for e in 0..e_n {
+                    gathered
+                        .extend_from_slice(&input[(e * batch + r0) * din..(e * batch + r1) * din]);
+                }
+                self.forward(&gathered, false, rows, &mut cache);
+            }
+            let y = cache.output();
+            for e in 0..e_n {
+                out[(e * batch + r0) * dout..(e * batch + r1) * dout]
+                    .copy_from_slice(&y[e * rows * dout..(e + 1) * rows * dout]);
+            }
+            r0 = r1;
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Central finite differences (in f64 around f32 parameters) against backward().
+    fn grad_check(act: Activation, shared: bool) {
+        let mut rng = Rng::new(3);
+        let mut net = EnsembleMlp::new(3, &[4, 8, 8, 2], act);
+        net.init_glorot_uniform(&mut rng);
+        for p in net.params.iter_mut() {
+            *p += 0.05 * rng.normal() as f32; // non-zero biases too
+        }
+        let batch = 5;
+        let n_in = if shared { batch * 4 } else { 3 * batch * 4 };
+        let input: Vec<f32> = (0..n_in).map(|_| rng.normal() as f32).collect();
+        let w: Vec<f32> = (0..3 * batch * 2).map(|_| rng.normal() as f32).collect();
+        // loss = Σ w ⊙ output
+        let loss = |net: &EnsembleMlp, input: &[f32]| -> f64 {
+            let mut c = Cache::default();
+            net.forward(input, shared, batch, &mut c);
+            c.output()
+                .iter()
+                .zip(&w)
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum()
+        };
+        let mut cache = Cache::default();
+        net.forward(&input, shared, batch, &mut cache);
+        let mut grads = vec![0.0; net.params.len()];
+        let mut d_in = vec![0.0; n_in];
+        net.backward(&mut cache, &w, Some(&mut grads), Some(&mut d_in));
+        // Smaller steps for ReLU, so that few pre-activations cross the kink.
+        let h = if act == Activation::Relu {
+            1e-3f32
+        } else {
+            1e-2
+        };
+        for i in (0..net.params.len()).step_by(7) {
+            let mut p = net.clone();
+            p.params[i] += h;
+            let up = loss(&p, &input);
+            p.params[i] -= 2.0 * h;
+            let down = loss(&p, &input);
+            let num = (up - down) / (2.0 * h as f64);
+            assert!(
+                (num - grads[i] as f64).abs() < 2e-2 * (1.0 + num.abs()),
+                "{act:?} shared={shared} param {i}: numeric {num} vs {}",
+                grads[i]
+            );
+        }
+        for i in 0..n_in {
+            let mut x = input.clone();
+            x[i] += h;
+            let up = loss(&net, &x);
+            x[i] -= 2.0 * h;
+            let down = loss(&net, &x);
+            let num = (up - down) / (2.0 * h as f64);
+            assert!(
+                (num - d_in[i] as f64).abs() < 2e-2 * (1.0 + num.abs()),
+                "{act:?} shared={shared} input {i}: numeric {num} vs {}",
+                d_in[i]
+            );
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        grad_check(Activation::Swish, true);
+        grad_check(Activation::Swish, false);
+        grad_check(Activation::Relu, true);
+        grad_check(Activation::Relu, false);
+    }
+
+    #[test]
+    fn members_are_independent_and_predict_matches_forward() {
+        let mut rng = Rng::new(1);
+        let mut net = EnsembleMlp::new(2, &[3, 6, 2], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let x: Vec<f32> = (0..2 * 10 * 3).map(|_| rng.normal() as f32).collect();
+        let mut c = Cache::default();
+        net.forward(&x, false, 10, &mut c);
+        let full = c.output().to_vec();
+        assert_eq!(net.predict(&x, false, 10, 3), full);
+        // Member 1 alone, as a one-member net with the same weights.
+        let mut one = EnsembleMlp::new(1, &[3, 6, 2], Activation::Swish);
+        for l in 0..2 {
+            let src = net.w_member(l, 1);
+            let dst = one.weight_range(l);
+            one.params[dst].copy_from_slice(&net.params[src]);
+            let src = net.b_member(l, 1);
+            let dst = one.bias_range(l);
+            one.params[dst].copy_from_slice(&net.params[src]);
+        }
+        one.forward(&x[30..], false, 10, &mut c);
+        assert_eq!(c.output(), &full[20..]);
+    }
+
+    #[test]
+    fn truncated_normal_init_has_the_right_spread() {
+        let mut rng = Rng::new(2);
+        let mut net = EnsembleMlp::new(7, &[200, 200], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let w = &net.params[net.weight_range(0)];
+        let std = (w.iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / w.len() as f64).sqrt();
+        let sigma = 1.0 / (2.0 * 200f64.sqrt());
+        // Truncation at ±2σ shrinks the spread to ≈ 0.88σ.
+        assert!((std / sigma - 0.88).abs() < 0.02, "{}", std / sigma);
+        assert!(w.iter().all(|x| (x.abs() as f64) <= 2.0 * sigma + 1e-7));
+    }
+}

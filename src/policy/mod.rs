@@ -1,0 +1,8 @@
+//! Stage 4 — control: SAC (tanh-Gaussian actor, twin critics, learned temperature), its replay
+//! buffer, online training on the real env (the demonstrators), and policy snapshots. Uses
+//! `nn`, `env`, `data`.
+pub mod actor;
+pub mod bench;
+pub mod critic;
+pub mod replay;
+pub mod sac;

@@ -1,0 +1,123 @@
+//! A fixed-capacity FIFO replay buffer (ring) with uniform sampling from an explicit RNG.
+use crate::rng::Rng;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Replay {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub capacity: usize,
+    /// Next slot to write.
+    pub ptr: usize,
+    pub len: usize,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub rew: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    /// `terminated` only: a time-limit truncation still bootstraps.
+    pub done: Vec<bool>,
+}
+
+/// A sampled minibatch, row-major.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Batch {
+    pub len: usize,
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub rew: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub done: Vec<bool>,
+}
+
+impl Batch {
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.obs.clear();
+        self.act.clear();
+        self.rew.clear();
+        self.next_obs.clear();
+        self.done.clear();
+    }
+}
+
+impl Replay {
+    pub fn new(obs_dim: usize, act_dim: usize, capacity: usize) -> Replay {
+        assert!(capacity > 0);
+        Replay {
+            obs_dim,
+            act_dim,
+            capacity,
+            ptr: 0,
+            len: 0,
+            obs: Vec::new(),
+            act: Vec::new(),
+            rew: Vec::new(),
+            next_obs: Vec::new(),
+            done: Vec::new(),
+        }
+    }
+
+    pub fn push(&mut self, obs: &[f32], act: &[f32], rew: f32, next_obs: &[f32], done: bool) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        if self.len < self.capacity {
+            // Grow lazily: a 1M buffer that only ever sees 10k rows stays small.
+            self.obs.extend_from_slice(obs);
+            self.act.extend_from_slice(act);
+            self.rew.push(rew);
+            self.next_obs.extend_from_slice(next_obs);
+            self.done.push(done);
+            self.len += 1;
+        } else {
+            let i = self.ptr;
+            self.obs[i * o..(i + 1) * o].copy_from_slice(obs);
+            self.act[i * a..(i + 1) * a].copy_from_slice(act);
+            self.rew[i] = rew;
+            self.next_obs[i * o..(i + 1) * o].copy_from_slice(next_obs);
+            self.done[i] = done;
+        }
+        self.ptr = (self.ptr + 1) % self.capacity;
+    }
+
+    /// Appends `n` uniformly drawn rows (with replacement) to `out`.
+    pub fn sample_into(&self, n: usize, rng: &mut Rng, out: &mut Batch) {
+        assert!(self.len > 0, "sampling from an empty replay buffer");
+        let (o, a) = (self.obs_dim, self.act_dim);
+        for _ in 0..n {
+            let i = rng.below(self.len);
+            out.obs.extend_from_slice(&self.obs[i * o..(i + 1) * o]);
+            out.act.extend_from_slice(&self.act[i * a..(i + 1) * a]);
+            out.rew.push(self.rew[i]);
+            out.next_obs
+                .extend_from_slice(&self.next_obs[i * o..(i + 1) * o]);
+            out.done.push(self.done[i]);
+        }
+        out.len += n;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wraps_around_overwriting_the_oldest() {
+        let mut r = Replay::new(1, 1, 3);
+        for i in 0..5 {
+            let x = i as f32;
+            r.push(&[x], &[x], x, &[x + 1.0], i == 4);
+        }
+        assert_eq!(r.len, 3);
+        assert_eq!(r.ptr, 2);
+        // Slots hold rows 3, 4, 2 (rows 0 and 1 were overwritten).
+        assert_eq!(r.rew, vec![3.0, 4.0, 2.0]);
+        assert_eq!(r.done, vec![false, true, false]);
+        let mut b = Batch::default();
+        r.sample_into(200, &mut Rng::new(1), &mut b);
+        assert!(b.rew.iter().all(|&x| x >= 2.0));
+        for v in [2.0, 3.0, 4.0] {
+            assert!(b.rew.contains(&v));
+        }
+        for i in 0..b.len {
+            assert_eq!(b.next_obs[i], b.obs[i] + 1.0);
+        }
+    }
+}

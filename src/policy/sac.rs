@@ -1,0 +1,420 @@
+//! Soft Actor-Critic (Haarnoja et al. 2018, softlearning's defaults): tanh-Gaussian actor, twin
+//! critics with Polyak-averaged targets, learned temperature.
+//!
+//! One update, on a minibatch (s, a, r, s', d):
+//! 1. y = r·scale + γ(1 − d)(min_i Q̄_i(s', a') − α log π(a'|s')), a' ~ π(·|s')
+//! 2. critics: q_loss_scale · Σ_i mean (Q_i(s, a) − y)²
+//! 3. actor (every `policy_delay`-th update, `policy_delay` times, as CleanRL):
+//!    mean(α log π(ã|s) − min_i Q_i(s, ã)), ã ~ π(·|s) reparameterised
+//! 4. temperature: −mean(log α · (log π(ã|s) + target_entropy))
+//! 5. targets: Q̄ ← τ Q + (1 − τ) Q̄
+use serde::{Deserialize, Serialize};
+
+use super::actor::{Actor, ActorConfig, ActorSample};
+use super::critic::TwinCritic;
+use super::replay::Batch;
+use crate::nn::{Adam, Cache, EnsembleMlp, polyak};
+use crate::rng::Rng;
+use crate::store::{StoreError, StoreReader, StoreWriter};
+
+/// The study's two SAC implementations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Flavour {
+    /// softlearning: actor and α updated on every critic step.
+    Softlearning,
+    /// Delayed actor/α updates: every 2nd critic step (twice, as CleanRL).
+    Delayed,
+}
+
+impl Flavour {
+    pub fn name(self) -> &'static str {
+        match self {
+            Flavour::Softlearning => "softlearning",
+            Flavour::Delayed => "delayed",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    /// Hidden widths of actor and critics (softlearning: 256×256 ReLU).
+    pub hidden: Vec<usize>,
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    pub alpha_lr: f32,
+    pub gamma: f32,
+    /// Polyak coefficient of the target critics.
+    pub tau: f32,
+    pub batch_size: usize,
+    /// Target entropy of the temperature loss (softlearning: −|A| = −6; MOPO uses −3).
+    pub target_entropy: f32,
+    pub init_log_alpha: f32,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+    /// Critic loss = q_loss_scale · MSE (softlearning: 0.5).
+    pub q_loss_scale: f32,
+    pub reward_scale: f32,
+    /// Actor and α are updated every `policy_delay` critic updates (1 = every update).
+    pub policy_delay: usize,
+}
+
+impl Default for SacConfig {
+    fn default() -> SacConfig {
+        SacConfig {
+            hidden: vec![256, 256],
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 3e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            target_entropy: -6.0,
+            init_log_alpha: 0.0,
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+            q_loss_scale: 0.5,
+            reward_scale: 1.0,
+            policy_delay: 1,
+        }
+    }
+}
+
+impl SacConfig {
+    pub fn for_flavour(flavour: Flavour) -> SacConfig {
+        let mut c = SacConfig::default();
+        if flavour == Flavour::Delayed {
+            c.policy_delay = 2;
+        }
+        c
+    }
+}
+
+/// What one update measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SacStats {
+    pub critic_loss: f32,
+    /// NaN on updates that did not update the actor.
+    pub actor_loss: f32,
+    pub alpha_loss: f32,
+    pub alpha: f32,
+    pub q_mean: f32,
+    pub log_prob_mean: f32,
+}
+
+impl SacStats {
+    pub fn is_finite(&self) -> bool {
+        self.critic_loss.is_finite()
+            && self.q_mean.is_finite()
+            && self.alpha.is_finite()
+            && (self.actor_loss.is_finite()
+                || self.actor_loss.is_nan() && self.log_prob_mean.is_nan())
+    }
+}
+
+#[derive(Default)]
+struct Scratch {
+    actor_cache: Cache,
+    critic_cache: Cache,
+    sample: ActorSample,
+    input: Vec<f32>,
+    grads_c: Vec<f32>,
+    grads_a: Vec<f32>,
+}
+
+pub struct Sac {
+    pub cfg: SacConfig,
+    pub actor: Actor,
+    pub critic: TwinCritic,
+    pub target: EnsembleMlp,
+    pub log_alpha: f32,
+    pub actor_opt: Adam,
+    pub critic_opt: Adam,
+    pub alpha_opt: Adam,
+    pub updates: u64,
+    scratch: Scratch,
+}
+
+impl Sac {
+    pub fn new(cfg: SacConfig, obs_dim: usize, act_dim: usize, rng: &mut Rng) -> Sac {
+        let acfg = ActorConfig {
+            obs_dim,
+            act_dim,
+            hidden: cfg.hidden.clone(),
+            log_std_min: cfg.log_std_min,
+            log_std_max: cfg.log_std_max,
+        };
+        let actor = Actor::new(acfg, rng);
+        let critic = TwinCritic::new(obs_dim, act_dim, &cfg.hidden, rng);
+        let target = critic.net.clone();
+        Sac {
+            actor_opt: Adam::new(actor.net.params.len(), cfg.actor_lr),
+            critic_opt: Adam::new(critic.net.params.len(), cfg.critic_lr),
+            alpha_opt: Adam::new(1, cfg.alpha_lr),
+            log_alpha: cfg.init_log_alpha,
+            actor,
+            critic,
+            target,
+            cfg,
+            updates: 0,
+            scratch: Scratch::default(),
+        }
+    }
+
+    pub fn alpha(&self) -> f32 {
+        self.log_alpha.exp()
+    }
+
+    /// Samples stochastic actions for a batch of observations (rollouts, exploration).
+    pub fn sample_actions(&mut self, obs: &[f32], batch: usize, rng: &mut Rng) -> Vec<f32> {
+        let s = &mut self.scratch;
+        self.actor
+            .sample(obs, batch, rng, &mut s.actor_cache, &mut s.sample);
+        s.sample.actions.clone()
+    }
+
+    /// One SAC update on `b`; returns what it measured. Non-finite values are reported, not
+    /// hidden: the caller decides to stop.
+    pub fn update(&mut self, b: &Batch, rng: &mut Rng) -> SacStats {
+        let n = b.len;
+        let (od, ad) = (self.critic.obs_dim, self.critic.act_dim);
+        let alpha = self.alpha();
+        let cfg = &self.cfg;
+        let s = &mut self.scratch;
+
+        // 1. Targets from the target critics at (s', a' ~ π).
+        self.actor
+            .sample(&b.next_obs, n, rng, &mut s.actor_cache, &mut s.sample);
+        self.critic
+            .input(&b.next_obs, &s.sample.actions, n, &mut s.input);
+        let tq = self.target.predict(&s.input, true, n, n);
+        let y: Vec<f32> = (0..n)
+            .map(|i| {
+                let min_q = tq[i].min(tq[n + i]);
+                let not_done = if b.done[i] { 0.0 } else { 1.0 };
+                cfg.reward_scale * b.rew[i]
+                    + cfg.gamma * not_done * (min_q - alpha * s.sample.log_probs[i])
+            })
+            .collect();
+
+        // 2. Critics.
+        self.critic.input(&b.obs, &b.act, n, &mut s.input);
+        self.critic.forward(&s.input, n, &mut s.critic_cache);
+        let q = s.critic_cache.output();
+        let mut d_q = vec![0.0f32; 2 * n];
+        let mut critic_loss = 0.0f64;
+        let mut q_sum = 0.0f64;
+        for e in 0..2 {
+            for i in 0..n {
+                let diff = q[e * n + i] - y[i];
+                critic_loss += (cfg.q_loss_scale * diff * diff) as f64 / n as f64;
+                d_q[e * n + i] = 2.0 * cfg.q_loss_scale * diff / n as f32;
+                q_sum += q[e * n + i] as f64;
+            }
+        }
+        s.grads_c.clear();
+        s.grads_c.resize(self.critic.net.params.len(), 0.0);
+        self.critic
+            .net
+            .backward(&mut s.critic_cache, &d_q, Some(&mut s.grads_c), None);
+        self.critic_opt
+            .update(&mut self.critic.net.params, &s.grads_c);
+
+        // 3–4. Actor and temperature.
+        let mut stats = SacStats {
+            critic_loss: critic_loss as f32,
+            actor_loss: f32::NAN,
+            alpha_loss: f32::NAN,
+            alpha,
+            q_mean: (q_sum / (2 * n) as f64) as f32,
+            log_prob_mean: f32::NAN,
+        };
+        let delay = cfg.policy_delay.max(1) as u64;
+        if self.updates % delay == 0 {
+            for _ in 0..delay {
+                let (al, lp) = self.actor_step(b, rng, od, ad);
+                stats.actor_loss = al;
+                stats.log_prob_mean = lp;
+                // Temperature: ∂/∂log α of −mean(log α (log π + H̄)) = −mean(log π + H̄).
+                let g = -(lp + self.cfg.target_entropy);
+                stats.alpha_loss = -self.log_alpha * (lp + self.cfg.target_entropy);
+                let mut la = [self.log_alpha];
+                self.alpha_opt.update(&mut la, &[g]);
+                self.log_alpha = la[0];
+            }
+        }
+
+        // 5. Targets.
+        polyak(
+            &mut self.target.params,
+            &self.critic.net.params,
+            self.cfg.tau,
+        );
+        self.updates += 1;
+        stats
+    }
+
+    /// One actor step; returns (actor loss, mean log π).
+    fn actor_step(&mut self, b: &Batch, rng: &mut Rng, od: usize, ad: usize) -> (f32, f32) {
+        let n = b.len;
+        let alpha = self.alpha();
+        let s = &mut self.scratch;
+        self.actor
+            .sample(&b.obs, n, rng, &mut s.actor_cache, &mut s.sample);
+        self.critic
+            .input(&b.obs, &s.sample.actions, n, &mut s.input);
+        self.critic.forward(&s.input, n, &mut s.critic_cache);
+        let q = s.critic_cache.output();
+        let mut d_q = vec![0.0f32; 2 * n];
+        let mut loss = 0.0f64;
+        let mut lp_sum = 0.0f64;
+        for i in 0..n {
+            let (q1, q2) = (q[i], q[n + i]);
+            let lp = s.sample.log_probs[i];
+            loss += (alpha * lp - q1.min(q2)) as f64 / n as f64;
+            lp_sum += lp as f64;
+            d_q[if q1 <= q2 { i } else { n + i }] = -1.0 / n as f32;
+        }
+        // ∂L/∂a through the critics (their weights are not updated here).
+        let mut d_in = vec![0.0f32; n * (od + ad)];
+        self.critic
+            .net
+            .backward(&mut s.critic_cache, &d_q, None, Some(&mut d_in));
+        let d_act: Vec<f32> = (0..n)
+            .flat_map(|i| d_in[i * (od + ad) + od..(i + 1) * (od + ad)].to_vec())
+            .collect();
+        let d_logp = vec![alpha / n as f32; n];
+        s.grads_a.clear();
+        s.grads_a.resize(self.actor.net.params.len(), 0.0);
+        self.actor.backward(
+            &mut s.actor_cache,
+            &s.sample,
+            &d_act,
+            &d_logp,
+            &mut s.grads_a,
+        );
+        self.actor_opt
+            .update(&mut self.actor.net.params, &s.grads_a);
+        (loss as f32, (lp_sum / n as f64) as f32)
+    }
+
+    pub fn params_finite(&self) -> bool {
+        self.actor
+            .net
+            .params
+            .iter()
+            .chain(&self.critic.net.params)
+            .chain(&self.target.params)
+            .all(|x| x.is_finite())
+            && self.log_alpha.is_finite()
+    }
+
+    /// Everything an exact resume needs, under `prefix/`.
+    pub fn save_into(&self, w: &mut StoreWriter, prefix: &str) {
+        w.f32(&format!("{prefix}/actor"), &self.actor.net.params)
+            .f32(&format!("{prefix}/critic"), &self.critic.net.params)
+            .f32(&format!("{prefix}/target"), &self.target.params)
+            .json(&format!("{prefix}/actor_opt"), &self.actor_opt)
+            .json(&format!("{prefix}/critic_opt"), &self.critic_opt)
+            .json(&format!("{prefix}/alpha_opt"), &self.alpha_opt)
+            .json(&format!("{prefix}/log_alpha"), &self.log_alpha)
+            .json(&format!("{prefix}/updates"), &self.updates)
+            .json(&format!("{prefix}/config"), &self.cfg);
+    }
+
+    pub fn load_from(
+        r: &StoreReader,
+        prefix: &str,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Sac, StoreError> {
+        let cfg: SacConfig = r.json(&format!("{prefix}/config"))?;
+        let mut sac = Sac::new(cfg, obs_dim, act_dim, &mut Rng::new(0));
+        sac.actor.net.params =
+            r.f32(&format!("{prefix}/actor"), Some(sac.actor.net.params.len()))?;
+        sac.critic.net.params = r.f32(
+            &format!("{prefix}/critic"),
+            Some(sac.critic.net.params.len()),
+        )?;
+        sac.target.params = r.f32(&format!("{prefix}/target"), Some(sac.target.params.len()))?;
+        sac.actor_opt = r.json(&format!("{prefix}/actor_opt"))?;
+        sac.critic_opt = r.json(&format!("{prefix}/critic_opt"))?;
+        sac.alpha_opt = r.json(&format!("{prefix}/alpha_opt"))?;
+        sac.log_alpha = r.json(&format!("{prefix}/log_alpha"))?;
+        sac.updates = r.json(&format!("{prefix}/updates"))?;
+        Ok(sac)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::replay::Replay;
+
+    fn toy_batch(rng: &mut Rng, n: usize) -> Batch {
+        let mut r = Replay::new(3, 2, 1000);
+        for _ in 0..200 {
+            let o: Vec<f32> = (0..3).map(|_| rng.normal() as f32).collect();
+            let a: Vec<f32> = (0..2)
+                .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+                .collect();
+            let no: Vec<f32> = o.iter().map(|x| x * 0.9).collect();
+            r.push(&o, &a, o[0] - a[0] * a[0], &no, false);
+        }
+        let mut b = Batch::default();
+        r.sample_into(n, rng, &mut b);
+        b
+    }
+
+    #[test]
+    fn update_is_deterministic_and_reduces_critic_loss() {
+        let mut cfg = SacConfig {
+            hidden: vec![32, 32],
+            target_entropy: -2.0,
+            ..SacConfig::default()
+        };
+        cfg.critic_lr = 1e-3;
+        let mut rng = Rng::new(1);
+        let b = toy_batch(&mut rng, 64);
+        let mut a = Sac::new(cfg.clone(), 3, 2, &mut Rng::new(7));
+        let mut c = Sac::new(cfg, 3, 2, &mut Rng::new(7));
+        let (mut ra, mut rc) = (Rng::new(2), Rng::new(2));
+        let first = a.update(&b, &mut ra);
+        c.update(&b, &mut rc);
+        let mut last = first;
+        for _ in 0..300 {
+            last = a.update(&b, &mut ra);
+            c.update(&b, &mut rc);
+        }
+        assert!(last.is_finite());
+        assert_eq!(a.actor.net.params, c.actor.net.params);
+        assert_eq!(a.target.params, c.target.params);
+        assert!(
+            last.critic_loss < first.critic_loss,
+            "{} → {}",
+            first.critic_loss,
+            last.critic_loss
+        );
+        // α moves toward the entropy target.
+        assert!(a.alpha() != 1.0);
+    }
+
+    #[test]
+    fn delayed_flavour_updates_actor_every_second_step() {
+        let cfg = SacConfig {
+            hidden: vec![16],
+            policy_delay: 2,
+            ..SacConfig::default()
+        };
+        let mut rng = Rng::new(1);
+        let b = toy_batch(&mut rng, 16);
+        let mut sac = Sac::new(cfg, 3, 2, &mut Rng::new(3));
+        let s0 = sac.update(&b, &mut rng);
+        let before = sac.actor.net.params.clone();
+        let s1 = sac.update(&b, &mut rng);
+        assert!(s0.actor_loss.is_finite() && s1.actor_loss.is_nan());
+        assert_eq!(before, sac.actor.net.params);
+        assert_eq!(sac.actor_opt.step, 2); // two actor steps on update 0
+    }
+}

@@ -1,0 +1,257 @@
+//! Named arrays in one HDF5 file: weights, optimiser moments, replay buffers, RNG states. A
+//! researcher can open any of them with h5py. Files are written atomically; reads check every
+//! array's length and name the file and key when something is off.
+use std::path::{Path, PathBuf};
+
+use hdf5::types::VarLenUnicode;
+use ndarray::ArrayView1;
+
+use crate::fsutil::write_atomically;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{file}: `{key}`: {problem}")]
+    Key {
+        file: PathBuf,
+        key: String,
+        problem: String,
+    },
+    #[error("{file}: {problem}")]
+    File { file: PathBuf, problem: String },
+}
+
+impl From<std::io::Error> for StoreError {
+    fn from(e: std::io::Error) -> StoreError {
+        StoreError::File {
+            file: PathBuf::new(),
+            problem: e.to_string(),
+        }
+    }
+}
+
+/// Collects arrays in memory, then writes them in one atomic step.
+#[derive(Default)]
+pub struct StoreWriter {
+    f32s: Vec<(String, Vec<f32>)>,
+    u8s: Vec<(String, Vec<u8>)>,
+    strs: Vec<(String, String)>,
+}
+
+impl StoreWriter {
+    pub fn new() -> StoreWriter {
+        StoreWriter::default()
+    }
+    pub fn f32(&mut self, key: &str, data: &[f32]) -> &mut Self {
+        self.f32s.push((key.to_string(), data.to_vec()));
+        self
+    }
+    pub fn bools(&mut self, key: &str, data: &[bool]) -> &mut Self {
+        self.u8s
+            .push((key.to_string(), data.iter().map(|&b| b as u8).collect()));
+        self
+    }
+    /// A UTF-8 string (JSON for structured values: configs, RNG states, counters).
+    pub fn text(&mut self, key: &str, s: &str) -> &mut Self {
+        self.strs.push((key.to_string(), s.to_string()));
+        self
+    }
+    pub fn json<T: serde::Serialize>(&mut self, key: &str, v: &T) -> &mut Self {
+        let s = serde_json::to_string(v).expect("serialisable state");
+        self.text(key, &s)
+    }
+
+    pub fn write(&self, path: &Path) -> Result<(), StoreError> {
+        write_atomically(path, |tmp| self.write_to(tmp, path)).map_err(|e| match e {
+            StoreError::File { problem, .. } => StoreError::File {
+                file: path.to_path_buf(),
+                problem,
+            },
+            other => other,
+        })
+    }
+
+    fn write_to(&self, tmp: &Path, shown: &Path) -> Result<(), StoreError> {
+        let err = |key: &str, e: hdf5::Error| StoreError::Key {
+            file: shown.to_path_buf(),
+            key: key.to_string(),
+            problem: e.to_string(),
+        };
+        let f = hdf5::File::create(tmp).map_err(|e| err("/", e))?;
+        let group_of = |key: &str| -> Result<hdf5::Group, StoreError> {
+            let mut g: hdf5::Group = (*f).clone();
+            if let Some((dirs, _)) = key.rsplit_once('/') {
+                for part in dirs.split('/') {
+                    g = if g.link_exists(part) {
+                        g.group(part)
+                    } else {
+                        g.create_group(part)
+                    }
+                    .map_err(|e| err(key, e))?;
+                }
+            }
+            Ok(g)
+        };
+        let leaf = |key: &str| key.rsplit('/').next().unwrap().to_string();
+        for (k, v) in &self.f32s {
+            group_of(k)?
+                .new_dataset_builder()
+                .with_data(ArrayView1::from(v))
+                .create(leaf(k).as_str())
+                .map_err(|e| err(k, e))?;
+        }
+        for (k, v) in &self.u8s {
+            group_of(k)?
+                .new_dataset_builder()
+                .with_data(ArrayView1::from(v))
+                .create(leaf(k).as_str())
+                .map_err(|e| err(k, e))?;
+        }
+        for (k, v) in &self.strs {
+            let s: VarLenUnicode = v.parse().map_err(|e| StoreError::Key {
+                file: shown.to_path_buf(),
+                key: k.clone(),
+                problem: format!("{e:?}"),
+            })?;
+            let d = group_of(k)?
+                .new_dataset::<VarLenUnicode>()
+                .create(leaf(k).as_str())
+                .map_err(|e| err(k, e))?;
+            d.write_scalar(&s).map_err(|e| err(k, e))?;
+        }
+        f.close().map_err(|e| err("/", e))?;
+        Ok(())
+    }
+}
+
+pub struct StoreReader {
+    path: PathBuf,
+    file: hdf5::File,
+}
+
+impl StoreReader {
+    pub fn open(path: &Path) -> Result<StoreReader, StoreError> {
+        if !path.exists() {
+            return Err(StoreError::File {
+                file: path.to_path_buf(),
+                problem: "no such file".into(),
+            });
+        }
+        let file = hdf5::File::open(path).map_err(|e| StoreError::File {
+            file: path.to_path_buf(),
+            problem: format!("not a readable HDF5 file ({e})"),
+        })?;
+        Ok(StoreReader {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    fn err(&self, key: &str, problem: impl Into<String>) -> StoreError {
+        StoreError::Key {
+            file: self.path.clone(),
+            key: key.to_string(),
+            problem: problem.into(),
+        }
+    }
+
+    fn dataset(&self, key: &str) -> Result<hdf5::Dataset, StoreError> {
+        if !self.has(key) {
+            return Err(self.err(key, "missing"));
+        }
+        self.file
+            .dataset(key)
+            .map_err(|e| self.err(key, e.to_string()))
+    }
+
+    pub fn has(&self, key: &str) -> bool {
+        // link_exists on a nested path fails when a parent is absent; walk it.
+        let mut prefix = String::new();
+        for part in key.split('/') {
+            if !prefix.is_empty() {
+                prefix.push('/');
+            }
+            prefix.push_str(part);
+            if !self.file.link_exists(&prefix) {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// A float array that must hold exactly `len` values (None: any length).
+    pub fn f32(&self, key: &str, len: Option<usize>) -> Result<Vec<f32>, StoreError> {
+        let v = self
+            .dataset(key)?
+            .read_raw::<f32>()
+            .map_err(|e| self.err(key, e.to_string()))?;
+        if let Some(n) = len {
+            if v.len() != n {
+                return Err(self.err(key, format!("has {} values, expected {n}", v.len())));
+            }
+        }
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(self.err(key, format!("non-finite value at index {i}")));
+        }
+        Ok(v)
+    }
+
+    pub fn bools(&self, key: &str, len: usize) -> Result<Vec<bool>, StoreError> {
+        let v = self
+            .dataset(key)?
+            .read_raw::<u8>()
+            .map_err(|e| self.err(key, e.to_string()))?;
+        if v.len() != len {
+            return Err(self.err(key, format!("has {} values, expected {len}", v.len())));
+        }
+        Ok(v.into_iter().map(|b| b != 0).collect())
+    }
+
+    pub fn text(&self, key: &str) -> Result<String, StoreError> {
+        let s = self
+            .dataset(key)?
+            .read_scalar::<VarLenUnicode>()
+            .map_err(|e| self.err(key, e.to_string()))?;
+        Ok(s.to_string())
+    }
+
+    pub fn json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, StoreError> {
+        let s = self.text(key)?;
+        serde_json::from_str(&s).map_err(|e| self.err(key, e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_errors_name_keys() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.h5");
+        StoreWriter::new()
+            .f32("actor/params", &[1.0, 2.5, -3.0])
+            .bools("replay/done", &[true, false])
+            .json("rng", &crate::rng::Rng::new(3))
+            .text("note", "hello")
+            .write(&p)
+            .unwrap();
+        let r = StoreReader::open(&p).unwrap();
+        assert_eq!(
+            r.f32("actor/params", Some(3)).unwrap(),
+            vec![1.0, 2.5, -3.0]
+        );
+        assert_eq!(r.bools("replay/done", 2).unwrap(), vec![true, false]);
+        assert_eq!(
+            r.json::<crate::rng::Rng>("rng").unwrap(),
+            crate::rng::Rng::new(3)
+        );
+        assert_eq!(r.text("note").unwrap(), "hello");
+        let e = r.f32("actor/params", Some(4)).unwrap_err().to_string();
+        assert!(
+            e.contains("s.h5") && e.contains("`actor/params`") && e.contains("expected 4"),
+            "{e}"
+        );
+        let e = r.f32("critic/params", None).unwrap_err().to_string();
+        assert!(e.contains("`critic/params`: missing"), "{e}");
+    }
+}
