@@ -4,10 +4,12 @@
 //! collection, combination, verification) → dynamics → policy → eval. The `mopo-rex` binary is a
 //! thin CLI ([`cli`]) over this library.
 pub mod cli;
+pub mod config;
 pub mod data;
 pub mod env;
 pub mod fsutil;
 pub mod nn;
 pub mod policy;
 pub mod rng;
+pub mod run_dir;
 pub mod store;

@@ -3,3 +3,4 @@ mod util;
 
 mod data_cli;
 mod dataset_files;
+mod train_demo;

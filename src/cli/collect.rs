@@ -6,12 +6,41 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::data::collect::{CollectConfig, collect, random_policy};
 use crate::data::{Metadata, hdf5_io};
+use crate::env::{ACT_DIM, Action, Obs};
+use crate::nn::Cache;
+use crate::policy::actor::{Actor, ActorSample};
+use crate::policy::snapshot::PolicySnapshot;
+use crate::rng::Rng;
+
+/// A saved actor as a behaviour policy: one per worker thread, with its own scratch space.
+fn snapshot_policy(
+    actor: &Actor,
+    deterministic: bool,
+) -> impl FnMut(&Obs, &mut Rng) -> Action + use<> {
+    let actor = actor.clone();
+    let mut cache = Cache::default();
+    let mut sample = ActorSample::default();
+    move |obs, rng| {
+        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let a = if deterministic {
+            actor.act_deterministic(&o, &mut cache)
+        } else {
+            actor.sample(&o, 1, rng, &mut cache, &mut sample);
+            sample.actions.clone()
+        };
+        std::array::from_fn(|j| if j < ACT_DIM { a[j] as f64 } else { 0.0 })
+    }
+}
 
 #[derive(Debug, Args)]
 pub struct CollectArgs {
-    /// Behaviour policy: `random` (uniform in [-1, 1]).
+    /// Behaviour policy: `random` (uniform in [-1, 1]), or a saved policy: a snapshot
+    /// directory (`RUN/snapshots/STEP`) or its `policy.h5`.
     #[arg(long)]
     pub policy: String,
+    /// Act with tanh(mean) instead of sampling (data-collection policies sample by default).
+    #[arg(long)]
+    pub deterministic: bool,
     /// Number of episodes.
     #[arg(long)]
     pub episodes: usize,
@@ -42,19 +71,44 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     if a.steps_per_episode == 0 || a.steps_per_episode > 1000 {
         bail!("--steps-per-episode must be in 1..=1000 (HalfCheetah truncates at 1000)");
     }
-    if a.policy != "random" {
-        bail!("unknown --policy `{}`: use `random`", a.policy);
-    }
-    let name = a.name.clone().unwrap_or_else(|| "random".to_string());
+    let snapshot = if a.policy == "random" {
+        None
+    } else {
+        let p = std::path::Path::new(&a.policy);
+        if !p.exists() {
+            bail!(
+                "unknown --policy `{}`: use `random` or a snapshot directory / policy.h5",
+                a.policy
+            );
+        }
+        Some(PolicySnapshot::load(p).with_context(|| format!("loading policy {}", a.policy))?)
+    };
+    let default_name = match &snapshot {
+        Some(s) => s.meta.name.clone(),
+        None => "random".to_string(),
+    };
+    let name = a.name.clone().unwrap_or(default_name);
     let meta = Metadata {
         demonstrator: name.clone(),
-        algorithm: "random".into(),
+        algorithm: snapshot
+            .as_ref()
+            .map(|s| s.meta.algorithm.clone())
+            .unwrap_or_else(|| "random".into()),
+        flavour: snapshot
+            .as_ref()
+            .map(|s| s.meta.flavour.clone())
+            .unwrap_or_default(),
+        training_steps: snapshot
+            .as_ref()
+            .map(|s| s.meta.training_steps)
+            .unwrap_or(0),
+        deterministic: a.deterministic && snapshot.is_some(),
         seed: a.seed,
         episodes: a.episodes as u64,
         steps_per_episode: a.steps_per_episode as u64,
         tool_version: env!("CARGO_PKG_VERSION").into(),
+        source: a.policy.clone(),
         domain_names: [(a.domain, name)].into_iter().collect(),
-        ..Metadata::default()
     };
     let cfg = CollectConfig {
         episodes: a.episodes,
@@ -67,7 +121,16 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("collect {bar:30} {pos}/{len} episodes  {per_sec}  eta {eta}")
             .expect("static template"),
     );
-    let ds = collect(&cfg, meta, random_policy, &|| bar.inc(1)).context("collecting episodes")?;
+    let ds = match &snapshot {
+        None => collect(&cfg, meta, random_policy, &|| bar.inc(1)),
+        Some(s) => {
+            let det = a.deterministic;
+            collect(&cfg, meta, || snapshot_policy(&s.actor, det), &|| {
+                bar.inc(1)
+            })
+        }
+    }
+    .context("collecting episodes")?;
     bar.finish_and_clear();
     hdf5_io::write(&a.out, &ds).with_context(|| format!("writing {}", a.out.display()))?;
     println!(

@@ -3,6 +3,7 @@
 mod bench;
 mod collect;
 mod data;
+mod train_demo;
 
 use std::process::ExitCode;
 
@@ -21,6 +22,8 @@ pub struct Cli {
 pub enum Command {
     /// Roll a demonstrator in HalfCheetah and write a D4RL-layout HDF5 dataset.
     Collect(collect::CollectArgs),
+    /// Train a SAC demonstrator online on HalfCheetah, with snapshots and checkpoints.
+    TrainDemo(train_demo::TrainDemoArgs),
     /// Inspect, check and combine dataset files.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -39,6 +42,7 @@ pub(crate) fn default_threads() -> usize {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Collect(a) => collect::run(a),
+        Command::TrainDemo(a) => train_demo::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
     }

@@ -4,5 +4,8 @@
 pub mod actor;
 pub mod bench;
 pub mod critic;
+pub mod evaluate;
+pub mod online;
 pub mod replay;
 pub mod sac;
+pub mod snapshot;

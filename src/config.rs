@@ -1,0 +1,110 @@
+//! TOML configs: every default is a named field; files and `--set key=value` overrides go
+//! through serde with `deny_unknown_fields`, so a typo is an error that names the key.
+use std::path::Path;
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: {problem}")]
+    File { file: String, problem: String },
+    #[error("--set {arg}: {problem}")]
+    Override { arg: String, problem: String },
+}
+
+/// Reads a TOML file into `T` (unknown keys are errors).
+pub fn load<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ConfigError::File {
+        file: path.display().to_string(),
+        problem: e.to_string(),
+    })?;
+    parse(&text, &path.display().to_string())
+}
+
+pub fn parse<T: DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError::File {
+        file: name.to_string(),
+        problem: e.to_string().trim().to_string(),
+    })
+}
+
+pub fn to_toml<T: Serialize>(cfg: &T) -> String {
+    toml::to_string_pretty(cfg).expect("configs serialise to TOML")
+}
+
+/// Applies `section.key=value` overrides; values are TOML literals (`1e-3`, `true`, `"x"`,
+/// `[1, 2]`); a bare word is taken as a string.
+pub fn apply_overrides<T: Serialize + DeserializeOwned>(
+    cfg: &T,
+    sets: &[String],
+) -> Result<T, ConfigError> {
+    if sets.is_empty() {
+        return Ok(toml::from_str(&to_toml(cfg)).expect("round trip"));
+    }
+    let mut root: toml::Table = toml::from_str(&to_toml(cfg)).expect("round trip");
+    for arg in sets {
+        let bad = |problem: String| ConfigError::Override {
+            arg: arg.clone(),
+            problem,
+        };
+        let (key, raw) = arg
+            .split_once('=')
+            .ok_or_else(|| bad("expected key=value".into()))?;
+        let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+            Ok(mut t) => t.remove("v").expect("parsed"),
+            Err(_) => toml::Value::String(raw.to_string()),
+        };
+        let parts: Vec<&str> = key.trim().split('.').collect();
+        let mut table = &mut root;
+        for p in &parts[..parts.len() - 1] {
+            table = table
+                .get_mut(*p)
+                .and_then(|v| v.as_table_mut())
+                .ok_or_else(|| bad(format!("unknown section `{p}`")))?;
+        }
+        let leaf = parts[parts.len() - 1];
+        if !table.contains_key(leaf) {
+            let known: Vec<&String> = table.keys().collect();
+            return Err(bad(format!("unknown key `{key}` (known here: {known:?})")));
+        }
+        table.insert(leaf.to_string(), value);
+    }
+    toml::Value::Table(root)
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigError::Override {
+            arg: sets.join(" "),
+            problem: e.to_string().trim().to_string(),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::online::DemoConfig;
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let e = parse::<DemoConfig>("[sac]\nactor_lrr = 1.0\n", "c.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("c.toml") && e.contains("actor_lrr"), "{e}");
+        let e = apply_overrides(&DemoConfig::default(), &["sac.gama=0.5".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sac.gama"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_and_round_trip() {
+        let c = apply_overrides(
+            &DemoConfig::default(),
+            &["sac.actor_lr=1e-3".into(), "train.snapshots=[5, 10]".into()],
+        )
+        .unwrap();
+        assert_eq!(c.sac.actor_lr, 1e-3);
+        assert_eq!(c.train.snapshots, vec![5, 10]);
+        let back: DemoConfig = parse(&to_toml(&c), "x").unwrap();
+        assert_eq!(back, c);
+    }
+}

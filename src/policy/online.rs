@@ -1,0 +1,395 @@
+//! Online SAC on the real HalfCheetah: how the study's demonstrators are trained.
+//!
+//! Every env step: act (uniform-random during warm-up, then the stochastic policy), store the
+//! transition, and — once warm-up is over — make one SAC update. Metrics every `log_every`
+//! steps, deterministic evaluations every `eval_every` steps and at each snapshot, checkpoints
+//! every `checkpoint_every` steps at an episode boundary (where the env state is a pure function
+//! of the seed and the episode index, so a resumed run continues bit for bit).
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use super::evaluate::{EvalResult, evaluate};
+use super::replay::{Batch, Replay};
+use super::sac::{Flavour, Sac, SacConfig, SacStats};
+use super::snapshot::{PolicyMeta, PolicySnapshot};
+use crate::env::mujoco::Model;
+use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
+use crate::rng::Rng;
+use crate::store::{StoreError, StoreReader, StoreWriter};
+
+const RESET_STREAM: u64 = 0x5E7;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineConfig {
+    /// Total env steps.
+    pub steps: u64,
+    /// Uniform-random steps before learning starts (softlearning: 10 × 1000).
+    pub warmup_steps: u64,
+    pub replay_size: usize,
+    pub log_every: u64,
+    pub eval_every: u64,
+    pub eval_episodes: usize,
+    /// Steps at which the actor is saved as a demonstrator.
+    pub snapshots: Vec<u64>,
+    pub checkpoint_every: u64,
+    pub max_episode_steps: usize,
+    pub seed: u64,
+    pub flavour: Flavour,
+    /// |mean Q| above this counts as divergence.
+    pub max_abs_q: f32,
+}
+
+impl Default for OnlineConfig {
+    fn default() -> OnlineConfig {
+        OnlineConfig {
+            steps: 1_000_000,
+            warmup_steps: 10_000,
+            replay_size: 1_000_000,
+            log_every: 1000,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            snapshots: vec![100_000, 250_000, 500_000, 1_000_000],
+            checkpoint_every: 50_000,
+            max_episode_steps: 1000,
+            seed: 0,
+            flavour: Flavour::Softlearning,
+            max_abs_q: 1e6,
+        }
+    }
+}
+
+/// The resolved config of a `train-demo` run (`config.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemoConfig {
+    #[serde(default)]
+    pub train: OnlineConfig,
+    #[serde(default)]
+    pub sac: SacConfig,
+}
+
+impl Default for DemoConfig {
+    fn default() -> DemoConfig {
+        DemoConfig {
+            train: OnlineConfig::default(),
+            sac: SacConfig::default(),
+        }
+    }
+}
+
+/// Running sums over the current log window.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Window {
+    pub updates: u64,
+    pub actor_updates: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha_loss: f64,
+    pub q_mean: f64,
+    pub log_prob: f64,
+    pub episode_returns: Vec<f64>,
+}
+
+/// One row of `metrics.csv`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct OnlineMetrics {
+    pub step: u64,
+    pub episodes: u64,
+    pub episode_return_mean: Option<f64>,
+    pub episode_return_last: Option<f64>,
+    pub eval_return_mean: Option<f64>,
+    pub eval_return_std: Option<f64>,
+    pub critic_loss: Option<f64>,
+    pub actor_loss: Option<f64>,
+    pub alpha_loss: Option<f64>,
+    pub alpha: f64,
+    pub q_mean: Option<f64>,
+    pub log_prob_mean: Option<f64>,
+    pub updates_per_s: f64,
+    pub env_steps_per_s: f64,
+    pub wall_s: f64,
+}
+
+pub struct OnlineState {
+    pub cfg: DemoConfig,
+    pub step: u64,
+    pub episodes: u64,
+    pub episode_step: usize,
+    pub episode_return: f64,
+    pub last_episode_return: Option<f64>,
+    pub last_checkpoint: u64,
+    pub replay: Replay,
+    pub sac: Sac,
+    pub rng: Rng,
+    pub window: Window,
+}
+
+pub enum Outcome {
+    Completed,
+    /// Non-finite loss or Q, or |Q| beyond the bound, at `step`.
+    Diverged {
+        step: u64,
+        reason: String,
+    },
+}
+
+pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Where the loop's outputs go (files, in the CLI). The loop itself writes nothing.
+pub trait OnlineSink {
+    fn metrics(&mut self, m: &OnlineMetrics) -> Result<(), SinkError>;
+    fn snapshot(&mut self, step: u64, s: &PolicySnapshot) -> Result<(), SinkError>;
+    fn checkpoint(&mut self, state: &OnlineState) -> Result<(), SinkError>;
+    fn progress(&mut self, _step: u64, _last_eval: Option<f64>) {}
+}
+
+impl OnlineState {
+    pub fn new(cfg: DemoConfig) -> OnlineState {
+        let mut rng = Rng::new(cfg.train.seed);
+        let sac = Sac::new(cfg.sac.clone(), OBS_DIM, ACT_DIM, &mut rng);
+        OnlineState {
+            replay: Replay::new(OBS_DIM, ACT_DIM, cfg.train.replay_size),
+            cfg,
+            step: 0,
+            episodes: 0,
+            episode_step: 0,
+            episode_return: 0.0,
+            last_episode_return: None,
+            last_checkpoint: 0,
+            sac,
+            rng,
+            window: Window::default(),
+        }
+    }
+
+    pub fn save(&self, path: &std::path::Path) -> Result<(), StoreError> {
+        assert_eq!(
+            self.episode_step, 0,
+            "checkpoints are taken at episode boundaries"
+        );
+        let mut w = StoreWriter::new();
+        let counters = (
+            self.step,
+            self.episodes,
+            self.last_checkpoint,
+            self.last_episode_return,
+        );
+        w.json("config", &self.cfg)
+            .json("counters", &counters)
+            .json("rng", &self.rng)
+            .json("window", &self.window)
+            .json(
+                "replay/meta",
+                &(self.replay.capacity, self.replay.ptr, self.replay.len),
+            )
+            .f32("replay/obs", &self.replay.obs)
+            .f32("replay/act", &self.replay.act)
+            .f32("replay/rew", &self.replay.rew)
+            .f32("replay/next_obs", &self.replay.next_obs)
+            .bools("replay/done", &self.replay.done);
+        self.sac.save_into(&mut w, "sac");
+        w.write(path)
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<OnlineState, StoreError> {
+        let r = StoreReader::open(path)?;
+        let cfg: DemoConfig = r.json("config")?;
+        let (step, episodes, last_checkpoint, last_episode_return): (u64, u64, u64, Option<f64>) =
+            r.json("counters")?;
+        let (capacity, ptr, len): (usize, usize, usize) = r.json("replay/meta")?;
+        let mut replay = Replay::new(OBS_DIM, ACT_DIM, capacity);
+        replay.ptr = ptr;
+        replay.len = len;
+        replay.obs = r.f32("replay/obs", Some(len * OBS_DIM))?;
+        replay.act = r.f32("replay/act", Some(len * ACT_DIM))?;
+        replay.rew = r.f32("replay/rew", Some(len))?;
+        replay.next_obs = r.f32("replay/next_obs", Some(len * OBS_DIM))?;
+        replay.done = r.bools("replay/done", len)?;
+        Ok(OnlineState {
+            sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
+            rng: r.json("rng")?,
+            window: r.json("window")?,
+            cfg,
+            step,
+            episodes,
+            episode_step: 0,
+            episode_return: 0.0,
+            last_episode_return,
+            last_checkpoint,
+            replay,
+        })
+    }
+
+    fn policy_snapshot(&self, eval: &EvalResult) -> PolicySnapshot {
+        let t = &self.cfg.train;
+        PolicySnapshot {
+            actor: self.sac.actor.clone(),
+            meta: PolicyMeta {
+                name: format!("sac-{}-s{}-{}", t.flavour.name(), t.seed, self.step),
+                algorithm: "SAC".into(),
+                flavour: t.flavour.name().into(),
+                training_steps: self.step,
+                seed: t.seed,
+                eval_return_mean: eval.mean,
+                eval_return_std: eval.std,
+            },
+        }
+    }
+}
+
+fn mean_or_none(sum: f64, n: u64) -> Option<f64> {
+    if n == 0 { None } else { Some(sum / n as f64) }
+}
+
+/// Runs from `state.step` to `state.cfg.train.steps`.
+pub fn train(
+    state: &mut OnlineState,
+    model: &Arc<Model>,
+    sink: &mut dyn OnlineSink,
+) -> Result<Outcome, SinkError> {
+    let tc = state.cfg.train.clone();
+    let mut env =
+        HalfCheetah::from_model(model.clone()).with_max_episode_steps(tc.max_episode_steps);
+    let mut obs: Vec<f32> = env
+        .reset_with(&mut Rng::derive(tc.seed, RESET_STREAM, state.episodes))
+        .iter()
+        .map(|&x| x as f32)
+        .collect();
+    let mut batch = Batch::default();
+    let mut action = [0.0f64; ACT_DIM];
+    let mut act32 = [0.0f32; ACT_DIM];
+    let started = Instant::now();
+    let mut window_start = Instant::now();
+    let mut window_steps = 0u64;
+    let mut last_eval: Option<f64> = None;
+    while state.step < tc.steps {
+        if state.step < tc.warmup_steps {
+            for a in act32.iter_mut() {
+                *a = state.rng.uniform_range(-1.0, 1.0) as f32;
+            }
+        } else {
+            let a = state.sac.sample_actions(&obs, 1, &mut state.rng);
+            act32.copy_from_slice(&a);
+        }
+        for j in 0..ACT_DIM {
+            action[j] = act32[j] as f64;
+        }
+        let s = env.step(&action);
+        let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
+        state
+            .replay
+            .push(&obs, &act32, s.reward as f32, &next, s.terminated);
+        state.episode_return += s.reward;
+        state.episode_step += 1;
+        if s.terminated || s.truncated {
+            state.window.episode_returns.push(state.episode_return);
+            state.last_episode_return = Some(state.episode_return);
+            state.episodes += 1;
+            state.episode_return = 0.0;
+            state.episode_step = 0;
+            obs = env
+                .reset_with(&mut Rng::derive(tc.seed, RESET_STREAM, state.episodes))
+                .iter()
+                .map(|&x| x as f32)
+                .collect();
+        } else {
+            obs = next;
+        }
+
+        if state.step >= tc.warmup_steps {
+            batch.clear();
+            state
+                .replay
+                .sample_into(state.cfg.sac.batch_size, &mut state.rng, &mut batch);
+            let st: SacStats = state.sac.update(&batch, &mut state.rng);
+            if !st.is_finite() || st.q_mean.abs() > tc.max_abs_q {
+                let reason = if st.is_finite() {
+                    format!(
+                        "|mean Q| = {:.3e} exceeds max_abs_q = {:.1e}",
+                        st.q_mean, tc.max_abs_q
+                    )
+                } else {
+                    format!(
+                        "non-finite update: critic loss {}, actor loss {}, mean Q {}",
+                        st.critic_loss, st.actor_loss, st.q_mean
+                    )
+                };
+                return Ok(Outcome::Diverged {
+                    step: state.step + 1,
+                    reason,
+                });
+            }
+            let w = &mut state.window;
+            w.updates += 1;
+            w.critic_loss += st.critic_loss as f64;
+            w.q_mean += st.q_mean as f64;
+            if st.actor_loss.is_finite() {
+                w.actor_updates += 1;
+                w.actor_loss += st.actor_loss as f64;
+                w.alpha_loss += st.alpha_loss as f64;
+                w.log_prob += st.log_prob_mean as f64;
+            }
+        }
+        state.step += 1;
+        window_steps += 1;
+        let t = state.step;
+
+        let snapshot_now = tc.snapshots.contains(&t);
+        let mut eval = None;
+        if (tc.eval_every > 0 && t % tc.eval_every == 0) || snapshot_now || t == tc.steps {
+            let r = evaluate(
+                &state.sac.actor,
+                model,
+                tc.eval_episodes,
+                tc.max_episode_steps,
+                tc.seed,
+            );
+            last_eval = Some(r.mean);
+            eval = Some(r);
+        }
+        if snapshot_now {
+            let r = eval.as_ref().expect("evaluated above");
+            sink.snapshot(t, &state.policy_snapshot(r))?;
+        }
+        if t % tc.log_every == 0 || t == tc.steps {
+            let secs = window_start.elapsed().as_secs_f64().max(1e-9);
+            let w = std::mem::take(&mut state.window);
+            let m = OnlineMetrics {
+                step: t,
+                episodes: state.episodes,
+                episode_return_mean: mean_or_none(
+                    w.episode_returns.iter().sum(),
+                    w.episode_returns.len() as u64,
+                ),
+                episode_return_last: state.last_episode_return,
+                eval_return_mean: eval.as_ref().map(|e| e.mean),
+                eval_return_std: eval.as_ref().map(|e| e.std),
+                critic_loss: mean_or_none(w.critic_loss, w.updates),
+                actor_loss: mean_or_none(w.actor_loss, w.actor_updates),
+                alpha_loss: mean_or_none(w.alpha_loss, w.actor_updates),
+                alpha: state.sac.alpha() as f64,
+                q_mean: mean_or_none(w.q_mean, w.updates),
+                log_prob_mean: mean_or_none(w.log_prob, w.actor_updates),
+                updates_per_s: w.updates as f64 / secs,
+                env_steps_per_s: window_steps as f64 / secs,
+                wall_s: started.elapsed().as_secs_f64(),
+            };
+            sink.metrics(&m)?;
+            window_start = Instant::now();
+            window_steps = 0;
+        }
+        if tc.checkpoint_every > 0
+            && state.episode_step == 0
+            && t / tc.checkpoint_every > state.last_checkpoint / tc.checkpoint_every
+            && state.sac.params_finite()
+        {
+            state.last_checkpoint = t;
+            sink.checkpoint(state)?;
+        }
+        sink.progress(t, last_eval);
+    }
+    Ok(Outcome::Completed)
+}
