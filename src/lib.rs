@@ -6,6 +6,7 @@
 pub mod cli;
 pub mod config;
 pub mod data;
+pub mod dynamics;
 pub mod env;
 pub mod fsutil;
 pub mod nn;

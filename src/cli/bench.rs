@@ -1,5 +1,6 @@
 use clap::Subcommand;
 
+use crate::dynamics::bench::bench_ensemble;
 use crate::env::bench::bench_env;
 use crate::policy::bench::bench_sac_update;
 
@@ -13,6 +14,22 @@ pub enum BenchCommand {
         /// Repetitions; the best rate of each loop is reported.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Dynamics ensemble: one training step (7 members, batch 256) and 50k-row inference with
+    /// MOPO sampling and penalty.
+    Ensemble {
+        /// Timed training steps.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        /// Timed inference passes.
+        #[arg(long, default_value_t = 3)]
+        reps: usize,
+        /// Rows per inference pass.
+        #[arg(long, default_value_t = 50_000)]
+        rows: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -51,6 +68,27 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 println!(
                     "env / raw:       {:>10.3}  (target >= 0.95)",
                     r.env_over_raw
+                );
+            }
+            Ok(())
+        }
+        BenchCommand::Ensemble {
+            steps,
+            reps,
+            rows,
+            json,
+        } => {
+            let r = bench_ensemble(steps, reps, rows);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms",
+                    r.train_step_median_ms
+                );
+                println!(
+                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s",
+                    r.inference_rows, r.inference_50k_median_s
                 );
             }
             Ok(())

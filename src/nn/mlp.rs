@@ -8,6 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::gemm::matmul;
+use super::simd;
 use crate::rng::Rng;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,11 +52,6 @@ impl Cache {
     pub fn batch(&self) -> usize {
         self.batch
     }
-}
-
-#[inline]
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 impl EnsembleMlp {
@@ -110,6 +106,18 @@ impl EnsembleMlp {
         s..s + n
     }
 
+    /// Copies member `e`'s weights and biases from `src` (same architecture).
+    pub fn copy_member_from(&mut self, src: &EnsembleMlp, e: usize) {
+        assert_eq!(self.sizes, src.sizes);
+        assert_eq!(self.members, src.members);
+        for l in 0..self.n_layers() {
+            let w = self.w_member(l, e);
+            self.params[w.clone()].copy_from_slice(&src.params[w]);
+            let b = self.b_member(l, e);
+            self.params[b.clone()].copy_from_slice(&src.params[b]);
+        }
+    }
+
     /// Glorot-uniform weights, zero biases (Keras Dense defaults, as softlearning).
     pub fn init_glorot_uniform(&mut self, rng: &mut Rng) {
         for l in 0..self.n_layers() {
@@ -145,6 +153,18 @@ impl EnsembleMlp {
     /// Forward pass of all members. `input` is `[B, in]` fed to every member when `shared`,
     /// else `[E, B, in]`. The output `[E, B, out]` is `cache.output()`.
     pub fn forward(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
+        self.forward_impl(input, shared, batch, cache, true)
+    }
+
+    /// `keep_pre`: keep swish pre-activations for a backward pass (inference skips the copy).
+    fn forward_impl(
+        &self,
+        input: &[f32],
+        shared: bool,
+        batch: usize,
+        cache: &mut Cache,
+        keep_pre: bool,
+    ) {
         let (e_n, nl) = (self.members, self.n_layers());
         let in_len = if shared {
             batch * self.in_dim()
@@ -195,13 +215,15 @@ impl EnsembleMlp {
             }
             if l + 1 < nl {
                 match self.activation {
-                    Activation::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-                    Activation::Swish => {
-                        let p = &mut cache.pre[l];
-                        p.clear();
-                        p.extend_from_slice(y);
-                        y.iter_mut().for_each(|v| *v *= sigmoid(*v));
-                    }
+                    Activation::Relu => simd::relu_forward(y),
+                    Activation::Swish => simd::swish_forward(
+                        y,
+                        if keep_pre {
+                            Some(&mut cache.pre[l])
+                        } else {
+                            None
+                        },
+                    ),
                 }
             }
         }
@@ -253,9 +275,7 @@ impl EnsembleMlp {
                     );
                     let gb = &mut g[self.b_member(l, e)];
                     for row in de.chunks_exact(dout) {
-                        for (a, &b) in gb.iter_mut().zip(row) {
-                            *a += b;
-                        }
+                        simd::add_assign(gb, row);
                     }
                 }
             }
@@ -281,18 +301,8 @@ impl EnsembleMlp {
             if l > 0 {
                 // Through the activation of hidden layer l − 1, whose output is acts[l].
                 match self.activation {
-                    Activation::Relu => {
-                        // Branch-free so that it vectorises.
-                        for (g, &y) in dx.iter_mut().zip(&cache.acts[l]) {
-                            *g = if y > 0.0 { *g } else { 0.0 };
-                        }
-                    }
-                    Activation::Swish => {
-                        for (g, &z) in dx.iter_mut().zip(&cache.pre[l - 1]) {
-                            let s = sigmoid(z);
-                            *g *= s * (1.0 + z * (1.0 - s));
-                        }
-                    }
+                    Activation::Relu => simd::relu_backward(&mut dx, &cache.acts[l]),
+                    Activation::Swish => simd::swish_backward(&mut dx, &cache.pre[l - 1]),
                 }
                 std::mem::swap(&mut d, &mut dx);
             }
@@ -330,14 +340,14 @@ impl EnsembleMlp {
             let r1 = (r0 + chunk).min(batch);
             let rows = r1 - r0;
             if shared {
-                self.forward(&input[r0 * din..r1 * din], true, rows, &mut cache);
+                self.forward_impl(&input[r0 * din..r1 * din], true, rows, &mut cache, false);
             } else {
                 gathered.clear();
                 for e in 0..e_n {
                     gathered
                         .extend_from_slice(&input[(e * batch + r0) * din..(e * batch + r1) * din]);
                 }
-                self.forward(&gathered, false, rows, &mut cache);
+                self.forward_impl(&gathered, false, rows, &mut cache, false);
             }
             let y = cache.output();
             for e in 0..e_n {

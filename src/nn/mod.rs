@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod gemm;
 pub mod mlp;
+pub mod simd;
 
 pub use adam::Adam;
 pub use mlp::{Activation, Cache, EnsembleMlp};

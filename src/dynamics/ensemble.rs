@@ -1,0 +1,492 @@
+//! The probabilistic dynamics ensemble (MOPO, REFERENCE §1.2): E members, each a Gaussian over
+//! the target t = (Δobs, reward) given standardised (obs, action), with learned soft bounds on
+//! the log-variance shared by all members.
+//!
+//! Per member and row, the loss term is ℓ = mean_d [ (μ_d − t_d)² e^{−lv_d} + lv_d ] (Gaussian
+//! NLL without ½ and the constant, as MOPO); lv = min + softplus(lv' − min) with
+//! lv' = max − softplus(max − raw).
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::normalizer::Normalizer;
+use crate::nn::{Activation, Cache, EnsembleMlp};
+use crate::rng::Rng;
+use crate::store::{StoreError, StoreReader, StoreWriter};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnsembleConfig {
+    pub members: usize,
+    pub elites: usize,
+    pub hidden: Vec<usize>,
+    /// Per-layer coefficients c_l of c_l·½‖W_l‖² (hidden layers, then the output layer).
+    pub weight_decay: Vec<f32>,
+    pub max_logvar_init: f32,
+    pub min_logvar_init: f32,
+    /// Coefficient of Σ max_logvar − Σ min_logvar.
+    pub logvar_bound_coef: f32,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> EnsembleConfig {
+        EnsembleConfig {
+            members: 7,
+            elites: 5,
+            hidden: vec![200; 4],
+            weight_decay: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            max_logvar_init: 0.5,
+            min_logvar_init: -10.0,
+            logvar_bound_coef: 0.01,
+        }
+    }
+}
+
+#[inline]
+pub fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else if x < -20.0 {
+        x.exp()
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
+#[inline]
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Soft-bounded log-variance: returns (lv, ∂lv/∂raw, ∂lv/∂max, ∂lv/∂min).
+#[inline]
+pub fn soft_bound(raw: f32, max: f32, min: f32) -> (f32, f32, f32, f32) {
+    let lv1 = max - softplus(max - raw);
+    let lv = min + softplus(lv1 - min);
+    let a = sigmoid(max - raw); // ∂lv1/∂raw
+    let b = sigmoid(lv1 - min); // ∂lv/∂lv1
+    (lv, b * a, b * (1.0 - a), 1.0 - b)
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GaussianEnsemble {
+    pub cfg: EnsembleConfig,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub net: EnsembleMlp,
+    pub max_logvar: Vec<f32>,
+    pub min_logvar: Vec<f32>,
+    pub norm: Normalizer,
+    pub elites: Vec<usize>,
+    /// Demonstrators the model was trained on (id → name).
+    pub domain_names: BTreeMap<i32, String>,
+    pub holdout_mse: Vec<f64>,
+}
+
+/// Gradients of everything the ensemble learns.
+#[derive(Clone, Debug, Default)]
+pub struct EnsembleGrads {
+    pub net: Vec<f32>,
+    pub max_logvar: Vec<f32>,
+    pub min_logvar: Vec<f32>,
+}
+
+/// One batched step through the model, MOPO style.
+#[derive(Clone, Debug, Default)]
+pub struct ModelStep {
+    /// `[B, obs]`
+    pub next_obs: Vec<f32>,
+    /// `[B]`
+    pub reward: Vec<f32>,
+    /// max over all members of ‖σ‖₂ over all outputs, `[B]`.
+    pub penalty: Vec<f32>,
+    /// The elite each row was sampled from.
+    pub member: Vec<usize>,
+}
+
+impl GaussianEnsemble {
+    pub fn new(
+        cfg: EnsembleConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        rng: &mut Rng,
+    ) -> GaussianEnsemble {
+        let out = obs_dim + 1;
+        let mut sizes = vec![obs_dim + act_dim];
+        sizes.extend(&cfg.hidden);
+        sizes.push(2 * out);
+        assert_eq!(
+            cfg.weight_decay.len(),
+            sizes.len() - 1,
+            "one weight-decay coefficient per layer"
+        );
+        assert!(cfg.elites >= 1 && cfg.elites <= cfg.members);
+        let mut net = EnsembleMlp::new(cfg.members, &sizes, Activation::Swish);
+        net.init_truncated_normal(rng);
+        GaussianEnsemble {
+            max_logvar: vec![cfg.max_logvar_init; out],
+            min_logvar: vec![cfg.min_logvar_init; out],
+            elites: (0..cfg.elites).collect(),
+            norm: Normalizer::identity(obs_dim + act_dim),
+            domain_names: BTreeMap::new(),
+            holdout_mse: Vec::new(),
+            net,
+            cfg,
+            obs_dim,
+            act_dim,
+        }
+    }
+
+    pub fn in_dim(&self) -> usize {
+        self.obs_dim + self.act_dim
+    }
+    /// Width of the target (Δobs ++ reward).
+    pub fn out_dim(&self) -> usize {
+        self.obs_dim + 1
+    }
+
+    /// `[B, obs + act]` standardised inputs.
+    pub fn inputs(&self, obs: &[f32], act: &[f32], batch: usize) -> Vec<f32> {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        assert_eq!(obs.len(), batch * o, "obs must be [B, {o}]");
+        assert_eq!(act.len(), batch * a, "actions must be [B, {a}]");
+        let mut x = Vec::with_capacity(batch * (o + a));
+        for b in 0..batch {
+            x.extend_from_slice(&obs[b * o..(b + 1) * o]);
+            x.extend_from_slice(&act[b * a..(b + 1) * a]);
+        }
+        self.norm.apply(&mut x);
+        x
+    }
+
+    /// Splits raw network output `[E, B, 2·out]` into mean and bounded log-variance, each
+    /// `[E, B, out]`.
+    fn split(&self, y: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
+        let d = self.out_dim();
+        let mut mean = Vec::with_capacity(rows * d);
+        let mut logvar = Vec::with_capacity(rows * d);
+        for r in y.chunks_exact(2 * d) {
+            mean.extend_from_slice(&r[..d]);
+            for j in 0..d {
+                logvar.push(soft_bound(r[d + j], self.max_logvar[j], self.min_logvar[j]).0);
+            }
+        }
+        (mean, logvar)
+    }
+
+    /// Per-member mean and log-variance of (Δobs, reward) for raw `obs`, `act` (`[B, ·]`);
+    /// returns `[E, B, out]` each.
+    pub fn predict(&self, obs: &[f32], act: &[f32], batch: usize) -> (Vec<f32>, Vec<f32>) {
+        let x = self.inputs(obs, act, batch);
+        let y = self.net.predict(&x, true, batch, 8192);
+        self.split(&y, self.cfg.members * batch)
+    }
+
+    /// Mean over the elites of the predicted (Δobs, reward), `[B, out]`.
+    pub fn elite_mean(&self, obs: &[f32], act: &[f32], batch: usize) -> Vec<f32> {
+        let (mean, _) = self.predict(obs, act, batch);
+        let d = self.out_dim();
+        let mut out = vec![0.0f32; batch * d];
+        for &e in &self.elites {
+            for (o, m) in out
+                .iter_mut()
+                .zip(&mean[e * batch * d..(e + 1) * batch * d])
+            {
+                *o += m / self.elites.len() as f32;
+            }
+        }
+        out
+    }
+
+    /// MOPO's model step: every member samples μ + σ·N(0, 1); each row takes the sample of an
+    /// elite drawn uniformly at random; the penalty is max over all members of ‖σ‖₂.
+    pub fn step(&self, obs: &[f32], act: &[f32], batch: usize, rng: &mut Rng) -> ModelStep {
+        let (mean, logvar) = self.predict(obs, act, batch);
+        self.step_from(obs, &mean, &logvar, batch, rng)
+    }
+
+    /// [`step`](Self::step) from a prediction already made.
+    pub fn step_from(
+        &self,
+        obs: &[f32],
+        mean: &[f32],
+        logvar: &[f32],
+        batch: usize,
+        rng: &mut Rng,
+    ) -> ModelStep {
+        let (d, o) = (self.out_dim(), self.obs_dim);
+        let mut s = ModelStep {
+            next_obs: Vec::with_capacity(batch * o),
+            reward: Vec::with_capacity(batch),
+            penalty: Vec::with_capacity(batch),
+            member: Vec::with_capacity(batch),
+        };
+        for b in 0..batch {
+            let mut pen = 0.0f32;
+            for e in 0..self.cfg.members {
+                let lv = &logvar[(e * batch + b) * d..(e * batch + b + 1) * d];
+                let norm2: f32 = lv.iter().map(|l| l.exp()).sum();
+                pen = pen.max(norm2.sqrt());
+            }
+            let e = self.elites[rng.below(self.elites.len())];
+            let row = (e * batch + b) * d;
+            for j in 0..d {
+                let z = rng.normal() as f32;
+                let v = mean[row + j] + (0.5 * logvar[row + j]).exp() * z;
+                if j < o {
+                    s.next_obs.push(obs[b * o + j] + v);
+                } else {
+                    s.reward.push(v);
+                }
+            }
+            s.penalty.push(pen);
+            s.member.push(e);
+        }
+        s
+    }
+
+    /// Weight-decay term Σ_l c_l·½‖W_l‖² (all members); adds c_l·W into `grads` when given.
+    pub fn decay(&self, grads: Option<&mut [f32]>, scale: f32) -> f64 {
+        let mut total = 0.0f64;
+        let mut grads = grads;
+        for l in 0..self.net.n_layers() {
+            let c = self.cfg.weight_decay[l];
+            let r = self.net.weight_range(l);
+            let w = &self.net.params[r.clone()];
+            total += c as f64 * 0.5 * w.iter().map(|x| (*x as f64).powi(2)).sum::<f64>();
+            if let Some(g) = grads.as_deref_mut() {
+                for (gi, &wi) in g[r].iter_mut().zip(w) {
+                    *gi += scale * c * wi;
+                }
+            }
+        }
+        total
+    }
+
+    /// The bound penalty coef·(Σ max_logvar − Σ min_logvar).
+    pub fn bound_term(&self) -> f64 {
+        let c = self.cfg.logvar_bound_coef as f64;
+        c * (self.max_logvar.iter().map(|&x| x as f64).sum::<f64>()
+            - self.min_logvar.iter().map(|&x| x as f64).sum::<f64>())
+    }
+
+    /// Forward for training on per-member inputs `x` (`[E, B, in]`, standardised). Returns
+    /// ℓ for every (member, row), `[E, B]`, and keeps what `backward_rows` needs.
+    pub fn forward_rows(
+        &self,
+        x: &[f32],
+        t: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        keep: &mut RowCache,
+    ) -> Vec<f32> {
+        let d = self.out_dim();
+        self.net.forward(x, false, batch, cache);
+        let y = cache.output();
+        let rows = self.cfg.members * batch;
+        keep.d_mu.resize(rows * d, 0.0);
+        keep.d_lv.resize(rows * d, 0.0);
+        keep.dlv.resize(rows * d * 3, 0.0);
+        let mut ell = vec![0.0f32; rows];
+        for r in 0..rows {
+            let yr = &y[r * 2 * d..(r + 1) * 2 * d];
+            let tr = &t[r * d..(r + 1) * d];
+            let mut acc = 0.0f32;
+            for j in 0..d {
+                let (lv, g_raw, g_max, g_min) =
+                    soft_bound(yr[d + j], self.max_logvar[j], self.min_logvar[j]);
+                let inv = (-lv).exp();
+                let diff = yr[j] - tr[j];
+                acc += diff * diff * inv + lv;
+                // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of this row (÷ d for the mean over dims).
+                keep.d_mu[r * d + j] = 2.0 * diff * inv / d as f32;
+                keep.d_lv[r * d + j] = (1.0 - diff * diff * inv) / d as f32;
+                keep.dlv[(r * d + j) * 3] = g_raw;
+                keep.dlv[(r * d + j) * 3 + 1] = g_max;
+                keep.dlv[(r * d + j) * 3 + 2] = g_min;
+            }
+            ell[r] = acc / d as f32;
+        }
+        ell
+    }
+
+    /// Backward given ∂L/∂ℓ per (member, row) `[E, B]` from the objective. Adds into `g`.
+    pub fn backward_rows(
+        &self,
+        cache: &mut Cache,
+        keep: &RowCache,
+        row_weight: &[f32],
+        g: &mut EnsembleGrads,
+    ) {
+        let d = self.out_dim();
+        let rows = row_weight.len();
+        let mut d_out = vec![0.0f32; rows * 2 * d];
+        for r in 0..rows {
+            let w = row_weight[r];
+            if w == 0.0 {
+                continue;
+            }
+            for j in 0..d {
+                let k = r * d + j;
+                d_out[r * 2 * d + j] = w * keep.d_mu[k];
+                let dlv = w * keep.d_lv[k];
+                d_out[r * 2 * d + d + j] = dlv * keep.dlv[k * 3];
+                g.max_logvar[j] += dlv * keep.dlv[k * 3 + 1];
+                g.min_logvar[j] += dlv * keep.dlv[k * 3 + 2];
+            }
+        }
+        self.net.backward(cache, &d_out, Some(&mut g.net), None);
+    }
+
+    pub fn zero_grads(&self, g: &mut EnsembleGrads) {
+        g.net.clear();
+        g.net.resize(self.net.params.len(), 0.0);
+        g.max_logvar.clear();
+        g.max_logvar.resize(self.out_dim(), 0.0);
+        g.min_logvar.clear();
+        g.min_logvar.resize(self.out_dim(), 0.0);
+    }
+
+    pub fn save(
+        &self,
+        path: &std::path::Path,
+        config_json: &serde_json::Value,
+    ) -> Result<(), StoreError> {
+        StoreWriter::new()
+            .f32("net/params", &self.net.params)
+            .f32("max_logvar", &self.max_logvar)
+            .f32("min_logvar", &self.min_logvar)
+            .f32("normalizer/mean", &self.norm.mean)
+            .f32("normalizer/std", &self.norm.std)
+            .json("ensemble_config", &self.cfg)
+            .json("dims", &(self.obs_dim, self.act_dim))
+            .json("elites", &self.elites)
+            .json("domain_names", &self.domain_names)
+            .json("holdout_mse", &self.holdout_mse)
+            .json("config", config_json)
+            .write(path)
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<GaussianEnsemble, StoreError> {
+        let r = StoreReader::open(path)?;
+        let cfg: EnsembleConfig = r.json("ensemble_config")?;
+        let (obs_dim, act_dim): (usize, usize) = r.json("dims")?;
+        let mut m = GaussianEnsemble::new(cfg, obs_dim, act_dim, &mut Rng::new(0));
+        m.net.params = r.f32("net/params", Some(m.net.params.len()))?;
+        m.max_logvar = r.f32("max_logvar", Some(m.out_dim()))?;
+        m.min_logvar = r.f32("min_logvar", Some(m.out_dim()))?;
+        m.norm = Normalizer {
+            mean: r.f32("normalizer/mean", Some(m.in_dim()))?,
+            std: r.f32("normalizer/std", Some(m.in_dim()))?,
+        };
+        m.elites = r.json("elites")?;
+        if m.elites.is_empty() || m.elites.iter().any(|&e| e >= m.cfg.members) {
+            return Err(StoreError::Key {
+                file: path.into(),
+                key: "elites".into(),
+                problem: format!("invalid elites {:?}", m.elites),
+            });
+        }
+        m.domain_names = r.json("domain_names")?;
+        m.holdout_mse = r.json("holdout_mse")?;
+        Ok(m)
+    }
+}
+
+/// Per-row derivatives kept between `forward_rows` and `backward_rows`.
+#[derive(Clone, Debug, Default)]
+pub struct RowCache {
+    d_mu: Vec<f32>,
+    d_lv: Vec<f32>,
+    dlv: Vec<f32>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn soft_bounds_and_their_derivatives() {
+        // Far inside the bounds lv ≈ raw; far outside it saturates at the bound.
+        let (lv, ..) = soft_bound(-3.0, 0.5, -10.0);
+        assert!((lv + 3.0).abs() < 0.05, "{lv}");
+        let (hi, ..) = soft_bound(50.0, 0.5, -10.0);
+        assert!((hi - 0.5).abs() < 1e-4, "{hi}");
+        let (lo, ..) = soft_bound(-80.0, 0.5, -10.0);
+        assert!((lo + 10.0).abs() < 1e-4, "{lo}");
+        // Hand value: raw = 0, max = 0.5, min = −10: lv1 = 0.5 − ln(1 + e^0.5) = −0.47408;
+        // lv = −10 + ln(1 + e^{9.52592}) = −0.47401.
+        let (lv, ..) = soft_bound(0.0, 0.5, -10.0);
+        assert!((lv + 0.474_01).abs() < 1e-4, "{lv}");
+        // Derivatives by finite differences.
+        for &(raw, mx, mn) in &[
+            (0.3f32, 0.5f32, -10.0f32),
+            (1.0, 0.5, -2.0),
+            (-9.0, 0.5, -10.0),
+        ] {
+            let (_, g_raw, g_max, g_min) = soft_bound(raw, mx, mn);
+            let h = 1e-3;
+            let num = |f: &dyn Fn(f32) -> f32| (f(h) - f(-h)) / (2.0 * h);
+            assert!((num(&|e| soft_bound(raw + e, mx, mn).0) - g_raw).abs() < 1e-3);
+            assert!((num(&|e| soft_bound(raw, mx + e, mn).0) - g_max).abs() < 1e-3);
+            assert!((num(&|e| soft_bound(raw, mx, mn + e).0) - g_min).abs() < 1e-3);
+        }
+    }
+
+    #[test]
+    fn nll_term_matches_hand_computation() {
+        // One member, one row, out = 2 (obs_dim 1): ℓ = mean_d [(μ − t)² e^{−lv} + lv].
+        let cfg = EnsembleConfig {
+            members: 1,
+            elites: 1,
+            hidden: vec![],
+            weight_decay: vec![0.0],
+            max_logvar_init: 50.0,
+            min_logvar_init: -50.0,
+            logvar_bound_coef: 0.0,
+        };
+        let mut m = GaussianEnsemble::new(cfg, 1, 1, &mut Rng::new(0));
+        // Output = bias only: μ = (0.5, −1), raw lv = (0.2, −0.4).
+        m.net.params.iter_mut().for_each(|p| *p = 0.0);
+        let b = m.net.bias_range(0);
+        m.net.params[b].copy_from_slice(&[0.5, -1.0, 0.2, -0.4]);
+        let x = vec![0.0, 0.0];
+        let t = vec![1.5, 0.0];
+        let mut c = Cache::default();
+        let mut k = RowCache::default();
+        let ell = m.forward_rows(&x, &t, 1, &mut c, &mut k);
+        let lv0 = soft_bound(0.2, 50.0, -50.0).0;
+        let lv1 = soft_bound(-0.4, 50.0, -50.0).0;
+        let want = 0.5 * ((1.0f32).powi(2) * (-lv0).exp() + lv0 + 1.0 * (-lv1).exp() + lv1);
+        assert!((ell[0] - want).abs() < 1e-5, "{} vs {want}", ell[0]);
+        assert!((lv0 - 0.2).abs() < 1e-5);
+    }
+
+    #[test]
+    fn penalty_is_max_over_all_members_and_samples_come_from_elites() {
+        let cfg = EnsembleConfig {
+            members: 3,
+            elites: 2,
+            hidden: vec![4],
+            weight_decay: vec![0.0, 0.0],
+            ..Default::default()
+        };
+        let mut m = GaussianEnsemble::new(cfg, 2, 1, &mut Rng::new(1));
+        m.elites = vec![0, 2];
+        let (b, d) = (5, 3);
+        let obs = vec![0.1f32; b * 2];
+        let mean = vec![0.0f32; 3 * b * d];
+        // Member 1 (not an elite) has the largest variance: it must set the penalty.
+        let mut logvar = vec![(0.01f32).ln(); 3 * b * d];
+        for v in &mut logvar[b * d..2 * b * d] {
+            *v = (4.0f32).ln();
+        }
+        let s = m.step_from(&obs, &mean, &logvar, b, &mut Rng::new(2));
+        for &p in &s.penalty {
+            assert!((p - (3.0f32 * 4.0).sqrt()).abs() < 1e-4, "{p}");
+        }
+        assert!(s.member.iter().all(|e| [0, 2].contains(e)));
+        assert_eq!(s.next_obs.len(), b * 2);
+        assert_eq!(s.reward.len(), b);
+    }
+}

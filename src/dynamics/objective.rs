@@ -1,0 +1,161 @@
+//! How per-domain risks become one loss: ERM (MOPO), V-REx, MM-REx and Group DRO
+//! (REFERENCE §5). Each returns the loss value and ∂loss/∂R_e for every domain present.
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// MOPO's loss: the NLL averaged over the whole minibatch, one phase.
+    Erm,
+    /// Σ_e R_e + β·Var_e(R_e) (population variance), after an ERM phase.
+    Vrex,
+    /// (1 − M·λ_min)·max_e R_e + λ_min·Σ_e R_e, after an ERM phase.
+    Mmrex,
+    /// Σ_e q_e R_e with exponentiated-gradient weights q, after an ERM phase.
+    Groupdro,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RexConfig {
+    pub objective: Objective,
+    /// V-REx penalty weight β.
+    pub beta: f64,
+    /// Scale τ of the whole phase-2 loss.
+    pub tau: f64,
+    /// Phase 2 runs this many times the phase-1 epoch count (the study: 1 or 3).
+    pub rex_epochs_multiplier: f64,
+    /// MM-REx λ_min (may be negative: extrapolation).
+    pub lambda_min: f64,
+    /// Group DRO step size η.
+    pub eta: f64,
+    /// Equal rows per domain in every minibatch.
+    pub stratified: bool,
+    /// β (or the MM-REx / Group DRO strength) ramps linearly from 0 over this many phase-2 epochs.
+    pub penalty_warmup_epochs: usize,
+    /// Fresh Adam moments at the phase switch (as DomainBed does at its penalty jump).
+    pub reset_optimizer: bool,
+}
+
+impl Default for RexConfig {
+    fn default() -> RexConfig {
+        RexConfig {
+            objective: Objective::Vrex,
+            beta: 0.0,
+            tau: 1.0,
+            rex_epochs_multiplier: 1.0,
+            lambda_min: -1.0,
+            eta: 0.01,
+            stratified: false,
+            penalty_warmup_epochs: 0,
+            reset_optimizer: true,
+        }
+    }
+}
+
+/// Population mean and variance of the risks.
+pub fn mean_var(risks: &BTreeMap<i32, f64>) -> (f64, f64) {
+    let m = risks.len().max(1) as f64;
+    let mean = risks.values().sum::<f64>() / m;
+    let var = risks.values().map(|r| (r - mean).powi(2)).sum::<f64>() / m;
+    (mean, var)
+}
+
+/// V-REx: loss Σ R_e + β·Var, and ∂/∂R_e = 1 + β·2(R_e − R̄)/M.
+pub fn vrex(risks: &BTreeMap<i32, f64>, beta: f64) -> (f64, BTreeMap<i32, f64>) {
+    let (mean, var) = mean_var(risks);
+    let m = risks.len().max(1) as f64;
+    let loss = risks.values().sum::<f64>() + beta * var;
+    let w = risks
+        .iter()
+        .map(|(&e, &r)| (e, 1.0 + beta * 2.0 * (r - mean) / m))
+        .collect();
+    (loss, w)
+}
+
+/// MM-REx: (1 − Mλ)·max R + λ·Σ R.
+pub fn mmrex(risks: &BTreeMap<i32, f64>, lambda_min: f64) -> (f64, BTreeMap<i32, f64>) {
+    let m = risks.len() as f64;
+    let (&arg, &max) = risks
+        .iter()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .expect("at least one domain");
+    let loss = (1.0 - m * lambda_min) * max + lambda_min * risks.values().sum::<f64>();
+    let w = risks
+        .keys()
+        .map(|&e| {
+            (
+                e,
+                lambda_min + if e == arg { 1.0 - m * lambda_min } else { 0.0 },
+            )
+        })
+        .collect();
+    (loss, w)
+}
+
+/// Group DRO: q_e ← q_e·exp(η R_e), normalised; loss Σ q_e R_e with q held constant.
+pub fn group_dro(
+    risks: &BTreeMap<i32, f64>,
+    q: &mut BTreeMap<i32, f64>,
+    eta: f64,
+) -> (f64, BTreeMap<i32, f64>) {
+    for &e in risks.keys() {
+        q.entry(e).or_insert(1.0);
+    }
+    for (e, r) in risks {
+        *q.get_mut(e).unwrap() *= (eta * r).exp();
+    }
+    let z: f64 = q.values().sum();
+    q.values_mut().for_each(|v| *v /= z);
+    let loss = risks.iter().map(|(e, r)| q[e] * r).sum();
+    let w = risks.keys().map(|e| (*e, q[e])).collect();
+    (loss, w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn risks(v: &[f64]) -> BTreeMap<i32, f64> {
+        v.iter().enumerate().map(|(i, &r)| (i as i32, r)).collect()
+    }
+
+    #[test]
+    fn vrex_penalty_is_zero_for_equal_risks_and_gradients_are_right() {
+        let (l, w) = vrex(&risks(&[2.0, 2.0, 2.0]), 10.0);
+        assert_eq!(l, 6.0);
+        assert!(w.values().all(|&x| x == 1.0));
+        let r = risks(&[1.0, 3.0]);
+        let (l, w) = vrex(&r, 10.0);
+        assert!((l - (4.0 + 10.0 * 1.0)).abs() < 1e-12);
+        // Finite differences of the loss in each risk.
+        for e in 0..2 {
+            let mut up = r.clone();
+            *up.get_mut(&e).unwrap() += 1e-6;
+            let num = (vrex(&up, 10.0).0 - l) / 1e-6;
+            assert!((num - w[&e]).abs() < 1e-4, "{num} vs {}", w[&e]);
+        }
+    }
+
+    #[test]
+    fn mmrex_two_domains_is_erm_plus_abs_difference() {
+        let (l, w) = mmrex(&risks(&[1.0, 3.0]), -1.0);
+        // ½(R1+R2)·... : (1 + 2)·3 − 4 = 5 = mean·2·… check the closed form for m = 2:
+        // (1 − 2λ)max + λΣ = 3·3 − 4 = 5.
+        assert!((l - 5.0).abs() < 1e-12);
+        assert_eq!((w[&0], w[&1]), (-1.0, 2.0));
+    }
+
+    #[test]
+    fn group_dro_upweights_the_worst_domain() {
+        let mut q = BTreeMap::new();
+        let r = risks(&[1.0, 3.0]);
+        for _ in 0..50 {
+            group_dro(&r, &mut q, 0.1);
+        }
+        assert!(q[&1] > 0.99 * (q[&0] + q[&1]) - 0.2 && q[&1] > q[&0]);
+        assert!((q.values().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+}
