@@ -3,4 +3,5 @@ mod util;
 
 mod data_cli;
 mod dataset_files;
+mod model_policy;
 mod train_demo;

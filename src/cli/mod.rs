@@ -4,6 +4,8 @@ mod bench;
 mod collect;
 mod data;
 mod train_demo;
+pub mod train_model;
+mod train_policy;
 
 use std::process::ExitCode;
 
@@ -24,6 +26,10 @@ pub enum Command {
     Collect(collect::CollectArgs),
     /// Train a SAC demonstrator online on HalfCheetah, with snapshots and checkpoints.
     TrainDemo(train_demo::TrainDemoArgs),
+    /// Train a probabilistic dynamics ensemble (MOPO's recipe, then V-REx / MM-REx / Group DRO).
+    TrainModel(train_model::TrainModelArgs),
+    /// Train a policy offline with MOPO (MBPO at --lambda 0) on a learned ensemble.
+    TrainPolicy(train_policy::TrainPolicyArgs),
     /// Inspect, check and combine dataset files.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -43,6 +49,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Collect(a) => collect::run(a),
         Command::TrainDemo(a) => train_demo::run(a),
+        Command::TrainModel(a) => train_model::run(a),
+        Command::TrainPolicy(a) => train_policy::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
     }

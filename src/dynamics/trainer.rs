@@ -492,3 +492,180 @@ pub fn train_ensemble(
         },
     ))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small_cfg(seed: u64) -> ModelConfig {
+        ModelConfig {
+            ensemble: EnsembleConfig {
+                members: 4,
+                elites: 2,
+                hidden: vec![32, 32],
+                weight_decay: vec![1e-5, 1e-5, 1e-5],
+                ..EnsembleConfig::default()
+            },
+            train: DynTrainConfig {
+                batch_size: 64,
+                max_epochs: 300,
+                seed,
+                ..DynTrainConfig::default()
+            },
+            rex: RexConfig {
+                objective: Objective::Erm,
+                ..RexConfig::default()
+            },
+        }
+    }
+
+    /// t = A·x + N(0, σ²) with obs_dim 3, act_dim 1 (targets: 3 Δobs + 1 reward).
+    fn linear_gaussian(n: usize, sigma: f32, rng: &mut Rng) -> TrainData {
+        let mut d = TrainData {
+            obs_dim: 3,
+            act_dim: 1,
+            ..Default::default()
+        };
+        for _ in 0..n {
+            let x: Vec<f32> = (0..4).map(|_| rng.normal() as f32).collect();
+            for j in 0..4 {
+                let mean: f32 = (0..4)
+                    .map(|k| ((j * 4 + k) as f32 * 0.7).sin() * x[k])
+                    .sum();
+                d.targets.push(mean + sigma * rng.normal() as f32);
+            }
+            d.inputs.extend(x);
+            d.domains.push(0);
+        }
+        d
+    }
+
+    #[test]
+    fn learns_a_linear_gaussian_system_and_its_noise() {
+        let data = linear_gaussian(4000, 0.1, &mut Rng::new(1));
+        let mut epochs = 0;
+        let (model, summary) =
+            train_ensemble(&data, &small_cfg(0), BTreeMap::new(), &mut |_| epochs += 1).unwrap();
+        assert!(summary.phase1_epochs < 300, "early stopping never stopped");
+        assert_eq!(summary.phase1_epochs, epochs);
+        assert!(
+            summary.elite_holdout_mse < 0.0125,
+            "holdout MSE {} vs σ² = 0.01",
+            summary.elite_holdout_mse
+        );
+        // Learned σ on fresh inputs.
+        let probe = linear_gaussian(500, 0.1, &mut Rng::new(2));
+        let obs: Vec<f32> = probe
+            .inputs
+            .chunks(4)
+            .flat_map(|r| r[..3].to_vec())
+            .collect();
+        let act: Vec<f32> = probe.inputs.chunks(4).map(|r| r[3]).collect();
+        let (_, logvar) = model.predict(&obs, &act, 500);
+        let mut s = 0.0;
+        for &e in &model.elites {
+            s += logvar[e * 500 * 4..(e + 1) * 500 * 4]
+                .iter()
+                .map(|lv| (0.5 * lv).exp() as f64)
+                .sum::<f64>()
+                / 2000.0;
+        }
+        let sigma = s / model.elites.len() as f64;
+        assert!((sigma - 0.1).abs() < 0.02, "learned σ {sigma}");
+        // Elites are the best members by holdout MSE.
+        let mut order: Vec<usize> = (0..4).collect();
+        order.sort_by(|&a, &b| summary.holdout_mse[a].total_cmp(&summary.holdout_mse[b]));
+        let mut best: Vec<usize> = order[..2].to_vec();
+        best.sort_unstable();
+        assert_eq!(model.elites, best);
+        // Save → load → identical predictions.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("model.h5");
+        model.save(&p, &serde_json::json!({})).unwrap();
+        let back = GaussianEnsemble::load(&p).unwrap();
+        assert_eq!(
+            back.predict(&obs, &act, 500),
+            model.predict(&obs, &act, 500)
+        );
+        assert_eq!(back.elites, model.elites);
+    }
+
+    /// Two domains with different input ranges and noise levels.
+    fn two_domains(rng: &mut Rng) -> TrainData {
+        let mut d = TrainData {
+            obs_dim: 1,
+            act_dim: 1,
+            ..Default::default()
+        };
+        for i in 0..3000 {
+            let dom = (i % 2) as i32;
+            let (lo, hi, sigma) = if dom == 0 {
+                (-1.0, 1.0, 0.05)
+            } else {
+                (2.0, 4.0, 0.3)
+            };
+            let x = [
+                rng.uniform_range(lo, hi) as f32,
+                rng.uniform_range(-1.0, 1.0) as f32,
+            ];
+            d.targets
+                .push((x[0] * 1.5).sin() + 0.3 * x[1] + sigma * rng.normal() as f32);
+            d.targets.push(x[0] * x[1] + sigma * rng.normal() as f32);
+            d.inputs.extend(x);
+            d.domains.push(dom);
+        }
+        d
+    }
+
+    #[test]
+    fn rex_phase_lowers_the_variance_of_domain_risks() {
+        let data = two_domains(&mut Rng::new(3));
+        let run = |beta: f64| {
+            let mut cfg = small_cfg(5);
+            cfg.train.max_epochs = 15;
+            cfg.rex = RexConfig {
+                objective: Objective::Vrex,
+                beta,
+                ..RexConfig::default()
+            };
+            let mut last = EpochMetrics::default();
+            let (_, s) =
+                train_ensemble(&data, &cfg, BTreeMap::new(), &mut |m| last = m.clone()).unwrap();
+            (s, last)
+        };
+        let (s0, erm) = run(0.0);
+        let (s10, rex) = run(10.0);
+        assert_eq!(s0.phase1_epochs, s10.phase1_epochs);
+        assert_eq!(s0.phase2_epochs, s10.phase2_epochs);
+        assert!(s10.phase2_epochs > 0);
+        assert_eq!((erm.phase, rex.phase), (2, 2));
+        assert!(
+            rex.var_risks < 0.5 * erm.var_risks,
+            "Var(R_e): β=10 {} vs β=0 {}",
+            rex.var_risks,
+            erm.var_risks
+        );
+    }
+
+    #[test]
+    fn stratified_batches_and_other_objectives_run() {
+        let data = two_domains(&mut Rng::new(4));
+        for obj in [Objective::Mmrex, Objective::Groupdro] {
+            let mut cfg = small_cfg(1);
+            cfg.train.max_epochs = 2;
+            cfg.rex = RexConfig {
+                objective: obj,
+                stratified: true,
+                penalty_warmup_epochs: 2,
+                ..RexConfig::default()
+            };
+            let mut phases = Vec::new();
+            let (m, s) =
+                train_ensemble(&data, &cfg, BTreeMap::new(), &mut |e| phases.push(e.phase))
+                    .unwrap();
+            assert_eq!(phases, vec![1, 1, 2, 2]);
+            assert!(s.holdout_mse.iter().all(|x| x.is_finite()));
+            assert_eq!(m.elites.len(), 2);
+        }
+    }
+}

@@ -65,20 +65,22 @@ pub fn relu_forward(y: &mut [f32]) {
     pulp::Arch::new().dispatch(
         #[inline(always)]
         || {
+            // Written so that NaN passes through (f32::max would turn it into 0 and hide a
+            // diverged network).
             for v in y.iter_mut() {
-                *v = v.max(0.0);
+                *v = if *v < 0.0 { 0.0 } else { *v };
             }
         },
     );
 }
 
-/// g ← g where the ReLU output y > 0, else 0.
+/// g ← g where the ReLU output y > 0 (or NaN), else 0.
 pub fn relu_backward(g: &mut [f32], y: &[f32]) {
     pulp::Arch::new().dispatch(
         #[inline(always)]
         || {
             for (g, &y) in g.iter_mut().zip(y) {
-                *g = if y > 0.0 { *g } else { 0.0 };
+                *g = if y <= 0.0 { 0.0 } else { *g };
             }
         },
     );

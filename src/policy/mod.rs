@@ -5,6 +5,7 @@ pub mod actor;
 pub mod bench;
 pub mod critic;
 pub mod evaluate;
+pub mod mopo;
 pub mod online;
 pub mod replay;
 pub mod sac;

@@ -1,0 +1,610 @@
+//! MOPO (Yu et al. 2020, REFERENCE §1.3–1.4): SAC on short rollouts of a learned ensemble with
+//! the reward penalised by λ·u(s, a), u = max over all members of ‖σ‖₂. λ = 0 is MBPO.
+//!
+//! Every epoch (`epoch_length` SAC updates): start `rollout_batch` rollouts from states drawn
+//! uniformly from the start data, roll them `horizon` steps with the current stochastic policy
+//! through the ensemble (per-row random elite), push the penalised transitions into a FIFO model
+//! buffer holding `retain_epochs` epochs, then train SAC on batches of `real_ratio` real rows
+//! and the rest model rows, and evaluate deterministically in the real env.
+use std::sync::Arc;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use super::evaluate::{EvalResult, evaluate};
+use super::replay::{Batch, Replay};
+use super::sac::{Sac, SacConfig};
+use crate::data::Dataset;
+use crate::dynamics::GaussianEnsemble;
+use crate::env::mujoco::Model;
+use crate::env::{ACT_DIM, HalfCheetah, NQ, OBS_DIM};
+use crate::rng::Rng;
+use crate::store::{StoreError, StoreReader, StoreWriter};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MopoConfig {
+    /// Total SAC updates (the study: 0.5M).
+    pub steps: u64,
+    pub epoch_length: u64,
+    pub rollout_batch: usize,
+    /// Rollout length h.
+    pub horizon: usize,
+    /// Penalty coefficient λ (0 = MBPO).
+    pub lambda: f32,
+    pub retain_epochs: usize,
+    pub real_ratio: f64,
+    pub eval_episodes: usize,
+    pub max_episode_steps: usize,
+    /// |mean Q| above this counts as divergence (Q-value explosion).
+    pub max_abs_q: f32,
+    /// Model transitions per epoch whose true one-step error is measured.
+    pub error_samples: usize,
+    pub checkpoint_every_epochs: u64,
+    pub seed: u64,
+}
+
+impl Default for MopoConfig {
+    fn default() -> MopoConfig {
+        MopoConfig {
+            steps: 500_000,
+            epoch_length: 1000,
+            rollout_batch: 50_000,
+            horizon: 5,
+            lambda: 1.0,
+            retain_epochs: 5,
+            real_ratio: 0.05,
+            eval_episodes: 10,
+            max_episode_steps: 1000,
+            max_abs_q: 1e5,
+            error_samples: 1000,
+            checkpoint_every_epochs: 10,
+            seed: 0,
+        }
+    }
+}
+
+/// The resolved config of a `train-policy` run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    #[serde(default)]
+    pub mopo: MopoConfig,
+    #[serde(default = "mopo_sac")]
+    pub sac: SacConfig,
+}
+
+/// MOPO's SAC: as softlearning but target entropy −3 (every task in the official configs).
+pub fn mopo_sac() -> SacConfig {
+    SacConfig {
+        target_entropy: -3.0,
+        ..SacConfig::default()
+    }
+}
+
+impl Default for PolicyConfig {
+    fn default() -> PolicyConfig {
+        PolicyConfig {
+            mopo: MopoConfig::default(),
+            sac: mopo_sac(),
+        }
+    }
+}
+
+/// One row of `metrics.csv` (one epoch).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MopoMetrics {
+    pub epoch: u64,
+    pub step: u64,
+    pub eval_return_mean: f64,
+    pub eval_return_std: f64,
+    pub d4rl_score: f64,
+    /// Mean Q over this epoch's training batches.
+    pub q_mean: f64,
+    pub model_reward_mean: f64,
+    /// Unscaled penalty u.
+    pub penalty_mean: f64,
+    pub penalised_reward_mean: f64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub model_buffer: usize,
+    pub rollout_s: f64,
+    pub updates_per_s: f64,
+    pub wall_s: f64,
+}
+
+/// A model transition with its penalty and its true one-step error.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ErrorSample {
+    pub epoch: u64,
+    pub penalty: f32,
+    /// RMSE over the 17 observation dims between the model's next state and the simulator's.
+    pub obs_rmse: f64,
+    pub reward_error: f64,
+}
+
+pub struct MopoState {
+    pub cfg: PolicyConfig,
+    pub epoch: u64,
+    pub sac: Sac,
+    pub model_buffer: Replay,
+    pub rng: Rng,
+}
+
+pub enum MopoOutcome {
+    Completed,
+    Diverged { step: u64, reason: String },
+}
+
+pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+
+pub trait MopoSink {
+    fn epoch(&mut self, m: &MopoMetrics, errors: &[ErrorSample]) -> Result<(), SinkError>;
+    fn checkpoint(&mut self, s: &MopoState) -> Result<(), SinkError>;
+    fn progress(&mut self, _step: u64, _last_eval: f64) {}
+}
+
+impl MopoState {
+    pub fn new(cfg: PolicyConfig) -> MopoState {
+        let mut rng = Rng::new(cfg.mopo.seed);
+        let sac = Sac::new(cfg.sac.clone(), OBS_DIM, ACT_DIM, &mut rng);
+        let cap = (cfg.mopo.retain_epochs * cfg.mopo.horizon * cfg.mopo.rollout_batch).max(1);
+        MopoState {
+            model_buffer: Replay::new(OBS_DIM, ACT_DIM, cap),
+            cfg,
+            epoch: 0,
+            sac,
+            rng,
+        }
+    }
+
+    pub fn save(&self, path: &std::path::Path) -> Result<(), StoreError> {
+        let b = &self.model_buffer;
+        let mut w = StoreWriter::new();
+        w.json("config", &self.cfg)
+            .json("epoch", &self.epoch)
+            .json("rng", &self.rng)
+            .json("buffer/meta", &(b.capacity, b.ptr, b.len))
+            .f32("buffer/obs", &b.obs)
+            .f32("buffer/act", &b.act)
+            .f32("buffer/rew", &b.rew)
+            .f32("buffer/next_obs", &b.next_obs)
+            .bools("buffer/done", &b.done);
+        self.sac.save_into(&mut w, "sac");
+        w.write(path)
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<MopoState, StoreError> {
+        let r = StoreReader::open(path)?;
+        let (capacity, ptr, len): (usize, usize, usize) = r.json("buffer/meta")?;
+        let mut b = Replay::new(OBS_DIM, ACT_DIM, capacity);
+        b.ptr = ptr;
+        b.len = len;
+        b.obs = r.f32("buffer/obs", Some(len * OBS_DIM))?;
+        b.act = r.f32("buffer/act", Some(len * ACT_DIM))?;
+        b.rew = r.f32("buffer/rew", Some(len))?;
+        b.next_obs = r.f32("buffer/next_obs", Some(len * OBS_DIM))?;
+        b.done = r.bools("buffer/done", len)?;
+        Ok(MopoState {
+            cfg: r.json("config")?,
+            epoch: r.json("epoch")?,
+            sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
+            model_buffer: b,
+            rng: r.json("rng")?,
+        })
+    }
+}
+
+/// The offline dataset as a replay buffer of real transitions.
+pub fn real_buffer(ds: &Dataset) -> Replay {
+    let mut r = Replay::new(OBS_DIM, ACT_DIM, ds.len().max(1));
+    for i in 0..ds.len() {
+        r.push(
+            ds.obs(i),
+            ds.action(i),
+            ds.rewards[i],
+            ds.next_obs(i),
+            ds.terminals[i],
+        );
+    }
+    r
+}
+
+/// A SAC batch of ⌊ratio·size⌋ real rows (12 of 256 at 0.05, as MOPO) and model rows after.
+pub fn mixed_batch(
+    real: &Replay,
+    model: &Replay,
+    size: usize,
+    real_ratio: f64,
+    rng: &mut Rng,
+    out: &mut Batch,
+) {
+    out.clear();
+    let n_real = ((size as f64) * real_ratio) as usize;
+    if n_real > 0 {
+        real.sample_into(n_real, rng, out);
+    }
+    model.sample_into(size - n_real, rng, out);
+}
+
+/// Statistics of one rollout phase.
+#[derive(Clone, Debug, Default)]
+pub struct RolloutStats {
+    pub reward_mean: f64,
+    pub penalty_mean: f64,
+    pub penalised_mean: f64,
+    pub transitions: usize,
+}
+
+/// Rolls `starts` (`[B, obs]`) `horizon` steps through the model with the policy; pushes
+/// penalised transitions into `buffer`. Returns the statistics and, for error analysis, up to
+/// `keep` (obs, action, next_obs, reward, penalty) rows.
+#[allow(clippy::type_complexity)]
+pub fn rollout(
+    sac: &mut Sac,
+    model: &GaussianEnsemble,
+    starts: Vec<f32>,
+    horizon: usize,
+    lambda: f32,
+    buffer: &mut Replay,
+    rng: &mut Rng,
+    keep: usize,
+) -> (RolloutStats, Vec<(Vec<f32>, Vec<f32>, Vec<f32>, f32, f32)>) {
+    let mut obs = starts;
+    let n = obs.len() / OBS_DIM;
+    let mut st = RolloutStats::default();
+    let mut kept = Vec::new();
+    for _ in 0..horizon {
+        let act = sac.sample_actions(&obs, n, rng);
+        let step = model.step(&obs, &act, n, rng);
+        for i in 0..n {
+            let o = &obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+            let a = &act[i * ACT_DIM..(i + 1) * ACT_DIM];
+            let no = &step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM];
+            let r = step.reward[i] - lambda * step.penalty[i];
+            // HalfCheetah never terminates (MOPO's static termination function).
+            buffer.push(o, a, r, no, false);
+            st.reward_mean += step.reward[i] as f64;
+            st.penalty_mean += step.penalty[i] as f64;
+            st.penalised_mean += r as f64;
+        }
+        // Reservoir-free sampling for the error analysis: the first rows of a random offset.
+        if kept.len() < keep {
+            let take = (keep - kept.len()).min(n);
+            let off = rng.below(n - take + 1);
+            for i in off..off + take {
+                kept.push((
+                    obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                    act[i * ACT_DIM..(i + 1) * ACT_DIM].to_vec(),
+                    step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                    step.reward[i],
+                    step.penalty[i],
+                ));
+            }
+        }
+        st.transitions += n;
+        obs = step.next_obs;
+    }
+    let t = st.transitions.max(1) as f64;
+    st.reward_mean /= t;
+    st.penalty_mean /= t;
+    st.penalised_mean /= t;
+    (st, kept)
+}
+
+/// True one-step error of model transitions: put the simulator in the transition's state
+/// (rootx does not enter the dynamics, so it is set to 0), step the action, compare.
+pub fn true_errors(
+    env: &mut HalfCheetah,
+    rows: &[(Vec<f32>, Vec<f32>, Vec<f32>, f32, f32)],
+    epoch: u64,
+) -> Vec<ErrorSample> {
+    let mut out = Vec::with_capacity(rows.len());
+    let mut qpos = [0.0f64; NQ];
+    for (o, a, next, r, pen) in rows {
+        for j in 0..NQ - 1 {
+            qpos[j + 1] = o[j] as f64;
+        }
+        let qvel: Vec<f64> = o[NQ - 1..].iter().map(|&x| x as f64).collect();
+        env.set_state(&qpos, &qvel);
+        let act: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+        let s = env.step(&act);
+        let se: f64 = s
+            .obs
+            .iter()
+            .zip(next)
+            .map(|(t, m)| (t - *m as f64).powi(2))
+            .sum();
+        out.push(ErrorSample {
+            epoch,
+            penalty: *pen,
+            obs_rmse: (se / OBS_DIM as f64).sqrt(),
+            reward_error: (s.reward - *r as f64).abs(),
+        });
+    }
+    out
+}
+
+/// Runs MOPO from `state.epoch` to `cfg.steps / epoch_length` epochs.
+pub fn train_mopo(
+    state: &mut MopoState,
+    model: &GaussianEnsemble,
+    real: &Replay,
+    start_obs: &[f32],
+    sim: &Arc<Model>,
+    sink: &mut dyn MopoSink,
+) -> Result<MopoOutcome, SinkError> {
+    let mc = state.cfg.mopo.clone();
+    let epochs = mc.steps / mc.epoch_length.max(1);
+    let n_starts = start_obs.len() / OBS_DIM;
+    assert!(n_starts > 0, "no start states");
+    let bs = state.cfg.sac.batch_size;
+    let mut env = HalfCheetah::from_model(sim.clone());
+    let mut batch = Batch::default();
+    let started = Instant::now();
+    while state.epoch < epochs {
+        let t0 = Instant::now();
+        let mut starts = Vec::with_capacity(mc.rollout_batch * OBS_DIM);
+        for _ in 0..mc.rollout_batch {
+            let i = state.rng.below(n_starts);
+            starts.extend_from_slice(&start_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+        }
+        let (rs, kept) = rollout(
+            &mut state.sac,
+            model,
+            starts,
+            mc.horizon,
+            mc.lambda,
+            &mut state.model_buffer,
+            &mut state.rng,
+            mc.error_samples,
+        );
+        let rollout_s = t0.elapsed().as_secs_f64();
+
+        let t1 = Instant::now();
+        let (mut q, mut cl, mut al, mut aln) = (0.0f64, 0.0f64, 0.0f64, 0u64);
+        for k in 0..mc.epoch_length {
+            mixed_batch(
+                real,
+                &state.model_buffer,
+                bs,
+                mc.real_ratio,
+                &mut state.rng,
+                &mut batch,
+            );
+            let st = state.sac.update(&batch, &mut state.rng);
+            let step = state.epoch * mc.epoch_length + k + 1;
+            if !st.is_finite() || st.q_mean.abs() > mc.max_abs_q {
+                let reason = if st.is_finite() {
+                    format!(
+                        "|mean Q| = {:.3e} exceeds max_abs_q = {:.1e}",
+                        st.q_mean, mc.max_abs_q
+                    )
+                } else {
+                    format!(
+                        "non-finite update: critic loss {}, actor loss {}, mean Q {}",
+                        st.critic_loss, st.actor_loss, st.q_mean
+                    )
+                };
+                return Ok(MopoOutcome::Diverged { step, reason });
+            }
+            q += st.q_mean as f64;
+            cl += st.critic_loss as f64;
+            if st.actor_loss.is_finite() {
+                al += st.actor_loss as f64;
+                aln += 1;
+            }
+        }
+        let upd_s = t1.elapsed().as_secs_f64();
+        state.epoch += 1;
+        let eval: EvalResult = evaluate(
+            &state.sac.actor,
+            sim,
+            mc.eval_episodes,
+            mc.max_episode_steps,
+            mc.seed,
+        );
+        let errors = true_errors(&mut env, &kept, state.epoch);
+        let n = mc.epoch_length.max(1) as f64;
+        let m = MopoMetrics {
+            epoch: state.epoch,
+            step: state.epoch * mc.epoch_length,
+            eval_return_mean: eval.mean,
+            eval_return_std: eval.std,
+            d4rl_score: crate::env::half_cheetah::d4rl_score(eval.mean),
+            q_mean: q / n,
+            model_reward_mean: rs.reward_mean,
+            penalty_mean: rs.penalty_mean,
+            penalised_reward_mean: rs.penalised_mean,
+            critic_loss: cl / n,
+            actor_loss: if aln > 0 { al / aln as f64 } else { f64::NAN },
+            alpha: state.sac.alpha() as f64,
+            model_buffer: state.model_buffer.len,
+            rollout_s,
+            updates_per_s: mc.epoch_length as f64 / upd_s.max(1e-9),
+            wall_s: started.elapsed().as_secs_f64(),
+        };
+        sink.epoch(&m, &errors)?;
+        if mc.checkpoint_every_epochs > 0
+            && (state.epoch % mc.checkpoint_every_epochs == 0 || state.epoch == epochs)
+            && state.sac.params_finite()
+        {
+            sink.checkpoint(state)?;
+        }
+        sink.progress(m.step, eval.mean);
+    }
+    Ok(MopoOutcome::Completed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::EnsembleConfig;
+
+    #[test]
+    fn rollout_uses_the_penalised_reward_and_never_terminates() {
+        let cfg = EnsembleConfig {
+            members: 3,
+            elites: 2,
+            hidden: vec![8],
+            weight_decay: vec![0.0, 0.0],
+            ..Default::default()
+        };
+        let model = GaussianEnsemble::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let mut sac = Sac::new(
+            SacConfig {
+                hidden: vec![16],
+                ..mopo_sac()
+            },
+            OBS_DIM,
+            ACT_DIM,
+            &mut Rng::new(2),
+        );
+        let mut buf = Replay::new(OBS_DIM, ACT_DIM, 1000);
+        let starts = vec![0.1f32; 10 * OBS_DIM];
+        let mut rng = Rng::new(3);
+        let (st, kept) = rollout(
+            &mut sac,
+            &model,
+            starts.clone(),
+            3,
+            2.0,
+            &mut buf,
+            &mut rng,
+            4,
+        );
+        assert_eq!(buf.len, 30);
+        assert_eq!(st.transitions, 30);
+        assert_eq!(kept.len(), 4);
+        assert!(buf.done.iter().all(|d| !d));
+        assert!((st.penalised_mean - (st.reward_mean - 2.0 * st.penalty_mean)).abs() < 1e-4);
+        // λ = 0 stores the raw model reward (MBPO).
+        let mut buf0 = Replay::new(OBS_DIM, ACT_DIM, 1000);
+        let (st0, _) = rollout(
+            &mut sac,
+            &model,
+            starts,
+            1,
+            0.0,
+            &mut buf0,
+            &mut Rng::new(3),
+            0,
+        );
+        assert!((st0.penalised_mean - st0.reward_mean).abs() < 1e-9);
+    }
+
+    struct Discard;
+    impl MopoSink for Discard {
+        fn epoch(&mut self, _: &MopoMetrics, _: &[ErrorSample]) -> Result<(), SinkError> {
+            Ok(())
+        }
+        fn checkpoint(&mut self, _: &MopoState) -> Result<(), SinkError> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn an_injected_nan_is_detected_as_divergence() {
+        let ecfg = EnsembleConfig {
+            members: 2,
+            elites: 1,
+            hidden: vec![8],
+            weight_decay: vec![0.0, 0.0],
+            ..Default::default()
+        };
+        let model = GaussianEnsemble::new(ecfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let mut cfg = PolicyConfig::default();
+        cfg.sac.hidden = vec![16];
+        cfg.mopo = MopoConfig {
+            steps: 200,
+            epoch_length: 100,
+            rollout_batch: 20,
+            horizon: 2,
+            eval_episodes: 1,
+            max_episode_steps: 10,
+            error_samples: 0,
+            ..MopoConfig::default()
+        };
+        let mut state = MopoState::new(cfg);
+        state.sac.critic.net.params[5] = f32::NAN;
+        let mut real = Replay::new(OBS_DIM, ACT_DIM, 10);
+        real.push(
+            &[0.0; OBS_DIM],
+            &[0.0; ACT_DIM],
+            0.0,
+            &[0.0; OBS_DIM],
+            false,
+        );
+        let sim = Arc::new(HalfCheetah::load_model().unwrap());
+        let out = train_mopo(
+            &mut state,
+            &model,
+            &real,
+            &[0.0; OBS_DIM],
+            &sim,
+            &mut Discard,
+        )
+        .unwrap();
+        match out {
+            MopoOutcome::Diverged { step, reason } => {
+                assert_eq!(step, 1);
+                assert!(reason.contains("non-finite"), "{reason}");
+            }
+            MopoOutcome::Completed => panic!("a NaN critic went unnoticed"),
+        }
+    }
+
+    #[test]
+    fn batches_mix_real_and_model_rows_in_mopos_ratio() {
+        let mut real = Replay::new(OBS_DIM, ACT_DIM, 100);
+        let mut model = Replay::new(OBS_DIM, ACT_DIM, 100);
+        for _ in 0..50 {
+            real.push(
+                &[0.0; OBS_DIM],
+                &[0.0; ACT_DIM],
+                1.0,
+                &[0.0; OBS_DIM],
+                false,
+            );
+            model.push(
+                &[0.0; OBS_DIM],
+                &[0.0; ACT_DIM],
+                -1.0,
+                &[0.0; OBS_DIM],
+                false,
+            );
+        }
+        let mut b = Batch::default();
+        mixed_batch(&real, &model, 256, 0.05, &mut Rng::new(1), &mut b);
+        assert_eq!(b.len, 256);
+        assert_eq!(b.rew.iter().filter(|&&r| r == 1.0).count(), 12);
+        assert_eq!(b.rew.iter().filter(|&&r| r == -1.0).count(), 244);
+    }
+
+    #[test]
+    fn true_error_is_zero_for_the_simulators_own_transition() {
+        let mut env = HalfCheetah::new().unwrap();
+        env.reset(4);
+        let mut rng = Rng::new(5);
+        for _ in 0..20 {
+            env.step(&[0.3, -0.2, 0.5, 0.1, -0.7, 0.9]);
+        }
+        let o: Vec<f32> = env.obs().iter().map(|&x| x as f32).collect();
+        let a: Vec<f32> = (0..ACT_DIM)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect();
+        let mut probe = HalfCheetah::new().unwrap();
+        let mut qpos = vec![0.0];
+        qpos.extend(o[..8].iter().map(|&x| x as f64));
+        probe.set_state(&qpos, &o[8..].iter().map(|&x| x as f64).collect::<Vec<_>>());
+        let s = probe.step(&a.iter().map(|&x| x as f64).collect::<Vec<_>>());
+        let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
+        let e = true_errors(&mut env, &[(o, a, next, s.reward as f32, 0.5)], 1);
+        assert!(
+            e[0].obs_rmse < 1e-5 && e[0].reward_error < 1e-4,
+            "{:?}",
+            e[0]
+        );
+    }
+}

@@ -1,0 +1,201 @@
+//! train-model and train-policy through the real binary, at tiny sizes.
+use std::path::Path;
+
+use mopo_rex::dynamics::GaussianEnsemble;
+use mopo_rex::run_dir::RunInfo;
+use mopo_rex::store::StoreReader;
+use predicates::str::contains;
+
+use crate::util::{bin, random_dataset};
+
+const TINY_MODEL: &[&str] = &[
+    "--max-epochs",
+    "2",
+    "--set",
+    "ensemble.hidden=[16, 16]",
+    "--set",
+    "ensemble.weight_decay=[0.0, 0.0, 0.0]",
+];
+
+fn tiny_policy(extra: &[&str]) -> Vec<String> {
+    let mut v: Vec<String> = [
+        "--set",
+        "mopo.rollout_batch=200",
+        "--set",
+        "mopo.epoch_length=200",
+        "--set",
+        "sac.hidden=[16, 16]",
+        "--set",
+        "sac.batch_size=64",
+        "--set",
+        "mopo.eval_episodes=2",
+        "--set",
+        "mopo.max_episode_steps=50",
+        "--set",
+        "mopo.error_samples=10",
+        "--set",
+        "mopo.checkpoint_every_epochs=1",
+        "--horizon",
+        "2",
+        "--lambda",
+        "1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+fn train_model(data: &[&Path], out: &Path, extra: &[&str]) {
+    let mut c = bin();
+    c.arg("train-model");
+    for d in data {
+        c.arg("--data").arg(d);
+    }
+    c.arg("--out")
+        .arg(out)
+        .args(TINY_MODEL)
+        .args(extra)
+        .assert()
+        .success();
+}
+
+#[test]
+fn train_model_writes_a_loadable_model_and_per_domain_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 2, 100, 1);
+    let b = dir.path().join("b.h5");
+    bin()
+        .args([
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--steps-per-episode",
+            "100",
+            "--seed",
+            "2",
+        ])
+        .args(["--domain", "3", "--name", "other", "--out"])
+        .arg(&b)
+        .assert()
+        .success();
+    let m = dir.path().join("m");
+    train_model(
+        &[&a, &b],
+        &m,
+        &["--beta", "10", "--rex-epochs-multiplier", "1"],
+    );
+    let model = GaussianEnsemble::load(&m.join("model.h5")).unwrap();
+    assert_eq!(model.elites.len(), 5);
+    assert_eq!(
+        model.domain_names.values().cloned().collect::<Vec<_>>(),
+        vec!["random", "other"]
+    );
+    let text = std::fs::read_to_string(m.join("metrics.csv")).unwrap();
+    let header = text.lines().next().unwrap();
+    for col in [
+        "phase",
+        "sum_risks",
+        "var_risks",
+        "risk_0_random",
+        "risk_3_other",
+        "decay",
+        "bound",
+        "holdout_mse_6",
+        "elites",
+        "epoch_s",
+    ] {
+        assert!(
+            header.split(',').any(|h| h == col),
+            "missing column {col} in {header}"
+        );
+    }
+    assert_eq!(text.lines().count(), 1 + 4); // 2 ERM epochs + 2 REx epochs
+    assert_eq!(RunInfo::read(&m).unwrap().status, "completed");
+    // A bad config key is named.
+    bin()
+        .args(["train-model", "--data"])
+        .arg(&a)
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .args(["--set", "rex.betta=1"])
+        .assert()
+        .failure()
+        .stderr(contains("rex.betta"));
+}
+
+#[test]
+fn train_policy_resumes_exactly_and_records_penalty_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 100, 5);
+    let m = dir.path().join("m");
+    train_model(&[&data], &m, &["--objective", "erm"]);
+    let run = |out: &Path, steps: &str| {
+        bin()
+            .args(["train-policy", "--model"])
+            .arg(&m)
+            .arg("--data")
+            .arg(&data)
+            .arg("--out")
+            .arg(out)
+            .args(["--steps", steps])
+            .args(tiny_policy(&[]))
+            .assert()
+            .success();
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    run(&a, "600");
+    run(&b, "400");
+    bin()
+        .args(["train-policy", "--steps", "600", "--resume"])
+        .arg(&b)
+        .assert()
+        .success();
+    let pa = StoreReader::open(&a.join("policy.h5"))
+        .unwrap()
+        .f32("actor/params", None)
+        .unwrap();
+    let pb = StoreReader::open(&b.join("policy.h5"))
+        .unwrap()
+        .f32("actor/params", None)
+        .unwrap();
+    assert_eq!(pa, pb);
+    let metrics = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 4);
+    let errors = std::fs::read_to_string(a.join("penalty_error.csv")).unwrap();
+    assert_eq!(errors.lines().count(), 1 + 3 * 10);
+    assert_eq!(
+        std::fs::read_to_string(b.join("penalty_error.csv"))
+            .unwrap()
+            .lines()
+            .count(),
+        errors.lines().count()
+    );
+    assert_eq!(RunInfo::read(&b).unwrap().status, "completed");
+}
+
+#[test]
+fn exploding_q_ends_the_run_as_diverged_with_exit_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 100, 6);
+    let m = dir.path().join("m");
+    train_model(&[&data], &m, &["--objective", "erm"]);
+    let out = dir.path().join("p");
+    bin()
+        .args(["train-policy", "--model"])
+        .arg(&m)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .args(["--steps", "400"])
+        .args(tiny_policy(&["--set", "mopo.max_abs_q=1e-9"]))
+        .assert()
+        .success()
+        .stdout(contains("diverged at step 1"));
+    let info = RunInfo::read(&out).unwrap();
+    assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
+}
