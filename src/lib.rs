@@ -8,6 +8,7 @@ pub mod config;
 pub mod data;
 pub mod dynamics;
 pub mod env;
+pub mod eval;
 pub mod fsutil;
 pub mod nn;
 pub mod policy;

@@ -4,4 +4,5 @@ mod util;
 mod data_cli;
 mod dataset_files;
 mod model_policy;
+mod report;
 mod train_demo;

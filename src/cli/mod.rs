@@ -3,6 +3,8 @@
 mod bench;
 mod collect;
 mod data;
+pub mod eval;
+mod report;
 mod train_demo;
 pub mod train_model;
 mod train_policy;
@@ -30,6 +32,11 @@ pub enum Command {
     TrainModel(train_model::TrainModelArgs),
     /// Train a policy offline with MOPO (MBPO at --lambda 0) on a learned ensemble.
     TrainPolicy(train_policy::TrainPolicyArgs),
+    /// Evaluate models, policies and the penalty-vs-error fit.
+    #[command(subcommand)]
+    Eval(eval::EvalCommand),
+    /// The study's tables and plots from run directories (nothing is retrained).
+    Report(report::ReportArgs),
     /// Inspect, check and combine dataset files.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -51,6 +58,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainDemo(a) => train_demo::run(a),
         Command::TrainModel(a) => train_model::run(a),
         Command::TrainPolicy(a) => train_policy::run(a),
+        Command::Eval(c) => eval::run(c),
+        Command::Report(a) => report::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
     }

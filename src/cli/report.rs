@@ -1,0 +1,21 @@
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// Directory holding run directories (searched recursively for run.json).
+    pub runs_dir: PathBuf,
+    /// Report directory (report.md, one CSV per table, plots/); replaced atomically.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn run(a: ReportArgs) -> anyhow::Result<()> {
+    let r = crate::eval::report::write(&a.runs_dir, &a.out)
+        .with_context(|| format!("building the report of {}", a.runs_dir.display()))?;
+    println!("{}", r.markdown);
+    println!("wrote {}", a.out.join("report.md").display());
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! Dynamics accuracy on evaluation sets.
+//!
+//! For every row the target is t = (Δobs, reward) (18 values). **MSE** is the mean over rows and
+//! the 18 outputs of (μ̄ − t)², μ̄ the mean prediction of the elites. **Log-likelihood** is, per
+//! row, Σ over the 18 outputs of log N(t; μ_e, σ_e²) (constant included), averaged over the
+//! elites and the rows. **Mean variance** is the mean of σ_e² over elites, rows and outputs.
+//! A set is in-distribution (ID) when every demonstrator in it is among the model's training
+//! domains (compared by name); otherwise it is out-of-distribution (OOD).
+use crate::data::Dataset;
+use crate::dynamics::GaussianEnsemble;
+
+const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SetScore {
+    pub model: String,
+    pub set: String,
+    pub in_distribution: bool,
+    pub rows: usize,
+    pub mse: f64,
+    pub log_likelihood: f64,
+    pub mean_variance: f64,
+}
+
+/// Whether all of `ds`'s demonstrators are among the model's training domains.
+pub fn is_in_distribution(model: &GaussianEnsemble, ds: &Dataset) -> bool {
+    ds.domain_ids().iter().all(|&id| {
+        model
+            .domain_names
+            .values()
+            .any(|n| *n == ds.domain_name(id))
+    })
+}
+
+/// (MSE, log-likelihood, mean variance) of `model` on `ds`, in chunks to bound memory.
+pub fn score(model: &GaussianEnsemble, ds: &Dataset) -> (f64, f64, f64) {
+    let (o, a, d) = (model.obs_dim, model.act_dim, model.out_dim());
+    let n = ds.len();
+    let (mut se, mut ll, mut var) = (0.0f64, 0.0f64, 0.0f64);
+    let chunk = 10_000;
+    let ne = model.elites.len() as f64;
+    let mut start = 0;
+    while start < n {
+        let end = (start + chunk).min(n);
+        let rows = end - start;
+        let obs = &ds.observations[start * o..end * o];
+        let act = &ds.actions[start * a..end * a];
+        let (mean, logvar) = model.predict(obs, act, rows);
+        for r in 0..rows {
+            let i = start + r;
+            let t: Vec<f64> = (0..d)
+                .map(|j| {
+                    if j < o {
+                        (ds.next_obs(i)[j] - ds.obs(i)[j]) as f64
+                    } else {
+                        ds.rewards[i] as f64
+                    }
+                })
+                .collect();
+            let mut mbar = vec![0.0f64; d];
+            for &e in &model.elites {
+                let base = (e * rows + r) * d;
+                for j in 0..d {
+                    let mu = mean[base + j] as f64;
+                    let lv = logvar[base + j] as f64;
+                    mbar[j] += mu / ne;
+                    ll += (-HALF_LOG_2PI - 0.5 * lv - 0.5 * (t[j] - mu).powi(2) * (-lv).exp()) / ne;
+                    var += lv.exp() / (ne * d as f64);
+                }
+            }
+            se += mbar
+                .iter()
+                .zip(&t)
+                .map(|(m, t)| (m - t).powi(2))
+                .sum::<f64>()
+                / d as f64;
+        }
+        start = end;
+    }
+    let n = n.max(1) as f64;
+    (se / n, ll / n, var / n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Metadata, dataset::Row};
+    use crate::dynamics::EnsembleConfig;
+    use crate::rng::Rng;
+
+    /// A hand-built ensemble whose output is its bias alone: μ = c, lv = ℓ for every input.
+    #[test]
+    fn metrics_match_hand_computed_values() {
+        let cfg = EnsembleConfig {
+            members: 2,
+            elites: 2,
+            hidden: vec![],
+            weight_decay: vec![0.0],
+            max_logvar_init: 50.0,
+            min_logvar_init: -50.0,
+            ..Default::default()
+        };
+        let mut m = GaussianEnsemble::new(cfg, 17, 6, &mut Rng::new(0));
+        m.net.params.iter_mut().for_each(|p| *p = 0.0);
+        let b = m.net.bias_range(0);
+        // Member 0: μ = 0.1 everywhere, raw lv = 0; member 1: μ = 0.3, raw lv = −1.
+        let mut bias = vec![0.1f32; 18];
+        bias.extend(vec![0.0f32; 18]);
+        bias.extend(vec![0.3f32; 18]);
+        bias.extend(vec![-1.0f32; 18]);
+        m.net.params[b].copy_from_slice(&bias);
+        let mut ds = Dataset::empty(Metadata::default());
+        let obs = [0.0f64; 17];
+        let next = [0.5f64; 17];
+        ds.push(Row {
+            obs: &obs,
+            action: &[0.0; 6],
+            reward: 0.5,
+            next_obs: &next,
+            terminal: false,
+            timeout: true,
+            domain: 0,
+            qpos: &[0.0; 9],
+            qvel: &[0.0; 9],
+        });
+        let (mse, ll, var) = score(&m, &ds);
+        // Target 0.5 everywhere; elite mean 0.2 → MSE 0.09.
+        assert!((mse - 0.09).abs() < 1e-6, "{mse}");
+        let lv0 = crate::dynamics::ensemble::soft_bound(0.0, 50.0, -50.0).0 as f64;
+        let lv1 = crate::dynamics::ensemble::soft_bound(-1.0, 50.0, -50.0).0 as f64;
+        let l = |mu: f64, lv: f64| {
+            18.0 * (-HALF_LOG_2PI - 0.5 * lv - 0.5 * (0.5 - mu).powi(2) / lv.exp())
+        };
+        let want = 0.5 * (l(0.1, lv0) + l(0.3, lv1));
+        assert!((ll - want).abs() < 1e-4, "{ll} vs {want}");
+        assert!((var - 0.5 * (lv0.exp() + lv1.exp())).abs() < 1e-5);
+    }
+}

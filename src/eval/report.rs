@@ -1,0 +1,612 @@
+//! The study's tables and figures from run directories alone: it reads `run.json`,
+//! `config.toml`, `metrics.csv`, `summary.json`, `inputs.json`, snapshots and `eval` outputs,
+//! groups runs by their resolved configs, and writes `report.md`, one CSV per table and PNG/SVG
+//! plots. Nothing is retrained.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::plot;
+use super::table::{Table, mean_std, num, pm};
+use crate::dynamics::ModelConfig;
+use crate::env::half_cheetah::d4rl_score;
+use crate::policy::mopo::PolicyConfig;
+use crate::policy::online::DemoConfig;
+use crate::policy::snapshot::PolicySnapshot;
+use crate::run_dir::RunInfo;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {problem}")]
+    Run { path: PathBuf, problem: String },
+    #[error("plot {name}: {problem}")]
+    Plot { name: String, problem: String },
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+#[derive(Clone, Debug)]
+pub struct RunEntry {
+    pub dir: PathBuf,
+    pub info: RunInfo,
+}
+
+/// Every run directory under `root` (a directory with a run.json).
+pub fn scan(root: &Path) -> Vec<RunEntry> {
+    let mut out = Vec::new();
+    let mut stack = vec![(root.to_path_buf(), 0usize)];
+    while let Some((d, depth)) = stack.pop() {
+        if let Ok(info) = RunInfo::read(&d) {
+            out.push(RunEntry {
+                dir: d.clone(),
+                info,
+            });
+        }
+        if depth >= 6 {
+            continue;
+        }
+        if let Ok(rd) = std::fs::read_dir(&d) {
+            let mut subs: Vec<PathBuf> = rd
+                .filter_map(|e| e.ok())
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect();
+            subs.sort();
+            for s in subs.into_iter().rev() {
+                if s.file_name().is_some_and(|n| n == "snapshots") {
+                    continue;
+                }
+                stack.push((s, depth + 1));
+            }
+        }
+    }
+    out.sort_by(|a, b| a.dir.cmp(&b.dir));
+    out
+}
+
+fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, ReportError> {
+    crate::config::load(&dir.join(crate::run_dir::CONFIG_TOML)).map_err(|e| ReportError::Run {
+        path: dir.to_path_buf(),
+        problem: e.to_string(),
+    })
+}
+
+fn stem(p: &str) -> String {
+    Path::new(p)
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.to_string())
+}
+
+/// Rows of a CSV as maps (header → value).
+fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
+    let Ok(mut r) = csv::Reader::from_path(path) else {
+        return Vec::new();
+    };
+    let Ok(h) = r.headers().cloned() else {
+        return Vec::new();
+    };
+    r.records()
+        .filter_map(|x| x.ok())
+        .map(|rec| {
+            h.iter()
+                .zip(rec.iter())
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .collect()
+        })
+        .collect()
+}
+
+fn f(m: &BTreeMap<String, String>, k: &str) -> f64 {
+    m.get(k).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
+}
+
+/// What a policy run was trained with.
+#[derive(Clone, Debug)]
+pub struct PolicyRun {
+    pub dir: PathBuf,
+    pub status: String,
+    pub dataset: String,
+    pub start: String,
+    pub lambda: f32,
+    pub horizon: usize,
+    pub beta: f64,
+    pub objective: String,
+    pub seed: u64,
+    pub final_return: f64,
+    pub metrics: Vec<BTreeMap<String, String>>,
+}
+
+fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
+    let mut out = Vec::new();
+    for r in runs.iter().filter(|r| r.info.kind == "train-policy") {
+        let Ok(cfg) = read_toml::<PolicyConfig>(&r.dir) else {
+            continue;
+        };
+        let inputs: serde_json::Value = std::fs::read_to_string(r.dir.join("inputs.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+        let s = |k: &str| {
+            inputs
+                .get(k)
+                .and_then(|v| v.as_str())
+                .unwrap_or("")
+                .to_string()
+        };
+        let model_dir = PathBuf::from(s("model"));
+        let model_dir = if model_dir.is_file() {
+            model_dir
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_default()
+        } else {
+            model_dir
+        };
+        let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
+        let metrics = read_csv_maps(&r.dir.join(crate::run_dir::METRICS_CSV));
+        let final_return = metrics
+            .last()
+            .map(|m| f(m, "eval_return_mean"))
+            .unwrap_or(f64::NAN);
+        out.push(PolicyRun {
+            dir: r.dir.clone(),
+            status: r.info.status.clone(),
+            dataset: stem(&s("data")),
+            start: stem(&s("start_data")),
+            lambda: cfg.mopo.lambda,
+            horizon: cfg.mopo.horizon,
+            beta: mcfg.as_ref().map(|m| m.rex.beta).unwrap_or(f64::NAN),
+            objective: mcfg
+                .as_ref()
+                .map(|m| format!("{:?}", m.rex.objective).to_lowercase())
+                .unwrap_or_default(),
+            seed: cfg.mopo.seed,
+            final_return,
+            metrics,
+        });
+    }
+    out
+}
+
+pub struct Report {
+    pub markdown: String,
+    pub tables: BTreeMap<String, Table>,
+}
+
+fn plot_err(name: &str) -> impl Fn(Box<dyn std::error::Error + Send + Sync>) -> ReportError + '_ {
+    move |e| ReportError::Plot {
+        name: name.to_string(),
+        problem: e.to_string(),
+    }
+}
+
+/// Builds every table and plot into `out` (a fresh directory).
+pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
+    std::fs::create_dir_all(out.join("plots"))?;
+    let runs = scan(root);
+    let mut md = String::from("# mopo-rex report\n\n");
+    md.push_str(&format!(
+        "Runs found under `{}`: {}.\n\n",
+        root.display(),
+        runs.len()
+    ));
+    let mut tables = BTreeMap::new();
+
+    // Demonstrators.
+    let mut demo: BTreeMap<(String, u64), Vec<f64>> = BTreeMap::new();
+    let mut curves = Vec::new();
+    for r in runs.iter().filter(|r| r.info.kind == "train-demo") {
+        let Ok(cfg) = read_toml::<DemoConfig>(&r.dir) else {
+            continue;
+        };
+        if let Ok(rd) = std::fs::read_dir(r.dir.join("snapshots")) {
+            for e in rd.filter_map(|e| e.ok()) {
+                if let Ok(s) = PolicySnapshot::load(&e.path()) {
+                    demo.entry((cfg.train.flavour.name().to_string(), s.meta.training_steps))
+                        .or_default()
+                        .push(s.meta.eval_return_mean);
+                }
+            }
+        }
+        let m = read_csv_maps(&r.dir.join(crate::run_dir::METRICS_CSV));
+        let pts: Vec<(f64, f64)> = m
+            .iter()
+            .filter(|row| row.get("eval_return_mean").is_some_and(|v| !v.is_empty()))
+            .map(|row| (f(row, "step"), f(row, "eval_return_mean")))
+            .collect();
+        curves.push((
+            format!("{} s{}", cfg.train.flavour.name(), cfg.train.seed),
+            pts,
+        ));
+    }
+    let mut t = Table::new(&[
+        "flavour",
+        "snapshot step",
+        "eval return (mean ± std over seeds)",
+        "D4RL score",
+        "seeds",
+    ]);
+    for ((fl, step), v) in &demo {
+        let (m, s) = mean_std(v);
+        t.push(vec![
+            fl.clone(),
+            step.to_string(),
+            pm(m, s),
+            format!("{:.1}", d4rl_score(m)),
+            v.len().to_string(),
+        ]);
+    }
+    md.push_str(
+        "## Demonstrators\n\nDeterministic evaluation return (10 episodes) of each snapshot.\n\n",
+    );
+    md.push_str(&t.to_markdown());
+    if !curves.is_empty() {
+        plot::lines(
+            &out.join("plots/demo_learning_curves"),
+            "Demonstrator training (SAC, deterministic eval)",
+            "env steps",
+            "eval return",
+            &curves,
+        )
+        .map_err(plot_err("demo"))?;
+        md.push_str("\n![demonstrator learning curves](plots/demo_learning_curves.png)\n");
+    }
+    tables.insert("demonstrators".to_string(), t);
+
+    // Model training.
+    let mut t = Table::new(&[
+        "data",
+        "objective",
+        "β",
+        "k",
+        "runs",
+        "epochs (ERM + REx)",
+        "elite holdout MSE",
+        "completed/attempted",
+    ]);
+    let mut groups: BTreeMap<(String, String, String, String), Vec<(String, f64, f64)>> =
+        BTreeMap::new();
+    let mut model_beta: BTreeMap<String, (String, f64)> = BTreeMap::new();
+    for r in runs.iter().filter(|r| r.info.kind == "train-model") {
+        let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
+            continue;
+        };
+        let summary: serde_json::Value = std::fs::read_to_string(r.dir.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+        let data = summary
+            .get("data")
+            .and_then(|d| d.as_array())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str())
+                    .map(stem)
+                    .collect::<Vec<_>>()
+                    .join("+")
+            })
+            .unwrap_or_default();
+        let s = summary.get("summary").cloned().unwrap_or_default();
+        let epochs = s
+            .get("phase1_epochs")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(f64::NAN)
+            + s.get("phase2_epochs")
+                .and_then(|v| v.as_f64())
+                .unwrap_or(0.0);
+        let mse = s
+            .get("elite_holdout_mse")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(f64::NAN);
+        let obj = format!("{:?}", cfg.rex.objective).to_lowercase();
+        let name = r
+            .dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        model_beta.insert(name, (obj.clone(), cfg.rex.beta));
+        groups
+            .entry((
+                data,
+                obj,
+                cfg.rex.beta.to_string(),
+                cfg.rex.rex_epochs_multiplier.to_string(),
+            ))
+            .or_default()
+            .push((r.info.status.clone(), epochs, mse));
+    }
+    for ((data, obj, beta, k), v) in &groups {
+        let done: Vec<&(String, f64, f64)> = v.iter().filter(|x| x.0 == "completed").collect();
+        let (em, _) = mean_std(&done.iter().map(|x| x.1).collect::<Vec<_>>());
+        let (mm, ms) = mean_std(&done.iter().map(|x| x.2).collect::<Vec<_>>());
+        t.push(vec![
+            data.clone(),
+            obj.clone(),
+            beta.clone(),
+            k.clone(),
+            v.len().to_string(),
+            format!("{em:.1}"),
+            format!("{} ± {}", num(mm), num(ms)),
+            format!("{}/{}", done.len(), v.len()),
+        ]);
+    }
+    md.push_str("\n## Dynamics models: training\n\n");
+    md.push_str(&t.to_markdown());
+    tables.insert("model_training".to_string(), t);
+
+    // Model evaluation (from `eval models` outputs).
+    let mut scores: Vec<BTreeMap<String, String>> = Vec::new();
+    for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
+        scores.extend(read_csv_maps(&r.dir.join("scores.csv")));
+    }
+    if !scores.is_empty() {
+        let mut t = Table::new(&[
+            "model",
+            "objective",
+            "β",
+            "ID MSE",
+            "OOD MSE (avg)",
+            "OOD MSE (worst)",
+            "ID log-lik",
+            "OOD log-lik (avg)",
+            "OOD log-lik (worst)",
+        ]);
+        let mut by_model: BTreeMap<String, Vec<&BTreeMap<String, String>>> = BTreeMap::new();
+        for s in &scores {
+            by_model.entry(s["model"].clone()).or_default().push(s);
+        }
+        let mut sets: Vec<String> = scores.iter().map(|s| s["set"].clone()).collect();
+        sets.sort();
+        sets.dedup();
+        let mut plane: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+        for (m, rows) in &by_model {
+            let sel = |id: bool, k: &str| {
+                rows.iter()
+                    .filter(|r| (r["split"] == "ID") == id)
+                    .map(|r| f(r, k))
+                    .collect::<Vec<_>>()
+            };
+            let avg = |v: Vec<f64>| mean_std(&v).0;
+            let (obj, beta) = model_beta.get(m).cloned().unwrap_or_default();
+            t.push(vec![
+                m.clone(),
+                obj,
+                beta.to_string(),
+                num(avg(sel(true, "mse"))),
+                num(avg(sel(false, "mse"))),
+                num(sel(false, "mse").into_iter().fold(f64::NAN, f64::max)),
+                num(avg(sel(true, "log_likelihood"))),
+                num(avg(sel(false, "log_likelihood"))),
+                num(sel(false, "log_likelihood")
+                    .into_iter()
+                    .fold(f64::NAN, f64::min)),
+            ]);
+            for r in rows {
+                plane
+                    .entry(format!("β = {beta}"))
+                    .or_default()
+                    .entry(r["set"].clone())
+                    .or_default()
+                    .push(f(r, "log_likelihood"));
+            }
+        }
+        md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE of the elite-mean prediction of (Δobs, reward); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
+        md.push_str(&t.to_markdown());
+        tables.insert("model_accuracy".to_string(), t);
+        let series: Vec<(String, Vec<(f64, f64)>)> = plane
+            .iter()
+            .map(|(b, per)| {
+                (
+                    b.clone(),
+                    sets.iter()
+                        .enumerate()
+                        .filter_map(|(i, s)| per.get(s).map(|v| (i as f64, mean_std(v).0)))
+                        .collect(),
+                )
+            })
+            .collect();
+        plot::category_lines(
+            &out.join("plots/risk_plane"),
+            "Log-likelihood per evaluation set, by β (mean over seeds)",
+            &sets,
+            "log-likelihood",
+            &series,
+        )
+        .map_err(plot_err("risk_plane"))?;
+        md.push_str("\n![risk plane](plots/risk_plane.png)\n");
+    }
+
+    // Policies.
+    let pruns = policy_runs(&runs);
+    let mut groups: BTreeMap<(String, String, String, usize, String), Vec<&PolicyRun>> =
+        BTreeMap::new();
+    for p in &pruns {
+        groups
+            .entry((
+                p.dataset.clone(),
+                p.start.clone(),
+                format!("{}", p.lambda),
+                p.horizon,
+                format!("{}", p.beta),
+            ))
+            .or_default()
+            .push(p);
+    }
+    let mut t = Table::new(&[
+        "dataset",
+        "λ",
+        "h",
+        "β",
+        "final return (mean ± std)",
+        "D4RL score",
+        "completed/attempted",
+    ]);
+    let mut t_ood = Table::new(&[
+        "dataset",
+        "rollout starts",
+        "λ",
+        "h",
+        "β",
+        "final return (mean ± std)",
+        "completed/attempted",
+    ]);
+    let mut curves = Vec::new();
+    let mut traces: BTreeMap<String, Vec<&PolicyRun>> = BTreeMap::new();
+    for ((data, start, lambda, h, beta), v) in &groups {
+        let done: Vec<f64> = v
+            .iter()
+            .filter(|p| p.status == "completed")
+            .map(|p| p.final_return)
+            .collect();
+        let (m, s) = mean_std(&done);
+        let ca = format!("({}/{})", done.len(), v.len());
+        if data == start {
+            t.push(vec![
+                data.clone(),
+                lambda.clone(),
+                h.to_string(),
+                beta.clone(),
+                pm(m, s),
+                if m.is_finite() {
+                    format!("{:.1}", d4rl_score(m))
+                } else {
+                    "—".into()
+                },
+                ca,
+            ]);
+        } else {
+            t_ood.push(vec![
+                data.clone(),
+                start.clone(),
+                lambda.clone(),
+                h.to_string(),
+                beta.clone(),
+                pm(m, s),
+                ca,
+            ]);
+        }
+        let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+        for p in v {
+            for row in &p.metrics {
+                by_step
+                    .entry(f(row, "step") as u64)
+                    .or_default()
+                    .push(f(row, "eval_return_mean"));
+            }
+            traces.entry(format!("β = {beta}")).or_default().push(p);
+        }
+        curves.push((
+            format!(
+                "{data} λ={lambda} h={h} β={beta}{}",
+                if data == start {
+                    String::new()
+                } else {
+                    format!(" starts={start}")
+                }
+            ),
+            by_step
+                .into_iter()
+                .map(|(k, v)| (k as f64, mean_std(&v).0))
+                .collect::<Vec<_>>(),
+        ));
+    }
+    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (10 deterministic episodes), mean ± std over the completed seeds; (completed/attempted) counts diverged runs as not completed.\n\n");
+    md.push_str(&t.to_markdown());
+    md.push_str("\n## Policies with out-of-distribution rollout starts\n\n");
+    md.push_str(&t_ood.to_markdown());
+    tables.insert("policies".to_string(), t);
+    tables.insert("policies_ood_starts".to_string(), t_ood);
+    if !curves.is_empty() {
+        plot::lines(
+            &out.join("plots/policy_learning_curves"),
+            "MOPO learning curves (mean over seeds)",
+            "SAC updates",
+            "eval return",
+            &curves,
+        )
+        .map_err(plot_err("policy curves"))?;
+        md.push_str("\n![policy learning curves](plots/policy_learning_curves.png)\n");
+        for (key, title, file) in [
+            ("q_mean", "Mean Q-value during training, by β", "trace_q"),
+            (
+                "penalty_mean",
+                "Mean MOPO penalty (unscaled) of the rollouts, by β",
+                "trace_penalty",
+            ),
+            (
+                "penalised_reward_mean",
+                "Mean penalised reward of the rollouts, by β",
+                "trace_penalised_reward",
+            ),
+        ] {
+            let series: Vec<(String, Vec<(f64, f64)>)> = traces
+                .iter()
+                .map(|(b, runs)| {
+                    let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+                    for p in runs {
+                        for row in &p.metrics {
+                            by_step
+                                .entry(f(row, "step") as u64)
+                                .or_default()
+                                .push(f(row, key));
+                        }
+                    }
+                    (
+                        b.clone(),
+                        by_step
+                            .into_iter()
+                            .map(|(k, v)| (k as f64, mean_std(&v).0))
+                            .collect(),
+                    )
+                })
+                .collect();
+            plot::lines(
+                &out.join(format!("plots/{file}")),
+                title,
+                "SAC updates",
+                key,
+                &series,
+            )
+            .map_err(plot_err(file))?;
+            md.push_str(&format!("\n![{title}](plots/{file}.png)\n"));
+        }
+    }
+
+    // Policy evaluations (from `eval policies` outputs), pasted as they are.
+    for r in runs.iter().filter(|r| r.info.kind == "eval-policies") {
+        if let Ok(text) = std::fs::read_to_string(r.dir.join("policies.md")) {
+            md.push_str(&format!("\n## Policy evaluation: `{}`\n\nReturns in the real env, in the policy's own model (learned reward, and the true reward of the predicted transitions).\n\n", r.dir.display()));
+            md.push_str(&text);
+        }
+    }
+    Ok(Report {
+        markdown: md,
+        tables,
+    })
+}
+
+/// Builds the report in a temporary sibling directory and swaps it into place.
+pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
+    let tmp = crate::fsutil::temp_path_for(out);
+    let _ = std::fs::remove_dir_all(&tmp);
+    let report = match build(root, &tmp) {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    for (name, t) in &report.tables {
+        t.write_csv(&tmp.join(format!("{name}.csv")))?;
+    }
+    crate::fsutil::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
+    if out.exists() {
+        let old = crate::fsutil::temp_path_for(out);
+        std::fs::rename(out, &old)?;
+        std::fs::rename(&tmp, out)?;
+        let _ = std::fs::remove_dir_all(old);
+    } else {
+        std::fs::rename(&tmp, out)?;
+    }
+    Ok(report)
+}

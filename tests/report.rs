@@ -1,0 +1,199 @@
+//! A report built from run directories written by the real commands at tiny sizes.
+use std::path::Path;
+
+use crate::util::bin;
+
+fn ok(args: &[&str], cwd: &Path) {
+    bin().current_dir(cwd).args(args).assert().success();
+}
+
+#[test]
+fn report_has_every_table_with_the_right_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::create_dir_all(d.join("runs")).unwrap();
+    ok(
+        &[
+            "train-demo",
+            "--out",
+            "runs/demo",
+            "--steps",
+            "500",
+            "--snapshots",
+            "250,500",
+            "--set",
+            "sac.hidden=[16]",
+            "--set",
+            "sac.batch_size=32",
+            "--set",
+            "train.warmup_steps=200",
+            "--set",
+            "train.max_episode_steps=250",
+            "--set",
+            "train.eval_episodes=2",
+            "--set",
+            "train.log_every=250",
+            "--set",
+            "train.eval_every=250",
+        ],
+        d,
+    );
+    ok(
+        &[
+            "collect",
+            "--policy",
+            "runs/demo/snapshots/500",
+            "--episodes",
+            "2",
+            "--steps-per-episode",
+            "100",
+            "--seed",
+            "1",
+            "--domain",
+            "1",
+            "--out",
+            "data.h5",
+        ],
+        d,
+    );
+    ok(
+        &[
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--steps-per-episode",
+            "100",
+            "--seed",
+            "2",
+            "--out",
+            "random.h5",
+        ],
+        d,
+    );
+    for beta in ["0", "10"] {
+        ok(
+            &[
+                "train-model",
+                "--data",
+                "data.h5",
+                "--beta",
+                beta,
+                "--max-epochs",
+                "2",
+                "--set",
+                "ensemble.hidden=[16]",
+                "--set",
+                "ensemble.weight_decay=[0.0, 0.0]",
+                "--out",
+                &format!("runs/model-b{beta}"),
+            ],
+            d,
+        );
+    }
+    let policy = |out: &str, beta: &str, extra: &[&str]| {
+        let mut a = vec!["train-policy", "--model", &format!("runs/model-b{beta}")]
+            .iter()
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>();
+        for s in [
+            "--data",
+            "data.h5",
+            "--steps",
+            "400",
+            "--set",
+            "mopo.rollout_batch=100",
+            "--set",
+            "mopo.epoch_length=200",
+            "--set",
+            "sac.hidden=[16]",
+            "--set",
+            "sac.batch_size=32",
+            "--set",
+            "mopo.eval_episodes=2",
+            "--set",
+            "mopo.max_episode_steps=50",
+            "--set",
+            "mopo.error_samples=5",
+            "--out",
+            out,
+        ] {
+            a.push(s.to_string());
+        }
+        a.extend(extra.iter().map(|s| s.to_string()));
+        bin().current_dir(d).args(&a).assert().success();
+    };
+    policy("runs/pol-b0-s0", "0", &["--seed", "0"]);
+    policy(
+        "runs/pol-b0-s1",
+        "0",
+        &["--seed", "1", "--set", "mopo.max_abs_q=1e-9"],
+    ); // diverges
+    policy("runs/pol-b10-s0", "10", &["--seed", "0"]);
+    policy(
+        "runs/pol-b10-ood",
+        "10",
+        &["--seed", "0", "--start-data", "random.h5"],
+    );
+    ok(
+        &[
+            "eval",
+            "models",
+            "--models",
+            "runs/model-b0",
+            "runs/model-b10",
+            "--datasets",
+            "data.h5",
+            "random.h5",
+            "--out",
+            "runs/eval-models",
+        ],
+        d,
+    );
+    ok(&["report", "runs", "--out", "report"], d);
+
+    let rows = |name: &str| -> Vec<Vec<String>> {
+        let mut r = csv::Reader::from_path(d.join("report").join(format!("{name}.csv"))).unwrap();
+        r.records()
+            .map(|x| x.unwrap().iter().map(|s| s.to_string()).collect())
+            .collect()
+    };
+    let demo = rows("demonstrators");
+    assert_eq!(demo.len(), 2);
+    assert_eq!((demo[0][1].as_str(), demo[1][1].as_str()), ("250", "500"));
+    assert_eq!(rows("model_training").len(), 2);
+    let acc = rows("model_accuracy");
+    assert_eq!(acc.len(), 2);
+    assert_eq!(acc[0].len(), 9);
+    let pol = rows("policies");
+    assert_eq!(pol.len(), 2);
+    let b0 = pol.iter().find(|r| r[3] == "0").unwrap();
+    assert_eq!(b0[6], "(1/2)");
+    let b10 = pol.iter().find(|r| r[3] == "10").unwrap();
+    assert_eq!(b10[6], "(1/1)");
+    let ood = rows("policies_ood_starts");
+    assert_eq!(ood.len(), 1);
+    assert_eq!(ood[0][1], "random");
+    let md = std::fs::read_to_string(d.join("report/report.md")).unwrap();
+    for h in [
+        "## Demonstrators",
+        "## Dynamics models: training",
+        "## Dynamics models: accuracy",
+        "## Policies (MOPO",
+        "out-of-distribution rollout starts",
+    ] {
+        assert!(md.contains(h), "missing section {h}");
+    }
+    for p in [
+        "demo_learning_curves",
+        "risk_plane",
+        "policy_learning_curves",
+        "trace_q",
+        "trace_penalty",
+        "trace_penalised_reward",
+    ] {
+        assert!(d.join(format!("report/plots/{p}.png")).exists(), "{p}.png");
+        assert!(md.contains(&format!("plots/{p}.png")));
+    }
+}
