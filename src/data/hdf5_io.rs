@@ -109,7 +109,9 @@ fn write_unchecked(path: &Path, ds: &Dataset) -> Result<(), DataError> {
                 .map_err(|e| h5err(path, &format!("infos/{key}"), e))?;
         }
     }
-    write_metadata(path, &f, &ds.metadata)
+    write_metadata(path, &f, &ds.metadata)?;
+    // Closed explicitly (not on drop) so that everything is on disk before the rename.
+    f.close().map_err(|e| h5err(path, "/", e))
 }
 
 fn write_metadata(path: &Path, f: &hdf5::File, m: &Metadata) -> Result<(), DataError> {
