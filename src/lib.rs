@@ -11,6 +11,7 @@ pub mod env;
 pub mod eval;
 pub mod fsutil;
 pub mod nn;
+pub mod pipeline;
 pub mod policy;
 pub mod rng;
 pub mod run_dir;

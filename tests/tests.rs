@@ -4,5 +4,6 @@ mod util;
 mod data_cli;
 mod dataset_files;
 mod model_policy;
+mod pipeline;
 mod report;
 mod train_demo;

@@ -4,6 +4,7 @@ mod bench;
 mod collect;
 mod data;
 pub mod eval;
+mod pipeline;
 mod report;
 mod train_demo;
 pub mod train_model;
@@ -37,6 +38,9 @@ pub enum Command {
     Eval(eval::EvalCommand),
     /// The study's tables and plots from run directories (nothing is retrained).
     Report(report::ReportArgs),
+    /// Run a whole study (default: the embedded quickstart) as parallel, resumable jobs, or emit
+    /// it as Slurm job arrays.
+    Pipeline(pipeline::PipelineArgs),
     /// Inspect, check and combine dataset files.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -60,6 +64,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainPolicy(a) => train_policy::run(a),
         Command::Eval(c) => eval::run(c),
         Command::Report(a) => report::run(a),
+        Command::Pipeline(a) => pipeline::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
     }

@@ -237,7 +237,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         ]);
     }
     md.push_str(
-        "## Demonstrators\n\nDeterministic evaluation return (10 episodes) of each snapshot.\n\n",
+        "## Demonstrators\n\nDeterministic evaluation return of each snapshot (mean over its evaluation episodes), mean ± std over seeds.\n\n",
     );
     md.push_str(&t.to_markdown());
     if !curves.is_empty() {

@@ -1,0 +1,116 @@
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::Args;
+
+use crate::config;
+use crate::pipeline::jobs::JobState;
+use crate::pipeline::runner::run_jobs;
+use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, expand, slurm};
+
+#[derive(Debug, Args)]
+pub struct PipelineArgs {
+    /// Study config (TOML); default: the embedded quickstart (configs/quickstart.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Parallel jobs (default: the machine's cores).
+    #[arg(long, default_value_t = super::default_threads())]
+    pub jobs: usize,
+    /// Run only this stage's jobs (their dependencies must already be complete).
+    #[arg(long, value_enum)]
+    pub only: Option<Stage>,
+    /// List the jobs and their commands without running anything.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Write cluster scripts instead of running: `--emit slurm OUT_DIR`.
+    #[arg(long, num_args = 2, value_names = ["FORMAT", "OUT_DIR"])]
+    pub emit: Option<Vec<String>>,
+}
+
+pub fn load(path: &Option<PathBuf>) -> anyhow::Result<StudyConfig> {
+    Ok(match path {
+        Some(p) => config::load(p)?,
+        None => config::parse(QUICKSTART, "embedded configs/quickstart.toml")?,
+    })
+}
+
+pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
+    let cfg = load(&a.config)?;
+    let jobs = expand(&cfg)?;
+    if let Some(e) = &a.emit {
+        if e[0] != "slurm" {
+            bail!("--emit supports `slurm`, not `{}`", e[0]);
+        }
+        let out = PathBuf::from(&e[1]);
+        let cwd = std::env::current_dir()?;
+        let stages = slurm::emit(&cfg, &jobs, &out, &cwd)
+            .with_context(|| format!("writing {}", out.display()))?;
+        for (s, n) in stages {
+            println!(
+                "{:<7} {n:>5} array tasks  {}",
+                s.name(),
+                out.join(format!("{}.sbatch", s.name())).display()
+            );
+        }
+        println!("submit with: bash {}", out.join("submit.sh").display());
+        return Ok(());
+    }
+    if a.dry_run {
+        for j in &jobs {
+            if a.only.is_some_and(|s| s != j.stage) {
+                continue;
+            }
+            let st = match j.state() {
+                JobState::Done => "done",
+                JobState::Resumable => "resume",
+                JobState::Fresh => "todo",
+            };
+            println!("[{st:<6}] {:<48} {}", j.id, slurm::job_line(j));
+        }
+        for s in Stage::ALL {
+            let n = jobs.iter().filter(|j| j.stage == s).count();
+            if n > 0 {
+                println!("{:<7} {n} jobs", s.name());
+            }
+        }
+        return Ok(());
+    }
+    let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
+    let logs = PathBuf::from(&cfg.runs_dir).join("logs");
+    println!(
+        "pipeline {}: {} jobs, {} workers, logs in {}",
+        cfg.name,
+        jobs.len(),
+        a.jobs,
+        logs.display()
+    );
+    let t0 = std::time::Instant::now();
+    let sum = run_jobs(&jobs, a.jobs, &exe, &logs, a.only);
+    println!(
+        "pipeline {}: {} ran, {} already complete, {} failed, {} blocked, in {:.0} s",
+        cfg.name,
+        sum.succeeded.len(),
+        sum.skipped.len(),
+        sum.failed.len(),
+        sum.blocked.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    for (j, why) in &sum.failed {
+        println!("  failed:  {j}: {why}");
+    }
+    for j in &sum.blocked {
+        println!("  blocked: {j} (a dependency failed)");
+    }
+    let report = PathBuf::from(&cfg.runs_dir).join("report/report.md");
+    if report.exists() {
+        println!("report: {}", report.display());
+    }
+    if !sum.failed.is_empty() || !sum.blocked.is_empty() {
+        bail!(
+            "{} job(s) failed and {} were blocked",
+            sum.failed.len(),
+            sum.blocked.len()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,163 @@
+//! Running jobs locally with N workers. Each job is a child `mopo-rex` process with its own log,
+//! so a crash stays inside its job; a failed job blocks only the jobs that depend on it.
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::{Condvar, Mutex};
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::jobs::{Job, JobState, Stage};
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+enum St {
+    Pending,
+    Running,
+    Ok,
+    Skipped,
+    Failed(String),
+    Blocked,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RunSummary {
+    /// Jobs whose outputs were already complete.
+    pub skipped: Vec<String>,
+    pub succeeded: Vec<String>,
+    /// (job, reason)
+    pub failed: Vec<(String, String)>,
+    /// Jobs not run because a dependency failed.
+    pub blocked: Vec<String>,
+}
+
+/// Runs `jobs` (in dependency order) with `workers` parallel children of `exe`. With `only`,
+/// jobs of other stages are taken as done.
+pub fn run_jobs(
+    jobs: &[Job],
+    workers: usize,
+    exe: &Path,
+    log_dir: &Path,
+    only: Option<Stage>,
+) -> RunSummary {
+    let _ = std::fs::create_dir_all(log_dir);
+    let index: BTreeMap<&str, usize> = jobs
+        .iter()
+        .enumerate()
+        .map(|(i, j)| (j.id.as_str(), i))
+        .collect();
+    let mut init = Vec::with_capacity(jobs.len());
+    for j in jobs {
+        let other_stage = only.is_some_and(|s| s != j.stage);
+        let done = j.stage != Stage::Report && j.state() == JobState::Done;
+        init.push(if other_stage || done {
+            St::Skipped
+        } else {
+            St::Pending
+        });
+    }
+    let to_run = init.iter().filter(|s| **s == St::Pending).count();
+    let state = Mutex::new(init);
+    let cv = Condvar::new();
+    let bar = ProgressBar::new(to_run as u64).with_style(
+        ProgressStyle::with_template("pipeline {bar:30} {pos}/{len} jobs  {elapsed}  {msg}")
+            .expect("static template"),
+    );
+    let running_msg = |st: &[St]| -> String {
+        let r: Vec<&str> = jobs
+            .iter()
+            .zip(st)
+            .filter(|(_, s)| **s == St::Running)
+            .map(|(j, _)| j.id.as_str())
+            .collect();
+        format!("running: {}", r.join(", "))
+    };
+    std::thread::scope(|scope| {
+        for _ in 0..workers.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let pick = {
+                        let mut st = state.lock().unwrap();
+                        loop {
+                            // Block jobs whose dependencies failed.
+                            let mut changed = true;
+                            while changed {
+                                changed = false;
+                                for i in 0..jobs.len() {
+                                    if st[i] == St::Pending
+                                        && jobs[i].deps.iter().any(|d| {
+                                            index.get(d.as_str()).is_some_and(|&k| {
+                                                matches!(st[k], St::Failed(_) | St::Blocked)
+                                            })
+                                        })
+                                    {
+                                        st[i] = St::Blocked;
+                                        changed = true;
+                                        bar.inc(1);
+                                    }
+                                }
+                            }
+                            let ready = (0..jobs.len()).find(|&i| {
+                                st[i] == St::Pending
+                                    && jobs[i].deps.iter().all(|d| {
+                                        index
+                                            .get(d.as_str())
+                                            .is_none_or(|&k| matches!(st[k], St::Ok | St::Skipped))
+                                    })
+                            });
+                            if let Some(i) = ready {
+                                st[i] = St::Running;
+                                bar.set_message(running_msg(&st));
+                                break Some(i);
+                            }
+                            if !st.iter().any(|s| *s == St::Pending) {
+                                break None;
+                            }
+                            st = cv.wait(st).unwrap();
+                        }
+                    };
+                    let Some(i) = pick else {
+                        cv.notify_all();
+                        return;
+                    };
+                    let job = &jobs[i];
+                    let log = log_dir.join(format!("{}.log", job.id.replace('/', "__")));
+                    let result = std::fs::File::create(&log).and_then(|f| {
+                        let f2 = f.try_clone()?;
+                        Command::new(exe)
+                            .args(job.command())
+                            .stdin(Stdio::null())
+                            .stdout(f)
+                            .stderr(f2)
+                            .status()
+                    });
+                    let outcome = match result {
+                        Ok(s) if s.success() => St::Ok,
+                        Ok(s) => St::Failed(format!("exit status {s}; log {}", log.display())),
+                        Err(e) => St::Failed(format!("could not start: {e}")),
+                    };
+                    if let St::Failed(why) = &outcome {
+                        bar.println(format!("job {} failed: {why}", job.id));
+                    }
+                    let mut st = state.lock().unwrap();
+                    st[i] = outcome;
+                    bar.inc(1);
+                    bar.set_message(running_msg(&st));
+                    cv.notify_all();
+                }
+            });
+        }
+    });
+    bar.finish_and_clear();
+    let st = state.into_inner().unwrap();
+    let mut sum = RunSummary::default();
+    for (j, s) in jobs.iter().zip(st) {
+        match s {
+            St::Ok => sum.succeeded.push(j.id.clone()),
+            St::Skipped => sum.skipped.push(j.id.clone()),
+            St::Failed(why) => sum.failed.push((j.id.clone(), why)),
+            St::Blocked => sum.blocked.push(j.id.clone()),
+            St::Pending | St::Running => unreachable!("every job ends"),
+        }
+    }
+    sum
+}

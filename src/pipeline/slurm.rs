@@ -1,0 +1,88 @@
+//! `--emit slurm`: one sbatch job-array script per stage, chained with
+//! `--dependency=afterok`; array task i runs line i of the stage's job list, which is exactly
+//! the command the local runner would run.
+use std::path::Path;
+
+use super::config::StudyConfig;
+use super::jobs::{Job, Stage};
+use crate::fsutil::write_bytes;
+
+fn quote(a: &str) -> String {
+    if !a.is_empty()
+        && a.chars()
+            .all(|c| c.is_ascii_alphanumeric() || "-_./:=,@+".contains(c))
+    {
+        a.to_string()
+    } else {
+        format!("'{}'", a.replace('\'', r"'\''"))
+    }
+}
+
+/// The shell line of a job (binary from $MOPO_REX, default `mopo-rex`).
+pub fn job_line(j: &Job) -> String {
+    let mut s = String::from("\"${MOPO_REX:-mopo-rex}\"");
+    for a in &j.args {
+        s.push(' ');
+        s.push_str(&quote(a));
+    }
+    s
+}
+
+/// Writes `STAGE.jobs`, `STAGE.sbatch` for each stage with jobs, and `submit.sh`. Returns the
+/// stages written, in order.
+pub fn emit(
+    cfg: &StudyConfig,
+    jobs: &[Job],
+    out: &Path,
+    workdir: &Path,
+) -> std::io::Result<Vec<(Stage, usize)>> {
+    std::fs::create_dir_all(out)?;
+    let mut stages = Vec::new();
+    let mut submit = String::from(
+        "#!/bin/bash\n# Submits the study's stages as job arrays, each waiting for the previous one.\nset -euo pipefail\ncd \"$(dirname \"$0\")\"\nprev=\"\"\n",
+    );
+    for stage in Stage::ALL {
+        let of: Vec<&Job> = jobs.iter().filter(|j| j.stage == stage).collect();
+        if of.is_empty() {
+            continue;
+        }
+        let name = stage.name();
+        let lines: String = of.iter().map(|j| job_line(j) + "\n").collect();
+        write_bytes(&out.join(format!("{name}.jobs")), lines.as_bytes())?;
+        let sl = &cfg.slurm;
+        let mut sb = String::from("#!/bin/bash\n");
+        sb.push_str(&format!("#SBATCH --job-name={}-{name}\n", cfg.name));
+        sb.push_str(&format!("#SBATCH --array=0-{}\n", of.len() - 1));
+        sb.push_str(&format!("#SBATCH --cpus-per-task={}\n", sl.cpus_per_task));
+        sb.push_str(&format!("#SBATCH --mem={}\n", sl.mem));
+        if let Some(t) = sl.time.get(name) {
+            sb.push_str(&format!("#SBATCH --time={t}\n"));
+        }
+        if !sl.partition.is_empty() {
+            sb.push_str(&format!("#SBATCH --partition={}\n", sl.partition));
+        }
+        sb.push_str(&format!(
+            "#SBATCH --output={}/slurm-{name}-%a.out\n",
+            out.display()
+        ));
+        for l in &sl.extra_lines {
+            sb.push_str(l);
+            sb.push('\n');
+        }
+        sb.push_str("set -euo pipefail\n");
+        sb.push_str(&format!("cd {}\n", quote(&workdir.display().to_string())));
+        sb.push_str(&format!(
+            "line=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
+            quote(&out.join(format!("{name}.jobs")).display().to_string())
+        ));
+        sb.push_str("eval \"$line\"\n");
+        write_bytes(&out.join(format!("{name}.sbatch")), sb.as_bytes())?;
+        submit.push_str(&format!(
+            "jid=$(sbatch --parsable ${{prev:+--dependency=afterok:$prev}} {name}.sbatch)\necho \"{name}: $jid ({} tasks)\"\nprev=$jid\n",
+            of.len()
+        ));
+        stages.push((stage, of.len()));
+    }
+    write_bytes(&out.join("submit.sh"), submit.as_bytes())?;
+    Ok(stages)
+}
