@@ -199,3 +199,68 @@ fn exploding_q_ends_the_run_as_diverged_with_exit_0() {
     let info = RunInfo::read(&out).unwrap();
     assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
 }
+
+#[test]
+fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut parts = Vec::new();
+    for (k, seed) in [(0, 1), (1, 2), (2, 3)] {
+        let p = dir.path().join(format!("d{k}.h5"));
+        bin()
+            .args([
+                "collect",
+                "--policy",
+                "random",
+                "--episodes",
+                "1",
+                "--steps-per-episode",
+                "150",
+                "--seed",
+                &seed.to_string(),
+            ])
+            .args([
+                "--domain",
+                &k.to_string(),
+                "--name",
+                &format!("demo{k}"),
+                "--out",
+            ])
+            .arg(&p)
+            .assert()
+            .success();
+        parts.push(p);
+    }
+    let out = dir.path().join("sel");
+    let mut c = bin();
+    c.arg("select-beta");
+    for p in &parts {
+        c.arg("--data").arg(p);
+    }
+    c.args([
+        "--betas",
+        "0,10",
+        "--set",
+        "train.max_epochs=2",
+        "--set",
+        "ensemble.hidden=[16]",
+        "--set",
+        "ensemble.weight_decay=[0.0, 0.0]",
+        "--out",
+    ])
+    .arg(&out)
+    .assert()
+    .success()
+    .stdout(contains("Selected β ="));
+    let csv = std::fs::read_to_string(out.join("selection.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3);
+    assert!(csv.lines().next().unwrap().contains("held-out demo2"));
+    assert!(out.join("final/model.h5").exists());
+    bin()
+        .args(["select-beta", "--data"])
+        .arg(&parts[0])
+        .arg("--out")
+        .arg(dir.path().join("x"))
+        .assert()
+        .failure()
+        .stderr(contains("at least two domains"));
+}

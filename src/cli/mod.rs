@@ -6,6 +6,7 @@ mod data;
 pub mod eval;
 mod pipeline;
 mod report;
+mod select_beta;
 mod train_demo;
 pub mod train_model;
 mod train_policy;
@@ -41,6 +42,8 @@ pub enum Command {
     /// Run a whole study (default: the embedded quickstart) as parallel, resumable jobs, or emit
     /// it as Slurm job arrays.
     Pipeline(pipeline::PipelineArgs),
+    /// Choose β by leave-one-domain-out cross-validation, then retrain on all domains.
+    SelectBeta(select_beta::SelectBetaArgs),
     /// Inspect, check and combine dataset files.
     #[command(subcommand)]
     Data(data::DataCommand),
@@ -65,6 +68,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(c) => eval::run(c),
         Command::Report(a) => report::run(a),
         Command::Pipeline(a) => pipeline::run(a),
+        Command::SelectBeta(a) => select_beta::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
     }

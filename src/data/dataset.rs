@@ -313,6 +313,23 @@ impl Dataset {
         }
     }
 
+    /// The episodes whose domain passes `keep` (episodes never mix domains).
+    pub fn filter_domains(&self, keep: impl Fn(i32) -> bool) -> Dataset {
+        let mut out = Dataset::empty(self.metadata.clone());
+        if self.qpos.is_none() || self.qvel.is_none() {
+            out.qpos = None;
+            out.qvel = None;
+        }
+        for ep in self.episodes() {
+            let d = self.domains[ep.start];
+            if keep(d) {
+                out.extend_from(self, ep, d);
+            }
+        }
+        out.metadata.domain_names.retain(|id, _| keep(*id));
+        out
+    }
+
     /// Appends all rows of `other` unchanged.
     pub fn append(&mut self, other: &Dataset) {
         self.observations.extend_from_slice(&other.observations);
