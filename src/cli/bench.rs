@@ -2,7 +2,7 @@ use clap::Subcommand;
 
 use crate::dynamics::bench::bench_ensemble;
 use crate::env::bench::bench_env;
-use crate::policy::bench::bench_sac_update;
+use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -30,6 +30,21 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// One MOPO epoch: a 50,000 × 5 rollout through the ensemble plus 1000 SAC updates.
+    MopoEpoch {
+        /// Rollouts started per epoch.
+        #[arg(long, default_value_t = 50_000)]
+        rollout_batch: usize,
+        /// Rollout length h.
+        #[arg(long, default_value_t = 5)]
+        horizon: usize,
+        /// SAC updates per epoch.
+        #[arg(long, default_value_t = 1000)]
+        updates: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -89,6 +104,23 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 println!(
                     "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s",
                     r.inference_rows, r.inference_50k_median_s
+                );
+            }
+            Ok(())
+        }
+        BenchCommand::MopoEpoch {
+            rollout_batch,
+            horizon,
+            updates,
+            json,
+        } => {
+            let r = bench_mopo_epoch(rollout_batch, horizon, updates);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s (1 thread)",
+                    r.rollout_batch, r.horizon, r.rollout_s, r.updates, r.updates_s, r.epoch_s
                 );
             }
             Ok(())

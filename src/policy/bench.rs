@@ -52,3 +52,56 @@ pub fn bench_sac_update(updates: usize, warmup: usize) -> SacBench {
         updates,
     }
 }
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MopoEpochBench {
+    pub rollout_s: f64,
+    pub updates_s: f64,
+    pub epoch_s: f64,
+    pub rollout_batch: usize,
+    pub horizon: usize,
+    pub updates: usize,
+}
+
+/// One MOPO epoch at the paper's sizes: a `rollout_batch` × `horizon` rollout through a
+/// default-sized 7-member ensemble, then `updates` SAC updates on 5 % real / 95 % model rows.
+pub fn bench_mopo_epoch(rollout_batch: usize, horizon: usize, updates: usize) -> MopoEpochBench {
+    use super::mopo::{mixed_batch, mopo_sac, rollout};
+    use crate::dynamics::{EnsembleConfig, GaussianEnsemble};
+    let (od, ad) = (17, 6);
+    let mut rng = Rng::new(0);
+    let model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
+    let mut sac = Sac::new(mopo_sac(), od, ad, &mut rng);
+    let mut real = Replay::new(od, ad, 100_000);
+    for _ in 0..100_000 {
+        let o: Vec<f32> = (0..od).map(|_| rng.normal() as f32).collect();
+        let a: Vec<f32> = (0..ad)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect();
+        real.push(&o, &a, rng.normal() as f32, &o, false);
+    }
+    let mut buf = Replay::new(od, ad, 5 * horizon * rollout_batch);
+    let starts: Vec<f32> = (0..rollout_batch * od)
+        .map(|_| rng.normal() as f32)
+        .collect();
+    let t0 = Instant::now();
+    let _ = rollout(
+        &mut sac, &model, starts, horizon, 1.0, &mut buf, &mut rng, 0,
+    );
+    let rollout_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let mut batch = Batch::default();
+    for _ in 0..updates {
+        mixed_batch(&real, &buf, 256, 0.05, &mut rng, &mut batch);
+        std::hint::black_box(sac.update(&batch, &mut rng));
+    }
+    let updates_s = t1.elapsed().as_secs_f64();
+    MopoEpochBench {
+        rollout_s,
+        updates_s,
+        epoch_s: rollout_s + updates_s,
+        rollout_batch,
+        horizon,
+        updates,
+    }
+}
