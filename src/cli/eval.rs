@@ -11,7 +11,7 @@ use crate::env::half_cheetah::d4rl_score;
 use crate::eval::model_eval::{SetScore, is_in_distribution, score};
 use crate::eval::penalty::fit;
 use crate::eval::plot;
-use crate::eval::policy_eval::model_returns;
+use crate::eval::policy_eval::{model_returns, model_returns_counted};
 use crate::eval::table::{Table, num, pm};
 use crate::policy::evaluate::evaluate;
 use crate::policy::snapshot::PolicySnapshot;
@@ -292,6 +292,7 @@ fn eval_policies(
         "own model (learned reward)",
         "own model (true reward)",
         "own model − real",
+        "model episodes ended (state beyond ±100)",
     ]);
     let mut matrix: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
@@ -300,13 +301,14 @@ fn eval_policies(
             PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
         let name = run_name(p);
         let real = evaluate(&snap.actor, &sim, episodes, steps, seed);
-        let (own_l, own_t) = match own_model(p) {
+        let (own_l, own_t, ended) = match own_model(p) {
             Some(mp) => {
                 let m = super::train_model::load_model(&mp)?;
-                let (l, t) = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);
-                (l.mean, t.mean)
+                let (l, t, ended) =
+                    model_returns_counted(&snap.actor, &m, &sim, episodes, steps, seed);
+                (l.mean, t.mean, format!("{ended}/{episodes}"))
             }
-            None => (f64::NAN, f64::NAN),
+            None => (f64::NAN, f64::NAN, "—".into()),
         };
         table.push(vec![
             name.clone(),
@@ -315,6 +317,7 @@ fn eval_policies(
             num(own_l),
             num(own_t),
             num(own_l - real.mean),
+            ended,
         ]);
         matrix.push(
             cross

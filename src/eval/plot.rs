@@ -331,7 +331,7 @@ where
         .caption(title, ("sans-serif", 22))
         .margin(14)
         .x_label_area_size(60)
-        .y_label_area_size(170)
+        .y_label_area_size(250)
         .build_cartesian_2d(0f64..nc as f64, 0f64..nr as f64)
         .map_err(|e| e.to_string())?;
     let (rl, cl) = (rows.to_vec(), cols.to_vec());
