@@ -88,6 +88,50 @@ mod tests {
     use crate::dynamics::EnsembleConfig;
     use crate::rng::Rng;
 
+    #[test]
+    fn id_ood_split_follows_domain_names() {
+        let cfg = EnsembleConfig {
+            members: 1,
+            elites: 1,
+            hidden: vec![],
+            weight_decay: vec![0.0],
+            ..Default::default()
+        };
+        let mut m = GaussianEnsemble::new(cfg, 17, 6, &mut Rng::new(0));
+        m.domain_names = [(0, "random".to_string()), (1, "sac-100000".to_string())]
+            .into_iter()
+            .collect();
+        let set = |pairs: &[(i32, &str)]| {
+            let mut ds = Dataset::empty(Metadata::default());
+            for &(id, name) in pairs {
+                ds.push(Row {
+                    obs: &[0.0; 17],
+                    action: &[0.0; 6],
+                    reward: 0.0,
+                    next_obs: &[0.0; 17],
+                    terminal: false,
+                    timeout: true,
+                    domain: id,
+                    qpos: &[0.0; 9],
+                    qvel: &[0.0; 9],
+                });
+                ds.metadata.domain_names.insert(id, name.to_string());
+            }
+            ds
+        };
+        // Ids do not matter, names do: an evaluation set of the same demonstrator under id 7 is ID.
+        assert!(is_in_distribution(&m, &set(&[(7, "sac-100000")])));
+        assert!(is_in_distribution(
+            &m,
+            &set(&[(0, "random"), (1, "sac-100000")])
+        ));
+        assert!(!is_in_distribution(
+            &m,
+            &set(&[(0, "random"), (2, "sac-250000")])
+        ));
+        assert!(!is_in_distribution(&m, &set(&[(1, "delayed-20000")])));
+    }
+
     /// A hand-built ensemble whose output is its bias alone: μ = c, lv = ℓ for every input.
     #[test]
     fn metrics_match_hand_computed_values() {
