@@ -261,6 +261,11 @@ fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::
     finish(out, info)
 }
 
+/// A return with its D4RL-normalised score.
+fn with_score(r: f64) -> String {
+    if r.is_finite() { format!("{r:.1} ({:.1})", d4rl_score(r)) } else { "—".into() }
+}
+
 /// The model a train-policy run was trained on (from its inputs.json).
 fn own_model(policy_run: &Path) -> Option<PathBuf> {
     let text = std::fs::read_to_string(policy_run.join("inputs.json")).ok()?;
@@ -289,8 +294,8 @@ fn eval_policies(
         "policy",
         "real return",
         "D4RL score",
-        "own model (learned reward)",
-        "own model (true reward)",
+        "own model, learned reward (D4RL)",
+        "own model, true reward (D4RL)",
         "own model − real",
         "model episodes ended (state beyond ±100)",
     ]);
@@ -314,8 +319,8 @@ fn eval_policies(
             name.clone(),
             pm(real.mean, real.std),
             format!("{:.1}", d4rl_score(real.mean)),
-            num(own_l),
-            num(own_t),
+            with_score(own_l),
+            with_score(own_t),
             num(own_l - real.mean),
             ended,
         ]);
