@@ -151,6 +151,26 @@ fn report_has_every_table_with_the_right_counts() {
         ],
         d,
     );
+    ok(
+        &[
+            "eval",
+            "policies",
+            "--policies",
+            "runs/pol-b0-s0",
+            "runs/pol-b0-s1",
+            "--models",
+            "runs/model-b0",
+            "--episodes",
+            "2",
+            "--steps",
+            "50",
+            "--out",
+            "runs/eval-policies",
+        ],
+        d,
+    );
+    let pe = std::fs::read_to_string(d.join("runs/eval-policies/policies.md")).unwrap();
+    assert!(pe.contains("pol-b0-s1 | — (diverged)"), "{pe}");
     ok(&["report", "runs", "--out", "report"], d);
 
     let rows = |name: &str| -> Vec<Vec<String>> {

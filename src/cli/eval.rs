@@ -263,7 +263,11 @@ fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::
 
 /// A return with its D4RL-normalised score.
 fn with_score(r: f64) -> String {
-    if r.is_finite() { format!("{r:.1} ({:.1})", d4rl_score(r)) } else { "—".into() }
+    if r.is_finite() {
+        format!("{r:.1} ({:.1})", d4rl_score(r))
+    } else {
+        "—".into()
+    }
 }
 
 /// The model a train-policy run was trained on (from its inputs.json).
@@ -302,6 +306,23 @@ fn eval_policies(
     let mut matrix: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
     for p in policies {
+        // A diverged run has no final policy: it is listed as such, not an error.
+        if p.is_dir() && !p.join(crate::policy::snapshot::POLICY_FILE).exists() {
+            let status = RunInfo::read(p)
+                .map(|i| i.status)
+                .unwrap_or_else(|_| "unknown".into());
+            println!(
+                "skipping {}: no policy.h5 (run status: {status})",
+                p.display()
+            );
+            let mut row = vec![run_name(p)];
+            row.extend(std::iter::repeat_n(
+                format!("— ({status})"),
+                table.headers.len() - 1,
+            ));
+            table.push(row);
+            continue;
+        }
         let snap =
             PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
         let name = run_name(p);
