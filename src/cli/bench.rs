@@ -30,6 +30,9 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
+        /// Inference threads (the train step is single-threaded).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -45,6 +48,9 @@ pub enum BenchCommand {
         /// SAC updates per epoch.
         #[arg(long, default_value_t = 1000)]
         updates: usize,
+        /// Rollout (ensemble inference) threads.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -91,9 +97,10 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             steps,
             reps,
             rows,
+            threads,
             json,
         } => {
-            let r = bench_ensemble(steps, reps, rows);
+            let r = bench_ensemble(steps, reps, rows, threads);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
@@ -102,8 +109,8 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                     r.train_step_median_ms
                 );
                 println!(
-                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s",
-                    r.inference_rows, r.inference_50k_median_s
+                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s))",
+                    r.inference_rows, r.inference_50k_median_s, r.inference_threads
                 );
             }
             Ok(())
@@ -112,15 +119,22 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             rollout_batch,
             horizon,
             updates,
+            threads,
             json,
         } => {
-            let r = bench_mopo_epoch(rollout_batch, horizon, updates);
+            let r = bench_mopo_epoch(rollout_batch, horizon, updates, threads);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s (1 thread)",
-                    r.rollout_batch, r.horizon, r.rollout_s, r.updates, r.updates_s, r.epoch_s
+                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} rollout thread(s))",
+                    r.rollout_batch,
+                    r.horizon,
+                    r.rollout_s,
+                    r.updates,
+                    r.updates_s,
+                    r.epoch_s,
+                    r.rollout_threads
                 );
             }
             Ok(())

@@ -50,6 +50,9 @@ pub struct TrainPolicyArgs {
     /// Seed (mopo.seed).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Threads for the model rollouts (results do not depend on it; SAC updates use one).
+    #[arg(long, default_value_t = super::default_threads())]
+    pub threads: usize,
     /// Override any config field, e.g. --set mopo.rollout_batch=10000 --set sac.actor_lr=1e-4.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
@@ -149,13 +152,14 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
             (dir, MopoState::new(cfg), inputs)
         }
     };
-    let model = super::train_model::load_model(&inputs.model)?;
+    let mut model = super::train_model::load_model(&inputs.model)?;
+    model.threads = a.threads;
     let real = hdf5_io::read(&inputs.data)
         .with_context(|| format!("reading {}", inputs.data.display()))?;
     let starts = hdf5_io::read(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
     write_text(&dir.join(CONFIG_TOML), &config::to_toml(&state.cfg))?;
-    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, 1);
+    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, a.threads);
     info.step = state.epoch * state.cfg.mopo.epoch_length;
     info.write(&dir)?;
 

@@ -11,6 +11,7 @@ pub struct EnsembleBench {
     pub train_step_median_ms: f64,
     pub inference_50k_median_s: f64,
     pub inference_rows: usize,
+    pub inference_threads: usize,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -18,7 +19,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn bench_ensemble(steps: usize, inference_reps: usize, rows: usize) -> EnsembleBench {
+pub fn bench_ensemble(
+    steps: usize,
+    inference_reps: usize,
+    rows: usize,
+    threads: usize,
+) -> EnsembleBench {
     let (od, ad, bs) = (17, 6, 256);
     let mut rng = Rng::new(0);
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
@@ -48,6 +54,7 @@ pub fn bench_ensemble(steps: usize, inference_reps: usize, rows: usize) -> Ensem
     let act: Vec<f32> = (0..rows * ad)
         .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
         .collect();
+    model.threads = threads;
     let mut inf = Vec::new();
     for _ in 0..inference_reps.max(1) {
         let t0 = Instant::now();
@@ -59,5 +66,6 @@ pub fn bench_ensemble(steps: usize, inference_reps: usize, rows: usize) -> Ensem
         train_step_median_ms: median(times),
         inference_50k_median_s: median(inf),
         inference_rows: rows,
+        inference_threads: threads,
     }
 }

@@ -42,6 +42,9 @@ impl Default for EnsembleConfig {
     }
 }
 
+/// Rows per inference chunk (activations of one chunk stay in cache).
+pub const PREDICT_CHUNK: usize = 512;
+
 #[inline]
 pub fn softplus(x: f32) -> f32 {
     if x > 20.0 {
@@ -81,6 +84,8 @@ pub struct GaussianEnsemble {
     /// Demonstrators the model was trained on (id → name).
     pub domain_names: BTreeMap<i32, String>,
     pub holdout_mse: Vec<f64>,
+    /// Threads for inference (rows are split; results do not depend on it). Not saved.
+    pub threads: usize,
 }
 
 /// Gradients of everything the ensemble learns.
@@ -130,6 +135,7 @@ impl GaussianEnsemble {
             norm: Normalizer::identity(obs_dim + act_dim),
             domain_names: BTreeMap::new(),
             holdout_mse: Vec::new(),
+            threads: 1,
             net,
             cfg,
             obs_dim,
@@ -167,10 +173,9 @@ impl GaussianEnsemble {
         let mut logvar = Vec::with_capacity(rows * d);
         for r in y.chunks_exact(2 * d) {
             mean.extend_from_slice(&r[..d]);
-            for j in 0..d {
-                logvar.push(soft_bound(r[d + j], self.max_logvar[j], self.min_logvar[j]).0);
-            }
+            logvar.extend_from_slice(&r[d..]);
         }
+        crate::nn::simd::soft_bound_rows(&mut logvar, &self.max_logvar, &self.min_logvar);
         (mean, logvar)
     }
 
@@ -178,7 +183,9 @@ impl GaussianEnsemble {
     /// returns `[E, B, out]` each.
     pub fn predict(&self, obs: &[f32], act: &[f32], batch: usize) -> (Vec<f32>, Vec<f32>) {
         let x = self.inputs(obs, act, batch);
-        let y = self.net.predict(&x, true, batch, 8192);
+        let y = self
+            .net
+            .predict_par(&x, true, batch, PREDICT_CHUNK, self.threads);
         self.split(&y, self.cfg.members * batch)
     }
 
@@ -221,11 +228,14 @@ impl GaussianEnsemble {
             penalty: Vec::with_capacity(batch),
             member: Vec::with_capacity(batch),
         };
+        let mut var = vec![0.0f32; logvar.len()];
+        crate::nn::simd::exp_into(logvar, &mut var);
         for b in 0..batch {
             let mut pen = 0.0f32;
             for e in 0..self.cfg.members {
-                let lv = &logvar[(e * batch + b) * d..(e * batch + b + 1) * d];
-                let norm2: f32 = lv.iter().map(|l| l.exp()).sum();
+                let norm2: f32 = var[(e * batch + b) * d..(e * batch + b + 1) * d]
+                    .iter()
+                    .sum();
                 pen = pen.max(norm2.sqrt());
             }
             let e = self.elites[rng.below(self.elites.len())];

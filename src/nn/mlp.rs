@@ -327,6 +327,58 @@ impl EnsembleMlp {
         cache.d_b = dx;
     }
 
+    /// [`predict`](Self::predict) with the rows split into `threads` contiguous blocks run in
+    /// parallel. Every row's result is the same as with one thread.
+    pub fn predict_par(
+        &self,
+        input: &[f32],
+        shared: bool,
+        batch: usize,
+        chunk: usize,
+        threads: usize,
+    ) -> Vec<f32> {
+        let threads = threads.clamp(1, batch.max(1));
+        if threads == 1 || batch < 2 * chunk {
+            return self.predict(input, shared, batch, chunk);
+        }
+        let (e_n, din, dout) = (self.members, self.in_dim(), self.out_dim());
+        let block = batch.div_ceil(threads);
+        let parts: Vec<(usize, usize, Vec<f32>)> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..batch)
+                .step_by(block)
+                .map(|r0| {
+                    let r1 = (r0 + block).min(batch);
+                    s.spawn(move || {
+                        let sub: Vec<f32> = if shared {
+                            input[r0 * din..r1 * din].to_vec()
+                        } else {
+                            (0..e_n)
+                                .flat_map(|e| {
+                                    input[(e * batch + r0) * din..(e * batch + r1) * din]
+                                        .iter()
+                                        .copied()
+                                })
+                                .collect()
+                        };
+                        (r0, r1, self.predict(&sub, shared, r1 - r0, chunk))
+                    })
+                })
+                .collect();
+            hs.into_iter()
+                .map(|h| h.join().expect("inference worker panicked"))
+                .collect()
+        });
+        let mut out = vec![0.0; e_n * batch * dout];
+        for (r0, r1, y) in parts {
+            let rows = r1 - r0;
+            for e in 0..e_n {
+                out[(e * batch + r0) * dout..(e * batch + r1) * dout]
+                    .copy_from_slice(&y[e * rows * dout..(e + 1) * rows * dout]);
+            }
+        }
+        out
+    }
+
     /// Inference over many rows without keeping a graph: rows are processed in chunks so
     /// memory stays bounded. `input` as in [`forward`](Self::forward); returns `[E, B, out]`.
     pub fn predict(&self, input: &[f32], shared: bool, batch: usize, chunk: usize) -> Vec<f32> {
@@ -443,6 +495,12 @@ mod tests {
         net.forward(&x, false, 10, &mut c);
         let full = c.output().to_vec();
         assert_eq!(net.predict(&x, false, 10, 3), full);
+        assert_eq!(net.predict_par(&x, false, 10, 2, 3), full);
+        let xs: Vec<f32> = x[..30].to_vec();
+        assert_eq!(
+            net.predict_par(&xs, true, 10, 2, 2),
+            net.predict(&xs, true, 10, 4)
+        );
         // Member 1 alone, as a one-member net with the same weights.
         let mut one = EnsembleMlp::new(1, &[3, 6, 2], Activation::Swish);
         for l in 0..2 {

@@ -27,6 +27,68 @@ pub fn exp(x: f32) -> f32 {
     p * f32::from_bits(ki.wrapping_add(127) << 23)
 }
 
+/// Natural logarithm for x > 0 (Cephes `logf`: mantissa in [√½, √2), degree-8 polynomial),
+/// branch-free so that it vectorises.
+#[inline(always)]
+pub fn ln(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mut e = ((bits >> 23) & 0xff) as i32 as f32 - 127.0;
+    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
+    let big = m > std::f32::consts::SQRT_2;
+    m = if big { m * 0.5 } else { m };
+    e = if big { e + 1.0 } else { e };
+    let f = m - 1.0;
+    let z = f * f;
+    let mut y = 7.037_683_6e-2f32;
+    y = y * f - 1.151_461e-1;
+    y = y * f + 1.167_699_9e-1;
+    y = y * f - 1.242_014_1e-1;
+    y = y * f + 1.424_932_3e-1;
+    y = y * f - 1.666_805_8e-1;
+    y = y * f + 2.000_071_4e-1;
+    y = y * f - 2.499_999_4e-1;
+    y = y * f + 3.333_333e-1;
+    y = y * f * z;
+    y += -2.121_944_4e-4 * e;
+    y += -0.5 * z;
+    f + y + 0.693_359_4 * e
+}
+
+/// softplus(x) = max(x, 0) + ln(1 + e^{−|x|}).
+#[inline(always)]
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + ln(1.0 + exp(-x.abs()))
+}
+
+/// MOPO's soft bounds on rows of raw log-variances (`raw`, rows × d) in place:
+/// lv = min + softplus(max − softplus(max − raw) − min).
+pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
+    let d = max.len();
+    pulp::Arch::new().dispatch(
+        #[inline(always)]
+        || {
+            for row in raw.chunks_exact_mut(d) {
+                for ((v, &hi), &lo) in row.iter_mut().zip(max).zip(min) {
+                    let lv1 = hi - softplus(hi - *v);
+                    *v = lo + softplus(lv1 - lo);
+                }
+            }
+        },
+    );
+}
+
+/// out ← e^{x}.
+pub fn exp_into(x: &[f32], out: &mut [f32]) {
+    pulp::Arch::new().dispatch(
+        #[inline(always)]
+        || {
+            for (o, &v) in out.iter_mut().zip(x) {
+                *o = exp(v);
+            }
+        },
+    );
+}
+
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
@@ -126,6 +188,27 @@ pub fn adam_step(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ln_and_softplus_are_accurate() {
+        let mut x = 1e-30f32;
+        while x < 1e30 {
+            let want = (x as f64).ln();
+            assert!(
+                (ln(x) as f64 - want).abs() < 2e-7 * want.abs().max(1.0),
+                "ln({x})"
+            );
+            x *= 1.37;
+        }
+        for i in -400..400 {
+            let x = i as f32 * 0.1;
+            let want = (1.0 + (x as f64).exp()).ln();
+            assert!(
+                (softplus(x) as f64 - want).abs() < 1e-6 * want.max(1.0),
+                "softplus({x})"
+            );
+        }
+    }
 
     #[test]
     fn exp_is_accurate() {

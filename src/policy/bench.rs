@@ -61,16 +61,23 @@ pub struct MopoEpochBench {
     pub rollout_batch: usize,
     pub horizon: usize,
     pub updates: usize,
+    pub rollout_threads: usize,
 }
 
 /// One MOPO epoch at the paper's sizes: a `rollout_batch` × `horizon` rollout through a
 /// default-sized 7-member ensemble, then `updates` SAC updates on 5 % real / 95 % model rows.
-pub fn bench_mopo_epoch(rollout_batch: usize, horizon: usize, updates: usize) -> MopoEpochBench {
+pub fn bench_mopo_epoch(
+    rollout_batch: usize,
+    horizon: usize,
+    updates: usize,
+    threads: usize,
+) -> MopoEpochBench {
     use super::mopo::{mixed_batch, mopo_sac, rollout};
     use crate::dynamics::{EnsembleConfig, GaussianEnsemble};
     let (od, ad) = (17, 6);
     let mut rng = Rng::new(0);
-    let model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
+    let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
+    model.threads = threads;
     let mut sac = Sac::new(mopo_sac(), od, ad, &mut rng);
     let mut real = Replay::new(od, ad, 100_000);
     for _ in 0..100_000 {
@@ -103,5 +110,6 @@ pub fn bench_mopo_epoch(rollout_batch: usize, horizon: usize, updates: usize) ->
         rollout_batch,
         horizon,
         updates,
+        rollout_threads: threads,
     }
 }
