@@ -266,7 +266,9 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     ]);
     let mut groups: BTreeMap<(String, String, String, String), Vec<(String, f64, f64)>> =
         BTreeMap::new();
+    // run name → (objective, β, training data): the risk plane has one line per (data, β).
     let mut model_beta: BTreeMap<String, (String, f64)> = BTreeMap::new();
+    let mut model_data: BTreeMap<String, String> = BTreeMap::new();
     for r in runs.iter().filter(|r| r.info.kind == "train-model") {
         let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
             continue;
@@ -304,6 +306,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
+        model_data.insert(name.clone(), data.clone());
         model_beta.insert(name, (obj.clone(), cfg.rex.beta));
         groups
             .entry((
@@ -382,8 +385,9 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
                     .fold(f64::NAN, f64::min)),
             ]);
             for r in rows {
+                let data = model_data.get(m).cloned().unwrap_or_default();
                 plane
-                    .entry(format!("β = {beta}"))
+                    .entry(format!("{data} β = {beta}"))
                     .or_default()
                     .entry(r["set"].clone())
                     .or_default()
