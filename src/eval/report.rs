@@ -514,7 +514,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
                 .collect::<Vec<_>>(),
         ));
     }
-    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (10 deterministic episodes), mean ± std over the completed seeds; (completed/attempted) counts diverged runs as not completed.\n\n");
+    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed seeds; (completed/attempted) counts diverged runs as not completed.\n\n");
     md.push_str(&t.to_markdown());
     md.push_str("\n## Policies with out-of-distribution rollout starts\n\n");
     md.push_str(&t_ood.to_markdown());
