@@ -10,6 +10,7 @@ pub mod dynamics;
 pub mod env;
 pub mod eval;
 pub mod fsutil;
+pub mod h5;
 pub mod nn;
 pub mod pipeline;
 pub mod policy;

@@ -57,7 +57,7 @@ fn retarget(e: DataError, path: &Path) -> DataError {
 
 fn write_unchecked(path: &Path, ds: &Dataset) -> Result<(), DataError> {
     let n = ds.len();
-    let f = hdf5::File::create(path).map_err(|e| h5err(path, "/", e))?;
+    let f = crate::h5::create(path).map_err(|e| h5err(path, "/", e))?;
     let put2 = |g: &hdf5::Group, key: &str, data: &[f32], cols: usize| -> Result<(), DataError> {
         let v = ArrayView2::from_shape((n, cols), data).expect("validated shape");
         g.new_dataset_builder()
@@ -173,7 +173,7 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
             problem: "no such file".into(),
         });
     }
-    let f = hdf5::File::open(path).map_err(|e| DataError::File {
+    let f = crate::h5::open(path).map_err(|e| DataError::File {
         file: path.to_path_buf(),
         problem: format!("not a readable HDF5 file ({e})"),
     })?;
