@@ -59,6 +59,28 @@ impl RunInfo {
         )
     }
 
+    /// Records a divergence — a result of the run, not an error — and prints the line a sweep
+    /// looks for.
+    pub fn record_diverged(&mut self, dir: &Path, step: u64, reason: &str) -> std::io::Result<()> {
+        self.status = "diverged".into();
+        self.step = step;
+        self.message = reason.to_string();
+        self.write(dir)?;
+        println!(
+            "{}: diverged at step {step}: {reason} (recorded in {})",
+            self.kind,
+            dir.join(RUN_JSON).display()
+        );
+        Ok(())
+    }
+
+    /// Records a failure; the caller returns the error.
+    pub fn record_failed(&mut self, dir: &Path, message: &str) -> std::io::Result<()> {
+        self.status = "failed".into();
+        self.message = message.to_string();
+        self.write(dir)
+    }
+
     pub fn read(dir: &Path) -> Result<RunInfo, String> {
         let p = dir.join(RUN_JSON);
         let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;

@@ -170,20 +170,11 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
             Ok(())
         }
         Ok(Outcome::Diverged { step, reason }) => {
-            info.status = "diverged".into();
-            info.step = step;
-            info.message = reason.clone();
-            info.write(&dir)?;
-            println!(
-                "train-demo: diverged at step {step}: {reason} (recorded in {})",
-                dir.join("run.json").display()
-            );
+            info.record_diverged(&dir, step, &reason)?;
             Ok(())
         }
         Err(e) => {
-            info.status = "failed".into();
-            info.message = e.to_string();
-            info.write(&dir)?;
+            info.record_failed(&dir, &e.to_string())?;
             Err(anyhow::anyhow!(e)).context(format!("train-demo in {}", dir.display()))
         }
     }
