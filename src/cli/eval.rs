@@ -8,7 +8,7 @@ use crate::data::hdf5_io;
 use crate::dynamics::GaussianEnsemble;
 use crate::env::HalfCheetah;
 use crate::env::half_cheetah::d4rl_score;
-use crate::eval::model_eval::{SetScore, is_in_distribution, score};
+use crate::eval::model_eval::{ModelSummary, SetScore, is_in_distribution, score, summarize};
 use crate::eval::penalty::fit;
 use crate::eval::plot;
 use crate::eval::policy_eval::{model_returns, model_returns_counted};
@@ -122,45 +122,14 @@ fn finish(out: &Path, mut info: RunInfo) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn model_summary_table(scores: &[SetScore]) -> Table {
-    let mut t = Table::new(&[
-        "model",
-        "ID MSE",
-        "OOD MSE (avg)",
-        "OOD MSE (worst)",
-        "ID log-lik",
-        "OOD log-lik (avg)",
-        "OOD log-lik (worst)",
-    ]);
-    let mut names: Vec<String> = scores.iter().map(|s| s.model.clone()).collect();
-    names.dedup();
-    for m in names {
-        let of = |id: bool| {
-            scores
-                .iter()
-                .filter(|s| s.model == m && s.in_distribution == id)
-                .collect::<Vec<_>>()
-        };
-        let avg = |v: &[&SetScore], f: fn(&SetScore) -> f64| {
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().map(|s| f(s)).sum::<f64>() / v.len() as f64
-            }
-        };
-        let (id, ood) = (of(true), of(false));
-        t.push(vec![
-            m.clone(),
-            num(avg(&id, |s| s.mse)),
-            num(avg(&ood, |s| s.mse)),
-            num(ood.iter().map(|s| s.mse).fold(f64::NAN, f64::max)),
-            num(avg(&id, |s| s.log_likelihood)),
-            num(avg(&ood, |s| s.log_likelihood)),
-            num(ood
-                .iter()
-                .map(|s| s.log_likelihood)
-                .fold(f64::NAN, f64::min)),
-        ]);
+fn model_summary_table(scores: &[SetScore]) -> Table {
+    let mut hdr = vec!["model"];
+    hdr.extend(ModelSummary::HEADERS);
+    let mut t = Table::new(&hdr);
+    for m in summarize(scores) {
+        let mut row = vec![m.model.clone()];
+        row.extend(m.cells());
+        t.push(row);
     }
     t
 }

@@ -22,6 +22,85 @@ pub struct SetScore {
     pub mean_variance: f64,
 }
 
+/// One model's row of the study's tables 5.1/5.2.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelSummary {
+    pub model: String,
+    pub id_mse: f64,
+    pub ood_mse_avg: f64,
+    pub ood_mse_worst: f64,
+    pub id_ll: f64,
+    pub ood_ll_avg: f64,
+    pub ood_ll_worst: f64,
+}
+
+impl ModelSummary {
+    pub const HEADERS: [&'static str; 6] = [
+        "ID MSE",
+        "OOD MSE (avg)",
+        "OOD MSE (worst)",
+        "ID log-lik",
+        "OOD log-lik (avg)",
+        "OOD log-lik (worst)",
+    ];
+
+    pub fn cells(&self) -> Vec<String> {
+        use super::table::num;
+        [
+            self.id_mse,
+            self.ood_mse_avg,
+            self.ood_mse_worst,
+            self.id_ll,
+            self.ood_ll_avg,
+            self.ood_ll_worst,
+        ]
+        .into_iter()
+        .map(num)
+        .collect()
+    }
+}
+
+/// Per model (in first-seen order): ID average, OOD average and OOD worst (max MSE, min
+/// log-likelihood) over its evaluation sets; NaN where a split has no set.
+pub fn summarize(scores: &[SetScore]) -> Vec<ModelSummary> {
+    let mut names: Vec<&str> = Vec::new();
+    for s in scores {
+        if !names.contains(&s.model.as_str()) {
+            names.push(&s.model);
+        }
+    }
+    names
+        .into_iter()
+        .map(|m| {
+            let of = |id: bool, f: fn(&SetScore) -> f64| -> Vec<f64> {
+                scores
+                    .iter()
+                    .filter(|s| s.model == m && s.in_distribution == id)
+                    .map(f)
+                    .collect()
+            };
+            let avg = |v: Vec<f64>| {
+                if v.is_empty() {
+                    f64::NAN
+                } else {
+                    v.iter().sum::<f64>() / v.len() as f64
+                }
+            };
+            ModelSummary {
+                model: m.to_string(),
+                id_mse: avg(of(true, |s| s.mse)),
+                ood_mse_avg: avg(of(false, |s| s.mse)),
+                ood_mse_worst: of(false, |s| s.mse).into_iter().fold(f64::NAN, f64::max),
+                id_ll: avg(of(true, |s| s.log_likelihood)),
+                ood_ll_avg: avg(of(false, |s| s.log_likelihood)),
+                ood_ll_worst: of(false, |s| s.log_likelihood)
+                    .into_iter()
+                    .fold(f64::NAN, f64::min),
+            }
+        })
+        .collect()
+}
+
 /// Whether all of `ds`'s demonstrators are among the model's training domains.
 pub fn is_in_distribution(model: &GaussianEnsemble, ds: &Dataset) -> bool {
     ds.domain_ids().iter().all(|&id| {

@@ -210,25 +210,23 @@ pub fn scatter_fit(
     fit: (f64, f64),
 ) -> PlotResult {
     fonts();
-    for backend in 0..2 {
-        let png = stem.with_extension("png");
-        let svg = stem.with_extension("svg");
-        let draw = |root: DrawingArea<_, _>| -> PlotResult {
-            scatter_on(root, title, x_label, y_label, pts, fit)
-        };
-        if backend == 0 {
-            draw(BitMapBackend::new(&png, SIZE).into_drawing_area())?;
-        } else {
-            scatter_on(
-                SVGBackend::new(&svg, SIZE).into_drawing_area(),
-                title,
-                x_label,
-                y_label,
-                pts,
-                fit,
-            )?;
-        }
-    }
+    let (png, svg) = (stem.with_extension("png"), stem.with_extension("svg"));
+    scatter_on(
+        BitMapBackend::new(&png, SIZE).into_drawing_area(),
+        title,
+        x_label,
+        y_label,
+        pts,
+        fit,
+    )?;
+    scatter_on(
+        SVGBackend::new(&svg, SIZE).into_drawing_area(),
+        title,
+        x_label,
+        y_label,
+        pts,
+        fit,
+    )?;
     Ok(())
 }
 

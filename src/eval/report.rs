@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
 use super::table::{Table, mean_std, num, pm};
 use crate::dynamics::ModelConfig;
@@ -338,61 +339,45 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     tables.insert("model_training".to_string(), t);
 
     // Model evaluation (from `eval models` outputs).
-    let mut scores: Vec<BTreeMap<String, String>> = Vec::new();
+    let mut scores: Vec<SetScore> = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
-        scores.extend(read_csv_maps(&r.dir.join("scores.csv")));
+        for row in read_csv_maps(&r.dir.join("scores.csv")) {
+            scores.push(SetScore {
+                model: row["model"].clone(),
+                set: row["set"].clone(),
+                in_distribution: row["split"] == "ID",
+                rows: f(&row, "rows") as usize,
+                mse: f(&row, "mse"),
+                log_likelihood: f(&row, "log_likelihood"),
+                mean_variance: f(&row, "mean_variance"),
+            });
+        }
     }
     if !scores.is_empty() {
-        let mut t = Table::new(&[
-            "model",
-            "objective",
-            "β",
-            "ID MSE",
-            "OOD MSE (avg)",
-            "OOD MSE (worst)",
-            "ID log-lik",
-            "OOD log-lik (avg)",
-            "OOD log-lik (worst)",
-        ]);
-        let mut by_model: BTreeMap<String, Vec<&BTreeMap<String, String>>> = BTreeMap::new();
-        for s in &scores {
-            by_model.entry(s["model"].clone()).or_default().push(s);
+        let mut hdr = vec!["model", "objective", "β"];
+        hdr.extend(ModelSummary::HEADERS);
+        let mut t = Table::new(&hdr);
+        let mut summaries = summarize(&scores);
+        summaries.sort_by(|a, b| a.model.cmp(&b.model));
+        for m in summaries {
+            let (obj, beta) = model_beta.get(&m.model).cloned().unwrap_or_default();
+            let mut row = vec![m.model.clone(), obj, beta.to_string()];
+            row.extend(m.cells());
+            t.push(row);
         }
-        let mut sets: Vec<String> = scores.iter().map(|s| s["set"].clone()).collect();
+        let mut sets: Vec<String> = scores.iter().map(|s| s.set.clone()).collect();
         sets.sort();
         sets.dedup();
         let mut plane: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
-        for (m, rows) in &by_model {
-            let sel = |id: bool, k: &str| {
-                rows.iter()
-                    .filter(|r| (r["split"] == "ID") == id)
-                    .map(|r| f(r, k))
-                    .collect::<Vec<_>>()
-            };
-            let avg = |v: Vec<f64>| mean_std(&v).0;
-            let (obj, beta) = model_beta.get(m).cloned().unwrap_or_default();
-            t.push(vec![
-                m.clone(),
-                obj,
-                beta.to_string(),
-                num(avg(sel(true, "mse"))),
-                num(avg(sel(false, "mse"))),
-                num(sel(false, "mse").into_iter().fold(f64::NAN, f64::max)),
-                num(avg(sel(true, "log_likelihood"))),
-                num(avg(sel(false, "log_likelihood"))),
-                num(sel(false, "log_likelihood")
-                    .into_iter()
-                    .fold(f64::NAN, f64::min)),
-            ]);
-            for r in rows {
-                let data = model_data.get(m).cloned().unwrap_or_default();
-                plane
-                    .entry(format!("{data} β = {beta}"))
-                    .or_default()
-                    .entry(r["set"].clone())
-                    .or_default()
-                    .push(f(r, "log_likelihood"));
-            }
+        for s in &scores {
+            let beta = model_beta.get(&s.model).map(|x| x.1).unwrap_or_default();
+            let data = model_data.get(&s.model).cloned().unwrap_or_default();
+            plane
+                .entry(format!("{data} β = {beta}"))
+                .or_default()
+                .entry(s.set.clone())
+                .or_default()
+                .push(s.log_likelihood);
         }
         md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE of the elite-mean prediction of (Δobs, reward); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
         md.push_str(&t.to_markdown());
