@@ -29,6 +29,13 @@ pub fn parse<T: DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigErr
     })
 }
 
+/// Default worker count of every command that takes `--threads`: the machine's cores.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
 pub fn to_toml<T: Serialize>(cfg: &T) -> String {
     toml::to_string_pretty(cfg).expect("configs serialise to TOML")
 }

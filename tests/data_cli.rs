@@ -101,7 +101,7 @@ fn verify_passes_on_own_files_and_fails_on_altered_rewards() {
         .stdout(contains("ok"));
     let mut rewards = hdf5_io::read(&a).unwrap().rewards;
     rewards[57] += 0.01;
-    let f = mopo_rex::h5::open_rw(&a).unwrap();
+    let f = mopo_rex::io::h5::open_rw(&a).unwrap();
     f.unlink("rewards").unwrap();
     f.new_dataset_builder()
         .with_data(&Array1::from(rewards))

@@ -40,7 +40,7 @@ fn round_trip_is_exact() {
 /// no `domains`, no `next_observations`, and metadata as plain datasets.
 fn write_d4rl_style(p: &Path, n_eps: usize, len: usize) {
     let ds = small();
-    let f = mopo_rex::h5::create(p).unwrap();
+    let f = mopo_rex::io::h5::create(p).unwrap();
     let n = n_eps * len;
     let pick = |src: &[f32], w: usize| -> Vec<f64> {
         (0..n)
@@ -101,7 +101,7 @@ fn d4rl_style_float64_file_without_domains_loads() {
 }
 
 fn rewrite(p: &Path, key: &str, f: impl FnOnce(&hdf5::File)) {
-    let file = mopo_rex::h5::open_rw(p).unwrap();
+    let file = mopo_rex::io::h5::open_rw(p).unwrap();
     file.unlink(key).unwrap();
     f(&file);
     file.close().unwrap();
@@ -174,7 +174,7 @@ fn bad_files_name_file_and_key() {
     // A missing key and a missing file.
     let p = dir.path().join("nokey.h5");
     std::fs::copy(&good, &p).unwrap();
-    mopo_rex::h5::open_rw(&p)
+    mopo_rex::io::h5::open_rw(&p)
         .unwrap()
         .unlink("observations")
         .unwrap();

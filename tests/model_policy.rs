@@ -2,8 +2,8 @@
 use std::path::Path;
 
 use mopo_rex::dynamics::GaussianEnsemble;
-use mopo_rex::run_dir::RunInfo;
-use mopo_rex::store::StoreReader;
+use mopo_rex::io::store::StoreReader;
+use mopo_rex::run::RunInfo;
 use predicates::str::contains;
 
 use crate::util::{bin, random_dataset};

@@ -2,9 +2,9 @@
 use std::path::Path;
 
 use mopo_rex::data::hdf5_io;
+use mopo_rex::io::store::StoreReader;
 use mopo_rex::policy::snapshot::PolicySnapshot;
-use mopo_rex::run_dir::RunInfo;
-use mopo_rex::store::StoreReader;
+use mopo_rex::run::RunInfo;
 use predicates::str::contains;
 
 use crate::util::bin;

@@ -60,7 +60,7 @@ pub struct CollectArgs {
     #[arg(long)]
     pub name: Option<String>,
     /// Worker threads (the file is the same for any count).
-    #[arg(long, default_value_t = super::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads())]
     pub threads: usize,
 }
 

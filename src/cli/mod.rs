@@ -1,14 +1,14 @@
-//! The command line: argv → library calls → files. Adds context to library errors; holds no
-//! logic of its own beyond formatting.
+//! The command line: one flat floor of argument parsing and printing. Each command resolves its
+//! flags into a config and calls one library function; no command module imports another.
 mod bench;
 mod collect;
 mod data;
-pub mod eval;
+mod eval;
 mod pipeline;
 mod report;
 mod select_beta;
 mod train_demo;
-pub mod train_model;
+mod train_model;
 mod train_policy;
 
 use std::process::ExitCode;
@@ -50,13 +50,6 @@ pub enum Command {
     /// Measure throughput.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
-}
-
-/// Default worker count: the machine's cores.
-pub(crate) fn default_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

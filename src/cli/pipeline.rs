@@ -14,7 +14,7 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Parallel jobs (default: the machine's cores).
-    #[arg(long, default_value_t = super::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads())]
     pub jobs: usize,
     /// Run only this stage's jobs (their dependencies must already be complete).
     #[arg(long, value_enum)]

@@ -123,6 +123,13 @@ impl Dataset {
         &self.next_observations[i * OBS_DIM..(i + 1) * OBS_DIM]
     }
 
+    /// Row `i`'s dynamics-model target (Δobs ++ reward, 18 values), appended to `out`.
+    pub fn push_model_target(&self, i: usize, out: &mut Vec<f32>) {
+        let (o, n) = (self.obs(i), self.next_obs(i));
+        out.extend(n.iter().zip(o).map(|(n, o)| n - o));
+        out.push(self.rewards[i]);
+    }
+
     /// Row ranges of the episodes, in order. An episode ends at a terminal or timeout row, or
     /// at the end of the file (an incomplete last episode still counts).
     pub fn episodes(&self) -> Vec<Range<usize>> {

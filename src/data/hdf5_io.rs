@@ -18,7 +18,7 @@ use ndarray::{ArrayView1, ArrayView2};
 use super::dataset::{DataError, Dataset, Metadata};
 use crate::env::half_cheetah::MAX_EPISODE_STEPS;
 use crate::env::{ACT_DIM, NQ, NV, OBS_DIM};
-use crate::fsutil::write_atomically;
+use crate::io::atomic::write_atomically;
 
 fn h5err(file: &Path, key: &str, e: hdf5::Error) -> DataError {
     DataError::invalid(file, key, e.to_string())
@@ -57,7 +57,7 @@ fn retarget(e: DataError, path: &Path) -> DataError {
 
 fn write_unchecked(path: &Path, ds: &Dataset) -> Result<(), DataError> {
     let n = ds.len();
-    let f = crate::h5::create(path).map_err(|e| h5err(path, "/", e))?;
+    let f = crate::io::h5::create(path).map_err(|e| h5err(path, "/", e))?;
     let put2 = |g: &hdf5::Group, key: &str, data: &[f32], cols: usize| -> Result<(), DataError> {
         let v = ArrayView2::from_shape((n, cols), data).expect("validated shape");
         g.new_dataset_builder()
@@ -173,7 +173,7 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
             problem: "no such file".into(),
         });
     }
-    let f = crate::h5::open(path).map_err(|e| DataError::File {
+    let f = crate::io::h5::open(path).map_err(|e| DataError::File {
         file: path.to_path_buf(),
         problem: format!("not a readable HDF5 file ({e})"),
     })?;

@@ -5,6 +5,8 @@ pub mod collect;
 pub mod combine;
 pub mod dataset;
 pub mod hdf5_io;
+pub mod training_sets;
 pub mod verify;
 
 pub use dataset::{DataError, Dataset, DomainStats, Metadata};
+pub use training_sets::load_training_sets;

@@ -10,9 +10,9 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::normalizer::Normalizer;
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Activation, Cache, EnsembleMlp};
 use crate::rng::Rng;
-use crate::store::{StoreError, StoreReader, StoreWriter};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -187,22 +187,6 @@ impl GaussianEnsemble {
             .net
             .predict_par(&x, true, batch, PREDICT_CHUNK, self.threads);
         self.split(&y, self.cfg.members * batch)
-    }
-
-    /// Mean over the elites of the predicted (Δobs, reward), `[B, out]`.
-    pub fn elite_mean(&self, obs: &[f32], act: &[f32], batch: usize) -> Vec<f32> {
-        let (mean, _) = self.predict(obs, act, batch);
-        let d = self.out_dim();
-        let mut out = vec![0.0f32; batch * d];
-        for &e in &self.elites {
-            for (o, m) in out
-                .iter_mut()
-                .zip(&mean[e * batch * d..(e + 1) * batch * d])
-            {
-                *o += m / self.elites.len() as f32;
-            }
-        }
-        out
     }
 
     /// MOPO's model step: every member samples μ + σ·N(0, 1); each row takes the sample of an
@@ -401,6 +385,40 @@ impl GaussianEnsemble {
         m.holdout_mse = r.json("holdout_mse")?;
         Ok(m)
     }
+}
+
+/// A train-model run directory's model (or a model file), checked against HalfCheetah's
+/// dimensions.
+pub fn load_model(dir_or_file: &std::path::Path) -> Result<GaussianEnsemble, StoreError> {
+    let p = if dir_or_file.is_dir() {
+        dir_or_file.join(crate::run::MODEL_FILE)
+    } else {
+        dir_or_file.to_path_buf()
+    };
+    let m = GaussianEnsemble::load(&p)?;
+    if (m.obs_dim, m.act_dim) != (crate::env::OBS_DIM, crate::env::ACT_DIM) {
+        return Err(StoreError::Key {
+            file: p,
+            key: "dims".into(),
+            problem: format!(
+                "model has obs_dim {} and act_dim {}, the data is HalfCheetah's {} and {}",
+                m.obs_dim,
+                m.act_dim,
+                crate::env::OBS_DIM,
+                crate::env::ACT_DIM
+            ),
+        });
+    }
+    Ok(m)
+}
+
+/// Elites: the `k` members with the lowest `metric`, in member order.
+pub fn select_elites(metric: &[f64], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..metric.len()).collect();
+    order.sort_by(|&a, &b| metric[a].total_cmp(&metric[b]));
+    let mut el: Vec<usize> = order[..k.min(order.len())].to_vec();
+    el.sort_unstable();
+    el
 }
 
 /// Per-row derivatives kept between `forward_rows` and `backward_rows`.

@@ -1,11 +1,15 @@
 //! Stage 3 — learned dynamics: the probabilistic ensemble (MOPO), its training objectives (ERM,
-//! V-REx, MM-REx, Group DRO) and trainer. Uses `data`, `nn`; knows nothing of policies.
+//! V-REx, MM-REx, Group DRO), trainer, the train-model run directory and β selection by
+//! cross-validation. Uses `data`, `nn`; knows nothing of policies.
+pub mod accuracy;
 pub mod bench;
 pub mod ensemble;
 pub mod normalizer;
 pub mod objective;
+pub mod select_beta;
+pub mod train_run;
 pub mod trainer;
 
-pub use ensemble::{EnsembleConfig, GaussianEnsemble, ModelStep};
+pub use ensemble::{EnsembleConfig, GaussianEnsemble, ModelStep, load_model, select_elites};
 pub use objective::{Objective, RexConfig};
 pub use trainer::{DynTrainConfig, ModelConfig, TrainData, TrainSummary, train_ensemble};

@@ -83,10 +83,7 @@ impl TrainData {
             for i in 0..ds.len() {
                 d.inputs.extend_from_slice(ds.obs(i));
                 d.inputs.extend_from_slice(ds.action(i));
-                for j in 0..o {
-                    d.targets.push(ds.next_obs(i)[j] - ds.obs(i)[j]);
-                }
-                d.targets.push(ds.rewards[i]);
+                ds.push_model_target(i, &mut d.targets);
                 d.domains.push(ds.domains[i]);
             }
         }

@@ -6,4 +6,3 @@ pub mod penalty;
 pub mod plot;
 pub mod policy_eval;
 pub mod report;
-pub mod table;

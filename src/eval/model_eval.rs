@@ -6,10 +6,17 @@
 //! elites and the rows. **Mean variance** is the mean of σ_e² over elites, rows and outputs.
 //! A set is in-distribution (ID) when every demonstrator in it is among the model's training
 //! domains (compared by name); otherwise it is out-of-distribution (OOD).
-use crate::data::Dataset;
-use crate::dynamics::GaussianEnsemble;
+use std::path::{Path, PathBuf};
 
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+use anyhow::Context;
+
+use super::plot;
+use crate::data::{Dataset, hdf5_io};
+pub use crate::dynamics::accuracy::score;
+use crate::dynamics::{GaussianEnsemble, load_model};
+use crate::io::table::Table;
+use crate::io::write_text;
+use crate::run::{RunInfo, run_name};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SetScore {
@@ -45,7 +52,7 @@ impl ModelSummary {
     ];
 
     pub fn cells(&self) -> Vec<String> {
-        use super::table::num;
+        use crate::io::table::num;
         [
             self.id_mse,
             self.ood_mse_avg,
@@ -111,53 +118,124 @@ pub fn is_in_distribution(model: &GaussianEnsemble, ds: &Dataset) -> bool {
     })
 }
 
-/// (MSE, log-likelihood, mean variance) of `model` on `ds`, in chunks to bound memory.
-pub fn score(model: &GaussianEnsemble, ds: &Dataset) -> (f64, f64, f64) {
-    let (o, a, d) = (model.obs_dim, model.act_dim, model.out_dim());
-    let n = ds.len();
-    let (mut se, mut ll, mut var) = (0.0f64, 0.0f64, 0.0f64);
-    let chunk = 10_000;
-    let ne = model.elites.len() as f64;
-    let mut start = 0;
-    while start < n {
-        let end = (start + chunk).min(n);
-        let rows = end - start;
-        let obs = &ds.observations[start * o..end * o];
-        let act = &ds.actions[start * a..end * a];
-        let (mean, logvar) = model.predict(obs, act, rows);
-        for r in 0..rows {
-            let i = start + r;
-            let t: Vec<f64> = (0..d)
-                .map(|j| {
-                    if j < o {
-                        (ds.next_obs(i)[j] - ds.obs(i)[j]) as f64
-                    } else {
-                        ds.rewards[i] as f64
-                    }
-                })
-                .collect();
-            let mut mbar = vec![0.0f64; d];
-            for &e in &model.elites {
-                let base = (e * rows + r) * d;
-                for j in 0..d {
-                    let mu = mean[base + j] as f64;
-                    let lv = logvar[base + j] as f64;
-                    mbar[j] += mu / ne;
-                    ll += (-HALF_LOG_2PI - 0.5 * lv - 0.5 * (t[j] - mu).powi(2) * (-lv).exp()) / ne;
-                    var += lv.exp() / (ne * d as f64);
-                }
-            }
-            se += mbar
-                .iter()
-                .zip(&t)
-                .map(|(m, t)| (m - t).powi(2))
-                .sum::<f64>()
-                / d as f64;
-        }
-        start = end;
+// ---- `eval models`: every model on every evaluation set, written as tables and plots.
+
+fn set_name(p: &Path) -> String {
+    p.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+fn model_summary_table(scores: &[SetScore]) -> Table {
+    let mut hdr = vec!["model"];
+    hdr.extend(ModelSummary::HEADERS);
+    let mut t = Table::new(&hdr);
+    for m in summarize(scores) {
+        let mut row = vec![m.model.clone()];
+        row.extend(m.cells());
+        t.push(row);
     }
-    let n = n.max(1) as f64;
-    (se / n, ll / n, var / n)
+    t
+}
+
+/// `eval models`: scores.csv (every model × set), models.csv/.md (the ID/OOD summary) and the
+/// per-set plots in `out`.
+pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    let info = RunInfo::begin_output(out, "eval-models")
+        .with_context(|| format!("creating {}", out.display()))?;
+    let loaded: Vec<(String, GaussianEnsemble)> = models
+        .iter()
+        .map(|p| Ok((run_name(p), load_model(p)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let sets: Vec<(String, crate::data::Dataset)> = datasets
+        .iter()
+        .map(|p| {
+            Ok((
+                set_name(p),
+                hdf5_io::read(p).with_context(|| format!("reading {}", p.display()))?,
+            ))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mut scores = Vec::new();
+    for (mname, m) in &loaded {
+        for (sname, ds) in &sets {
+            let (mse, ll, var) = score(m, ds);
+            scores.push(SetScore {
+                model: mname.clone(),
+                set: sname.clone(),
+                in_distribution: is_in_distribution(m, ds),
+                rows: ds.len(),
+                mse,
+                log_likelihood: ll,
+                mean_variance: var,
+            });
+        }
+    }
+    let mut matrix = Table::new(&[
+        "model",
+        "set",
+        "split",
+        "rows",
+        "mse",
+        "log_likelihood",
+        "mean_variance",
+    ]);
+    for s in &scores {
+        matrix.push(vec![
+            s.model.clone(),
+            s.set.clone(),
+            if s.in_distribution {
+                "ID".into()
+            } else {
+                "OOD".into()
+            },
+            s.rows.to_string(),
+            s.mse.to_string(),
+            s.log_likelihood.to_string(),
+            s.mean_variance.to_string(),
+        ]);
+    }
+    matrix.write_csv(&out.join("scores.csv"))?;
+    let summary = model_summary_table(&scores);
+    summary.write_csv(&out.join("models.csv"))?;
+    write_text(&out.join("models.md"), &summary.to_markdown())?;
+    let cats: Vec<String> = sets.iter().map(|s| s.0.clone()).collect();
+    let series = |f: fn(&SetScore) -> f64| -> Vec<(String, Vec<(f64, f64)>)> {
+        loaded
+            .iter()
+            .map(|(m, _)| {
+                (
+                    m.clone(),
+                    scores
+                        .iter()
+                        .filter(|s| &s.model == m)
+                        .enumerate()
+                        .map(|(i, s)| (i as f64, f(s)))
+                        .collect(),
+                )
+            })
+            .collect()
+    };
+    plot::category_lines(
+        &out.join("loglik_per_set"),
+        "Log-likelihood per evaluation set",
+        &cats,
+        "log-likelihood",
+        &series(|s| s.log_likelihood),
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    plot::category_lines(
+        &out.join("variance_per_set"),
+        "Mean predicted variance per evaluation set",
+        &cats,
+        "mean σ²",
+        &series(|s| s.mean_variance),
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    println!("{}", summary.to_markdown());
+    println!("wrote {}", out.display());
+    info.complete_output(out)?;
+    Ok(())
 }
 
 #[cfg(test)]

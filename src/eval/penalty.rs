@@ -1,6 +1,13 @@
 //! MOPO's premise: the penalty u(s, a) should track the model's true error. Both are min-max
 //! normalised to [0, 1] over the sample, a least-squares line error = a·penalty + b is fitted,
 //! and R² is reported.
+use std::path::Path;
+
+use anyhow::{Context, bail};
+
+use super::plot;
+use crate::io::write_text;
+use crate::run::ERRORS_CSV;
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct PenaltyFit {
@@ -59,6 +66,66 @@ pub fn fit(penalty: &[f64], error: &[f64]) -> PenaltyFit {
         correlation,
         points: x.into_iter().zip(y).collect(),
     }
+}
+
+// ---- `eval penalty`: the fit of a train-policy run's samples, as JSON and a plot.
+
+#[derive(serde::Deserialize)]
+struct ErrRow {
+    #[allow(dead_code)]
+    epoch: u64,
+    penalty: f64,
+    obs_rmse: f64,
+}
+
+/// `eval penalty`: the fit of a train-policy run's penalty-vs-error samples, as fit.json and
+/// a scatter plot in `out`.
+pub fn eval_penalty(run: &Path, out: &Path) -> anyhow::Result<()> {
+    let p = run.join(ERRORS_CSV);
+    let mut r = csv::Reader::from_path(&p).with_context(|| format!("reading {}", p.display()))?;
+    let rows: Vec<ErrRow> = r
+        .deserialize()
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("parsing {}", p.display()))?;
+    if rows.len() < 2 {
+        bail!(
+            "{}: needs at least 2 samples, found {}",
+            p.display(),
+            rows.len()
+        );
+    }
+    std::fs::create_dir_all(out)?;
+    let f = fit(
+        &rows.iter().map(|r| r.penalty).collect::<Vec<_>>(),
+        &rows.iter().map(|r| r.obs_rmse).collect::<Vec<_>>(),
+    );
+    let j = serde_json::json!({"run": run, "n": f.n, "slope": f.slope, "intercept": f.intercept, "r2": f.r2, "correlation": f.correlation});
+    write_text(&out.join("fit.json"), &serde_json::to_string_pretty(&j)?)?;
+    let pts: Vec<(f64, f64)> = f
+        .points
+        .iter()
+        .step_by((f.points.len() / 5000).max(1))
+        .copied()
+        .collect();
+    plot::scatter_fit(
+        &out.join("penalty_vs_error"),
+        &format!("MOPO penalty vs true model error (R² = {:.3})", f.r2),
+        "penalty (normalised)",
+        "true one-step RMSE (normalised)",
+        &pts,
+        (f.slope, f.intercept),
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    println!(
+        "{}: n = {}, slope {:.3}, intercept {:.3}, R² = {:.3}, correlation {:.3}",
+        run.display(),
+        f.n,
+        f.slope,
+        f.intercept,
+        f.r2,
+        f.correlation
+    );
+    Ok(())
 }
 
 #[cfg(test)]

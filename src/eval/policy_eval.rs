@@ -9,7 +9,19 @@
 //!
 //! "True reward" scores a model rollout with HalfCheetah's reward computed from the predicted
 //! transition: forward velocity of the predicted next state (obs[8], rootx velocity) − 0.1·Σa².
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+use anyhow::{Context, bail};
+
+use super::plot;
+use crate::dynamics::load_model;
+use crate::env::half_cheetah::d4rl_score;
+use crate::io::table::{Table, num, pm};
+use crate::io::write_text;
+use crate::policy::evaluate::evaluate;
+use crate::policy::snapshot::PolicySnapshot;
+use crate::run::{POLICY_FILE, PolicyInputs, RunInfo, run_name};
 
 use crate::dynamics::GaussianEnsemble;
 use crate::env::half_cheetah::CTRL_COST_WEIGHT;
@@ -98,4 +110,131 @@ pub fn model_returns_counted(
         EvalResult::from_returns(truth),
         ended,
     )
+}
+
+// ---- `eval policies`: real, own-model and cross-model returns as tables and a heatmap.
+
+/// A return with its D4RL-normalised score.
+fn with_score(r: f64) -> String {
+    if r.is_finite() {
+        format!("{r:.1} ({:.1})", d4rl_score(r))
+    } else {
+        "—".into()
+    }
+}
+
+/// The model a train-policy run was trained on (from its inputs.json).
+fn own_model(policy_run: &Path) -> Option<PathBuf> {
+    PolicyInputs::read(policy_run).ok().map(|i| i.model)
+}
+
+/// `eval policies`: policies.csv/.md (real, own-model and D4RL returns) and, with `models`,
+/// the cross-model matrix and its heatmap in `out`.
+pub fn eval_policies(
+    policies: &[PathBuf],
+    models: &[PathBuf],
+    episodes: usize,
+    steps: usize,
+    seed: u64,
+    out: &Path,
+) -> anyhow::Result<()> {
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let info = RunInfo::begin_output(out, "eval-policies")
+        .with_context(|| format!("creating {}", out.display()))?;
+    let sim = Arc::new(HalfCheetah::load_model()?);
+    let cross: Vec<(String, GaussianEnsemble)> = models
+        .iter()
+        .map(|p| Ok((run_name(p), load_model(p)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let mut table = Table::new(&[
+        "policy",
+        "real return",
+        "D4RL score",
+        "own model, learned reward (D4RL)",
+        "own model, true reward (D4RL)",
+        "own model − real",
+        "model episodes ended (state beyond ±100)",
+    ]);
+    let mut matrix: Vec<Vec<f64>> = Vec::new();
+    let mut names = Vec::new();
+    for p in policies {
+        // A diverged run has no final policy: it is listed as such, not an error.
+        if p.is_dir() && !p.join(POLICY_FILE).exists() {
+            let status = RunInfo::read(p)
+                .map(|i| i.status.to_string())
+                .unwrap_or_else(|_| "unknown".into());
+            println!(
+                "skipping {}: no policy.h5 (run status: {status})",
+                p.display()
+            );
+            let mut row = vec![run_name(p)];
+            row.extend(std::iter::repeat_n(
+                format!("— ({status})"),
+                table.headers.len() - 1,
+            ));
+            table.push(row);
+            continue;
+        }
+        let snap =
+            PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
+        let name = run_name(p);
+        let real = evaluate(&snap.actor, &sim, episodes, steps, seed);
+        let (own_l, own_t, ended) = match own_model(p) {
+            Some(mp) => {
+                let m = load_model(&mp)?;
+                let (l, t, ended) =
+                    model_returns_counted(&snap.actor, &m, &sim, episodes, steps, seed);
+                (l.mean, t.mean, format!("{ended}/{episodes}"))
+            }
+            None => (f64::NAN, f64::NAN, "—".into()),
+        };
+        table.push(vec![
+            name.clone(),
+            pm(real.mean, real.std),
+            format!("{:.1}", d4rl_score(real.mean)),
+            with_score(own_l),
+            with_score(own_t),
+            num(own_l - real.mean),
+            ended,
+        ]);
+        matrix.push(
+            cross
+                .iter()
+                .map(|(_, m)| {
+                    model_returns(&snap.actor, m, &sim, episodes, steps, seed)
+                        .0
+                        .mean
+                })
+                .collect(),
+        );
+        names.push(name);
+    }
+    table.write_csv(&out.join("policies.csv"))?;
+    write_text(&out.join("policies.md"), &table.to_markdown())?;
+    if !cross.is_empty() {
+        let cols: Vec<String> = cross.iter().map(|c| c.0.clone()).collect();
+        let mut hdr = vec!["policy"];
+        hdr.extend(cols.iter().map(|s| s.as_str()));
+        let mut t = Table::new(&hdr);
+        for (n, row) in names.iter().zip(&matrix) {
+            let mut r = vec![n.clone()];
+            r.extend(row.iter().map(|v| v.to_string()));
+            t.push(r);
+        }
+        t.write_csv(&out.join("cross_model.csv"))?;
+        plot::heatmap(
+            &out.join("cross_model"),
+            "Return of each policy in each learned model",
+            &names,
+            &cols,
+            &matrix,
+        )
+        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    }
+    println!("{}", table.to_markdown());
+    println!("wrote {}", out.display());
+    info.complete_output(out)?;
+    Ok(())
 }

@@ -7,13 +7,13 @@ use std::path::{Path, PathBuf};
 
 use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
-use super::table::{Table, mean_std, num, pm};
 use crate::dynamics::ModelConfig;
 use crate::env::half_cheetah::d4rl_score;
+use crate::io::table::{Table, mean_std, num, pm};
 use crate::policy::mopo::PolicyConfig;
 use crate::policy::online::DemoConfig;
 use crate::policy::snapshot::PolicySnapshot;
-use crate::run_dir::RunInfo;
+use crate::run::{ModelRunSummary, PolicyInputs, RunInfo, RunStatus};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -65,7 +65,7 @@ pub fn scan(root: &Path) -> Vec<RunEntry> {
 }
 
 fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, ReportError> {
-    crate::config::load(&dir.join(crate::run_dir::CONFIG_TOML)).map_err(|e| ReportError::Run {
+    crate::config::load(&dir.join(crate::run::CONFIG_TOML)).map_err(|e| ReportError::Run {
         path: dir.to_path_buf(),
         problem: e.to_string(),
     })
@@ -105,7 +105,7 @@ fn f(m: &BTreeMap<String, String>, k: &str) -> f64 {
 #[derive(Clone, Debug)]
 pub struct PolicyRun {
     pub dir: PathBuf,
-    pub status: String,
+    pub status: RunStatus,
     pub dataset: String,
     pub start: String,
     pub lambda: f32,
@@ -123,18 +123,12 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
         let Ok(cfg) = read_toml::<PolicyConfig>(&r.dir) else {
             continue;
         };
-        let inputs: serde_json::Value = std::fs::read_to_string(r.dir.join("inputs.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or_default();
-        let s = |k: &str| {
-            inputs
-                .get(k)
-                .and_then(|v| v.as_str())
-                .unwrap_or("")
-                .to_string()
-        };
-        let model_dir = PathBuf::from(s("model"));
+        let inputs = PolicyInputs::read(&r.dir).unwrap_or(PolicyInputs {
+            model: PathBuf::new(),
+            data: PathBuf::new(),
+            start_data: PathBuf::new(),
+        });
+        let model_dir = inputs.model.clone();
         let model_dir = if model_dir.is_file() {
             model_dir
                 .parent()
@@ -144,16 +138,16 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             model_dir
         };
         let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
-        let metrics = read_csv_maps(&r.dir.join(crate::run_dir::METRICS_CSV));
+        let metrics = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
         let final_return = metrics
             .last()
             .map(|m| f(m, "eval_return_mean"))
             .unwrap_or(f64::NAN);
         out.push(PolicyRun {
             dir: r.dir.clone(),
-            status: r.info.status.clone(),
-            dataset: stem(&s("data")),
-            start: stem(&s("start_data")),
+            status: r.info.status,
+            dataset: stem(&inputs.data.to_string_lossy()),
+            start: stem(&inputs.start_data.to_string_lossy()),
             lambda: cfg.mopo.lambda,
             horizon: cfg.mopo.horizon,
             beta: mcfg.as_ref().map(|m| m.rex.beta).unwrap_or(f64::NAN),
@@ -209,7 +203,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
                 }
             }
         }
-        let m = read_csv_maps(&r.dir.join(crate::run_dir::METRICS_CSV));
+        let m = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
         let pts: Vec<(f64, f64)> = m
             .iter()
             .filter(|row| row.get("eval_return_mean").is_some_and(|v| !v.is_empty()))
@@ -265,7 +259,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         "elite holdout MSE",
         "completed/attempted",
     ]);
-    let mut groups: BTreeMap<(String, String, String, String), Vec<(String, f64, f64)>> =
+    let mut groups: BTreeMap<(String, String, String, String), Vec<(RunStatus, f64, f64)>> =
         BTreeMap::new();
     // run name → (objective, β, training data): the risk plane has one line per (data, β).
     let mut model_beta: BTreeMap<String, (String, f64)> = BTreeMap::new();
@@ -274,33 +268,17 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
             continue;
         };
-        let summary: serde_json::Value = std::fs::read_to_string(r.dir.join("summary.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or_default();
+        let summary = ModelRunSummary::read(&r.dir).ok();
         let data = summary
-            .get("data")
-            .and_then(|d| d.as_array())
-            .map(|a| {
-                a.iter()
-                    .filter_map(|x| x.as_str())
-                    .map(stem)
-                    .collect::<Vec<_>>()
-                    .join("+")
-            })
+            .as_ref()
+            .map(|s| s.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
             .unwrap_or_default();
-        let s = summary.get("summary").cloned().unwrap_or_default();
-        let epochs = s
-            .get("phase1_epochs")
-            .and_then(|v| v.as_f64())
-            .unwrap_or(f64::NAN)
-            + s.get("phase2_epochs")
-                .and_then(|v| v.as_f64())
-                .unwrap_or(0.0);
-        let mse = s
-            .get("elite_holdout_mse")
-            .and_then(|v| v.as_f64())
-            .unwrap_or(f64::NAN);
+        let (epochs, mse) = summary.as_ref().map_or((f64::NAN, f64::NAN), |s| {
+            (
+                (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
+                s.summary.elite_holdout_mse,
+            )
+        });
         let obj = format!("{:?}", cfg.rex.objective).to_lowercase();
         let name = r
             .dir
@@ -317,10 +295,11 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
                 cfg.rex.rex_epochs_multiplier.to_string(),
             ))
             .or_default()
-            .push((r.info.status.clone(), epochs, mse));
+            .push((r.info.status, epochs, mse));
     }
     for ((data, obj, beta, k), v) in &groups {
-        let done: Vec<&(String, f64, f64)> = v.iter().filter(|x| x.0 == "completed").collect();
+        let done: Vec<&(RunStatus, f64, f64)> =
+            v.iter().filter(|x| x.0 == RunStatus::Completed).collect();
         let (em, _) = mean_std(&done.iter().map(|x| x.1).collect::<Vec<_>>());
         let (mm, ms) = mean_std(&done.iter().map(|x| x.2).collect::<Vec<_>>());
         t.push(vec![
@@ -444,7 +423,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     for ((data, start, lambda, h, beta), v) in &groups {
         let done: Vec<f64> = v
             .iter()
-            .filter(|p| p.status == "completed")
+            .filter(|p| p.status == RunStatus::Completed)
             .map(|p| p.final_return)
             .collect();
         let (m, s) = mean_std(&done);
@@ -576,7 +555,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
 
 /// Builds the report in a temporary sibling directory and swaps it into place.
 pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
-    let tmp = crate::fsutil::temp_path_for(out);
+    let tmp = crate::io::atomic::temp_path_for(out);
     let _ = std::fs::remove_dir_all(&tmp);
     let report = match build(root, &tmp) {
         Ok(r) => r,
@@ -588,9 +567,9 @@ pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
     for (name, t) in &report.tables {
         t.write_csv(&tmp.join(format!("{name}.csv")))?;
     }
-    crate::fsutil::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
+    crate::io::atomic::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
     if out.exists() {
-        let old = crate::fsutil::temp_path_for(out);
+        let old = crate::io::atomic::temp_path_for(out);
         std::fs::rename(out, &old)?;
         std::fs::rename(&tmp, out)?;
         let _ = std::fs::remove_dir_all(old);

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use super::config::StudyConfig;
-use crate::run_dir::{CHECKPOINT, RunInfo};
+use crate::run::{CHECKPOINT, RunInfo};
 
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, clap::ValueEnum, serde::Serialize,

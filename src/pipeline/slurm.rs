@@ -5,7 +5,7 @@ use std::path::Path;
 
 use super::config::StudyConfig;
 use super::jobs::{Job, Stage};
-use crate::fsutil::write_bytes;
+use crate::io::atomic::write_bytes;
 
 fn quote(a: &str) -> String {
     if !a.is_empty()

@@ -4,9 +4,11 @@
 pub mod actor;
 pub mod bench;
 pub mod critic;
+pub mod demo_run;
 pub mod evaluate;
 pub mod mopo;
 pub mod online;
 pub mod replay;
 pub mod sac;
 pub mod snapshot;
+pub mod train_run;

@@ -18,8 +18,8 @@ use crate::data::Dataset;
 use crate::dynamics::GaussianEnsemble;
 use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, NQ, OBS_DIM};
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::rng::Rng;
-use crate::store::{StoreError, StoreReader, StoreWriter};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -132,10 +132,8 @@ pub struct MopoState {
     pub rng: Rng,
 }
 
-pub enum MopoOutcome {
-    Completed,
-    Diverged { step: u64, reason: String },
-}
+/// How training ended: `Diverged` when an update turned non-finite or Q ran away.
+pub use crate::run::Ending as MopoOutcome;
 
 pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
 

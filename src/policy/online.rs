@@ -16,8 +16,8 @@ use super::sac::{Flavour, Sac, SacConfig, SacStats};
 use super::snapshot::{PolicyMeta, PolicySnapshot};
 use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::rng::Rng;
-use crate::store::{StoreError, StoreReader, StoreWriter};
 
 const RESET_STREAM: u64 = 0x5E7;
 
@@ -127,14 +127,8 @@ pub struct OnlineState {
     pub window: Window,
 }
 
-pub enum Outcome {
-    Completed,
-    /// Non-finite loss or Q, or |Q| beyond the bound, at `step`.
-    Diverged {
-        step: u64,
-        reason: String,
-    },
-}
+/// How training ended: `Diverged` on a non-finite loss or Q, or |Q| beyond the bound.
+pub use crate::run::Ending as Outcome;
 
 pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
 

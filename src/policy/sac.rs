@@ -13,9 +13,9 @@ use serde::{Deserialize, Serialize};
 use super::actor::{Actor, ActorConfig, ActorSample};
 use super::critic::TwinCritic;
 use super::replay::Batch;
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Adam, Cache, EnsembleMlp, polyak};
 use crate::rng::Rng;
-use crate::store::{StoreError, StoreReader, StoreWriter};
 
 /// The study's two SAC implementations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

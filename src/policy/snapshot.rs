@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::actor::{Actor, ActorConfig};
-use crate::store::{StoreError, StoreReader, StoreWriter};
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 
-pub const POLICY_FILE: &str = "policy.h5";
+pub use crate::run::POLICY_FILE;
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PolicyMeta {

@@ -47,6 +47,11 @@ pub fn write_bytes(path: &Path, bytes: &[u8]) -> io::Result<()> {
     write_atomically(path, |tmp| std::fs::write(tmp, bytes))
 }
 
+/// Writes text atomically.
+pub fn write_text(path: &Path, text: &str) -> io::Result<()> {
+    write_bytes(path, text.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

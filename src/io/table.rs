@@ -1,7 +1,7 @@
 //! Tables as Markdown (for report.md) and CSV (for further analysis), written atomically.
 use std::path::Path;
 
-use crate::fsutil::write_bytes;
+use crate::io::atomic::write_bytes;
 
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Table {

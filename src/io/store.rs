@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use hdf5::types::VarLenUnicode;
 use ndarray::ArrayView1;
 
-use crate::fsutil::write_atomically;
+use crate::io::atomic::write_atomically;
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -76,7 +76,7 @@ impl StoreWriter {
             key: key.to_string(),
             problem: e.to_string(),
         };
-        let f = crate::h5::create(tmp).map_err(|e| err("/", e))?;
+        let f = crate::io::h5::create(tmp).map_err(|e| err("/", e))?;
         let group_of = |key: &str| -> Result<hdf5::Group, StoreError> {
             let mut g: hdf5::Group = (*f).clone();
             if let Some((dirs, _)) = key.rsplit_once('/') {
@@ -136,7 +136,7 @@ impl StoreReader {
                 problem: "no such file".into(),
             });
         }
-        let file = crate::h5::open(path).map_err(|e| StoreError::File {
+        let file = crate::io::h5::open(path).map_err(|e| StoreError::File {
             file: path.to_path_buf(),
             problem: format!("not a readable HDF5 file ({e})"),
         })?;

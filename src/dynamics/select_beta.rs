@@ -1,0 +1,93 @@
+//! Choosing β without out-of-distribution data: leave-one-domain-out cross-validation. For each
+//! β and each training domain, train on the other domains and score the held-out one
+//! (log-likelihood); pick the β with the best mean, then retrain on all domains with it.
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+
+use super::accuracy::score;
+use super::{ModelConfig, Objective, TrainData, train_ensemble};
+use crate::data::{Dataset, load_training_sets};
+use crate::io::table::{Table, num};
+use crate::io::write_text;
+
+/// Writes `out/selection.csv` and `.md`, and the retrained model as the run directory
+/// `out/final`. A config without a REx objective is run as V-REx.
+pub fn select_beta(
+    data: &[PathBuf],
+    betas: &[f64],
+    cfg: &ModelConfig,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let mut cfg = cfg.clone();
+    if cfg.rex.objective == Objective::Erm {
+        cfg.rex.objective = Objective::Vrex;
+    }
+    let (sets, names) = load_training_sets(data)?;
+    let mut all = Dataset::empty(Default::default());
+    all.metadata.domain_names = names.clone();
+    for s in &sets {
+        all.append(s);
+    }
+    let domains = all.domain_ids();
+    if domains.len() < 2 {
+        bail!(
+            "leave-one-domain-out needs at least two domains; the data has {}",
+            domains.len()
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut hdr: Vec<String> = vec!["β".into()];
+    hdr.extend(domains.iter().map(|d| {
+        format!(
+            "held-out {}",
+            names.get(d).cloned().unwrap_or_else(|| d.to_string())
+        )
+    }));
+    hdr.push("mean log-lik".into());
+    hdr.push("mean MSE".into());
+    let mut table = Table {
+        headers: hdr,
+        rows: Vec::new(),
+    };
+    let mut best = (f64::NEG_INFINITY, f64::NAN);
+    for &beta in betas {
+        let mut c = cfg.clone();
+        c.rex.beta = beta;
+        let mut row = vec![beta.to_string()];
+        let (mut ll_sum, mut mse_sum) = (0.0, 0.0);
+        for &held in &domains {
+            let train = all.filter_domains(|d| d != held);
+            let test = all.filter_domains(|d| d == held);
+            let td = TrainData::from_datasets(&[&train]);
+            let (model, _) =
+                train_ensemble(&td, &c, train.metadata.domain_names.clone(), &mut |_| {})
+                    .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
+            let (mse, ll, _) = score(&model, &test);
+            println!(
+                "select-beta: β = {beta}, held-out domain {held}: log-lik {ll:.2}, MSE {mse:.4}"
+            );
+            row.push(num(ll));
+            ll_sum += ll;
+            mse_sum += mse;
+        }
+        let n = domains.len() as f64;
+        row.push(num(ll_sum / n));
+        row.push(num(mse_sum / n));
+        table.push(row);
+        if ll_sum / n > best.0 {
+            best = (ll_sum / n, beta);
+        }
+    }
+    table.write_csv(&out.join("selection.csv"))?;
+    let md = format!(
+        "{}\nSelected β = {} (highest mean held-out log-likelihood).\n",
+        table.to_markdown(),
+        best.1
+    );
+    write_text(&out.join("selection.md"), &md)?;
+    println!("{md}");
+    let mut final_cfg = cfg;
+    final_cfg.rex.beta = best.1;
+    super::train_run::train_model_run(data, &out.join("final"), &final_cfg)
+}

@@ -1,0 +1,166 @@
+//! A `train-model` run directory: the resolved config, run.json, metrics.csv streamed epoch by
+//! epoch, and at the end model.h5 and summary.json (or a divergence recorded in run.json).
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::ensemble::select_elites;
+use super::trainer::{EpochMetrics, TrainError, train_ensemble};
+use super::{ModelConfig, TrainData};
+use crate::data::{Dataset, load_training_sets};
+use crate::io::write_text;
+use crate::run::{CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo};
+
+/// One `metrics.csv` row: fixed columns, one risk column per domain, one holdout-MSE column per
+/// member, and the elites that MSE would pick.
+fn csv_row(
+    m: &EpochMetrics,
+    names: &BTreeMap<i32, String>,
+    elites: usize,
+) -> (Vec<String>, Vec<String>) {
+    let mut h: Vec<String> = [
+        "phase",
+        "epoch",
+        "strength",
+        "loss",
+        "sum_risks",
+        "var_risks",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let mut v = vec![
+        m.phase.to_string(),
+        m.epoch.to_string(),
+        m.strength.to_string(),
+        m.loss.to_string(),
+        m.sum_risks.to_string(),
+        m.var_risks.to_string(),
+    ];
+    for (id, name) in names {
+        h.push(format!("risk_{id}_{name}"));
+        v.push(m.risks.get(id).map(|r| r.to_string()).unwrap_or_default());
+    }
+    h.push("decay".into());
+    v.push(m.decay.to_string());
+    h.push("bound".into());
+    v.push(m.bound.to_string());
+    for (i, x) in m.holdout_mse.iter().enumerate() {
+        h.push(format!("holdout_mse_{i}"));
+        v.push(x.to_string());
+    }
+    let el = select_elites(&m.holdout_mse, elites);
+    h.push("elites".into());
+    v.push(
+        el.iter()
+            .map(|e| e.to_string())
+            .collect::<Vec<_>>()
+            .join(" "),
+    );
+    h.push("elite_holdout_mse".into());
+    v.push(
+        (el.iter().map(|&e| m.holdout_mse[e]).sum::<f64>() / el.len().max(1) as f64).to_string(),
+    );
+    h.push("epoch_s".into());
+    v.push(m.epoch_s.to_string());
+    (h, v)
+}
+
+/// Trains a model on `data` with `cfg` into the run directory `out`.
+pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyhow::Result<()> {
+    let (sets, names) = load_training_sets(data)?;
+    let refs: Vec<&Dataset> = sets.iter().collect();
+    let rows = TrainData::from_datasets(&refs);
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
+    let mut info = RunInfo::new("train-model", cfg.train.seed, 1);
+    info.write(out)?;
+
+    let metrics_path = out.join(METRICS_CSV);
+    // Streamed row by row (flushed), so a long run can be watched and a crash keeps its epochs.
+    let mut w = csv::Writer::from_path(&metrics_path)
+        .with_context(|| format!("writing {}", metrics_path.display()))?;
+    let mut wrote_header = false;
+    let bar = ProgressBar::new_spinner().with_style(
+        ProgressStyle::with_template("train-model {spinner} epoch {pos}  {msg}  {elapsed}")
+            .expect("static template"),
+    );
+    println!(
+        "train-model: {} rows, {} domains ({}), objective {:?}, β = {}",
+        rows.len(),
+        names.len(),
+        names.values().cloned().collect::<Vec<_>>().join(", "),
+        cfg.rex.objective,
+        cfg.rex.beta
+    );
+    let t0 = std::time::Instant::now();
+    let mut io_err: Option<anyhow::Error> = None;
+    let result = train_ensemble(&rows, cfg, names.clone(), &mut |m| {
+        let (h, v) = csv_row(m, &names, cfg.ensemble.elites);
+        if !wrote_header {
+            if let Err(e) = w.write_record(&h) {
+                io_err.get_or_insert(e.into());
+            }
+            wrote_header = true;
+        }
+        if let Err(e) = w
+            .write_record(&v)
+            .and_then(|_| w.flush().map_err(csv::Error::from))
+        {
+            io_err.get_or_insert(e.into());
+        }
+        let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
+        bar.set_position(m.epoch as u64 + 1);
+        bar.set_message(format!(
+            "phase {}  best holdout MSE {best:.4}  loss {:.3}",
+            m.phase, m.loss
+        ));
+    });
+    bar.finish_and_clear();
+    drop(w);
+    if let Some(e) = io_err {
+        return Err(e.context(format!("writing {}", metrics_path.display())));
+    }
+    match result {
+        Ok((model, summary)) => {
+            let cfg_json = serde_json::to_value(cfg)?;
+            model.save(&out.join(MODEL_FILE), &cfg_json)?;
+            ModelRunSummary {
+                summary: summary.clone(),
+                domains: names,
+                data: data.iter().map(|p| p.display().to_string()).collect(),
+            }
+            .write(out)?;
+            let epochs = (summary.phase1_epochs + summary.phase2_epochs) as u64;
+            info.finish(out, &Ending::Completed, epochs, t0)?;
+            println!(
+                "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5} → {}",
+                summary.phase1_epochs,
+                summary.phase2_epochs,
+                info.wall_s,
+                summary.elites,
+                summary.elite_holdout_mse,
+                out.display()
+            );
+            Ok(())
+        }
+        Err(TrainError::Diverged {
+            phase,
+            epoch,
+            reason,
+        }) => {
+            let ending = Ending::Diverged {
+                step: epoch as u64,
+                reason: format!("phase {phase}: {reason}"),
+            };
+            info.finish(out, &ending, epoch as u64, t0)?;
+            Ok(())
+        }
+        Err(e) => {
+            info.record_failed(out, &e.to_string())?;
+            Err(e.into())
+        }
+    }
+}

@@ -1,0 +1,55 @@
+//! Metrics streamed row by row to CSV, so a long run can be watched and a crash keeps its rows.
+use std::fs::OpenOptions;
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use super::atomic::write_bytes;
+
+/// Appends serialisable rows to a CSV file, writing the header once.
+pub struct CsvLog {
+    path: PathBuf,
+}
+
+impl CsvLog {
+    pub fn new(path: PathBuf) -> CsvLog {
+        CsvLog { path }
+    }
+
+    pub fn append<T: Serialize>(&self, row: &T) -> Result<(), csv::Error> {
+        let fresh = !self.path.exists()
+            || std::fs::metadata(&self.path)
+                .map(|m| m.len() == 0)
+                .unwrap_or(true);
+        let f = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.path)?;
+        let mut w = csv::WriterBuilder::new().has_headers(fresh).from_writer(f);
+        w.serialize(row)?;
+        w.flush()?;
+        Ok(())
+    }
+
+    /// Keeps only rows whose first column (the step) is ≤ `step`: a resumed run drops what was
+    /// logged after its checkpoint. Rewritten atomically.
+    pub fn truncate_after(&self, step: u64) -> std::io::Result<()> {
+        let Ok(text) = std::fs::read_to_string(&self.path) else {
+            return Ok(());
+        };
+        let mut out = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let keep = i == 0
+                || line
+                    .split(',')
+                    .next()
+                    .and_then(|s| s.parse::<u64>().ok())
+                    .is_some_and(|s| s <= step);
+            if keep {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        write_bytes(&self.path, out.as_bytes())
+    }
+}

@@ -1,0 +1,10 @@
+//! File I/O shared by every stage: atomic writes, HDF5 without file locks, the tensor store
+//! behind checkpoints and weight files, and streamed CSV logs.
+pub mod atomic;
+pub mod csv_log;
+pub mod h5;
+pub mod store;
+pub mod table;
+
+pub use atomic::{write_bytes, write_text};
+pub use csv_log::CsvLog;

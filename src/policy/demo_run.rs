@@ -1,0 +1,152 @@
+//! A `train-demo` run directory: online SAC with metrics.csv, snapshots/STEP/policy.h5, a
+//! checkpoint to resume from, and the final policy.h5 (or a divergence in run.json).
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::online::{
+    DemoConfig, OnlineMetrics, OnlineSink, OnlineState, Outcome, SinkError, train,
+};
+use super::snapshot::PolicySnapshot;
+use crate::env::HalfCheetah;
+use crate::io::{CsvLog, write_text};
+use crate::run::{CHECKPOINT, CONFIG_TOML, METRICS_CSV, RunInfo};
+
+/// A new run or the continuation of an interrupted one.
+pub enum DemoStart {
+    Fresh {
+        out: PathBuf,
+        cfg: DemoConfig,
+    },
+    /// `steps` may extend the run.
+    Resume {
+        dir: PathBuf,
+        steps: Option<u64>,
+    },
+}
+
+struct FileSink {
+    dir: PathBuf,
+    metrics: CsvLog,
+    bar: ProgressBar,
+}
+
+impl OnlineSink for FileSink {
+    fn metrics(&mut self, m: &OnlineMetrics) -> Result<(), SinkError> {
+        self.metrics.append(m)?;
+        Ok(())
+    }
+    fn snapshot(&mut self, step: u64, s: &PolicySnapshot) -> Result<(), SinkError> {
+        let dir = self.dir.join("snapshots").join(step.to_string());
+        std::fs::create_dir_all(&dir)?;
+        s.save(&dir)?;
+        self.bar.println(format!(
+            "snapshot {step}: eval return {:.1} ± {:.1}",
+            s.meta.eval_return_mean, s.meta.eval_return_std
+        ));
+        Ok(())
+    }
+    fn checkpoint(&mut self, state: &OnlineState) -> Result<(), SinkError> {
+        state.save(&self.dir.join(CHECKPOINT))?;
+        Ok(())
+    }
+    fn progress(&mut self, step: u64, last_eval: Option<f64>) {
+        if step % 100 == 0 {
+            self.bar.set_position(step);
+            if let Some(e) = last_eval {
+                self.bar.set_message(format!("eval {e:.0}"));
+            }
+        }
+    }
+}
+
+/// Trains a demonstrator into its run directory.
+pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
+    let (dir, mut state) = match start {
+        DemoStart::Resume { dir, steps } => {
+            let ck = dir.join(CHECKPOINT);
+            let mut state = OnlineState::load(&ck)
+                .with_context(|| format!("resuming from {}", ck.display()))?;
+            if let Some(s) = steps {
+                state.cfg.train.steps = s;
+            }
+            CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.step)?;
+            (dir, state)
+        }
+        DemoStart::Fresh { out: dir, cfg } => {
+            if dir.join(CHECKPOINT).exists() {
+                bail!(
+                    "{} already holds a run; use --resume {} to continue it",
+                    dir.display(),
+                    dir.display()
+                );
+            }
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let _ = std::fs::remove_file(dir.join(METRICS_CSV));
+            (dir, OnlineState::new(cfg))
+        }
+    };
+    write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
+    let mut info = RunInfo::new("train-demo", state.cfg.train.seed, 1);
+    info.step = state.step;
+    info.write(&dir)?;
+
+    let model = Arc::new(HalfCheetah::load_model()?);
+    let bar = ProgressBar::new(state.cfg.train.steps).with_style(
+        ProgressStyle::with_template(
+            "train-demo {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+        )
+        .expect("static template"),
+    );
+    bar.set_position(state.step);
+    let mut sink = FileSink {
+        dir: dir.clone(),
+        metrics: CsvLog::new(dir.join(METRICS_CSV)),
+        bar: bar.clone(),
+    };
+    let t0 = std::time::Instant::now();
+    let outcome = train(&mut state, &model, &mut sink);
+    bar.finish_and_clear();
+    match outcome {
+        Ok(ending) => {
+            if ending == Outcome::Completed {
+                final_policy(&dir, &state)?;
+            }
+            info.finish(&dir, &ending, state.step, t0)?;
+            if ending != Outcome::Completed {
+                return Ok(());
+            }
+            println!(
+                "train-demo: completed {} steps in {:.0} s → {}",
+                state.step,
+                info.wall_s,
+                dir.display()
+            );
+            Ok(())
+        }
+        Err(e) => {
+            info.record_failed(&dir, &e.to_string())?;
+            Err(anyhow::anyhow!(e)).context(format!("train-demo in {}", dir.display()))
+        }
+    }
+}
+
+/// The final actor, as `DIR/policy.h5`.
+fn final_policy(dir: &Path, state: &OnlineState) -> anyhow::Result<()> {
+    let t = &state.cfg.train;
+    let snap = PolicySnapshot {
+        actor: state.sac.actor.clone(),
+        meta: super::snapshot::PolicyMeta {
+            name: format!("sac-{}-s{}-{}", t.flavour.name(), t.seed, state.step),
+            algorithm: "SAC".into(),
+            flavour: t.flavour.name().into(),
+            training_steps: state.step,
+            seed: t.seed,
+            ..Default::default()
+        },
+    };
+    snap.save(dir)?;
+    Ok(())
+}

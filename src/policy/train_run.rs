@@ -1,0 +1,172 @@
+//! A `train-policy` run directory: MOPO (MBPO at λ = 0) with metrics.csv, the penalty-vs-error
+//! samples, a checkpoint to resume from, inputs.json, and the final policy.h5 (or a divergence
+//! in run.json).
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::mopo::{
+    ErrorSample, MopoMetrics, MopoOutcome, MopoSink, MopoState, PolicyConfig, SinkError,
+    real_buffer, train_mopo,
+};
+use super::snapshot::{PolicyMeta, PolicySnapshot};
+use crate::data::hdf5_io;
+use crate::dynamics::load_model;
+use crate::env::HalfCheetah;
+use crate::io::{CsvLog, write_text};
+use crate::run::{CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs, RunInfo};
+
+/// A new run or the continuation of an interrupted one.
+pub enum PolicyStart {
+    Fresh {
+        out: PathBuf,
+        cfg: PolicyConfig,
+        inputs: PolicyInputs,
+    },
+    /// `steps` may extend the run.
+    Resume { dir: PathBuf, steps: Option<u64> },
+}
+
+struct FileSink {
+    dir: PathBuf,
+    metrics: CsvLog,
+    errors: CsvLog,
+    bar: ProgressBar,
+}
+
+impl MopoSink for FileSink {
+    fn epoch(&mut self, m: &MopoMetrics, errors: &[ErrorSample]) -> Result<(), SinkError> {
+        self.metrics.append(m)?;
+        for e in errors {
+            self.errors.append(e)?;
+        }
+        Ok(())
+    }
+    fn checkpoint(&mut self, s: &MopoState) -> Result<(), SinkError> {
+        s.save(&self.dir.join(CHECKPOINT))?;
+        Ok(())
+    }
+    fn progress(&mut self, step: u64, last_eval: f64) {
+        self.bar.set_position(step);
+        self.bar.set_message(format!("eval {last_eval:.0}"));
+    }
+}
+
+/// Trains a policy into its run directory; model rollouts use `threads` (results do not
+/// depend on it).
+pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()> {
+    let (dir, mut state, inputs) = match start {
+        PolicyStart::Resume { dir, steps } => {
+            let ck = dir.join(CHECKPOINT);
+            let mut state =
+                MopoState::load(&ck).with_context(|| format!("resuming from {}", ck.display()))?;
+            if let Some(s) = steps {
+                state.cfg.mopo.steps = s;
+            }
+            let inputs = PolicyInputs::read(&dir).map_err(anyhow::Error::msg)?;
+            CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.epoch)?;
+            truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
+            (dir, state, inputs)
+        }
+        PolicyStart::Fresh {
+            out: dir,
+            cfg,
+            inputs,
+        } => {
+            if dir.join(CHECKPOINT).exists() {
+                bail!(
+                    "{} already holds a run; use --resume {} to continue it",
+                    dir.display(),
+                    dir.display()
+                );
+            }
+            if cfg.mopo.horizon == 0 || cfg.mopo.rollout_batch == 0 || cfg.mopo.epoch_length == 0 {
+                bail!("mopo.horizon, mopo.rollout_batch and mopo.epoch_length must be positive");
+            }
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            for f in [METRICS_CSV, ERRORS_CSV] {
+                let _ = std::fs::remove_file(dir.join(f));
+            }
+            inputs.write(&dir)?;
+            (dir, MopoState::new(cfg), inputs)
+        }
+    };
+    let mut model = load_model(&inputs.model)?;
+    model.threads = threads;
+    let real = hdf5_io::read(&inputs.data)
+        .with_context(|| format!("reading {}", inputs.data.display()))?;
+    let starts = hdf5_io::read(&inputs.start_data)
+        .with_context(|| format!("reading {}", inputs.start_data.display()))?;
+    write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
+    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
+    info.step = state.epoch * state.cfg.mopo.epoch_length;
+    info.write(&dir)?;
+
+    let sim = Arc::new(HalfCheetah::load_model()?);
+    let bar = ProgressBar::new(state.cfg.mopo.steps).with_style(
+        ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} updates  eta {eta}  {msg}")
+            .expect("static template"),
+    );
+    let mut sink = FileSink {
+        dir: dir.clone(),
+        metrics: CsvLog::new(dir.join(METRICS_CSV)),
+        errors: CsvLog::new(dir.join(ERRORS_CSV)),
+        bar: bar.clone(),
+    };
+    let t0 = std::time::Instant::now();
+    let outcome = train_mopo(
+        &mut state,
+        &model,
+        &real_buffer(&real),
+        &starts.observations,
+        &sim,
+        &mut sink,
+    );
+    bar.finish_and_clear();
+    let step = state.epoch * state.cfg.mopo.epoch_length;
+    match outcome {
+        Ok(MopoOutcome::Completed) => {
+            let snap = PolicySnapshot {
+                actor: state.sac.actor.clone(),
+                meta: PolicyMeta {
+                    name: dir
+                        .file_name()
+                        .map(|s| s.to_string_lossy().into_owned())
+                        .unwrap_or_default(),
+                    algorithm: if state.cfg.mopo.lambda == 0.0 {
+                        "MBPO".into()
+                    } else {
+                        "MOPO".into()
+                    },
+                    training_steps: step,
+                    seed: state.cfg.mopo.seed,
+                    ..Default::default()
+                },
+            };
+            snap.save(&dir)?;
+            info.finish(&dir, &MopoOutcome::Completed, step, t0)?;
+            println!(
+                "train-policy: completed {} updates in {:.0} s → {}",
+                info.step,
+                info.wall_s,
+                dir.display()
+            );
+            Ok(())
+        }
+        Ok(ending) => {
+            info.finish(&dir, &ending, step, t0)?;
+            Ok(())
+        }
+        Err(e) => {
+            info.record_failed(&dir, &e.to_string())?;
+            Err(anyhow::anyhow!(e)).context(format!("train-policy in {}", dir.display()))
+        }
+    }
+}
+
+/// Error samples carry their epoch in the first column, like metrics rows.
+fn truncate_errors(path: &Path, epoch: u64) -> std::io::Result<()> {
+    CsvLog::new(path.to_path_buf()).truncate_after(epoch)
+}

@@ -1,0 +1,256 @@
+//! Run directories: the one place that knows their layout. Every run directory holds
+//! `run.json` (argv, version, seed, threads, status), the resolved `config.toml` and
+//! `metrics.csv`, plus its stage's own files, named here. `report`, `eval` and the pipeline read
+//! them through the typed readers below, never by JSON key.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::io::atomic::write_text;
+
+pub const RUN_JSON: &str = "run.json";
+pub const CONFIG_TOML: &str = "config.toml";
+pub const METRICS_CSV: &str = "metrics.csv";
+pub const CHECKPOINT: &str = "checkpoint.h5";
+/// A train-model run's ensemble.
+pub const MODEL_FILE: &str = "model.h5";
+/// A train-model run's training summary ([`ModelRunSummary`]).
+pub const SUMMARY_JSON: &str = "summary.json";
+/// A train-policy run's inputs ([`PolicyInputs`]), needed again on resume.
+pub const INPUTS_JSON: &str = "inputs.json";
+/// A train-policy run's penalty-vs-true-error samples.
+pub const ERRORS_CSV: &str = "penalty_error.csv";
+/// A policy snapshot's actor (train-demo and train-policy).
+pub const POLICY_FILE: &str = "policy.h5";
+
+/// Where a run stands. Serialised lowercase in run.json.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RunStatus {
+    #[default]
+    Running,
+    Completed,
+    /// Training became non-finite: a result of the run, not an error of the tool.
+    Diverged,
+    Failed,
+}
+
+impl RunStatus {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunStatus::Running => "running",
+            RunStatus::Completed => "completed",
+            RunStatus::Diverged => "diverged",
+            RunStatus::Failed => "failed",
+        }
+    }
+
+    /// Finished: nothing more will be written (a diverged run is finished too).
+    pub fn is_final(self) -> bool {
+        matches!(self, RunStatus::Completed | RunStatus::Diverged)
+    }
+}
+
+impl std::fmt::Display for RunStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl PartialEq<&str> for RunStatus {
+    fn eq(&self, other: &&str) -> bool {
+        self.as_str() == *other
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// "train-demo", "train-model", "train-policy", …
+    pub kind: String,
+    pub argv: Vec<String>,
+    pub version: String,
+    pub seed: u64,
+    pub threads: usize,
+    pub status: RunStatus,
+    /// Step (or epoch) reached.
+    pub step: u64,
+    pub message: String,
+    pub started_unix: u64,
+    pub finished_unix: Option<u64>,
+    pub wall_s: f64,
+}
+
+pub fn now_unix() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+}
+
+/// How a training run ended, as every `train-*` command reports it.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Ending {
+    Completed,
+    Diverged { step: u64, reason: String },
+}
+
+impl RunInfo {
+    pub fn new(kind: &str, seed: u64, threads: usize) -> RunInfo {
+        RunInfo {
+            kind: kind.into(),
+            argv: std::env::args().collect(),
+            version: env!("CARGO_PKG_VERSION").into(),
+            seed,
+            threads,
+            status: RunStatus::Running,
+            started_unix: now_unix(),
+            ..RunInfo::default()
+        }
+    }
+
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        write_text(&dir.join(RUN_JSON), &text)
+    }
+
+    /// Records how a training run ended (wall time since `started`, step reached) and prints
+    /// the line a sweep looks for on divergence. Every `train-*` command ends through here.
+    pub fn finish(
+        &mut self,
+        dir: &Path,
+        ending: &Ending,
+        step: u64,
+        started: std::time::Instant,
+    ) -> std::io::Result<()> {
+        self.finished_unix = Some(now_unix());
+        self.wall_s = started.elapsed().as_secs_f64();
+        self.step = step;
+        match ending {
+            Ending::Completed => self.status = RunStatus::Completed,
+            Ending::Diverged { step, reason } => {
+                self.status = RunStatus::Diverged;
+                self.step = *step;
+                self.message = reason.clone();
+            }
+        }
+        self.write(dir)?;
+        if let Ending::Diverged { step, reason } = ending {
+            println!(
+                "{}: diverged at step {step}: {reason} (recorded in {})",
+                self.kind,
+                dir.join(RUN_JSON).display()
+            );
+        }
+        Ok(())
+    }
+
+    /// Starts an output directory of an `eval` command: created, with a running run.json.
+    pub fn begin_output(out: &Path, kind: &str) -> std::io::Result<RunInfo> {
+        std::fs::create_dir_all(out)?;
+        let info = RunInfo::new(kind, 0, 1);
+        info.write(out)?;
+        Ok(info)
+    }
+
+    /// Marks an `eval` output directory completed.
+    pub fn complete_output(mut self, out: &Path) -> std::io::Result<()> {
+        self.status = RunStatus::Completed;
+        self.finished_unix = Some(now_unix());
+        self.write(out)
+    }
+
+    /// Records a failure; the caller returns the error.
+    pub fn record_failed(&mut self, dir: &Path, message: &str) -> std::io::Result<()> {
+        self.status = RunStatus::Failed;
+        self.finished_unix = Some(now_unix());
+        self.message = message.to_string();
+        self.write(dir)
+    }
+
+    pub fn read(dir: &Path) -> Result<RunInfo, String> {
+        read_json(&dir.join(RUN_JSON))
+    }
+}
+
+/// What a train-model run writes beside its model: the trainer's summary, the domain names
+/// of its training data and the data files.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ModelRunSummary {
+    pub summary: crate::dynamics::TrainSummary,
+    pub domains: BTreeMap<i32, String>,
+    pub data: Vec<String>,
+}
+
+impl ModelRunSummary {
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        write_text(&dir.join(SUMMARY_JSON), &text)
+    }
+    pub fn read(dir: &Path) -> Result<ModelRunSummary, String> {
+        read_json(&dir.join(SUMMARY_JSON))
+    }
+}
+
+/// The files a train-policy run was given.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyInputs {
+    pub model: PathBuf,
+    /// D_env: the real transitions of every SAC batch.
+    pub data: PathBuf,
+    /// Rollout start states.
+    pub start_data: PathBuf,
+}
+
+impl PolicyInputs {
+    pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+        let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+        write_text(&dir.join(INPUTS_JSON), &text)
+    }
+    pub fn read(dir: &Path) -> Result<PolicyInputs, String> {
+        read_json(&dir.join(INPUTS_JSON))
+    }
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T, String> {
+    let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
+    serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+/// A run's display name: its directory name (for a file, its parent's).
+pub fn run_name(p: &Path) -> String {
+    let dir = if p.is_dir() {
+        p
+    } else {
+        p.parent().unwrap_or(p)
+    };
+    dir.file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.display().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn status_is_written_lowercase_and_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut info = RunInfo::new("train-x", 3, 1);
+        info.finish(
+            dir.path(),
+            &Ending::Diverged {
+                step: 7,
+                reason: "nan".into(),
+            },
+            5,
+            std::time::Instant::now(),
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(dir.path().join(RUN_JSON)).unwrap();
+        assert!(text.contains("\"status\": \"diverged\""), "{text}");
+        let back = RunInfo::read(dir.path()).unwrap();
+        assert_eq!((back.status, back.step), (RunStatus::Diverged, 7));
+        assert!(back.status.is_final());
+    }
+}
