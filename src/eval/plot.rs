@@ -64,6 +64,38 @@ fn bounds(series: &[(String, Vec<(f64, f64)>)]) -> ((f64, f64), (f64, f64)) {
     ((x0, x1), (y0 - pad, y1 + pad))
 }
 
+type Area<DB> = DrawingArea<DB, plotters::coord::Shift>;
+
+/// A figure that can draw itself on any plotters backend, so PNG and SVG come from one code path.
+trait Figure {
+    fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
+    where
+        DB::ErrorType: 'static;
+}
+
+/// Writes `fig` as `stem.png` and `stem.svg`.
+fn png_and_svg(stem: &Path, fig: &impl Figure) -> PlotResult {
+    fonts();
+    on(
+        BitMapBackend::new(&stem.with_extension("png"), SIZE).into_drawing_area(),
+        fig,
+    )?;
+    on(
+        SVGBackend::new(&stem.with_extension("svg"), SIZE).into_drawing_area(),
+        fig,
+    )
+}
+
+fn on<DB: DrawingBackend>(root: Area<DB>, fig: &impl Figure) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    fig.draw(&root)?;
+    root.present().map_err(|e| e.to_string())?;
+    Ok(())
+}
+
 /// Lines over a numeric x axis, one per series, written as `stem.png` and `stem.svg`.
 pub fn lines(
     stem: &Path,
@@ -72,29 +104,20 @@ pub fn lines(
     y_label: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> PlotResult {
-    fonts();
-    let png = stem.with_extension("png");
-    let svg = stem.with_extension("svg");
-    draw_lines(
-        BitMapBackend::new(&png, SIZE).into_drawing_area(),
-        title,
-        x_label,
-        y_label,
-        series,
-        None,
-    )?;
-    draw_lines(
-        SVGBackend::new(&svg, SIZE).into_drawing_area(),
-        title,
-        x_label,
-        y_label,
-        series,
-        None,
-    )?;
-    Ok(())
+    png_and_svg(
+        stem,
+        &Lines {
+            title,
+            x_label,
+            y_label,
+            series,
+            categories: None,
+        },
+    )
 }
 
-/// Lines over categories (x = 0, 1, … labelled with `categories`).
+/// Lines over categories (x = 0, 1, … labelled with `categories`), written as `stem.png` and
+/// `stem.svg`.
 pub fn category_lines(
     stem: &Path,
     title: &str,
@@ -102,105 +125,104 @@ pub fn category_lines(
     y_label: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> PlotResult {
-    fonts();
-    let png = stem.with_extension("png");
-    let svg = stem.with_extension("svg");
-    draw_lines(
-        BitMapBackend::new(&png, SIZE).into_drawing_area(),
-        title,
-        "evaluation set",
-        y_label,
-        series,
-        Some(categories),
-    )?;
-    draw_lines(
-        SVGBackend::new(&svg, SIZE).into_drawing_area(),
-        title,
-        "evaluation set",
-        y_label,
-        series,
-        Some(categories),
-    )?;
-    Ok(())
+    png_and_svg(
+        stem,
+        &Lines {
+            title,
+            x_label: "evaluation set",
+            y_label,
+            series,
+            categories: Some(categories),
+        },
+    )
 }
 
-fn draw_lines<DB: DrawingBackend>(
-    root: DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-    series: &[(String, Vec<(f64, f64)>)],
-    categories: Option<&[String]>,
-) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let ((x0, x1), (y0, y1)) = bounds(series);
-    let (x0, x1) = if categories.is_some() {
-        (-0.3, x1 + 0.3)
-    } else {
-        (x0, x1)
-    };
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(14)
-        .x_label_area_size(if categories.is_some() { 70 } else { 45 })
-        .y_label_area_size(70)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| e.to_string())?;
-    let cats: Vec<String> = categories.map(|c| c.to_vec()).unwrap_or_default();
-    let mut mesh = chart.configure_mesh();
-    mesh.x_desc(x_label)
-        .y_desc(y_label)
-        .label_style(("sans-serif", 14))
-        .axis_desc_style(("sans-serif", 16));
-    let fmt = |v: &f64| {
-        let i = v.round();
-        if (v - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cats.len() {
-            cats[i as usize].clone()
+struct Lines<'a> {
+    title: &'a str,
+    x_label: &'a str,
+    y_label: &'a str,
+    series: &'a [(String, Vec<(f64, f64)>)],
+    categories: Option<&'a [String]>,
+}
+
+impl Figure for Lines<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let Lines {
+            title,
+            x_label,
+            y_label,
+            series,
+            categories,
+        } = *self;
+        let ((x0, x1), (y0, y1)) = bounds(series);
+        let (x0, x1) = if categories.is_some() {
+            (-0.3, x1 + 0.3)
         } else {
-            String::new()
+            (x0, x1)
+        };
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(if categories.is_some() { 70 } else { 45 })
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| e.to_string())?;
+        let cats: Vec<String> = categories.map(|c| c.to_vec()).unwrap_or_default();
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 14))
+            .axis_desc_style(("sans-serif", 16));
+        let fmt = |v: &f64| {
+            let i = v.round();
+            if (v - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cats.len() {
+                cats[i as usize].clone()
+            } else {
+                String::new()
+            }
+        };
+        if categories.is_some() {
+            mesh.x_labels(cats.len().max(2) * 4).x_label_formatter(&fmt);
         }
-    };
-    if categories.is_some() {
-        mesh.x_labels(cats.len().max(2) * 4).x_label_formatter(&fmt);
-    }
-    mesh.draw().map_err(|e| e.to_string())?;
-    for (i, (name, pts)) in series.iter().enumerate() {
-        let color = palette(i);
-        let pts: Vec<(f64, f64)> = pts
-            .iter()
-            .copied()
-            .filter(|p| p.0.is_finite() && p.1.is_finite())
-            .collect();
-        chart
-            .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
-            .map_err(|e| e.to_string())?
-            .label(name.clone())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-            });
-        if categories.is_some() || pts.len() < 30 {
+        mesh.draw().map_err(|e| e.to_string())?;
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let color = palette(i);
+            let pts: Vec<(f64, f64)> = pts
+                .iter()
+                .copied()
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                .collect();
             chart
-                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                .map_err(|e| e.to_string())?
+                .label(name.clone())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+            if categories.is_some() || pts.len() < 30 {
+                chart
+                    .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        if series.len() > 1 || series.first().is_some_and(|s| !s.0.is_empty()) {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
                 .map_err(|e| e.to_string())?;
         }
+        Ok(())
     }
-    if series.len() > 1 || series.first().is_some_and(|s| !s.0.is_empty()) {
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
-    }
-    root.present().map_err(|e| e.to_string())?;
-    Ok(())
 }
 
-/// Scatter of points with a fitted line y = a·x + b over [0, 1].
+/// Scatter of points with a fitted line y = a·x + b over [0, 1], written as `stem.png` and
+/// `stem.svg`.
 pub fn scatter_fit(
     stem: &Path,
     title: &str,
@@ -209,80 +231,82 @@ pub fn scatter_fit(
     pts: &[(f64, f64)],
     fit: (f64, f64),
 ) -> PlotResult {
-    fonts();
-    let (png, svg) = (stem.with_extension("png"), stem.with_extension("svg"));
-    scatter_on(
-        BitMapBackend::new(&png, SIZE).into_drawing_area(),
-        title,
-        x_label,
-        y_label,
-        pts,
-        fit,
-    )?;
-    scatter_on(
-        SVGBackend::new(&svg, SIZE).into_drawing_area(),
-        title,
-        x_label,
-        y_label,
-        pts,
-        fit,
-    )?;
-    Ok(())
+    png_and_svg(
+        stem,
+        &ScatterFit {
+            title,
+            x_label,
+            y_label,
+            pts,
+            fit,
+        },
+    )
 }
 
-fn scatter_on<DB: DrawingBackend>(
-    root: DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-    pts: &[(f64, f64)],
-    (a, b): (f64, f64),
-) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(14)
-        .x_label_area_size(45)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.02f64..1.02, -0.02f64..1.02)
-        .map_err(|e| e.to_string())?;
-    chart
-        .configure_mesh()
-        .x_desc(x_label)
-        .y_desc(y_label)
-        .label_style(("sans-serif", 14))
-        .axis_desc_style(("sans-serif", 16))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    chart
-        .draw_series(
-            pts.iter()
-                .map(|&p| Circle::new(p, 2, palette(0).mix(0.4).filled())),
-        )
-        .map_err(|e| e.to_string())?;
-    chart
-        .draw_series(LineSeries::new(
-            vec![(0.0, b), (1.0, a + b)],
-            palette(3).stroke_width(2),
-        ))
-        .map_err(|e| e.to_string())?
-        .label(format!("fit: y = {a:.3}·x + {b:.3}"))
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], palette(3).stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    root.present().map_err(|e| e.to_string())?;
-    Ok(())
+struct ScatterFit<'a> {
+    title: &'a str,
+    x_label: &'a str,
+    y_label: &'a str,
+    pts: &'a [(f64, f64)],
+    fit: (f64, f64),
 }
 
-/// Heat map of `values[row][col]` with the numbers written in the cells.
+impl Figure for ScatterFit<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let ScatterFit {
+            title,
+            x_label,
+            y_label,
+            pts,
+            fit: (a, b),
+        } = *self;
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(45)
+            .y_label_area_size(60)
+            .build_cartesian_2d(-0.02f64..1.02, -0.02f64..1.02)
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 14))
+            .axis_desc_style(("sans-serif", 16))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        chart
+            .draw_series(
+                pts.iter()
+                    .map(|&p| Circle::new(p, 2, palette(0).mix(0.4).filled())),
+            )
+            .map_err(|e| e.to_string())?;
+        chart
+            .draw_series(LineSeries::new(
+                vec![(0.0, b), (1.0, a + b)],
+                palette(3).stroke_width(2),
+            ))
+            .map_err(|e| e.to_string())?
+            .label(format!("fit: y = {a:.3}·x + {b:.3}"))
+            .legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 18, y)], palette(3).stroke_width(2))
+            });
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        Ok(())
+    }
+}
+
+/// Heat map of `values[row][col]` with the numbers written in the cells, written as `stem.png`
+/// and `stem.svg`.
 pub fn heatmap(
     stem: &Path,
     title: &str,
@@ -290,111 +314,111 @@ pub fn heatmap(
     cols: &[String],
     values: &[Vec<f64>],
 ) -> PlotResult {
-    fonts();
-    heatmap_on(
-        BitMapBackend::new(&stem.with_extension("png"), SIZE).into_drawing_area(),
-        title,
-        rows,
-        cols,
-        values,
-    )?;
-    heatmap_on(
-        SVGBackend::new(&stem.with_extension("svg"), SIZE).into_drawing_area(),
-        title,
-        rows,
-        cols,
-        values,
-    )?;
-    Ok(())
+    png_and_svg(
+        stem,
+        &Heatmap {
+            title,
+            rows,
+            cols,
+            values,
+        },
+    )
 }
 
-fn heatmap_on<DB: DrawingBackend>(
-    root: DrawingArea<DB, plotters::coord::Shift>,
-    title: &str,
-    rows: &[String],
-    cols: &[String],
-    values: &[Vec<f64>],
-) -> PlotResult
-where
-    DB::ErrorType: 'static,
-{
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
-    let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
-    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-        (a.min(v), b.max(v))
-    });
-    let span = if hi > lo { hi - lo } else { 1.0 };
-    let (nr, nc) = (rows.len(), cols.len());
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(14)
-        .x_label_area_size(60)
-        .y_label_area_size(250)
-        .build_cartesian_2d(0f64..nc as f64, 0f64..nr as f64)
-        .map_err(|e| e.to_string())?;
-    let (rl, cl) = (rows.to_vec(), cols.to_vec());
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .x_desc("model (dynamics used for the rollout)")
-        .y_desc("policy")
-        .x_labels(nc * 2 + 1)
-        .y_labels(nr * 2 + 1)
-        .x_label_formatter(&|v| {
-            let i = (v - 0.5).round();
-            if (v - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cl.len() {
-                cl[i as usize].clone()
-            } else {
-                String::new()
+struct Heatmap<'a> {
+    title: &'a str,
+    rows: &'a [String],
+    cols: &'a [String],
+    values: &'a [Vec<f64>],
+}
+
+impl Figure for Heatmap<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let Heatmap {
+            title,
+            rows,
+            cols,
+            values,
+        } = *self;
+        let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
+        let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        let span = if hi > lo { hi - lo } else { 1.0 };
+        let (nr, nc) = (rows.len(), cols.len());
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, ("sans-serif", 22))
+            .margin(14)
+            .x_label_area_size(60)
+            .y_label_area_size(250)
+            .build_cartesian_2d(0f64..nc as f64, 0f64..nr as f64)
+            .map_err(|e| e.to_string())?;
+        let (rl, cl) = (rows.to_vec(), cols.to_vec());
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("model (dynamics used for the rollout)")
+            .y_desc("policy")
+            .x_labels(nc * 2 + 1)
+            .y_labels(nr * 2 + 1)
+            .x_label_formatter(&|v| {
+                let i = (v - 0.5).round();
+                if (v - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cl.len() {
+                    cl[i as usize].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .y_label_formatter(&|v| {
+                let i = (v - 0.5).round();
+                if (v - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rl.len() {
+                    rl[nr - 1 - i as usize].clone()
+                } else {
+                    String::new()
+                }
+            })
+            .label_style(("sans-serif", 13))
+            .axis_desc_style(("sans-serif", 15))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (r, row) in values.iter().enumerate() {
+            for (c, &v) in row.iter().enumerate() {
+                let y = (nr - 1 - r) as f64;
+                let t = if v.is_finite() { (v - lo) / span } else { 0.0 };
+                let color = if v.is_finite() {
+                    RGBColor(
+                        (255.0 * t) as u8,
+                        (90.0 + 100.0 * (1.0 - t)) as u8,
+                        (255.0 * (1.0 - t)) as u8,
+                    )
+                } else {
+                    RGBColor(200, 200, 200)
+                };
+                chart
+                    .draw_series(std::iter::once(Rectangle::new(
+                        [(c as f64, y), (c as f64 + 1.0, y + 1.0)],
+                        color.filled(),
+                    )))
+                    .map_err(|e| e.to_string())?;
+                let label = if v.is_finite() {
+                    format!("{v:.0}")
+                } else {
+                    "—".into()
+                };
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        label,
+                        (c as f64 + 0.35, y + 0.55),
+                        ("sans-serif", 15).into_font().color(&WHITE),
+                    )))
+                    .map_err(|e| e.to_string())?;
             }
-        })
-        .y_label_formatter(&|v| {
-            let i = (v - 0.5).round();
-            if (v - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < rl.len() {
-                rl[nr - 1 - i as usize].clone()
-            } else {
-                String::new()
-            }
-        })
-        .label_style(("sans-serif", 13))
-        .axis_desc_style(("sans-serif", 15))
-        .draw()
-        .map_err(|e| e.to_string())?;
-    for (r, row) in values.iter().enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            let y = (nr - 1 - r) as f64;
-            let t = if v.is_finite() { (v - lo) / span } else { 0.0 };
-            let color = if v.is_finite() {
-                RGBColor(
-                    (255.0 * t) as u8,
-                    (90.0 + 100.0 * (1.0 - t)) as u8,
-                    (255.0 * (1.0 - t)) as u8,
-                )
-            } else {
-                RGBColor(200, 200, 200)
-            };
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(c as f64, y), (c as f64 + 1.0, y + 1.0)],
-                    color.filled(),
-                )))
-                .map_err(|e| e.to_string())?;
-            let label = if v.is_finite() {
-                format!("{v:.0}")
-            } else {
-                "—".into()
-            };
-            chart
-                .draw_series(std::iter::once(Text::new(
-                    label,
-                    (c as f64 + 0.35, y + 0.55),
-                    ("sans-serif", 15).into_font().color(&WHITE),
-                )))
-                .map_err(|e| e.to_string())?;
         }
+        Ok(())
     }
-    root.present().map_err(|e| e.to_string())?;
-    Ok(())
 }
 
 #[cfg(test)]
@@ -434,7 +458,9 @@ mod tests {
             &[vec![1.0, f64::NAN]],
         )
         .unwrap();
-        for f in ["l.png", "l.svg", "c.png", "s.png", "h.png", "h.svg"] {
+        for f in [
+            "l.png", "l.svg", "c.png", "c.svg", "s.png", "s.svg", "h.png", "h.svg",
+        ] {
             assert!(
                 std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,
                 "{f}"

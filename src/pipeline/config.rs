@@ -3,6 +3,9 @@
 //! run execute the same command lines.
 use serde::{Deserialize, Serialize};
 
+use crate::dynamics::Objective;
+use crate::policy::sac::Flavour;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StudyConfig {
@@ -30,7 +33,7 @@ pub struct StudyConfig {
 #[serde(deny_unknown_fields)]
 pub struct DemoSpec {
     pub name: String,
-    pub flavour: String,
+    pub flavour: Flavour,
     pub steps: u64,
     pub snapshots: Vec<u64>,
     pub seeds: Vec<u64>,
@@ -74,7 +77,7 @@ pub struct MixSpec {
 pub struct ModelSpec {
     pub name: String,
     pub data: Vec<String>,
-    pub objective: String,
+    pub objective: Objective,
     pub betas: Vec<f64>,
     pub seeds: Vec<u64>,
     #[serde(default = "one")]
@@ -87,7 +90,8 @@ fn one() -> f64 {
     1.0
 }
 
-/// MOPO policies on every model of a model group: λ × h × start set × model (β, seed) × seed.
+/// MOPO policies on the models of a model group: start set × λ × h × β × seed, policy seed k
+/// trained on model seed k of that β.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
@@ -142,7 +146,60 @@ impl Default for SlurmSpec {
     }
 }
 
-/// The embedded quickstart: the whole chain in ≈ 20 minutes on 2 cores.
+/// The embedded quickstart: the whole chain at laptop size.
 pub const QUICKSTART: &str = include_str!("../../configs/quickstart.toml");
 /// The study's full grid.
 pub const STUDY: &str = include_str!("../../configs/study.toml");
+
+#[cfg(test)]
+mod tests {
+    use clap::ValueEnum;
+
+    use super::*;
+
+    const CI: &str = include_str!("../../configs/ci.toml");
+
+    fn with(key: &str, from: &str, to: &str) -> String {
+        CI.replacen(
+            &format!("{key} = \"{from}\""),
+            &format!("{key} = \"{to}\""),
+            1,
+        )
+    }
+
+    #[test]
+    fn flavour_and_objective_take_the_names_their_commands_take() {
+        // Jobs pass these on as `--flavour` / `--objective`, so every name clap accepts must
+        // also be the TOML name.
+        for f in Flavour::value_variants() {
+            let name = f.to_possible_value().unwrap();
+            let toml = with("flavour", "softlearning", name.get_name());
+            let cfg: StudyConfig = crate::config::parse(&toml, "ci.toml").unwrap();
+            assert_eq!(cfg.demonstrators[0].flavour, *f);
+        }
+        for o in Objective::value_variants() {
+            let name = o.to_possible_value().unwrap();
+            let toml = with("objective", "vrex", name.get_name());
+            let cfg: StudyConfig = crate::config::parse(&toml, "ci.toml").unwrap();
+            assert_eq!(cfg.models[0].objective, *o);
+        }
+    }
+
+    #[test]
+    fn unknown_flavour_or_objective_is_named_with_the_choices() {
+        let e = crate::config::parse::<StudyConfig>(
+            &with("flavour", "softlearning", "soft"),
+            "ci.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("ci.toml") && e.contains("`soft`") && e.contains("delayed"),
+            "{e}"
+        );
+        let e = crate::config::parse::<StudyConfig>(&with("objective", "vrex", "rex"), "ci.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`rex`") && e.contains("groupdro"), "{e}");
+    }
+}

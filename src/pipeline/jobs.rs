@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::config::StudyConfig;
+use super::config::{DatasetSpec, StudyConfig};
 use crate::run_dir::{CHECKPOINT, RunInfo};
 
 #[derive(
@@ -104,8 +104,42 @@ impl Job {
 #[error("study config: {0}")]
 pub struct ExpandError(pub String);
 
+/// A job's id and the file or run directory it makes, which later jobs name as an input.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Made {
+    pub id: String,
+    pub path: PathBuf,
+}
+
+/// One trained dynamics model of a `models` group.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelRun {
+    pub beta: f64,
+    pub seed: u64,
+    pub made: Made,
+}
+
+/// Demonstrator runs by (demonstrator name, seed).
+pub type DemoRuns = BTreeMap<(String, u64), Made>;
+/// Datasets and mixes by name.
+pub type DataFiles = BTreeMap<String, Made>;
+/// Model runs by group name, in β-major, seed-minor order.
+pub type ModelRuns = BTreeMap<String, Vec<ModelRun>>;
+
 fn s<T: ToString>(v: T) -> String {
     v.to_string()
+}
+
+fn p(x: &Path) -> String {
+    x.display().to_string()
+}
+
+/// The string clap parses back into `v`: job args must be accepted by the command they call.
+fn cli_value<T: clap::ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .expect("no variant is skipped")
+        .get_name()
+        .to_string()
 }
 
 fn with_sets(mut args: Vec<String>, sets: &[String]) -> Vec<String> {
@@ -116,35 +150,59 @@ fn with_sets(mut args: Vec<String>, sets: &[String]) -> Vec<String> {
     args
 }
 
+fn lookup(data: &DataFiles, owner: &str, name: &str) -> Result<Made, ExpandError> {
+    data.get(name)
+        .cloned()
+        .ok_or_else(|| ExpandError(format!("{owner}: unknown dataset `{name}`")))
+}
+
 /// All jobs of a study, in dependency order.
 pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
     let root = PathBuf::from(&cfg.runs_dir);
-    let mut jobs = Vec::new();
-    let p = |x: &Path| x.display().to_string();
+    let (mut jobs, demos) = demo_jobs(cfg, &root);
+    let (data_jobs, mut data) = dataset_jobs(cfg, &root, &demos)?;
+    jobs.extend(data_jobs);
+    jobs.extend(mix_jobs(cfg, &root, &mut data)?);
+    let (model_jobs, models) = model_jobs(cfg, &root, &data)?;
+    jobs.extend(model_jobs);
+    let (policy_jobs, policies) = policy_jobs(cfg, &root, &data, &models)?;
+    jobs.extend(policy_jobs);
+    let evals = eval_jobs(cfg, &root, &data, &models, &policies)?;
+    let report_deps: Vec<String> = if evals.is_empty() {
+        jobs.iter().map(|j| j.id.clone()).collect()
+    } else {
+        evals.iter().map(|j| j.id.clone()).collect()
+    };
+    jobs.extend(evals);
+    jobs.push(report_job(&root, report_deps));
+    Ok(jobs)
+}
 
-    // Demonstrators.
-    let mut demo_dirs: BTreeMap<(String, u64), (String, PathBuf)> = BTreeMap::new();
+/// One `train-demo` run per demonstrator × seed.
+pub fn demo_jobs(cfg: &StudyConfig, root: &Path) -> (Vec<Job>, DemoRuns) {
+    let mut jobs = Vec::new();
+    let mut runs = DemoRuns::new();
     for d in &cfg.demonstrators {
+        let snaps = d
+            .snapshots
+            .iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join(",");
         for &seed in &d.seeds {
             let dir = root.join(format!("demo-{}-s{seed}", d.name));
             let id = format!("demo/{}-s{seed}", d.name);
-            let snaps = d
-                .snapshots
-                .iter()
-                .map(|x| x.to_string())
-                .collect::<Vec<_>>()
-                .join(",");
             let args = with_sets(
                 vec![
                     s("train-demo"),
                     s("--out"),
                     p(&dir),
                     s("--flavour"),
-                    d.flavour.clone(),
+                    cli_value(&d.flavour),
                     s("--steps"),
                     s(d.steps),
                     s("--snapshots"),
-                    snaps,
+                    snaps.clone(),
                     s("--seed"),
                     s(seed),
                 ],
@@ -165,48 +223,67 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
                 deps: vec![],
                 output: Output::RunDir(dir.clone()),
             });
-            demo_dirs.insert((d.name.clone(), seed), (id, dir));
+            runs.insert((d.name.clone(), seed), Made { id, path: dir });
         }
     }
+    (jobs, runs)
+}
 
-    // Datasets and mixes.
-    let mut data_files: BTreeMap<String, (String, PathBuf)> = BTreeMap::new();
+/// The `--policy` argument of a dataset and the demonstrator job it needs (none for `random`).
+fn collect_policy(
+    cfg: &StudyConfig,
+    ds: &DatasetSpec,
+    demos: &DemoRuns,
+) -> Result<(String, Vec<String>), ExpandError> {
+    if ds.policy == "random" {
+        return Ok((s("random"), vec![]));
+    }
+    let (name, step) = ds.policy.split_once('@').ok_or_else(|| {
+        ExpandError(format!(
+            "dataset {}: policy `{}` is neither `random` nor NAME@STEP",
+            ds.name, ds.policy
+        ))
+    })?;
+    let demo = demos
+        .get(&(name.to_string(), ds.demo_seed))
+        .ok_or_else(|| {
+            ExpandError(format!(
+                "dataset {}: no demonstrator `{name}` with seed {}",
+                ds.name, ds.demo_seed
+            ))
+        })?;
+    let d = cfg
+        .demonstrators
+        .iter()
+        .find(|d| d.name == name)
+        .expect("found above");
+    let st: u64 = step
+        .parse()
+        .map_err(|_| ExpandError(format!("dataset {}: bad snapshot step `{step}`", ds.name)))?;
+    if !d.snapshots.contains(&st) {
+        return Err(ExpandError(format!(
+            "dataset {}: demonstrator `{name}` has no snapshot at {st} (it has {:?})",
+            ds.name, d.snapshots
+        )));
+    }
+    Ok((
+        p(&demo.path.join("snapshots").join(step)),
+        vec![demo.id.clone()],
+    ))
+}
+
+/// One `collect` per dataset.
+pub fn dataset_jobs(
+    cfg: &StudyConfig,
+    root: &Path,
+    demos: &DemoRuns,
+) -> Result<(Vec<Job>, DataFiles), ExpandError> {
+    let mut jobs = Vec::new();
+    let mut files = DataFiles::new();
     for ds in &cfg.datasets {
         let file = root.join("data").join(format!("{}.h5", ds.name));
         let id = format!("data/{}", ds.name);
-        let (policy, deps) = if ds.policy == "random" {
-            (s("random"), vec![])
-        } else {
-            let (name, step) = ds.policy.split_once('@').ok_or_else(|| {
-                ExpandError(format!(
-                    "dataset {}: policy `{}` is neither `random` nor NAME@STEP",
-                    ds.name, ds.policy
-                ))
-            })?;
-            let (did, dir) = demo_dirs
-                .get(&(name.to_string(), ds.demo_seed))
-                .ok_or_else(|| {
-                    ExpandError(format!(
-                        "dataset {}: no demonstrator `{name}` with seed {}",
-                        ds.name, ds.demo_seed
-                    ))
-                })?;
-            let d = cfg
-                .demonstrators
-                .iter()
-                .find(|d| d.name == name)
-                .expect("found above");
-            let st: u64 = step.parse().map_err(|_| {
-                ExpandError(format!("dataset {}: bad snapshot step `{step}`", ds.name))
-            })?;
-            if !d.snapshots.contains(&st) {
-                return Err(ExpandError(format!(
-                    "dataset {}: demonstrator `{name}` has no snapshot at {st} (it has {:?})",
-                    ds.name, d.snapshots
-                )));
-            }
-            (p(&dir.join("snapshots").join(step)), vec![did.clone()])
-        };
+        let (policy, deps) = collect_policy(cfg, ds, demos)?;
         let args = vec![
             s("collect"),
             s("--policy"),
@@ -222,7 +299,7 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
             s("--out"),
             p(&file),
         ];
-        if data_files.contains_key(&ds.name) {
+        if files.contains_key(&ds.name) {
             return Err(ExpandError(format!(
                 "dataset name `{}` is used twice",
                 ds.name
@@ -236,8 +313,18 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
             deps,
             output: Output::File(file.clone()),
         });
-        data_files.insert(ds.name.clone(), (id, file));
+        files.insert(ds.name.clone(), Made { id, path: file });
     }
+    Ok((jobs, files))
+}
+
+/// One `data combine` per mix. Each mix joins `data`, so a later mix may use an earlier one.
+pub fn mix_jobs(
+    cfg: &StudyConfig,
+    root: &Path,
+    data: &mut DataFiles,
+) -> Result<Vec<Job>, ExpandError> {
+    let mut jobs = Vec::new();
     for m in &cfg.mixes {
         let file = root.join("data").join(format!("{}.h5", m.name));
         let id = format!("mix/{}", m.name);
@@ -252,14 +339,14 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
         let mut deps = Vec::new();
         for part in &m.parts {
             let (name, opts) = part.split_once(':').unwrap_or((part, ""));
-            let (did, f) = data_files
+            let part_file = data
                 .get(name)
                 .ok_or_else(|| ExpandError(format!("mix {}: unknown dataset `{name}`", m.name)))?;
-            deps.push(did.clone());
+            deps.push(part_file.id.clone());
             args.push(if opts.is_empty() {
-                p(f)
+                p(&part_file.path)
             } else {
-                format!("{}:{opts}", p(f))
+                format!("{}:{opts}", p(&part_file.path))
             });
         }
         jobs.push(Job {
@@ -270,33 +357,36 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
             deps,
             output: Output::File(file.clone()),
         });
-        data_files.insert(m.name.clone(), (id, file));
+        data.insert(m.name.clone(), Made { id, path: file });
     }
-    let data = |owner: &str, name: &str| {
-        data_files
-            .get(name)
-            .cloned()
-            .ok_or_else(|| ExpandError(format!("{owner}: unknown dataset `{name}`")))
-    };
+    Ok(jobs)
+}
 
-    // Models.
-    let mut model_runs: BTreeMap<String, Vec<(f64, u64, String, PathBuf)>> = BTreeMap::new();
+/// One `train-model` per model group × β × seed.
+pub fn model_jobs(
+    cfg: &StudyConfig,
+    root: &Path,
+    data: &DataFiles,
+) -> Result<(Vec<Job>, ModelRuns), ExpandError> {
+    let mut jobs = Vec::new();
+    let mut runs = ModelRuns::new();
     for m in &cfg.models {
+        let objective = cli_value(&m.objective);
         for &beta in &m.betas {
             for &seed in &m.seeds {
-                let dir = root.join(format!("model-{}-{}-b{beta}-s{seed}", m.name, m.objective));
-                let id = format!("model/{}-{}-b{beta}-s{seed}", m.name, m.objective);
+                let dir = root.join(format!("model-{}-{objective}-b{beta}-s{seed}", m.name));
+                let id = format!("model/{}-{objective}-b{beta}-s{seed}", m.name);
                 let mut args = vec![s("train-model")];
                 let mut deps = Vec::new();
                 for d in &m.data {
-                    let (did, f) = data(&format!("model {}", m.name), d)?;
+                    let input = lookup(data, &format!("model {}", m.name), d)?;
                     args.push(s("--data"));
-                    args.push(p(&f));
-                    deps.push(did);
+                    args.push(p(&input.path));
+                    deps.push(input.id);
                 }
                 args.extend([
                     s("--objective"),
-                    m.objective.clone(),
+                    objective.clone(),
                     s("--beta"),
                     s(beta),
                     s("--rex-epochs-multiplier"),
@@ -315,57 +405,68 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
                     deps,
                     output: Output::RunDir(dir.clone()),
                 });
-                model_runs
-                    .entry(m.name.clone())
-                    .or_default()
-                    .push((beta, seed, id, dir));
+                runs.entry(m.name.clone()).or_default().push(ModelRun {
+                    beta,
+                    seed,
+                    made: Made { id, path: dir },
+                });
             }
         }
     }
+    Ok((jobs, runs))
+}
 
-    // Policies: policy seed k is paired with model seed k (cycling when fewer model seeds).
-    let mut policy_dirs = Vec::new();
+/// One `train-policy` per policy entry × start set × λ × h × β × seed. Policy seed k is paired
+/// with model seed k of that β (cycling when there are fewer model seeds), so the grid does not
+/// multiply by the model seeds.
+pub fn policy_jobs(
+    cfg: &StudyConfig,
+    root: &Path,
+    data: &DataFiles,
+    models: &ModelRuns,
+) -> Result<(Vec<Job>, Vec<Made>), ExpandError> {
+    let mut jobs = Vec::new();
+    let mut runs = Vec::new();
     for pol in &cfg.policies {
-        let models = model_runs.get(&pol.model).ok_or_else(|| {
+        let group = models.get(&pol.model).ok_or_else(|| {
             ExpandError(format!(
                 "policy {}: unknown model group `{}`",
                 pol.name, pol.model
             ))
         })?;
-        let (real_id, real) = data(&format!("policy {}", pol.name), &pol.data)?;
+        let owner = format!("policy {}", pol.name);
+        let real = lookup(data, &owner, &pol.data)?;
         let starts: Vec<String> = if pol.start_data.is_empty() {
             vec![pol.data.clone()]
         } else {
             pol.start_data.clone()
         };
-        let mut betas: Vec<f64> = models.iter().map(|m| m.0).collect();
+        let mut betas: Vec<f64> = group.iter().map(|m| m.beta).collect();
         betas.dedup();
         for start in &starts {
-            let (start_id, start_file) = data(&format!("policy {}", pol.name), start)?;
+            let start_file = lookup(data, &owner, start)?;
             for &lambda in &pol.lambdas {
                 for &h in &pol.horizons {
                     for &beta in &betas {
-                        let seeds_of_beta: Vec<&(f64, u64, String, PathBuf)> =
-                            models.iter().filter(|m| m.0 == beta).collect();
+                        let of_beta: Vec<&ModelRun> =
+                            group.iter().filter(|m| m.beta == beta).collect();
                         for (k, &seed) in pol.seeds.iter().enumerate() {
-                            let (_, mseed, mid, mdir) = seeds_of_beta[k % seeds_of_beta.len()];
-                            let dir = root.join(format!(
-                                "policy-{}-{start}-l{lambda}-h{h}-b{beta}-ms{mseed}-s{seed}",
-                                pol.name
-                            ));
-                            let id = format!(
-                                "policy/{}-{start}-l{lambda}-h{h}-b{beta}-ms{mseed}-s{seed}",
-                                pol.name
+                            let model = of_beta[k % of_beta.len()];
+                            let name = format!(
+                                "{}-{start}-l{lambda}-h{h}-b{beta}-ms{}-s{seed}",
+                                pol.name, model.seed
                             );
+                            let dir = root.join(format!("policy-{name}"));
+                            let id = format!("policy/{name}");
                             let args = with_sets(
                                 vec![
                                     s("train-policy"),
                                     s("--model"),
-                                    p(mdir),
+                                    p(&model.made.path),
                                     s("--data"),
-                                    p(&real),
+                                    p(&real.path),
                                     s("--start-data"),
-                                    p(&start_file),
+                                    p(&start_file.path),
                                     s("--lambda"),
                                     s(lambda),
                                     s("--horizon"),
@@ -386,39 +487,49 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
                                 s("--steps"),
                                 s(pol.steps),
                             ];
-                            let mut deps = vec![mid.clone(), real_id.clone()];
-                            if start_id != real_id {
-                                deps.push(start_id.clone());
+                            let mut deps = vec![model.made.id.clone(), real.id.clone()];
+                            if start_file.id != real.id {
+                                deps.push(start_file.id.clone());
                             }
                             jobs.push(Job {
-                                id,
+                                id: id.clone(),
                                 stage: Stage::Policy,
                                 args,
                                 resume_args: Some(resume),
                                 deps,
                                 output: Output::RunDir(dir.clone()),
                             });
-                            policy_dirs.push(dir);
+                            runs.push(Made { id, path: dir });
                         }
                     }
                 }
             }
         }
     }
+    Ok((jobs, runs))
+}
 
-    // Evaluation and report.
-    let all_models: Vec<&(f64, u64, String, PathBuf)> = model_runs.values().flatten().collect();
-    let mut eval_ids = Vec::new();
+/// `eval models` (when there are evaluation sets and models) and `eval policies` (when
+/// `policy_episodes` > 0 and there are policies).
+pub fn eval_jobs(
+    cfg: &StudyConfig,
+    root: &Path,
+    data: &DataFiles,
+    models: &ModelRuns,
+    policies: &[Made],
+) -> Result<Vec<Job>, ExpandError> {
+    let mut jobs = Vec::new();
+    let all_models: Vec<&Made> = models.values().flatten().map(|m| &m.made).collect();
     if !cfg.eval.model_sets.is_empty() && !all_models.is_empty() {
         let dir = root.join("eval-models");
         let mut args = vec![s("eval"), s("models"), s("--models")];
-        args.extend(all_models.iter().map(|m| p(&m.3)));
+        args.extend(all_models.iter().map(|m| p(&m.path)));
         args.push(s("--datasets"));
-        let mut deps: Vec<String> = all_models.iter().map(|m| m.2.clone()).collect();
+        let mut deps: Vec<String> = all_models.iter().map(|m| m.id.clone()).collect();
         for name in &cfg.eval.model_sets {
-            let (did, f) = data("eval.model_sets", name)?;
-            args.push(p(&f));
-            deps.push(did);
+            let set = lookup(data, "eval.model_sets", name)?;
+            args.push(p(&set.path));
+            deps.push(set.id);
         }
         args.extend([s("--out"), p(&dir)]);
         jobs.push(Job {
@@ -429,48 +540,113 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
             deps,
             output: Output::RunDir(dir),
         });
-        eval_ids.push("eval/models".to_string());
     }
-    if cfg.eval.policy_episodes > 0 && !policy_dirs.is_empty() {
+    if cfg.eval.policy_episodes > 0 && !policies.is_empty() {
         let dir = root.join("eval-policies");
         let mut args = vec![s("eval"), s("policies"), s("--policies")];
-        args.extend(policy_dirs.iter().map(|d| p(d)));
+        args.extend(policies.iter().map(|r| p(&r.path)));
         args.push(s("--models"));
-        args.extend(all_models.iter().map(|m| p(&m.3)));
+        args.extend(all_models.iter().map(|m| p(&m.path)));
         args.extend([
             s("--episodes"),
             s(cfg.eval.policy_episodes),
             s("--out"),
             p(&dir),
         ]);
-        let deps = jobs
-            .iter()
-            .filter(|j| j.stage == Stage::Policy)
-            .map(|j| j.id.clone())
-            .collect();
         jobs.push(Job {
             id: "eval/policies".into(),
             stage: Stage::Eval,
             args,
             resume_args: None,
-            deps,
+            deps: policies.iter().map(|r| r.id.clone()).collect(),
             output: Output::RunDir(dir),
         });
-        eval_ids.push("eval/policies".to_string());
     }
-    let report_deps: Vec<String> = if eval_ids.is_empty() {
-        jobs.iter().map(|j| j.id.clone()).collect()
-    } else {
-        eval_ids
-    };
-    let report_dir = root.join("report");
-    jobs.push(Job {
+    Ok(jobs)
+}
+
+/// The report over everything under `root`; `deps` are the evaluation jobs, or every job when
+/// nothing is evaluated.
+pub fn report_job(root: &Path, deps: Vec<String>) -> Job {
+    let dir = root.join("report");
+    Job {
         id: "report".into(),
         stage: Stage::Report,
-        args: vec![s("report"), p(&root), s("--out"), p(&report_dir)],
+        args: vec![s("report"), p(root), s("--out"), p(&dir)],
         resume_args: None,
-        deps: report_deps,
-        output: Output::File(report_dir.join("report.md")),
-    });
-    Ok(jobs)
+        deps,
+        output: Output::File(dir.join("report.md")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::Objective;
+    use crate::policy::sac::Flavour;
+
+    fn ci() -> StudyConfig {
+        crate::config::parse(include_str!("../../configs/ci.toml"), "ci.toml").unwrap()
+    }
+
+    fn arg_after<'a>(j: &'a Job, flag: &str) -> &'a str {
+        let i = j.args.iter().position(|a| a == flag).unwrap();
+        &j.args[i + 1]
+    }
+
+    #[test]
+    fn flavour_and_objective_become_their_cli_names() {
+        let mut cfg = ci();
+        cfg.demonstrators[0].flavour = Flavour::Delayed;
+        cfg.models[0].objective = Objective::Groupdro;
+        let (demos, _) = demo_jobs(&cfg, Path::new("r"));
+        assert_eq!(arg_after(&demos[0], "--flavour"), "delayed");
+        let jobs = expand(&cfg).unwrap();
+        let model = jobs.iter().find(|j| j.stage == Stage::Model).unwrap();
+        assert_eq!(model.id, "model/mix-groupdro-b0-s0");
+        assert_eq!(arg_after(model, "--objective"), "groupdro");
+    }
+
+    #[test]
+    fn policy_seed_k_uses_model_seed_k_cycling() {
+        let mut cfg = ci();
+        cfg.models[0].betas = vec![0.0];
+        cfg.models[0].seeds = vec![3, 4];
+        cfg.policies[0].start_data.clear();
+        cfg.policies[0].seeds = vec![0, 1, 2];
+        let root = Path::new("r");
+        let (_, demos) = demo_jobs(&cfg, root);
+        let (_, mut data) = dataset_jobs(&cfg, root, &demos).unwrap();
+        mix_jobs(&cfg, root, &mut data).unwrap();
+        let (_, models) = model_jobs(&cfg, root, &data).unwrap();
+        let (jobs, runs) = policy_jobs(&cfg, root, &data, &models).unwrap();
+        let ids: Vec<&str> = jobs.iter().map(|j| j.id.as_str()).collect();
+        assert_eq!(
+            ids,
+            [
+                "policy/mix-mix-l1-h2-b0-ms3-s0",
+                "policy/mix-mix-l1-h2-b0-ms4-s1",
+                "policy/mix-mix-l1-h2-b0-ms3-s2",
+            ]
+        );
+        assert_eq!(jobs[2].deps, ["model/mix-vrex-b0-s3", "mix/mix"]);
+        assert_eq!(runs.len(), 3);
+    }
+
+    #[test]
+    fn without_evaluation_the_report_waits_for_every_job() {
+        let mut cfg = ci();
+        cfg.eval.model_sets.clear();
+        cfg.eval.policy_episodes = 0;
+        let jobs = expand(&cfg).unwrap();
+        let (report, rest) = jobs.split_last().unwrap();
+        assert!(rest.iter().all(|j| j.stage != Stage::Eval));
+        let all: Vec<String> = rest.iter().map(|j| j.id.clone()).collect();
+        assert_eq!(report.deps, all);
+        let with_eval = expand(&ci()).unwrap();
+        assert_eq!(
+            with_eval.last().unwrap().deps,
+            ["eval/models", "eval/policies"]
+        );
+    }
 }

@@ -48,6 +48,8 @@ pub fn run_jobs(
     let mut init = Vec::with_capacity(jobs.len());
     for j in jobs {
         let other_stage = only.is_some_and(|s| s != j.stage);
+        // An existing report.md says nothing about whether the runs it summarises changed since,
+        // so the report is always rebuilt.
         let done = j.stage != Stage::Report && j.state() == JobState::Done;
         init.push(if other_stage || done {
             St::Skipped
@@ -109,7 +111,7 @@ pub fn run_jobs(
                                 bar.set_message(running_msg(&st));
                                 break Some(i);
                             }
-                            if !st.iter().any(|s| *s == St::Pending) {
+                            if !st.contains(&St::Pending) {
                                 break None;
                             }
                             st = cv.wait(st).unwrap();

@@ -1,6 +1,7 @@
 //! `--emit slurm`: one sbatch job-array script per stage, chained with
-//! `--dependency=afterok`; array task i runs line i of the stage's job list, which is exactly
-//! the command the local runner would run.
+//! `--dependency=afterok`; array task i runs line i of the stage's job list, which is the command
+//! line the local runner starts that job with (a Slurm task always starts it fresh: only the
+//! local runner switches an interrupted run to its `--resume` form).
 use std::path::Path;
 
 use super::config::StudyConfig;
@@ -29,7 +30,7 @@ pub fn job_line(j: &Job) -> String {
 }
 
 /// Writes `STAGE.jobs`, `STAGE.sbatch` for each stage with jobs, and `submit.sh`. Returns the
-/// stages written, in order.
+/// stages written, in order, with their job counts.
 pub fn emit(
     cfg: &StudyConfig,
     jobs: &[Job],
