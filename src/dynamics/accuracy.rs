@@ -6,7 +6,7 @@
 use super::GaussianEnsemble;
 use crate::data::Dataset;
 
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+pub const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// (MSE, log-likelihood, mean variance) of `model` on `ds`, in chunks to bound memory.
 pub fn score(model: &GaussianEnsemble, ds: &Dataset) -> (f64, f64, f64) {

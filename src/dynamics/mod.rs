@@ -4,6 +4,7 @@
 pub mod accuracy;
 pub mod bench;
 pub mod ensemble;
+pub mod model_env;
 pub mod normalizer;
 pub mod objective;
 pub mod select_beta;
@@ -11,5 +12,6 @@ pub mod train_run;
 pub mod trainer;
 
 pub use ensemble::{EnsembleConfig, GaussianEnsemble, ModelStep, load_model, select_elites};
+pub use model_env::{ModelEnv, ModelTransitions};
 pub use objective::{Objective, RexConfig};
 pub use trainer::{DynTrainConfig, ModelConfig, TrainData, TrainSummary, train_ensemble};

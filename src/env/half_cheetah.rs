@@ -31,6 +31,24 @@ pub fn d4rl_score(ret: f64) -> f64 {
     100.0 * (ret - D4RL_RANDOM_SCORE) / (D4RL_EXPERT_SCORE - D4RL_RANDOM_SCORE)
 }
 
+/// Stream of the initial states of evaluation episodes: episode i of seed s starts from
+/// `Rng::derive(s, RESET_STREAM, i)`, in the real env and in learned models alike, so real and
+/// model returns of one policy start from the same states.
+pub const RESET_STREAM: u64 = 0xE7A1;
+
+/// HalfCheetah's reward of a transition given only observations: forward velocity of the next
+/// state (obs[8] is rootx's velocity) − 0.1·Σa². How a learned model's transitions are scored
+/// with the true reward.
+pub fn reward_from_obs(next_obs: &[f32], act: &[f32]) -> f64 {
+    let ctrl: f64 = act.iter().map(|&a| (a as f64).powi(2)).sum();
+    next_obs[8] as f64 - CTRL_COST_WEIGHT * ctrl
+}
+
+/// HalfCheetah never terminates (MOPO's static termination function for it).
+pub fn never_terminates(_obs: &[f32], _act: &[f32], _next_obs: &[f32]) -> bool {
+    false
+}
+
 pub type Obs = [f64; OBS_DIM];
 pub type Action = [f64; ACT_DIM];
 
@@ -163,9 +181,16 @@ impl HalfCheetah {
         self.data.qvel()
     }
 
-    /// Steps taken since the last reset.
-    pub fn elapsed_steps(&self) -> usize {
-        self.elapsed
+    /// Puts the simulator in the state an observation describes. HalfCheetah's dynamics do not
+    /// depend on rootx, which the observation leaves out, so it is set to 0:
+    /// qpos = [0, obs[0..8]], qvel = obs[8..17].
+    pub fn set_state_from_obs(&mut self, obs: &[f32]) {
+        let mut qpos = [0.0f64; NQ];
+        for j in 0..NQ - 1 {
+            qpos[j + 1] = obs[j] as f64;
+        }
+        let qvel: Vec<f64> = obs[NQ - 1..].iter().map(|&x| x as f64).collect();
+        self.set_state(&qpos, &qvel);
     }
 
     pub fn obs(&self) -> Obs {

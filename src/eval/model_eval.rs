@@ -243,6 +243,7 @@ mod tests {
     use super::*;
     use crate::data::{Metadata, dataset::Row};
     use crate::dynamics::EnsembleConfig;
+    use crate::dynamics::accuracy::HALF_LOG_2PI;
     use crate::rng::Rng;
 
     #[test]

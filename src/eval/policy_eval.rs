@@ -23,15 +23,16 @@ use crate::policy::evaluate::evaluate;
 use crate::policy::snapshot::PolicySnapshot;
 use crate::run::{POLICY_FILE, PolicyInputs, RunInfo, run_name};
 
-use crate::dynamics::GaussianEnsemble;
-use crate::env::half_cheetah::CTRL_COST_WEIGHT;
+use crate::dynamics::{GaussianEnsemble, ModelEnv};
 use crate::env::mujoco::Model;
-use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
+use crate::env::{HalfCheetah, OBS_DIM};
 use crate::policy::actor::Actor;
 use crate::policy::evaluate::EvalResult;
 use crate::rng::Rng;
 
-const START_STREAM: u64 = 0xE7A1;
+use crate::env::half_cheetah::RESET_STREAM as START_STREAM;
+/// Stream of the model's sampling noise in evaluation episodes.
+const MODEL_STEP_STREAM: u64 = 0x40DE1;
 
 /// Bound on every state component of a model rollout.
 pub const STATE_BOUND: f32 = 100.0;
@@ -64,12 +65,13 @@ pub fn model_returns_counted(
         let o = env.reset_with(&mut Rng::derive(seed, START_STREAM, i as u64));
         obs.extend(o.iter().map(|&x| x as f32));
     }
-    let mut rng = Rng::derive(seed, 0x40DE1, 0);
+    let mut rng = Rng::derive(seed, MODEL_STEP_STREAM, 0);
+    let menv = ModelEnv::half_cheetah(model);
     let (mut learned, mut truth) = (vec![0.0f64; episodes], vec![0.0f64; episodes]);
     let mut alive = vec![true; episodes];
     for _ in 0..steps {
         let act = actor.act_deterministic_batch(&obs, episodes);
-        let s = model.step(&obs, &act, episodes, &mut rng);
+        let s = menv.step(&obs, &act, episodes, &mut rng);
         for i in 0..episodes {
             if !alive[i] {
                 continue;
@@ -82,11 +84,7 @@ pub fn model_returns_counted(
                 continue;
             }
             learned[i] += s.reward[i] as f64;
-            let ctrl: f64 = act[i * ACT_DIM..(i + 1) * ACT_DIM]
-                .iter()
-                .map(|&a| (a as f64).powi(2))
-                .sum();
-            truth[i] += next[8] as f64 - CTRL_COST_WEIGHT * ctrl;
+            truth[i] += s.true_reward[i];
         }
         // Ended episodes keep stepping from a clamped state so the batch stays finite.
         obs = s

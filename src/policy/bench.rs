@@ -93,7 +93,14 @@ pub fn bench_mopo_epoch(
         .collect();
     let t0 = Instant::now();
     let _ = rollout(
-        &mut sac, &model, starts, horizon, 1.0, &mut buf, &mut rng, 0,
+        &mut sac,
+        &crate::dynamics::ModelEnv::half_cheetah(&model),
+        starts,
+        horizon,
+        1.0,
+        &mut buf,
+        &mut rng,
+        0,
     );
     let rollout_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();

@@ -8,7 +8,7 @@ use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
 use crate::rng::Rng;
 
-const EVAL_STREAM: u64 = 0xE7A1;
+use crate::env::half_cheetah::RESET_STREAM as EVAL_STREAM;
 
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EvalResult {

@@ -15,9 +15,9 @@ use super::evaluate::{EvalResult, evaluate};
 use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
 use crate::data::Dataset;
-use crate::dynamics::GaussianEnsemble;
+use crate::dynamics::{GaussianEnsemble, ModelEnv};
 use crate::env::mujoco::Model;
-use crate::env::{ACT_DIM, HalfCheetah, NQ, OBS_DIM};
+use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::rng::Rng;
 
@@ -235,34 +235,44 @@ pub struct RolloutStats {
     pub transitions: usize,
 }
 
-/// Rolls `starts` (`[B, obs]`) `horizon` steps through the model with the policy; pushes
+/// A model transition kept for the penalty-vs-error analysis.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelSample {
+    pub obs: Vec<f32>,
+    pub act: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    /// The model's reward (unpenalised).
+    pub reward: f32,
+    pub penalty: f32,
+}
+
+/// Rolls `starts` (`[B, obs]`) `horizon` steps through the model env with the policy; pushes
 /// penalised transitions into `buffer`. Returns the statistics and, for error analysis, up to
-/// `keep` (obs, action, next_obs, reward, penalty) rows.
-#[allow(clippy::type_complexity)]
+/// `keep` transitions.
+#[allow(clippy::too_many_arguments)] // one rollout phase's inputs; a struct would only rename them
 pub fn rollout(
     sac: &mut Sac,
-    model: &GaussianEnsemble,
+    env: &ModelEnv,
     starts: Vec<f32>,
     horizon: usize,
     lambda: f32,
     buffer: &mut Replay,
     rng: &mut Rng,
     keep: usize,
-) -> (RolloutStats, Vec<(Vec<f32>, Vec<f32>, Vec<f32>, f32, f32)>) {
+) -> (RolloutStats, Vec<ModelSample>) {
     let mut obs = starts;
     let n = obs.len() / OBS_DIM;
     let mut st = RolloutStats::default();
     let mut kept = Vec::new();
     for _ in 0..horizon {
         let act = sac.sample_actions(&obs, n, rng);
-        let step = model.step(&obs, &act, n, rng);
+        let step = env.step(&obs, &act, n, rng);
         for i in 0..n {
             let o = &obs[i * OBS_DIM..(i + 1) * OBS_DIM];
             let a = &act[i * ACT_DIM..(i + 1) * ACT_DIM];
             let no = &step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM];
             let r = step.reward[i] - lambda * step.penalty[i];
-            // HalfCheetah never terminates (MOPO's static termination function).
-            buffer.push(o, a, r, no, false);
+            buffer.push(o, a, r, no, step.terminal[i]);
             st.reward_mean += step.reward[i] as f64;
             st.penalty_mean += step.penalty[i] as f64;
             st.penalised_mean += r as f64;
@@ -272,13 +282,13 @@ pub fn rollout(
             let take = (keep - kept.len()).min(n);
             let off = rng.below(n - take + 1);
             for i in off..off + take {
-                kept.push((
-                    obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
-                    act[i * ACT_DIM..(i + 1) * ACT_DIM].to_vec(),
-                    step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
-                    step.reward[i],
-                    step.penalty[i],
-                ));
+                kept.push(ModelSample {
+                    obs: obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                    act: act[i * ACT_DIM..(i + 1) * ACT_DIM].to_vec(),
+                    next_obs: step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                    reward: step.reward[i],
+                    penalty: step.penalty[i],
+                });
             }
         }
         st.transitions += n;
@@ -291,34 +301,25 @@ pub fn rollout(
     (st, kept)
 }
 
-/// True one-step error of model transitions: put the simulator in the transition's state
-/// (rootx does not enter the dynamics, so it is set to 0), step the action, compare.
-pub fn true_errors(
-    env: &mut HalfCheetah,
-    rows: &[(Vec<f32>, Vec<f32>, Vec<f32>, f32, f32)],
-    epoch: u64,
-) -> Vec<ErrorSample> {
+/// True one-step error of model transitions: put the simulator in the transition's state,
+/// step the action, compare.
+pub fn true_errors(env: &mut HalfCheetah, rows: &[ModelSample], epoch: u64) -> Vec<ErrorSample> {
     let mut out = Vec::with_capacity(rows.len());
-    let mut qpos = [0.0f64; NQ];
-    for (o, a, next, r, pen) in rows {
-        for j in 0..NQ - 1 {
-            qpos[j + 1] = o[j] as f64;
-        }
-        let qvel: Vec<f64> = o[NQ - 1..].iter().map(|&x| x as f64).collect();
-        env.set_state(&qpos, &qvel);
-        let act: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+    for row in rows {
+        env.set_state_from_obs(&row.obs);
+        let act: Vec<f64> = row.act.iter().map(|&x| x as f64).collect();
         let s = env.step(&act);
         let se: f64 = s
             .obs
             .iter()
-            .zip(next)
+            .zip(&row.next_obs)
             .map(|(t, m)| (t - *m as f64).powi(2))
             .sum();
         out.push(ErrorSample {
             epoch,
-            penalty: *pen,
+            penalty: row.penalty,
             obs_rmse: (se / OBS_DIM as f64).sqrt(),
-            reward_error: (s.reward - *r as f64).abs(),
+            reward_error: (s.reward - row.reward as f64).abs(),
         });
     }
     out
@@ -350,7 +351,7 @@ pub fn train_mopo(
         }
         let (rs, kept) = rollout(
             &mut state.sac,
-            model,
+            &ModelEnv::half_cheetah(model),
             starts,
             mc.horizon,
             mc.lambda,
@@ -464,7 +465,7 @@ mod tests {
         let mut rng = Rng::new(3);
         let (st, kept) = rollout(
             &mut sac,
-            &model,
+            &ModelEnv::half_cheetah(&model),
             starts.clone(),
             3,
             2.0,
@@ -481,7 +482,7 @@ mod tests {
         let mut buf0 = Replay::new(OBS_DIM, ACT_DIM, 1000);
         let (st0, _) = rollout(
             &mut sac,
-            &model,
+            &ModelEnv::half_cheetah(&model),
             starts,
             1,
             0.0,
@@ -598,7 +599,14 @@ mod tests {
         probe.set_state(&qpos, &o[8..].iter().map(|&x| x as f64).collect::<Vec<_>>());
         let s = probe.step(&a.iter().map(|&x| x as f64).collect::<Vec<_>>());
         let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
-        let e = true_errors(&mut env, &[(o, a, next, s.reward as f32, 0.5)], 1);
+        let sample = ModelSample {
+            obs: o,
+            act: a,
+            next_obs: next,
+            reward: s.reward as f32,
+            penalty: 0.5,
+        };
+        let e = true_errors(&mut env, &[sample], 1);
         assert!(
             e[0].obs_rmse < 1e-5 && e[0].reward_error < 1e-4,
             "{:?}",
