@@ -167,15 +167,9 @@ fn write_metadata(path: &Path, f: &hdf5::File, m: &Metadata) -> Result<(), DataE
 
 /// Reads and validates a dataset file (ours or D4RL's).
 pub fn read(path: &Path) -> Result<Dataset, DataError> {
-    if !path.exists() {
-        return Err(DataError::File {
-            file: path.to_path_buf(),
-            problem: "no such file".into(),
-        });
-    }
-    let f = crate::io::h5::open(path).map_err(|e| DataError::File {
+    let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
         file: path.to_path_buf(),
-        problem: format!("not a readable HDF5 file ({e})"),
+        problem,
     })?;
     let rewards = read_floats(path, &f, "rewards", None)?;
     let n = rewards.len();

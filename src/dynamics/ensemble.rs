@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use super::normalizer::Normalizer;
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
-use crate::nn::{Activation, Cache, EnsembleMlp};
+use crate::nn::{Activation, Cache, EnsembleMlp, softplus};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,17 +44,6 @@ impl Default for EnsembleConfig {
 
 /// Rows per inference chunk (activations of one chunk stay in cache).
 pub const PREDICT_CHUNK: usize = 512;
-
-#[inline]
-pub fn softplus(x: f32) -> f32 {
-    if x > 20.0 {
-        x
-    } else if x < -20.0 {
-        x.exp()
-    } else {
-        x.exp().ln_1p()
-    }
-}
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {

@@ -37,7 +37,17 @@ const MODEL_STEP_STREAM: u64 = 0x40DE1;
 /// Bound on every state component of a model rollout.
 pub const STATE_BOUND: f32 = 100.0;
 
-/// Returns (learned-reward returns, true-reward returns) of `episodes` model episodes.
+/// Returns of `episodes` model episodes.
+#[derive(Clone, Debug)]
+pub struct ModelReturns {
+    /// With the model's learned reward.
+    pub learned: EvalResult,
+    /// With the true reward of the predicted transitions.
+    pub truth: EvalResult,
+    /// Episodes that ended early because the model blew up.
+    pub ended: usize,
+}
+
 pub fn model_returns(
     actor: &Actor,
     model: &GaussianEnsemble,
@@ -45,20 +55,7 @@ pub fn model_returns(
     episodes: usize,
     steps: usize,
     seed: u64,
-) -> (EvalResult, EvalResult) {
-    let (l, t, _) = model_returns_counted(actor, model, sim, episodes, steps, seed);
-    (l, t)
-}
-
-/// As [`model_returns`], plus how many episodes ended early because the model blew up.
-pub fn model_returns_counted(
-    actor: &Actor,
-    model: &GaussianEnsemble,
-    sim: &Arc<Model>,
-    episodes: usize,
-    steps: usize,
-    seed: u64,
-) -> (EvalResult, EvalResult, usize) {
+) -> ModelReturns {
     let mut env = HalfCheetah::from_model(sim.clone());
     let mut obs = Vec::with_capacity(episodes * OBS_DIM);
     for i in 0..episodes {
@@ -102,12 +99,11 @@ pub fn model_returns_counted(
             break;
         }
     }
-    let ended = alive.iter().filter(|a| !**a).count();
-    (
-        EvalResult::from_returns(learned),
-        EvalResult::from_returns(truth),
-        ended,
-    )
+    ModelReturns {
+        learned: EvalResult::from_returns(learned),
+        truth: EvalResult::from_returns(truth),
+        ended: alive.iter().filter(|a| !**a).count(),
+    }
 }
 
 // ---- `eval policies`: real, own-model and cross-model returns as tables and a heatmap.
@@ -182,9 +178,12 @@ pub fn eval_policies(
         let (own_l, own_t, ended) = match own_model(p) {
             Some(mp) => {
                 let m = load_model(&mp)?;
-                let (l, t, ended) =
-                    model_returns_counted(&snap.actor, &m, &sim, episodes, steps, seed);
-                (l.mean, t.mean, format!("{ended}/{episodes}"))
+                let r = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);
+                (
+                    r.learned.mean,
+                    r.truth.mean,
+                    format!("{}/{episodes}", r.ended),
+                )
             }
             None => (f64::NAN, f64::NAN, "—".into()),
         };
@@ -202,7 +201,7 @@ pub fn eval_policies(
                 .iter()
                 .map(|(_, m)| {
                     model_returns(&snap.actor, m, &sim, episodes, steps, seed)
-                        .0
+                        .learned
                         .mean
                 })
                 .collect(),

@@ -175,19 +175,30 @@ fn plot_err(name: &str) -> impl Fn(Box<dyn std::error::Error + Send + Sync>) -> 
     }
 }
 
-/// Builds every table and plot into `out` (a fresh directory).
+/// Builds every table and plot into `out` (a fresh directory): one section after another.
 pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     std::fs::create_dir_all(out.join("plots"))?;
     let runs = scan(root);
-    let mut md = String::from("# mopo-rex report\n\n");
-    md.push_str(&format!(
-        "Runs found under `{}`: {}.\n\n",
-        root.display(),
-        runs.len()
-    ));
-    let mut tables = BTreeMap::new();
+    let mut rep = Report {
+        markdown: format!(
+            "# mopo-rex report\n\nRuns found under `{}`: {}.\n\n",
+            root.display(),
+            runs.len()
+        ),
+        tables: BTreeMap::new(),
+    };
+    demonstrators(&runs, out, &mut rep)?;
+    let models = model_training(&runs, &mut rep);
+    model_accuracy(&runs, &models, out, &mut rep)?;
+    policies(&runs, out, &mut rep)?;
+    policy_evaluations(&runs, &mut rep);
+    Ok(rep)
+}
 
-    // Demonstrators.
+/// Demonstrator snapshots' returns by flavour and step, and their learning curves.
+fn demonstrators(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), ReportError> {
+    let md = &mut rep.markdown;
+    let tables = &mut rep.tables;
     let mut demo: BTreeMap<(String, u64), Vec<f64>> = BTreeMap::new();
     let mut curves = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "train-demo") {
@@ -248,7 +259,22 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     }
     tables.insert("demonstrators".to_string(), t);
 
-    // Model training.
+    Ok(())
+}
+
+/// What the model sections know of each train-model run, by run name.
+#[derive(Default)]
+struct ModelIndex {
+    /// (objective, β)
+    beta: BTreeMap<String, (String, f64)>,
+    /// Training data (file stems joined by "+").
+    data: BTreeMap<String, String>,
+}
+
+/// Model training runs grouped by (data, objective, β, k): epochs and elite holdout MSE.
+fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
+    let md = &mut rep.markdown;
+    let tables = &mut rep.tables;
     let mut t = Table::new(&[
         "data",
         "objective",
@@ -261,9 +287,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     ]);
     let mut groups: BTreeMap<(String, String, String, String), Vec<(RunStatus, f64, f64)>> =
         BTreeMap::new();
-    // run name → (objective, β, training data): the risk plane has one line per (data, β).
-    let mut model_beta: BTreeMap<String, (String, f64)> = BTreeMap::new();
-    let mut model_data: BTreeMap<String, String> = BTreeMap::new();
+    let mut index = ModelIndex::default();
     for r in runs.iter().filter(|r| r.info.kind == "train-model") {
         let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
             continue;
@@ -285,8 +309,8 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        model_data.insert(name.clone(), data.clone());
-        model_beta.insert(name, (obj.clone(), cfg.rex.beta));
+        index.data.insert(name.clone(), data.clone());
+        index.beta.insert(name, (obj.clone(), cfg.rex.beta));
         groups
             .entry((
                 data,
@@ -317,7 +341,18 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     md.push_str(&t.to_markdown());
     tables.insert("model_training".to_string(), t);
 
-    // Model evaluation (from `eval models` outputs).
+    index
+}
+
+/// Every model's ID/OOD accuracy (from `eval models` outputs), and the per-set plot.
+fn model_accuracy(
+    runs: &[RunEntry],
+    index: &ModelIndex,
+    out: &Path,
+    rep: &mut Report,
+) -> Result<(), ReportError> {
+    let md = &mut rep.markdown;
+    let tables = &mut rep.tables;
     let mut scores: Vec<SetScore> = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
         for row in read_csv_maps(&r.dir.join("scores.csv")) {
@@ -339,7 +374,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         let mut summaries = summarize(&scores);
         summaries.sort_by(|a, b| a.model.cmp(&b.model));
         for m in summaries {
-            let (obj, beta) = model_beta.get(&m.model).cloned().unwrap_or_default();
+            let (obj, beta) = index.beta.get(&m.model).cloned().unwrap_or_default();
             let mut row = vec![m.model.clone(), obj, beta.to_string()];
             row.extend(m.cells());
             t.push(row);
@@ -349,8 +384,8 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         sets.dedup();
         let mut plane: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
         for s in &scores {
-            let beta = model_beta.get(&s.model).map(|x| x.1).unwrap_or_default();
-            let data = model_data.get(&s.model).cloned().unwrap_or_default();
+            let beta = index.beta.get(&s.model).map(|x| x.1).unwrap_or_default();
+            let data = index.data.get(&s.model).cloned().unwrap_or_default();
             plane
                 .entry(format!("{data} β = {beta}"))
                 .or_default()
@@ -384,8 +419,14 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         md.push_str("\n![risk plane](plots/risk_plane.png)\n");
     }
 
-    // Policies.
-    let pruns = policy_runs(&runs);
+    Ok(())
+}
+
+/// Policy runs grouped by (data, starts, λ, h, β): final returns, learning curves, traces.
+fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), ReportError> {
+    let md = &mut rep.markdown;
+    let tables = &mut rep.tables;
+    let pruns = policy_runs(runs);
     let mut groups: BTreeMap<(String, String, String, usize, String), Vec<&PolicyRun>> =
         BTreeMap::new();
     for p in &pruns {
@@ -540,17 +581,18 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         }
     }
 
-    // Policy evaluations (from `eval policies` outputs), pasted as they are.
+    Ok(())
+}
+
+/// `eval policies` outputs, pasted as they are.
+fn policy_evaluations(runs: &[RunEntry], rep: &mut Report) {
+    let md = &mut rep.markdown;
     for r in runs.iter().filter(|r| r.info.kind == "eval-policies") {
         if let Ok(text) = std::fs::read_to_string(r.dir.join("policies.md")) {
             md.push_str(&format!("\n## Policy evaluation: `{}`\n\nReturns in the real env, in the policy's own model (learned reward, and the true reward of the predicted transitions).\n\n", r.dir.display()));
             md.push_str(&text);
         }
     }
-    Ok(Report {
-        markdown: md,
-        tables,
-    })
 }
 
 /// Builds the report in a temporary sibling directory and swaps it into place.

@@ -21,3 +21,11 @@ pub fn create(path: &Path) -> hdf5::Result<hdf5::File> {
 pub fn open_rw(path: &Path) -> hdf5::Result<hdf5::File> {
     builder().open_rw(path)
 }
+
+/// Opens a file that must exist and be HDF5; the error says which of the two it is not.
+pub fn open_existing(path: &Path) -> Result<hdf5::File, String> {
+    if !path.exists() {
+        return Err("no such file".into());
+    }
+    open(path).map_err(|e| format!("not a readable HDF5 file ({e})"))
+}

@@ -130,15 +130,9 @@ pub struct StoreReader {
 
 impl StoreReader {
     pub fn open(path: &Path) -> Result<StoreReader, StoreError> {
-        if !path.exists() {
-            return Err(StoreError::File {
-                file: path.to_path_buf(),
-                problem: "no such file".into(),
-            });
-        }
-        let file = crate::io::h5::open(path).map_err(|e| StoreError::File {
+        let file = crate::io::h5::open_existing(path).map_err(|problem| StoreError::File {
             file: path.to_path_buf(),
-            problem: format!("not a readable HDF5 file ({e})"),
+            problem,
         })?;
         Ok(StoreReader {
             path: path.to_path_buf(),

@@ -49,9 +49,6 @@ impl Cache {
     pub fn output(&self) -> &[f32] {
         self.acts.last().map(|v| &v[..]).unwrap_or(&[])
     }
-    pub fn batch(&self) -> usize {
-        self.batch
-    }
 }
 
 impl EnsembleMlp {

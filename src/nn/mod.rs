@@ -9,6 +9,20 @@ pub mod simd;
 pub use adam::Adam;
 pub use mlp::{Activation, Cache, EnsembleMlp};
 
+/// softplus(x) = ln(1 + eˣ), exact to f32 and without overflow. The scalar form every loss and
+/// gradient uses; [`simd::softplus`] is the vectorised kernel of the inference path, tested to
+/// agree with it.
+#[inline]
+pub fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else if x < -20.0 {
+        x.exp()
+    } else {
+        x.exp().ln_1p()
+    }
+}
+
 /// Polyak averaging: target ← τ·online + (1 − τ)·target.
 pub fn polyak(target: &mut [f32], online: &[f32], tau: f32) {
     assert_eq!(target.len(), online.len());

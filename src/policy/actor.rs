@@ -43,15 +43,10 @@ pub struct ActorSample {
     std_free: Vec<bool>,
 }
 
-#[inline]
-fn softplus(x: f32) -> f32 {
-    if x > 20.0 { x } else { x.exp().ln_1p() }
-}
-
 /// log(1 − tanh²(u)), stable for large |u|.
 #[inline]
 pub fn log1m_tanh2(u: f32) -> f32 {
-    2.0 * (LN_2 - u - softplus(-2.0 * u))
+    2.0 * (LN_2 - u - crate::nn::softplus(-2.0 * u))
 }
 
 impl Actor {

@@ -12,3 +12,6 @@ pub mod replay;
 pub mod sac;
 pub mod snapshot;
 pub mod train_run;
+
+/// What a training loop's sink (the files it writes to) may fail with.
+pub type SinkError = Box<dyn std::error::Error + Send + Sync>;

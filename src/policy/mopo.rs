@@ -135,7 +135,7 @@ pub struct MopoState {
 /// How training ended: `Diverged` when an update turned non-finite or Q ran away.
 pub use crate::run::Ending as MopoOutcome;
 
-pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+pub use super::SinkError;
 
 pub trait MopoSink {
     fn epoch(&mut self, m: &MopoMetrics, errors: &[ErrorSample]) -> Result<(), SinkError>;
@@ -158,32 +158,18 @@ impl MopoState {
     }
 
     pub fn save(&self, path: &std::path::Path) -> Result<(), StoreError> {
-        let b = &self.model_buffer;
         let mut w = StoreWriter::new();
         w.json("config", &self.cfg)
             .json("epoch", &self.epoch)
-            .json("rng", &self.rng)
-            .json("buffer/meta", &(b.capacity, b.ptr, b.len))
-            .f32("buffer/obs", &b.obs)
-            .f32("buffer/act", &b.act)
-            .f32("buffer/rew", &b.rew)
-            .f32("buffer/next_obs", &b.next_obs)
-            .bools("buffer/done", &b.done);
+            .json("rng", &self.rng);
+        self.model_buffer.save_into(&mut w, "buffer");
         self.sac.save_into(&mut w, "sac");
         w.write(path)
     }
 
     pub fn load(path: &std::path::Path) -> Result<MopoState, StoreError> {
         let r = StoreReader::open(path)?;
-        let (capacity, ptr, len): (usize, usize, usize) = r.json("buffer/meta")?;
-        let mut b = Replay::new(OBS_DIM, ACT_DIM, capacity);
-        b.ptr = ptr;
-        b.len = len;
-        b.obs = r.f32("buffer/obs", Some(len * OBS_DIM))?;
-        b.act = r.f32("buffer/act", Some(len * ACT_DIM))?;
-        b.rew = r.f32("buffer/rew", Some(len))?;
-        b.next_obs = r.f32("buffer/next_obs", Some(len * OBS_DIM))?;
-        b.done = r.bools("buffer/done", len)?;
+        let b = Replay::load_from(&r, "buffer", OBS_DIM, ACT_DIM)?;
         Ok(MopoState {
             cfg: r.json("config")?,
             epoch: r.json("epoch")?,
@@ -374,18 +360,7 @@ pub fn train_mopo(
             );
             let st = state.sac.update(&batch, &mut state.rng);
             let step = state.epoch * mc.epoch_length + k + 1;
-            if !st.is_finite() || st.q_mean.abs() > mc.max_abs_q {
-                let reason = if st.is_finite() {
-                    format!(
-                        "|mean Q| = {:.3e} exceeds max_abs_q = {:.1e}",
-                        st.q_mean, mc.max_abs_q
-                    )
-                } else {
-                    format!(
-                        "non-finite update: critic loss {}, actor loss {}, mean Q {}",
-                        st.critic_loss, st.actor_loss, st.q_mean
-                    )
-                };
+            if let Some(reason) = st.divergence(mc.max_abs_q) {
                 return Ok(MopoOutcome::Diverged { step, reason });
             }
             q += st.q_mean as f64;

@@ -130,7 +130,7 @@ pub struct OnlineState {
 /// How training ended: `Diverged` on a non-finite loss or Q, or |Q| beyond the bound.
 pub use crate::run::Ending as Outcome;
 
-pub type SinkError = Box<dyn std::error::Error + Send + Sync>;
+pub use super::SinkError;
 
 /// Where the loop's outputs go (files, in the CLI). The loop itself writes nothing.
 pub trait OnlineSink {
@@ -174,16 +174,8 @@ impl OnlineState {
         w.json("config", &self.cfg)
             .json("counters", &counters)
             .json("rng", &self.rng)
-            .json("window", &self.window)
-            .json(
-                "replay/meta",
-                &(self.replay.capacity, self.replay.ptr, self.replay.len),
-            )
-            .f32("replay/obs", &self.replay.obs)
-            .f32("replay/act", &self.replay.act)
-            .f32("replay/rew", &self.replay.rew)
-            .f32("replay/next_obs", &self.replay.next_obs)
-            .bools("replay/done", &self.replay.done);
+            .json("window", &self.window);
+        self.replay.save_into(&mut w, "replay");
         self.sac.save_into(&mut w, "sac");
         w.write(path)
     }
@@ -193,15 +185,7 @@ impl OnlineState {
         let cfg: DemoConfig = r.json("config")?;
         let (step, episodes, last_checkpoint, last_episode_return): (u64, u64, u64, Option<f64>) =
             r.json("counters")?;
-        let (capacity, ptr, len): (usize, usize, usize) = r.json("replay/meta")?;
-        let mut replay = Replay::new(OBS_DIM, ACT_DIM, capacity);
-        replay.ptr = ptr;
-        replay.len = len;
-        replay.obs = r.f32("replay/obs", Some(len * OBS_DIM))?;
-        replay.act = r.f32("replay/act", Some(len * ACT_DIM))?;
-        replay.rew = r.f32("replay/rew", Some(len))?;
-        replay.next_obs = r.f32("replay/next_obs", Some(len * OBS_DIM))?;
-        replay.done = r.bools("replay/done", len)?;
+        let replay = Replay::load_from(&r, "replay", OBS_DIM, ACT_DIM)?;
         Ok(OnlineState {
             sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
             rng: r.json("rng")?,
@@ -299,18 +283,7 @@ pub fn train(
                 .replay
                 .sample_into(state.cfg.sac.batch_size, &mut state.rng, &mut batch);
             let st: SacStats = state.sac.update(&batch, &mut state.rng);
-            if !st.is_finite() || st.q_mean.abs() > tc.max_abs_q {
-                let reason = if st.is_finite() {
-                    format!(
-                        "|mean Q| = {:.3e} exceeds max_abs_q = {:.1e}",
-                        st.q_mean, tc.max_abs_q
-                    )
-                } else {
-                    format!(
-                        "non-finite update: critic loss {}, actor loss {}, mean Q {}",
-                        st.critic_loss, st.actor_loss, st.q_mean
-                    )
-                };
+            if let Some(reason) = st.divergence(tc.max_abs_q) {
                 return Ok(Outcome::Diverged {
                     step: state.step + 1,
                     reason,

@@ -1,4 +1,5 @@
 //! A fixed-capacity FIFO replay buffer (ring) with uniform sampling from an explicit RNG.
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -26,6 +27,40 @@ pub struct Batch {
     pub rew: Vec<f32>,
     pub next_obs: Vec<f32>,
     pub done: Vec<bool>,
+}
+
+impl Replay {
+    /// Writes the buffer under `prefix/` of a checkpoint (meta, obs, act, rew, next_obs, done).
+    pub fn save_into(&self, w: &mut StoreWriter, prefix: &str) {
+        w.json(
+            &format!("{prefix}/meta"),
+            &(self.capacity, self.ptr, self.len),
+        )
+        .f32(&format!("{prefix}/obs"), &self.obs)
+        .f32(&format!("{prefix}/act"), &self.act)
+        .f32(&format!("{prefix}/rew"), &self.rew)
+        .f32(&format!("{prefix}/next_obs"), &self.next_obs)
+        .bools(&format!("{prefix}/done"), &self.done);
+    }
+
+    /// Reads a buffer written by [`save_into`](Self::save_into).
+    pub fn load_from(
+        r: &StoreReader,
+        prefix: &str,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Replay, StoreError> {
+        let (capacity, ptr, len): (usize, usize, usize) = r.json(&format!("{prefix}/meta"))?;
+        let mut b = Replay::new(obs_dim, act_dim, capacity);
+        b.ptr = ptr;
+        b.len = len;
+        b.obs = r.f32(&format!("{prefix}/obs"), Some(len * obs_dim))?;
+        b.act = r.f32(&format!("{prefix}/act"), Some(len * act_dim))?;
+        b.rew = r.f32(&format!("{prefix}/rew"), Some(len))?;
+        b.next_obs = r.f32(&format!("{prefix}/next_obs"), Some(len * obs_dim))?;
+        b.done = r.bools(&format!("{prefix}/done"), len)?;
+        Ok(b)
+    }
 }
 
 impl Batch {

@@ -111,6 +111,24 @@ impl SacStats {
             && (self.actor_loss.is_finite()
                 || self.actor_loss.is_nan() && self.log_prob_mean.is_nan())
     }
+
+    /// Why this update counts as divergence — non-finite, or |mean Q| above `max_abs_q` — or
+    /// `None`.
+    pub fn divergence(&self, max_abs_q: f32) -> Option<String> {
+        if !self.is_finite() {
+            Some(format!(
+                "non-finite update: critic loss {}, actor loss {}, mean Q {}",
+                self.critic_loss, self.actor_loss, self.q_mean
+            ))
+        } else if self.q_mean.abs() > max_abs_q {
+            Some(format!(
+                "|mean Q| = {:.3e} exceeds max_abs_q = {:.1e}",
+                self.q_mean, max_abs_q
+            ))
+        } else {
+            None
+        }
+    }
 }
 
 #[derive(Default)]
