@@ -1,5 +1,7 @@
 //! How per-domain risks become one loss: ERM (MOPO), V-REx, MM-REx and Group DRO
-//! (REFERENCE §5). Each returns the loss value and ∂loss/∂R_e for every domain present.
+//! (REFERENCE §5). Each returns the loss value and ∂loss/∂R_e for every domain present. The
+//! trainer applies them per ensemble member, to that member's own risks (as the thesis's code,
+//! `bnn.py` `_compile_losses`, does).
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
@@ -7,6 +9,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
+    /// V-REx when the training data holds two or more domains, ERM with one (the thesis's
+    /// individual-demonstrator models are plain MOPO).
+    Auto,
     /// MOPO's loss: the NLL averaged over the whole minibatch, one phase.
     Erm,
     /// Σ_e R_e + β·Var_e(R_e) (population variance), after an ERM phase.
@@ -15,6 +20,41 @@ pub enum Objective {
     Mmrex,
     /// Σ_e q_e R_e with exponentiated-gradient weights q, after an ERM phase.
     Groupdro,
+}
+
+impl Objective {
+    /// The objective a run on `domains` training domains uses: `Auto` resolved.
+    pub fn resolve(self, domains: usize) -> Objective {
+        match self {
+            Objective::Auto if domains >= 2 => Objective::Vrex,
+            Objective::Auto => Objective::Erm,
+            o => o,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Auto => "auto",
+            Objective::Erm => "erm",
+            Objective::Vrex => "vrex",
+            Objective::Mmrex => "mmrex",
+            Objective::Groupdro => "groupdro",
+        }
+    }
+}
+
+/// Which weights each member ends with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    /// The thesis's code (`bnn.py` `_save_best`/`_set_state`): every member's weights are
+    /// snapshotted whenever its holdout metric improves by more than 1 % — Σ_e MSE_e in phase 1,
+    /// Σ_e MSE_e + β·Var_e(MSE_e) in phase 2, against the best so far of either phase — and each
+    /// member ends on its best snapshot. A member whose phase-2 metric never beats its phase-1
+    /// best keeps its phase-1 weights.
+    Best,
+    /// Phase 1's best weights, then the last weights of phase 2 (this tool's earlier rule).
+    Last,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -33,16 +73,20 @@ pub struct RexConfig {
     pub eta: f64,
     /// Equal rows per domain in every minibatch.
     pub stratified: bool,
-    /// β (or the MM-REx / Group DRO strength) ramps linearly from 0 over this many phase-2 epochs.
+    /// β (or the MM-REx / Group DRO strength) ramps linearly over this many phase-2 epochs:
+    /// 1/n of it in the first, all of it from the n-th on (0 = no ramp).
     pub penalty_warmup_epochs: usize,
-    /// Fresh Adam moments at the phase switch (as DomainBed does at its penalty jump).
+    /// Fresh Adam moments at the phase switch (as DomainBed does at its penalty jump). The
+    /// thesis's code keeps one Adam for both phases.
     pub reset_optimizer: bool,
+    /// Model selection; see [`Selection`].
+    pub selection: Selection,
 }
 
 impl Default for RexConfig {
     fn default() -> RexConfig {
         RexConfig {
-            objective: Objective::Vrex,
+            objective: Objective::Auto,
             beta: 0.0,
             tau: 1.0,
             rex_epochs_multiplier: 1.0,
@@ -50,7 +94,8 @@ impl Default for RexConfig {
             eta: 0.01,
             stratified: false,
             penalty_warmup_epochs: 0,
-            reset_optimizer: true,
+            reset_optimizer: false,
+            selection: Selection::Best,
         }
     }
 }

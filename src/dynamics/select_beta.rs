@@ -20,7 +20,7 @@ pub fn select_beta(
     out: &Path,
 ) -> anyhow::Result<()> {
     let mut cfg = cfg.clone();
-    if cfg.rex.objective == Objective::Erm {
+    if matches!(cfg.rex.objective, Objective::Erm | Objective::Auto) {
         cfg.rex.objective = Objective::Vrex;
     }
     let (sets, names) = load_training_sets(data)?;

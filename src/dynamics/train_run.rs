@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ensemble::select_elites;
 use super::trainer::{EpochMetrics, TrainError, train_ensemble};
-use super::{ModelConfig, TrainData};
+use super::{ModelConfig, Objective, TrainData};
 use crate::data::{Dataset, load_training_sets};
 use crate::io::write_text;
 use crate::run::{CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo};
@@ -51,7 +51,11 @@ fn csv_row(
         h.push(format!("holdout_mse_{i}"));
         v.push(x.to_string());
     }
-    let el = select_elites(&m.holdout_mse, elites);
+    for (i, x) in m.holdout_metric.iter().enumerate() {
+        h.push(format!("holdout_metric_{i}"));
+        v.push(x.to_string());
+    }
+    let el = select_elites(&m.holdout_metric, elites);
     h.push("elites".into());
     v.push(
         el.iter()
@@ -68,11 +72,35 @@ fn csv_row(
     (h, v)
 }
 
+/// Resolves `rex.objective = "auto"` for `domains` training domains, and warns where the
+/// objective cannot do what it says.
+pub fn resolve_objective(cfg: &ModelConfig, domains: usize) -> ModelConfig {
+    let mut cfg = cfg.clone();
+    let asked = cfg.rex.objective;
+    cfg.rex.objective = asked.resolve(domains);
+    if domains < 2 {
+        if asked != Objective::Auto && asked != Objective::Erm {
+            eprintln!(
+                "warning: objective {} on one training domain: the penalty across domains is \
+                 zero, so phase 2 only repeats phase 1",
+                asked.name()
+            );
+        } else if cfg.rex.beta != 0.0 {
+            eprintln!(
+                "warning: β = {} ignored: one training domain, so the model is trained with ERM",
+                cfg.rex.beta
+            );
+        }
+    }
+    cfg
+}
+
 /// Trains a model on `data` with `cfg` into the run directory `out`.
 pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyhow::Result<()> {
     let (sets, names) = load_training_sets(data)?;
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
+    let cfg = &resolve_objective(cfg, names.len());
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
     let mut info = RunInfo::new("train-model", cfg.train.seed, 1);
@@ -135,13 +163,20 @@ pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyho
             .write(out)?;
             let epochs = (summary.phase1_epochs + summary.phase2_epochs) as u64;
             info.finish(out, &Ending::Completed, epochs, t0)?;
+            let kept_phase1 = summary
+                .weight_source
+                .iter()
+                .filter(|s| s.phase == 1)
+                .count();
             println!(
-                "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5} → {}",
+                "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5}; \
+                 {kept_phase1} of {} members end on phase-1 weights → {}",
                 summary.phase1_epochs,
                 summary.phase2_epochs,
                 info.wall_s,
                 summary.elites,
                 summary.elite_holdout_mse,
+                summary.weight_source.len(),
                 out.display()
             );
             Ok(())

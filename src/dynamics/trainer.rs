@@ -1,19 +1,26 @@
-//! Training the ensemble (MOPO's recipe, REFERENCE §1.2) and, after it, the REx phase.
+//! Training the ensemble (MOPO's recipe, REFERENCE §1.2) and, after it, the REx phase, as the
+//! thesis's code (`thatscotdatasci/mopo`, `bnn.py`) does.
 //!
 //! Holdout = min(20 %, 1000) rows; inputs standardised on the training split; each member
-//! trains on its own bootstrap resample; Adam; after every epoch the holdout MSE per member;
-//! a member's best weights are kept when it improves by more than 1 %, and phase 1 stops after
-//! `patience` epochs in which no member did. Every member is restored to its best epoch. Phase 2
-//! (V-REx / MM-REx / Group DRO) then runs k × the phase-1 epoch count. Elites = the members
-//! with the lowest final holdout MSE.
+//! trains on its own bootstrap resample; one Adam. Every minibatch, member m's risks R_e^m are
+//! the mean NLL of domain e's rows in m's batch, and m's loss applies the objective to its own
+//! risks (V-REx: Σ_e R_e^m + β·Var_e R_e^m). After every epoch each member's holdout metric is
+//! Σ_e MSE_e (phase 1) or Σ_e MSE_e + β·Var_e MSE_e (phase 2 of V-REx); a member is snapshotted
+//! when that improves by more than 1 % on its best; phase 1 stops once no member has improved
+//! for more than `patience` epochs; phase 2 runs k × the phase-1 epoch count with no early stop.
+//! Each member ends on its best snapshot, and the elites are the members with the lowest final
+//! metric. [`Selection::Last`] keeps this tool's earlier rule instead.
+//!
+//! One epoch is a handful of named steps: [`Trainer::plan`], [`Trainer::train_epoch`],
+//! [`Trainer::evaluate`], [`Trainer::keep_best`] / the phase switch, and [`Trainer::finish`].
 use std::collections::BTreeMap;
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache, select_elites};
 use super::normalizer::Normalizer;
-use super::objective::{Objective, RexConfig, group_dro, mean_var, mmrex, vrex};
+use super::objective::{Objective, RexConfig, Selection, group_dro, mean_var, mmrex, vrex};
 use crate::data::Dataset;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
@@ -25,9 +32,10 @@ pub struct DynTrainConfig {
     pub lr: f32,
     pub holdout_ratio: f64,
     pub max_holdout: usize,
-    /// Relative holdout-MSE improvement that counts (MOPO: 1 %).
+    /// Relative holdout-metric improvement that counts (MOPO: 1 %).
     pub improvement: f64,
-    /// Stop phase 1 after this many epochs without an improving member.
+    /// Phase 1 stops once no member has improved for more than this many epochs (MOPO's
+    /// `max_epochs_since_update`; with `rex.selection = "last"`, after this many).
     pub patience: usize,
     /// Cap on phase-1 epochs (0 = none, as MOPO).
     pub max_epochs: usize,
@@ -104,30 +112,54 @@ impl TrainData {
     }
 }
 
-/// One row of `metrics.csv`.
+/// One row of `metrics.csv`. Risks are per member; the columns hold their mean over members
+/// and over the epoch's minibatches.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct EpochMetrics {
     pub phase: u8,
     pub epoch: usize,
     /// Penalty strength in force (β, or the MM-REx/Group-DRO ramp factor).
     pub strength: f64,
+    /// The loss minimised: τ·(Σ_m L_m + decay + bound).
     pub loss: f64,
+    /// Σ_e R_e^m, mean over members.
     pub sum_risks: f64,
+    /// Var_e R_e^m (population variance over the domains in m's minibatch), mean over members.
     pub var_risks: f64,
+    /// R_e^m per domain e, mean over members.
     pub risks: BTreeMap<i32, f64>,
     pub decay: f64,
     pub bound: f64,
+    /// Pooled holdout MSE of every member (mean over rows and outputs).
     pub holdout_mse: Vec<f64>,
+    /// Every member's selection metric on the holdout (Σ_e MSE_e, + β·Var_e MSE_e in phase 2).
+    pub holdout_metric: Vec<f64>,
     pub epoch_s: f64,
+}
+
+/// Where a member's final weights come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WeightSource {
+    pub phase: u8,
+    /// The epoch (counted from 0 over both phases) whose weights the member keeps.
+    pub epoch: usize,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TrainSummary {
     pub phase1_epochs: usize,
     pub phase2_epochs: usize,
+    /// Pooled holdout MSE of every member's final weights.
     pub holdout_mse: Vec<f64>,
+    /// The final selection metric of every member (what the elites were chosen on).
+    #[serde(default)]
+    pub holdout_metric: Vec<f64>,
     pub elites: Vec<usize>,
+    /// Mean pooled holdout MSE of the elites.
     pub elite_holdout_mse: f64,
+    /// Per member: the phase and epoch of its final weights.
+    #[serde(default)]
+    pub weight_source: Vec<WeightSource>,
     pub train_rows: usize,
     pub holdout_rows: usize,
 }
@@ -144,10 +176,6 @@ pub enum TrainError {
     Invalid(String),
 }
 
-struct Split {
-    train: Vec<usize>,
-    holdout: Vec<usize>,
-}
 
 fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
     let mut out = Vec::with_capacity(rows.len() * dim);
@@ -157,127 +185,303 @@ fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
     out
 }
 
-/// Holdout MSE of every member (mean over rows and outputs of (μ − t)²).
-pub fn holdout_mse(model: &GaussianEnsemble, x_norm: &[f32], t: &[f32], rows: usize) -> Vec<f64> {
+/// Per member and domain, the holdout MSE (mean over the domain's rows and the outputs), and
+/// per member the pooled MSE over all rows.
+pub fn holdout_errors(
+    model: &GaussianEnsemble,
+    x_norm: &[f32],
+    t: &[f32],
+    domains: &[i32],
+) -> (Vec<BTreeMap<i32, f64>>, Vec<f64>) {
+    let rows = domains.len();
     let d = model.out_dim();
     let y = model.net.predict(x_norm, true, rows, 4096);
-    (0..model.cfg.members)
-        .map(|e| {
-            let mut s = 0.0f64;
-            for r in 0..rows {
-                let yr = &y[(e * rows + r) * 2 * d..(e * rows + r) * 2 * d + d];
-                for j in 0..d {
-                    s += ((yr[j] - t[r * d + j]) as f64).powi(2);
-                }
+    let mut per = Vec::with_capacity(model.cfg.members);
+    let mut pooled = Vec::with_capacity(model.cfg.members);
+    for e in 0..model.cfg.members {
+        let mut sums: BTreeMap<i32, (f64, usize)> = BTreeMap::new();
+        let mut all = 0.0f64;
+        for r in 0..rows {
+            let yr = &y[(e * rows + r) * 2 * d..(e * rows + r) * 2 * d + d];
+            let mut se = 0.0f64;
+            for j in 0..d {
+                se += ((yr[j] - t[r * d + j]) as f64).powi(2);
             }
-            s / (rows * d).max(1) as f64
-        })
-        .collect()
+            all += se;
+            let s = sums.entry(domains[r]).or_insert((0.0, 0));
+            s.0 += se / d as f64;
+            s.1 += 1;
+        }
+        per.push(sums.into_iter().map(|(k, (v, c))| (k, v / c as f64)).collect());
+        pooled.push(all / (rows * d).max(1) as f64);
+    }
+    (per, pooled)
 }
 
-/// Trains an ensemble on `data`. `on_epoch` sees every epoch's metrics.
-pub fn train_ensemble(
-    data: &TrainData,
-    cfg: &ModelConfig,
-    domain_names: BTreeMap<i32, String>,
-    on_epoch: &mut dyn FnMut(&EpochMetrics),
-) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
-    let tc = &cfg.train;
-    let n = data.len();
-    if n < 2 {
-        return Err(TrainError::Invalid(format!(
-            "need at least 2 rows to train a model, got {n}"
-        )));
+/// Holdout MSE of every member (mean over rows and outputs of (μ − t)²).
+pub fn holdout_mse(model: &GaussianEnsemble, x_norm: &[f32], t: &[f32], rows: usize) -> Vec<f64> {
+    holdout_errors(model, x_norm, t, &vec![0; rows]).1
+}
+
+/// The selection metric of one member from its per-domain holdout MSEs: Σ_e MSE_e, plus
+/// β·Var_e(MSE_e) when `beta` > 0 (phase 2 of V-REx).
+pub fn selection_metric(per_domain: &BTreeMap<i32, f64>, beta: f64) -> f64 {
+    let sum: f64 = per_domain.values().sum();
+    if beta > 0.0 {
+        sum + beta * mean_var(per_domain).1
+    } else {
+        sum
     }
-    let mut rng = Rng::new(tc.seed);
-    let mut model =
-        GaussianEnsemble::new(cfg.ensemble.clone(), data.obs_dim, data.act_dim, &mut rng);
-    model.domain_names = domain_names;
-    let (din, dout, e_n, bs) = (
-        data.in_dim(),
-        data.out_dim(),
-        cfg.ensemble.members,
-        tc.batch_size,
-    );
+}
 
-    // Split and standardise.
-    let mut perm: Vec<usize> = (0..n).collect();
-    rng.shuffle(&mut perm);
-    let n_hold = ((n as f64 * tc.holdout_ratio) as usize)
-        .min(tc.max_holdout)
-        .min(n - 1);
-    let split = Split {
-        holdout: perm[..n_hold].to_vec(),
-        train: perm[n_hold..].to_vec(),
-    };
-    let x_train_raw = gather(&data.inputs, din, &split.train);
-    model.norm = Normalizer::fit(&x_train_raw, din);
-    let mut x_all = data.inputs.clone();
-    model.norm.apply(&mut x_all);
-    let x_hold = gather(&x_all, din, &split.holdout);
-    let t_hold = gather(&data.targets, dout, &split.holdout);
-    let n_train = split.train.len();
+/// Loss and ∂loss/∂R_e of one member under `obj` at `strength`.
+fn member_objective(
+    obj: Objective,
+    risks: &BTreeMap<i32, f64>,
+    strength: f64,
+    rex: &RexConfig,
+    q_dro: &mut BTreeMap<i32, f64>,
+) -> (f64, BTreeMap<i32, f64>) {
+    match obj {
+        Objective::Mmrex => {
+            // Ramp from the mean of the risks (λ_min = 1/M) to the configured λ_min.
+            let mm = risks.len() as f64;
+            let lam = 1.0 / mm + strength * (rex.lambda_min - 1.0 / mm);
+            mmrex(risks, lam)
+        }
+        Objective::Groupdro => group_dro(risks, q_dro, rex.eta * strength),
+        _ => vrex(risks, strength),
+    }
+}
 
-    // Bootstrap resample per member (positions into split.train).
-    let mut boot: Vec<Vec<usize>> = (0..e_n)
-        .map(|_| {
-            (0..n_train)
-                .map(|_| split.train[rng.below(n_train)])
-                .collect()
+/// One minibatch's objective Σ_m L_m from every member's per-row losses `ell` (`[E, B]`) and
+/// the rows' domains, with ∂(τ·Σ_m L_m)/∂ℓ for every (member, row) and each member's risks.
+pub fn batch_objective(
+    ell: &[f32],
+    row_domains: &[Vec<i32>],
+    plan: EpochPlan,
+    rex: &RexConfig,
+    q_dro: &mut [BTreeMap<i32, f64>],
+) -> (f64, Vec<f32>, Vec<BTreeMap<i32, f64>>) {
+    let e_n = row_domains.len();
+    let b = row_domains.first().map_or(0, |r| r.len());
+    let tau = plan.tau;
+    // Member m's risks R_e^m: the mean ℓ of domain e's rows in m's minibatch.
+    let mut counts: Vec<BTreeMap<i32, usize>> = vec![BTreeMap::new(); e_n];
+    let mut risks: Vec<BTreeMap<i32, f64>> = vec![BTreeMap::new(); e_n];
+    for (e, doms) in row_domains.iter().enumerate() {
+        for (i, &d) in doms.iter().enumerate() {
+            *risks[e].entry(d).or_insert(0.0) += ell[e * b + i] as f64;
+            *counts[e].entry(d).or_insert(0) += 1;
+        }
+        for (d, v) in risks[e].iter_mut() {
+            *v /= counts[e][d] as f64;
+        }
+    }
+    let mut obj_loss = 0.0f64;
+    let mut row_w = vec![0.0f32; e_n * b];
+    for (e, doms) in row_domains.iter().enumerate() {
+        if plan.objective == Objective::Erm {
+            obj_loss += (0..b).map(|i| ell[e * b + i] as f64).sum::<f64>() / b as f64;
+            row_w[e * b..(e + 1) * b].fill((tau / b as f64) as f32);
+            continue;
+        }
+        let (l, w) = member_objective(plan.objective, &risks[e], plan.strength, rex, &mut q_dro[e]);
+        obj_loss += l;
+        for (i, d) in doms.iter().enumerate() {
+            row_w[e * b + i] = (tau * w[d] / counts[e][d] as f64) as f32;
+        }
+    }
+    (obj_loss, row_w, risks)
+}
+
+/// What one epoch trains with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpochPlan {
+    pub phase: u8,
+    pub objective: Objective,
+    pub strength: f64,
+    pub tau: f64,
+}
+
+/// The state of one ensemble training, between epochs.
+pub struct Trainer<'a> {
+    data: &'a TrainData,
+    cfg: ModelConfig,
+    objective: Objective,
+    pub model: GaussianEnsemble,
+    rng: Rng,
+    x_all: Vec<f32>,
+    x_hold: Vec<f32>,
+    t_hold: Vec<f32>,
+    d_hold: Vec<i32>,
+    n_train: usize,
+    holdout_rows: usize,
+    boot: Vec<Vec<usize>>,
+    domain_ids: Vec<i32>,
+    opt_net: Adam,
+    opt_bounds: Adam,
+    grads: EnsembleGrads,
+    cache: Cache,
+    keep: RowCache,
+    /// Group DRO weights, per member.
+    q_dro: Vec<BTreeMap<i32, f64>>,
+    best_metric: Vec<f64>,
+    best: crate::nn::EnsembleMlp,
+    source: Vec<WeightSource>,
+    stale: usize,
+    pub phase: u8,
+    pub epoch: usize,
+    phase1_epochs: usize,
+    phase2_target: usize,
+    phase2_done: usize,
+}
+
+impl<'a> Trainer<'a> {
+    /// Splits off the holdout, standardises the inputs and draws every member's bootstrap.
+    pub fn new(
+        data: &'a TrainData,
+        cfg: &ModelConfig,
+        domain_names: BTreeMap<i32, String>,
+    ) -> Result<Trainer<'a>, TrainError> {
+        let tc = &cfg.train;
+        let n = data.len();
+        if n < 2 {
+            return Err(TrainError::Invalid(format!(
+                "need at least 2 rows to train a model, got {n}"
+            )));
+        }
+        let domain_ids: Vec<i32> = {
+            let mut v = data.domains.clone();
+            v.sort_unstable();
+            v.dedup();
+            v
+        };
+        let objective = cfg.rex.objective.resolve(domain_ids.len());
+        let mut rng = Rng::new(tc.seed);
+        let mut model =
+            GaussianEnsemble::new(cfg.ensemble.clone(), data.obs_dim, data.act_dim, &mut rng);
+        model.domain_names = domain_names;
+        let (din, dout, e_n) = (data.in_dim(), data.out_dim(), cfg.ensemble.members);
+        let mut perm: Vec<usize> = (0..n).collect();
+        rng.shuffle(&mut perm);
+        let n_hold = ((n as f64 * tc.holdout_ratio) as usize)
+            .min(tc.max_holdout)
+            .min(n - 1);
+        let (holdout, train) = (perm[..n_hold].to_vec(), perm[n_hold..].to_vec());
+        model.norm = Normalizer::fit(&gather(&data.inputs, din, &train), din);
+        let mut x_all = data.inputs.clone();
+        model.norm.apply(&mut x_all);
+        let n_train = train.len();
+        let boot: Vec<Vec<usize>> = (0..e_n)
+            .map(|_| (0..n_train).map(|_| train[rng.below(n_train)]).collect())
+            .collect();
+        Ok(Trainer {
+            x_hold: gather(&x_all, din, &holdout),
+            t_hold: gather(&data.targets, dout, &holdout),
+            d_hold: holdout.iter().map(|&r| data.domains[r]).collect(),
+            holdout_rows: holdout.len(),
+            n_train,
+            boot,
+            domain_ids,
+            opt_net: Adam::new(model.net.params.len(), tc.lr),
+            opt_bounds: Adam::new(2 * dout, tc.lr),
+            grads: EnsembleGrads::default(),
+            cache: Cache::default(),
+            keep: RowCache::default(),
+            q_dro: vec![BTreeMap::new(); e_n],
+            best_metric: vec![1e10; e_n],
+            best: model.net.clone(),
+            source: vec![WeightSource::default(); e_n],
+            stale: 0,
+            phase: 1,
+            epoch: 0,
+            phase1_epochs: 0,
+            phase2_target: 0,
+            phase2_done: 0,
+            x_all,
+            model,
+            rng,
+            objective,
+            data,
+            cfg: cfg.clone(),
         })
-        .collect();
-    let domain_ids: Vec<i32> = {
-        let mut v = data.domains.clone();
-        v.sort_unstable();
-        v.dedup();
-        v
-    };
+    }
 
-    let mut opt_net = Adam::new(model.net.params.len(), tc.lr);
-    let mut opt_bounds = Adam::new(2 * dout, tc.lr);
-    let mut grads = EnsembleGrads::default();
-    let mut cache = Cache::default();
-    let mut keep = RowCache::default();
-    let mut q_dro: BTreeMap<i32, f64> = BTreeMap::new();
-    let n_batches = n_train.div_ceil(bs);
-    let two_phase = cfg.rex.objective != Objective::Erm;
+    fn two_phase(&self) -> bool {
+        self.objective != Objective::Erm
+    }
 
-    let mut best_mse = vec![1e10f64; e_n];
-    let mut best = model.net.clone();
-    let mut stale = 0usize;
-    let mut phase: u8 = 1;
-    let mut epoch = 0usize;
-    let mut phase1_epochs = 0usize;
-    let mut phase2_target = 0usize;
-    let mut phase2_done = 0usize;
-
-    loop {
-        let t0 = Instant::now();
-        // Strength of the phase-2 penalty this epoch (linear warm-up).
-        let ramp = if cfg.rex.penalty_warmup_epochs == 0 {
+    /// The objective, strength and τ of the coming epoch.
+    pub fn plan(&self) -> EpochPlan {
+        let rex = &self.cfg.rex;
+        if self.phase == 1 {
+            return EpochPlan {
+                phase: 1,
+                objective: if self.two_phase() {
+                    Objective::Vrex
+                } else {
+                    Objective::Erm
+                },
+                strength: 0.0,
+                tau: 1.0,
+            };
+        }
+        let ramp = if rex.penalty_warmup_epochs == 0 {
             1.0
         } else {
-            ((phase2_done + 1) as f64 / cfg.rex.penalty_warmup_epochs as f64).min(1.0)
+            ((self.phase2_done + 1) as f64 / rex.penalty_warmup_epochs as f64).min(1.0)
         };
-        let (obj, strength, tau) = match phase {
-            1 if two_phase => (Objective::Vrex, 0.0, 1.0),
-            1 => (Objective::Erm, 0.0, 1.0),
-            _ => (
-                cfg.rex.objective,
-                match cfg.rex.objective {
-                    Objective::Vrex => cfg.rex.beta * ramp,
-                    _ => ramp,
-                },
-                cfg.rex.tau,
-            ),
-        };
-        for b in boot.iter_mut() {
-            rng.shuffle(b);
+        EpochPlan {
+            phase: 2,
+            objective: self.objective,
+            strength: match self.objective {
+                Objective::Vrex => rex.beta * ramp,
+                _ => ramp,
+            },
+            tau: rex.tau,
+        }
+    }
+
+    /// Every member's rows of minibatch `bi`.
+    fn minibatch_rows(
+        &self,
+        bi: usize,
+        strata: &Option<Vec<BTreeMap<i32, Vec<usize>>>>,
+    ) -> Vec<Vec<usize>> {
+        let bs = self.cfg.train.batch_size;
+        match strata {
+            None => self
+                .boot
+                .iter()
+                .map(|r| r[bi * bs..((bi + 1) * bs).min(self.n_train)].to_vec())
+                .collect(),
+            Some(st) => st
+                .iter()
+                .map(|per| {
+                    let k = (bs / per.len()).max(1);
+                    per.values()
+                        .flat_map(|v| (0..k).map(move |j| v[(bi * k + j) % v.len()]))
+                        .collect()
+                })
+                .collect(),
+        }
+    }
+
+    /// One pass over every member's bootstrap in minibatches.
+    pub fn train_epoch(&mut self, plan: EpochPlan) -> Result<EpochMetrics, TrainError> {
+        let data = self.data;
+        let (din, dout) = (data.in_dim(), data.out_dim());
+        let e_n = self.cfg.ensemble.members;
+        let n_batches = self.n_train.div_ceil(self.cfg.train.batch_size);
+        for b in self.boot.iter_mut() {
+            self.rng.shuffle(b);
         }
         let strata: Option<Vec<BTreeMap<i32, Vec<usize>>>> =
-            if cfg.rex.stratified && domain_ids.len() > 1 {
+            if self.cfg.rex.stratified && self.domain_ids.len() > 1 {
                 Some(
-                    boot.iter()
+                    self.boot
+                        .iter()
                         .map(|rows| {
                             let mut m: BTreeMap<i32, Vec<usize>> = BTreeMap::new();
                             for &r in rows {
@@ -291,203 +495,267 @@ pub fn train_ensemble(
                 None
             };
         let mut m = EpochMetrics {
-            phase,
-            epoch,
-            strength,
+            phase: plan.phase,
+            epoch: self.epoch,
+            strength: plan.strength,
             ..Default::default()
         };
         let mut risk_sums: BTreeMap<i32, (f64, usize)> = BTreeMap::new();
+        let tau = plan.tau;
         for bi in 0..n_batches {
-            // Rows of this minibatch for every member.
-            let rows: Vec<Vec<usize>> = match &strata {
-                None => boot
-                    .iter()
-                    .map(|r| r[bi * bs..((bi + 1) * bs).min(n_train)].to_vec())
-                    .collect(),
-                Some(st) => st
-                    .iter()
-                    .map(|per| {
-                        let k = (bs / per.len()).max(1);
-                        per.values()
-                            .flat_map(|v| (0..k).map(move |j| v[(bi * k + j) % v.len()]))
-                            .collect()
-                    })
-                    .collect(),
-            };
+            let rows = self.minibatch_rows(bi, &strata);
             let b = rows[0].len();
             let mut x = Vec::with_capacity(e_n * b * din);
             let mut t = Vec::with_capacity(e_n * b * dout);
             for r in &rows {
                 debug_assert_eq!(r.len(), b);
-                x.extend(
-                    r.iter()
-                        .flat_map(|&i| x_all[i * din..(i + 1) * din].iter().copied()),
-                );
-                t.extend(
-                    r.iter()
-                        .flat_map(|&i| data.targets[i * dout..(i + 1) * dout].iter().copied()),
-                );
+                for &i in r {
+                    x.extend_from_slice(&self.x_all[i * din..(i + 1) * din]);
+                    t.extend_from_slice(&data.targets[i * dout..(i + 1) * dout]);
+                }
             }
-            let ell = model.forward_rows(&x, &t, b, &mut cache, &mut keep);
+            let ell = self
+                .model
+                .forward_rows(&x, &t, b, &mut self.cache, &mut self.keep);
 
-            // Per-member, per-domain means; R_e sums them over members.
-            let mut sums: Vec<BTreeMap<i32, (f64, usize)>> = vec![BTreeMap::new(); e_n];
-            for (e, r) in rows.iter().enumerate() {
-                for (i, &row) in r.iter().enumerate() {
-                    let s = sums[e].entry(data.domains[row]).or_insert((0.0, 0));
-                    s.0 += ell[e * b + i] as f64;
-                    s.1 += 1;
-                }
-            }
-            let mut risks: BTreeMap<i32, f64> = BTreeMap::new();
-            for s in &sums {
-                for (&d, &(v, c)) in s {
-                    *risks.entry(d).or_insert(0.0) += v / c as f64;
-                }
-            }
-            let (obj_loss, weights): (f64, BTreeMap<i32, f64>) = match obj {
-                Objective::Erm => {
-                    let total = ell.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
-                    (total, BTreeMap::new())
-                }
-                Objective::Vrex => vrex(&risks, strength),
-                Objective::Mmrex => {
-                    // Ramp from plain Σ R_e (λ_min = 1/M) to the configured λ_min.
-                    let mm = risks.len() as f64;
-                    let lam = 1.0 / mm + strength * (cfg.rex.lambda_min - 1.0 / mm);
-                    mmrex(&risks, lam)
-                }
-                Objective::Groupdro => group_dro(&risks, &mut q_dro, cfg.rex.eta * strength),
-            };
-            let mut row_w = vec![0.0f32; e_n * b];
-            for (e, r) in rows.iter().enumerate() {
-                for (i, &row) in r.iter().enumerate() {
-                    row_w[e * b + i] = match obj {
-                        Objective::Erm => (tau / b as f64) as f32,
-                        _ => {
-                            let d = data.domains[row];
-                            (tau * weights[&d] / sums[e][&d].1 as f64) as f32
-                        }
-                    };
-                }
-            }
-            model.zero_grads(&mut grads);
-            model.backward_rows(&mut cache, &keep, &row_w, &mut grads);
-            let decay = model.decay(Some(&mut grads.net), tau as f32);
-            let bound = model.bound_term();
-            let c = model.cfg.logvar_bound_coef * tau as f32;
-            grads.max_logvar.iter_mut().for_each(|g| *g += c);
-            grads.min_logvar.iter_mut().for_each(|g| *g -= c);
+            let row_domains: Vec<Vec<i32>> = rows
+                .iter()
+                .map(|r| r.iter().map(|&i| data.domains[i]).collect())
+                .collect();
+            let (obj_loss, row_w, risks) =
+                batch_objective(&ell, &row_domains, plan, &self.cfg.rex, &mut self.q_dro);
+            self.model.zero_grads(&mut self.grads);
+            self.model
+                .backward_rows(&mut self.cache, &self.keep, &row_w, &mut self.grads);
+            let decay = self.model.decay(Some(&mut self.grads.net), tau as f32);
+            let bound = self.model.bound_term();
+            let c = self.model.cfg.logvar_bound_coef * tau as f32;
+            self.grads.max_logvar.iter_mut().for_each(|g| *g += c);
+            self.grads.min_logvar.iter_mut().for_each(|g| *g -= c);
             let loss = tau * (obj_loss + decay + bound);
             if !loss.is_finite() {
                 return Err(TrainError::Diverged {
-                    phase,
-                    epoch,
+                    phase: plan.phase,
+                    epoch: self.epoch,
                     reason: format!("non-finite loss {loss} at minibatch {bi}"),
                 });
             }
-            opt_net.update(&mut model.net.params, &grads.net);
-            let mut bounds: Vec<f32> = model
-                .max_logvar
-                .iter()
-                .chain(&model.min_logvar)
-                .copied()
-                .collect();
-            let gb: Vec<f32> = grads
-                .max_logvar
-                .iter()
-                .chain(&grads.min_logvar)
-                .copied()
-                .collect();
-            opt_bounds.update(&mut bounds, &gb);
-            model.max_logvar.copy_from_slice(&bounds[..dout]);
-            model.min_logvar.copy_from_slice(&bounds[dout..]);
+            self.step_optimizers();
 
-            let (_, var) = mean_var(&risks);
-            m.loss += loss / n_batches as f64;
-            m.sum_risks += risks.values().sum::<f64>() / n_batches as f64;
-            m.var_risks += var / n_batches as f64;
-            m.decay += decay / n_batches as f64;
-            m.bound += bound / n_batches as f64;
-            for (d, r) in risks {
-                let s = risk_sums.entry(d).or_insert((0.0, 0));
-                s.0 += r;
-                s.1 += 1;
+            let nb = n_batches as f64;
+            m.loss += loss / nb;
+            m.decay += decay / nb;
+            m.bound += bound / nb;
+            for r in &risks {
+                let (_, var) = mean_var(r);
+                m.sum_risks += r.values().sum::<f64>() / (nb * e_n as f64);
+                m.var_risks += var / (nb * e_n as f64);
+                for (&d, &v) in r {
+                    let s = risk_sums.entry(d).or_insert((0.0, 0));
+                    s.0 += v;
+                    s.1 += 1;
+                }
             }
         }
         m.risks = risk_sums
             .into_iter()
             .map(|(d, (s, c))| (d, s / c as f64))
             .collect();
-        m.holdout_mse = holdout_mse(&model, &x_hold, &t_hold, split.holdout.len());
-        if m.holdout_mse.iter().any(|x| !x.is_finite()) {
-            return Err(TrainError::Diverged {
-                phase,
-                epoch,
-                reason: "non-finite holdout MSE".into(),
-            });
-        }
-        m.epoch_s = t0.elapsed().as_secs_f64();
-        on_epoch(&m);
-        epoch += 1;
+        Ok(m)
+    }
 
-        if phase == 1 {
-            let mut improved = false;
-            for e in 0..e_n {
-                let cur = m.holdout_mse[e];
-                if (best_mse[e] - cur) / best_mse[e] > tc.improvement {
-                    best_mse[e] = cur;
-                    best.copy_member_from(&model.net, e);
-                    improved = true;
-                }
-            }
-            stale = if improved { 0 } else { stale + 1 };
-            let capped = tc.max_epochs > 0 && epoch >= tc.max_epochs;
-            if stale >= tc.patience || capped {
-                // Every member back to its best epoch.
-                model.net = best.clone();
-                phase1_epochs = epoch;
-                if !two_phase {
-                    break;
-                }
-                phase2_target =
-                    (cfg.rex.rex_epochs_multiplier * phase1_epochs as f64).round() as usize;
-                if phase2_target == 0 {
-                    break;
-                }
-                phase = 2;
-                if cfg.rex.reset_optimizer {
-                    opt_net = Adam::new(model.net.params.len(), tc.lr);
-                    opt_bounds = Adam::new(2 * dout, tc.lr);
-                }
-            }
+    fn step_optimizers(&mut self) {
+        let dout = self.data.out_dim();
+        self.opt_net
+            .update(&mut self.model.net.params, &self.grads.net);
+        let mut bounds: Vec<f32> = self
+            .model
+            .max_logvar
+            .iter()
+            .chain(&self.model.min_logvar)
+            .copied()
+            .collect();
+        let gb: Vec<f32> = self
+            .grads
+            .max_logvar
+            .iter()
+            .chain(&self.grads.min_logvar)
+            .copied()
+            .collect();
+        self.opt_bounds.update(&mut bounds, &gb);
+        self.model.max_logvar.copy_from_slice(&bounds[..dout]);
+        self.model.min_logvar.copy_from_slice(&bounds[dout..]);
+    }
+
+    /// β of the phase-2 selection metric (V-REx only).
+    fn metric_beta(&self, phase: u8) -> f64 {
+        if phase == 2 && self.objective == Objective::Vrex {
+            self.cfg.rex.beta
         } else {
-            phase2_done += 1;
-            if phase2_done >= phase2_target {
-                break;
-            }
+            0.0
         }
     }
 
-    let mse = holdout_mse(&model, &x_hold, &t_hold, split.holdout.len());
-    let mut order: Vec<usize> = (0..e_n).collect();
-    order.sort_by(|&a, &b| mse[a].total_cmp(&mse[b]));
-    model.elites = order[..cfg.ensemble.elites].to_vec();
-    model.elites.sort_unstable();
-    model.holdout_mse = mse.clone();
-    let elite_mse = model.elites.iter().map(|&e| mse[e]).sum::<f64>() / model.elites.len() as f64;
-    Ok((
-        model.clone(),
-        TrainSummary {
-            phase1_epochs,
-            phase2_epochs: phase2_done,
+    /// Holdout MSE and selection metric of every member, into `m`.
+    pub fn evaluate(&self, m: &mut EpochMetrics) -> Result<(), TrainError> {
+        let (per, pooled) = holdout_errors(&self.model, &self.x_hold, &self.t_hold, &self.d_hold);
+        let beta = self.metric_beta(m.phase);
+        m.holdout_metric = per.iter().map(|p| selection_metric(p, beta)).collect();
+        m.holdout_mse = pooled;
+        if m.holdout_mse.iter().any(|x| !x.is_finite()) {
+            return Err(TrainError::Diverged {
+                phase: m.phase,
+                epoch: m.epoch,
+                reason: "non-finite holdout MSE".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Snapshots every member whose metric improved by more than `improvement`; returns whether
+    /// any did.
+    pub fn keep_best(&mut self, metric: &[f64]) -> bool {
+        let mut improved = false;
+        for (e, &cur) in metric.iter().enumerate() {
+            let b = self.best_metric[e];
+            if (b - cur) / b.abs() > self.cfg.train.improvement {
+                self.best_metric[e] = cur;
+                self.best.copy_member_from(&self.model.net, e);
+                self.source[e] = WeightSource {
+                    phase: self.phase,
+                    epoch: self.epoch,
+                };
+                improved = true;
+            }
+        }
+        improved
+    }
+
+    /// Bookkeeping after an evaluated epoch: snapshots, early stop, the phase switch. Returns
+    /// whether training goes on.
+    pub fn after_epoch(&mut self, m: &EpochMetrics) -> bool {
+        let selection = self.cfg.rex.selection;
+        let tc = self.cfg.train.clone();
+        let metric = match selection {
+            Selection::Best => &m.holdout_metric,
+            Selection::Last => &m.holdout_mse,
+        };
+        let metric = metric.clone();
+        let more = if self.phase == 1 {
+            let improved = self.keep_best(&metric);
+            self.stale = if improved { 0 } else { self.stale + 1 };
+            let stop = match selection {
+                Selection::Best => self.stale > tc.patience,
+                Selection::Last => self.stale >= tc.patience,
+            };
+            let capped = tc.max_epochs > 0 && self.epoch + 1 >= tc.max_epochs;
+            if stop || capped {
+                self.switch_phase()
+            } else {
+                true
+            }
+        } else {
+            if selection == Selection::Best {
+                self.keep_best(&metric);
+            }
+            self.phase2_done += 1;
+            self.phase2_done < self.phase2_target
+        };
+        self.epoch += 1;
+        more
+    }
+
+    /// End of phase 1: on to phase 2 (k × the phase-1 epochs) or the end.
+    fn switch_phase(&mut self) -> bool {
+        self.phase1_epochs = self.epoch + 1;
+        if self.cfg.rex.selection == Selection::Last {
+            // Every member back to its best phase-1 epoch before phase 2.
+            self.model.net = self.best.clone();
+        }
+        if !self.two_phase() {
+            return false;
+        }
+        self.phase2_target =
+            (self.cfg.rex.rex_epochs_multiplier * self.phase1_epochs as f64).round() as usize;
+        if self.phase2_target == 0 {
+            return false;
+        }
+        self.phase = 2;
+        if self.cfg.rex.reset_optimizer {
+            self.opt_net = Adam::new(self.model.net.params.len(), self.cfg.train.lr);
+            self.opt_bounds = Adam::new(2 * self.data.out_dim(), self.cfg.train.lr);
+        }
+        true
+    }
+
+    /// Final weights per the selection rule, and elites on the final metric.
+    pub fn finish(mut self) -> (GaussianEnsemble, TrainSummary) {
+        let e_n = self.cfg.ensemble.members;
+        let last_epoch = self.epoch.saturating_sub(1);
+        let source = match self.cfg.rex.selection {
+            Selection::Best => {
+                self.model.net = self.best.clone();
+                self.source.clone()
+            }
+            // Phase-1 best when phase 2 did not run; otherwise the last epoch's weights.
+            Selection::Last if self.phase2_done == 0 => {
+                self.model.net = self.best.clone();
+                self.source.clone()
+            }
+            Selection::Last => vec![
+                WeightSource {
+                    phase: 2,
+                    epoch: last_epoch
+                };
+                e_n
+            ],
+        };
+        let (per, mse) = holdout_errors(&self.model, &self.x_hold, &self.t_hold, &self.d_hold);
+        // As the thesis's code, elites are ranked with the phase-2 form of the metric.
+        let beta = self.metric_beta(if self.two_phase() { 2 } else { 1 });
+        let metric: Vec<f64> = match self.cfg.rex.selection {
+            Selection::Best => per.iter().map(|p| selection_metric(p, beta)).collect(),
+            Selection::Last => mse.clone(),
+        };
+        let elites = select_elites(&metric, self.cfg.ensemble.elites);
+        self.model.elites = elites.clone();
+        self.model.holdout_mse = mse.clone();
+        let elite_mse = elites.iter().map(|&e| mse[e]).sum::<f64>() / elites.len() as f64;
+        let summary = TrainSummary {
+            phase1_epochs: self.phase1_epochs,
+            phase2_epochs: self.phase2_done,
             holdout_mse: mse,
-            elites: model.elites.clone(),
+            holdout_metric: metric,
+            elites,
             elite_holdout_mse: elite_mse,
-            train_rows: n_train,
-            holdout_rows: split.holdout.len(),
-        },
-    ))
+            weight_source: source,
+            train_rows: self.n_train,
+            holdout_rows: self.holdout_rows,
+        };
+        (self.model, summary)
+    }
+}
+
+/// Trains an ensemble on `data`. `on_epoch` sees every epoch's metrics.
+pub fn train_ensemble(
+    data: &TrainData,
+    cfg: &ModelConfig,
+    domain_names: BTreeMap<i32, String>,
+    on_epoch: &mut dyn FnMut(&EpochMetrics),
+) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
+    let mut t = Trainer::new(data, cfg, domain_names)?;
+    loop {
+        let t0 = Instant::now();
+        let plan = t.plan();
+        let mut m = t.train_epoch(plan)?;
+        t.evaluate(&mut m)?;
+        m.epoch_s = t0.elapsed().as_secs_f64();
+        on_epoch(&m);
+        if !t.after_epoch(&m) {
+            break;
+        }
+    }
+    Ok(t.finish())
 }
 
 #[cfg(test)]
@@ -664,5 +932,97 @@ mod tests {
             assert!(s.holdout_mse.iter().all(|x| x.is_finite()));
             assert_eq!(m.elites.len(), 2);
         }
+    }
+
+    #[test]
+    fn vrex_is_taken_per_member_with_the_hand_computed_loss_and_gradient() {
+        // Member 0: domains [0, 0, 1, 1], ℓ = [1, 3, 2, 6] → R = (2, 4), Σ 6, Var 1.
+        // Member 1: domains [0, 1, 1, 1], ℓ = [5, 1, 2, 3] → R = (5, 2), Σ 7, Var 2.25.
+        let ell = [1.0f32, 3.0, 2.0, 6.0, 5.0, 1.0, 2.0, 3.0];
+        let doms = vec![vec![0, 0, 1, 1], vec![0, 1, 1, 1]];
+        let plan = EpochPlan {
+            phase: 2,
+            objective: Objective::Vrex,
+            strength: 10.0,
+            tau: 1.0,
+        };
+        let rex = RexConfig::default();
+        let mut q = vec![BTreeMap::new(); 2];
+        let (loss, w, risks) = batch_objective(&ell, &doms, plan, &rex, &mut q);
+        assert!((loss - ((6.0 + 10.0) + (7.0 + 22.5))).abs() < 1e-9, "{loss}");
+        assert_eq!(risks[1][&0], 5.0);
+        // ∂L_m/∂ℓ_i = (1 + β·2(R_e − R̄)/M) / n_e for row i of domain e.
+        let want = [-4.5, -4.5, 5.5, 5.5, 16.0, -14.0 / 3.0, -14.0 / 3.0, -14.0 / 3.0];
+        for (g, w) in w.iter().zip(want) {
+            assert!((*g as f64 - w).abs() < 1e-5, "{g} vs {w}");
+        }
+        // The same against finite differences of the loss in each ℓ.
+        for k in 0..ell.len() {
+            let mut up = ell;
+            up[k] += 1e-3;
+            let (l2, ..) = batch_objective(&up, &doms, plan, &rex, &mut q);
+            assert!(((l2 - loss) / 1e-3 - w[k] as f64).abs() < 1e-2);
+        }
+        // The earlier form — risks summed over members, one variance — is another loss.
+        let summed: BTreeMap<i32, f64> = [(0, 2.0 + 5.0), (1, 4.0 + 2.0)].into();
+        let (old, _) = vrex(&summed, 10.0);
+        assert!((old - 15.5).abs() < 1e-12);
+        assert!((old - loss).abs() > 1.0);
+        // τ scales every row's weight.
+        let (_, w2, _) = batch_objective(&ell, &doms, EpochPlan { tau: 0.5, ..plan }, &rex, &mut q);
+        assert!((w2[0] - 0.5 * w[0]).abs() < 1e-6);
+    }
+
+    #[test]
+    fn one_domain_trains_erm_by_default() {
+        assert_eq!(Objective::Auto.resolve(1), Objective::Erm);
+        assert_eq!(Objective::Auto.resolve(2), Objective::Vrex);
+        let data = linear_gaussian(600, 0.1, &mut Rng::new(7));
+        let mut cfg = small_cfg(0);
+        cfg.rex = RexConfig::default();
+        cfg.train.max_epochs = 3;
+        let (_, s) = train_ensemble(&data, &cfg, BTreeMap::new(), &mut |_| {}).unwrap();
+        assert_eq!((s.phase1_epochs, s.phase2_epochs), (3, 0));
+    }
+
+    #[test]
+    fn members_keep_their_best_snapshot_across_both_phases() {
+        let data = two_domains(&mut Rng::new(3));
+        let run = |beta: f64, selection: Selection| {
+            let mut cfg = small_cfg(5);
+            cfg.train.max_epochs = 6;
+            cfg.rex = RexConfig {
+                objective: Objective::Vrex,
+                beta,
+                selection,
+                ..RexConfig::default()
+            };
+            let mut rows = Vec::new();
+            let (m, s) =
+                train_ensemble(&data, &cfg, BTreeMap::new(), &mut |e| rows.push(e.clone()))
+                    .unwrap();
+            (m, s, rows)
+        };
+        // A phase-2 metric Σ + β·Var with a huge β never beats the phase-1 best Σ: every member
+        // ends on phase-1 weights, at the epoch of its best phase-1 metric.
+        let (_, s, rows) = run(1e9, Selection::Best);
+        assert_eq!(s.phase2_epochs, 6);
+        assert!(s.weight_source.iter().all(|w| w.phase == 1), "{:?}", s.weight_source);
+        for (e, w) in s.weight_source.iter().enumerate() {
+            let best = rows[..6]
+                .iter()
+                .map(|r| r.holdout_metric[e])
+                .fold(f64::INFINITY, f64::min);
+            assert!(rows[w.epoch].holdout_metric[e] <= best * 1.0101);
+        }
+        // Phase 2 rows carry the phase-2 form of the metric; phase 1 rows Σ_e MSE_e.
+        assert!(rows[6].holdout_metric[0] > 1e3 && rows[0].holdout_metric[0] < 1e3);
+        // With β = 0 phase 2 keeps improving some members; "last" takes phase 2's last epoch.
+        let (_, s0, _) = run(0.0, Selection::Best);
+        assert!(s0.weight_source.iter().any(|w| w.phase == 2));
+        let (_, sl, _) = run(0.0, Selection::Last);
+        assert!(sl.weight_source.iter().all(|w| (w.phase, w.epoch) == (2, 11)));
+        // Elites are the best members on the final metric.
+        assert_eq!(s0.elites, select_elites(&s0.holdout_metric, 2));
     }
 }
