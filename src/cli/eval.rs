@@ -8,7 +8,8 @@ use crate::eval::policy_eval::eval_policies;
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
-    /// Model accuracy on evaluation sets: MSE of the elite-mean prediction of (Δobs, reward) and
+    /// Model accuracy on evaluation sets: MSE (mean over elites of each elite's MSE of (Δobs,
+    /// reward), as the thesis; scores.csv also has the MSE of the elites' mean prediction) and
     /// the Gaussian log-likelihood of the truth (per row: sum over the 18 outputs of
     /// log N(t; μ_e, σ_e²), averaged over elites and rows). A set is in-distribution when its
     /// demonstrators are among the model's training domains.

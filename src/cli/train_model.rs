@@ -18,7 +18,8 @@ pub struct TrainModelArgs {
     /// TOML config with [ensemble], [train] and [rex] sections.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Objective: erm (MOPO), vrex (the study), mmrex, groupdro.
+    /// Objective: auto (default: vrex with two or more training domains, erm with one), erm
+    /// (MOPO), vrex (the study), mmrex, groupdro.
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
     /// V-REx penalty weight β (rex.beta).

@@ -13,10 +13,12 @@ pub struct TrainPolicyArgs {
     /// Trained dynamics model (a train-model run directory or its model.h5).
     #[arg(long, required_unless_present = "resume")]
     pub model: Option<PathBuf>,
-    /// The offline dataset (real transitions, 5 % of each SAC batch).
+    /// D_env (thesis Algorithm 1): the rollout start states and the real 5 % of every SAC
+    /// batch; any dataset, in- or out-of-distribution for the model.
     #[arg(long, required_unless_present = "resume")]
     pub data: Option<PathBuf>,
-    /// Rollout start states (default: --data); any dataset, in- or out-of-distribution.
+    /// Start rollouts from this set instead of --data (an extra beyond the thesis, where one
+    /// set serves both).
     #[arg(long)]
     pub start_data: Option<PathBuf>,
     /// Run directory (config.toml, run.json, metrics.csv, penalty_error.csv, policy.h5,

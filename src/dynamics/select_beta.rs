@@ -63,7 +63,8 @@ pub fn select_beta(
             let (model, _) =
                 train_ensemble(&td, &c, train.metadata.domain_names.clone(), &mut |_| {})
                     .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
-            let (mse, ll, _) = score(&model, &test);
+            let acc = score(&model, &test);
+            let (mse, ll) = (acc.mse, acc.log_likelihood);
             println!(
                 "select-beta: β = {beta}, held-out domain {held}: log-lik {ll:.2}, MSE {mse:.4}"
             );

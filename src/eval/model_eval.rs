@@ -24,7 +24,11 @@ pub struct SetScore {
     pub set: String,
     pub in_distribution: bool,
     pub rows: usize,
+    /// Mean over elites of each elite's MSE (the thesis's MSE).
     pub mse: f64,
+    /// MSE of the elites' mean prediction.
+    #[serde(default)]
+    pub mse_of_mean: f64,
     pub log_likelihood: f64,
     pub mean_variance: f64,
 }
@@ -159,15 +163,16 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
     let mut scores = Vec::new();
     for (mname, m) in &loaded {
         for (sname, ds) in &sets {
-            let (mse, ll, var) = score(m, ds);
+            let acc = score(m, ds);
             scores.push(SetScore {
                 model: mname.clone(),
                 set: sname.clone(),
                 in_distribution: is_in_distribution(m, ds),
                 rows: ds.len(),
-                mse,
-                log_likelihood: ll,
-                mean_variance: var,
+                mse: acc.mse,
+                mse_of_mean: acc.mse_of_mean,
+                log_likelihood: acc.log_likelihood,
+                mean_variance: acc.mean_variance,
             });
         }
     }
@@ -177,6 +182,7 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
         "split",
         "rows",
         "mse",
+        "mse_of_elite_mean",
         "log_likelihood",
         "mean_variance",
     ]);
@@ -191,6 +197,7 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
             },
             s.rows.to_string(),
             s.mse.to_string(),
+            s.mse_of_mean.to_string(),
             s.log_likelihood.to_string(),
             s.mean_variance.to_string(),
         ]);
@@ -325,9 +332,12 @@ mod tests {
             qpos: &[0.0; 9],
             qvel: &[0.0; 9],
         });
-        let (mse, ll, var) = score(&m, &ds);
+        let acc = score(&m, &ds);
+        let (mse, ll, var) = (acc.mse_of_mean, acc.log_likelihood, acc.mean_variance);
         // Target 0.5 everywhere; elite mean 0.2 → MSE 0.09.
         assert!((mse - 0.09).abs() < 1e-6, "{mse}");
+        // The thesis's MSE: mean of each elite's MSE, (0.16 + 0.04) / 2.
+        assert!((acc.mse - 0.1).abs() < 1e-6, "{}", acc.mse);
         let lv0 = crate::dynamics::ensemble::soft_bound(0.0, 50.0, -50.0).0 as f64;
         let lv1 = crate::dynamics::ensemble::soft_bound(-1.0, 50.0, -50.0).0 as f64;
         let l = |mu: f64, lv: f64| {

@@ -106,6 +106,8 @@ fn f(m: &BTreeMap<String, String>, k: &str) -> f64 {
 pub struct PolicyRun {
     pub dir: PathBuf,
     pub status: RunStatus,
+    /// Its Q values ran away (|mean Q| above `mopo.max_abs_q`) but it still acted.
+    pub q_blowup: bool,
     pub dataset: String,
     pub start: String,
     pub lambda: f32,
@@ -138,6 +140,17 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             model_dir
         };
         let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
+        // The policy's dataset is its model's training data; its starts are D_env.
+        let model_data = ModelRunSummary::read(&model_dir)
+            .ok()
+            .map(|m| {
+                m.data
+                    .iter()
+                    .map(|x| stem(x))
+                    .collect::<Vec<_>>()
+                    .join("+")
+            })
+            .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
         let metrics = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
         let final_return = metrics
             .last()
@@ -146,7 +159,8 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
         out.push(PolicyRun {
             dir: r.dir.clone(),
             status: r.info.status,
-            dataset: stem(&inputs.data.to_string_lossy()),
+            q_blowup: r.info.q_blowup.is_some(),
+            dataset: model_data,
             start: stem(&inputs.start_data.to_string_lossy()),
             lambda: cfg.mopo.lambda,
             horizon: cfg.mopo.horizon,
@@ -362,6 +376,7 @@ fn model_accuracy(
                 in_distribution: row["split"] == "ID",
                 rows: f(&row, "rows") as usize,
                 mse: f(&row, "mse"),
+                mse_of_mean: f(&row, "mse_of_elite_mean"),
                 log_likelihood: f(&row, "log_likelihood"),
                 mean_variance: f(&row, "mean_variance"),
             });
@@ -393,7 +408,7 @@ fn model_accuracy(
                 .or_default()
                 .push(s.log_likelihood);
         }
-        md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE of the elite-mean prediction of (Δobs, reward); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
+        md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE = mean over elites of each elite's MSE of (Δobs, reward), as the thesis's scoring (the MSE of the elites' mean prediction is in eval-models/scores.csv, `mse_of_elite_mean`); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
         md.push_str(&t.to_markdown());
         tables.insert("model_accuracy".to_string(), t);
         let series: Vec<(String, Vec<(f64, f64)>)> = plane
@@ -449,6 +464,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
         "final return (mean ± std)",
         "D4RL score",
         "completed/attempted",
+        "Q blow-ups",
     ]);
     let mut t_ood = Table::new(&[
         "dataset",
@@ -458,6 +474,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
         "β",
         "final return (mean ± std)",
         "completed/attempted",
+        "Q blow-ups",
     ]);
     let mut curves = Vec::new();
     let mut traces: BTreeMap<String, Vec<&PolicyRun>> = BTreeMap::new();
@@ -469,6 +486,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             .collect();
         let (m, s) = mean_std(&done);
         let ca = format!("({}/{})", done.len(), v.len());
+        let qb = v.iter().filter(|p| p.q_blowup).count().to_string();
         if data == start {
             t.push(vec![
                 data.clone(),
@@ -482,6 +500,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                     "—".into()
                 },
                 ca,
+                qb,
             ]);
         } else {
             t_ood.push(vec![
@@ -492,6 +511,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                 beta.clone(),
                 pm(m, s),
                 ca,
+                qb,
             ]);
         }
         let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
@@ -519,7 +539,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                 .collect::<Vec<_>>(),
         ));
     }
-    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed seeds; (completed/attempted) counts diverged runs as not completed.\n\n");
+    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed seeds; (completed/attempted) counts as not completed the runs whose policy can no longer act (non-finite parameters, actions or losses: the thesis's rule); a run whose Q values ran away but still acted completed and is counted under Q blow-ups.\n\n");
     md.push_str(&t.to_markdown());
     md.push_str("\n## Policies with out-of-distribution rollout starts\n\n");
     md.push_str(&t_ood.to_markdown());

@@ -435,7 +435,7 @@ pub fn policy_jobs(
             ))
         })?;
         let owner = format!("policy {}", pol.name);
-        let real = lookup(data, &owner, &pol.data)?;
+        lookup(data, &owner, &pol.data)?;
         let starts: Vec<String> = if pol.start_data.is_empty() {
             vec![pol.data.clone()]
         } else {
@@ -463,9 +463,9 @@ pub fn policy_jobs(
                                     s("train-policy"),
                                     s("--model"),
                                     p(&model.made.path),
+                                    // One D_env (thesis Algorithm 1): the start set is
+                                    // also the real share of every SAC batch.
                                     s("--data"),
-                                    p(&real.path),
-                                    s("--start-data"),
                                     p(&start_file.path),
                                     s("--lambda"),
                                     s(lambda),
@@ -487,10 +487,7 @@ pub fn policy_jobs(
                                 s("--steps"),
                                 s(pol.steps),
                             ];
-                            let mut deps = vec![model.made.id.clone(), real.id.clone()];
-                            if start_file.id != real.id {
-                                deps.push(start_file.id.clone());
-                            }
+                            let deps = vec![model.made.id.clone(), start_file.id.clone()];
                             jobs.push(Job {
                                 id: id.clone(),
                                 stage: Stage::Policy,

@@ -36,7 +36,9 @@ pub struct MopoConfig {
     pub real_ratio: f64,
     pub eval_episodes: usize,
     pub max_episode_steps: usize,
-    /// |mean Q| above this counts as divergence (Q-value explosion).
+    /// |mean Q| above this is recorded as a Q blow-up (first step, extreme value). The run goes
+    /// on: the thesis counts a run as not completed only when the policy can no longer act
+    /// (non-finite parameters, actions or losses), not when its Q values run away.
     pub max_abs_q: f32,
     /// Model transitions per epoch whose true one-step error is measured.
     pub error_samples: usize,
@@ -101,6 +103,10 @@ pub struct MopoMetrics {
     pub d4rl_score: f64,
     /// Mean Q over this epoch's training batches.
     pub q_mean: f64,
+    /// Largest |mean Q| of one batch this epoch.
+    pub q_abs_max: f64,
+    /// Whether |mean Q| has exceeded `max_abs_q` at or before this epoch (1) or not (0).
+    pub q_blowup: u8,
     pub model_reward_mean: f64,
     /// Unscaled penalty u.
     pub penalty_mean: f64,
@@ -130,7 +136,11 @@ pub struct MopoState {
     pub sac: Sac,
     pub model_buffer: Replay,
     pub rng: Rng,
+    /// The first Q blow-up, if any, and the most extreme mean Q seen since.
+    pub q_blowup: Option<QBlowup>,
 }
+
+pub use crate::run::QBlowup;
 
 /// How training ended: `Diverged` when an update turned non-finite or Q ran away.
 pub use crate::run::Ending as MopoOutcome;
@@ -154,6 +164,7 @@ impl MopoState {
             epoch: 0,
             sac,
             rng,
+            q_blowup: None,
         }
     }
 
@@ -161,7 +172,8 @@ impl MopoState {
         let mut w = StoreWriter::new();
         w.json("config", &self.cfg)
             .json("epoch", &self.epoch)
-            .json("rng", &self.rng);
+            .json("rng", &self.rng)
+            .json("q_blowup", &self.q_blowup);
         self.model_buffer.save_into(&mut w, "buffer");
         self.sac.save_into(&mut w, "sac");
         w.write(path)
@@ -176,6 +188,12 @@ impl MopoState {
             sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
             model_buffer: b,
             rng: r.json("rng")?,
+            // Checkpoints written before Q blow-ups were recorded have none.
+            q_blowup: if r.has("q_blowup") {
+                r.json("q_blowup")?
+            } else {
+                None
+            },
         })
     }
 }
@@ -233,8 +251,8 @@ pub struct ModelSample {
 }
 
 /// Rolls `starts` (`[B, obs]`) `horizon` steps through the model env with the policy; pushes
-/// penalised transitions into `buffer`. Returns the statistics and, for error analysis, up to
-/// `keep` transitions.
+/// penalised transitions into `buffer`. Returns the statistics and, for error analysis, `keep`
+/// transitions drawn uniformly from all of the rollout's steps.
 #[allow(clippy::too_many_arguments)] // one rollout phase's inputs; a struct would only rename them
 pub fn rollout(
     sac: &mut Sac,
@@ -250,7 +268,9 @@ pub fn rollout(
     let n = obs.len() / OBS_DIM;
     let mut st = RolloutStats::default();
     let mut kept = Vec::new();
-    for _ in 0..horizon {
+    let picks = sample_indices(n * horizon, keep, rng);
+    let mut picks = picks.into_iter().peekable();
+    for step_no in 0..horizon {
         let act = sac.sample_actions(&obs, n, rng);
         let step = env.step(&obs, &act, n, rng);
         for i in 0..n {
@@ -263,19 +283,22 @@ pub fn rollout(
             st.penalty_mean += step.penalty[i] as f64;
             st.penalised_mean += r as f64;
         }
-        // Reservoir-free sampling for the error analysis: the first rows of a random offset.
-        if kept.len() < keep {
-            let take = (keep - kept.len()).min(n);
-            let off = rng.below(n - take + 1);
-            for i in off..off + take {
-                kept.push(ModelSample {
-                    obs: obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
-                    act: act[i * ACT_DIM..(i + 1) * ACT_DIM].to_vec(),
-                    next_obs: step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
-                    reward: step.reward[i],
-                    penalty: step.penalty[i],
-                });
+        // The error analysis samples transitions uniformly over every step of the rollout, as
+        // the model buffer holds them (thesis Fig. 6.4), not only the first step, which starts
+        // on real states.
+        while let Some(&k) = picks.peek() {
+            if k >= (step_no + 1) * n {
+                break;
             }
+            picks.next();
+            let i = k - step_no * n;
+            kept.push(ModelSample {
+                obs: obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                act: act[i * ACT_DIM..(i + 1) * ACT_DIM].to_vec(),
+                next_obs: step.next_obs[i * OBS_DIM..(i + 1) * OBS_DIM].to_vec(),
+                reward: step.reward[i],
+                penalty: step.penalty[i],
+            });
         }
         st.transitions += n;
         obs = step.next_obs;
@@ -285,6 +308,26 @@ pub fn rollout(
     st.penalty_mean /= t;
     st.penalised_mean /= t;
     (st, kept)
+}
+
+/// `k` distinct indices below `n`, uniformly, in increasing order.
+fn sample_indices(n: usize, k: usize, rng: &mut Rng) -> Vec<usize> {
+    let k = k.min(n);
+    let mut set = std::collections::BTreeSet::new();
+    if 2 * k > n {
+        // Dense: a partial shuffle of all indices.
+        let mut all: Vec<usize> = (0..n).collect();
+        for i in 0..k {
+            let j = i + rng.below(n - i);
+            all.swap(i, j);
+        }
+        set.extend(all[..k].iter().copied());
+    } else {
+        while set.len() < k {
+            set.insert(rng.below(n));
+        }
+    }
+    set.into_iter().collect()
 }
 
 /// True one-step error of model transitions: put the simulator in the transition's state,
@@ -349,6 +392,7 @@ pub fn train_mopo(
 
         let t1 = Instant::now();
         let (mut q, mut cl, mut al, mut aln) = (0.0f64, 0.0f64, 0.0f64, 0u64);
+        let mut q_abs_max = 0.0f64;
         for k in 0..mc.epoch_length {
             mixed_batch(
                 real,
@@ -360,7 +404,10 @@ pub fn train_mopo(
             );
             let st = state.sac.update(&batch, &mut state.rng);
             let step = state.epoch * mc.epoch_length + k + 1;
-            if let Some(reason) = st.divergence(mc.max_abs_q) {
+            QBlowup::record(&mut state.q_blowup, step, st.q_mean, mc.max_abs_q);
+            q_abs_max = q_abs_max.max(st.q_mean.abs() as f64);
+            // Only a policy that can no longer act ends the run (f32::INFINITY: no Q bound).
+            if let Some(reason) = st.divergence(f32::INFINITY) {
                 return Ok(MopoOutcome::Diverged { step, reason });
             }
             q += st.q_mean as f64;
@@ -388,6 +435,8 @@ pub fn train_mopo(
             eval_return_std: eval.std,
             d4rl_score: crate::env::half_cheetah::d4rl_score(eval.mean),
             q_mean: q / n,
+            q_abs_max,
+            q_blowup: state.q_blowup.is_some() as u8,
             model_reward_mean: rs.reward_mean,
             penalty_mean: rs.penalty_mean,
             penalised_reward_mean: rs.penalised_mean,
@@ -587,5 +636,91 @@ mod tests {
             "{:?}",
             e[0]
         );
+    }
+
+    #[test]
+    fn error_samples_come_from_every_rollout_step() {
+        let cfg = EnsembleConfig {
+            members: 3,
+            elites: 2,
+            hidden: vec![8],
+            weight_decay: vec![0.0, 0.0],
+            ..Default::default()
+        };
+        let model = GaussianEnsemble::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let mut sac = Sac::new(
+            SacConfig {
+                hidden: vec![16],
+                ..mopo_sac()
+            },
+            OBS_DIM,
+            ACT_DIM,
+            &mut Rng::new(2),
+        );
+        let starts = vec![0.1f32; 50 * OBS_DIM];
+        let mut buf = Replay::new(OBS_DIM, ACT_DIM, 1000);
+        let (_, kept) = rollout(
+            &mut sac,
+            &ModelEnv::half_cheetah(&model),
+            starts,
+            4,
+            1.0,
+            &mut buf,
+            &mut Rng::new(3),
+            40,
+        );
+        assert_eq!(kept.len(), 40);
+        let from_starts = kept.iter().filter(|k| k.obs.iter().all(|&x| x == 0.1)).count();
+        // 40 of 200 transitions, 50 of them from step 1: about a quarter, never all.
+        assert!(from_starts > 0 && from_starts < 25, "{from_starts} of 40 from step 1");
+        // Every kept transition is in the model buffer (penalised reward r − λu).
+        for k in &kept {
+            let hit = (0..buf.len).any(|i| {
+                buf.obs[i * OBS_DIM..(i + 1) * OBS_DIM] == k.obs[..]
+                    && (buf.rew[i] - (k.reward - k.penalty)).abs() < 1e-6
+            });
+            assert!(hit);
+        }
+    }
+
+    #[test]
+    fn a_q_blow_up_is_recorded_and_the_run_completes() {
+        let ecfg = EnsembleConfig {
+            members: 2,
+            elites: 1,
+            hidden: vec![8],
+            weight_decay: vec![0.0, 0.0],
+            ..Default::default()
+        };
+        let model = GaussianEnsemble::new(ecfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let mut cfg = PolicyConfig::default();
+        cfg.sac.hidden = vec![16];
+        cfg.mopo = MopoConfig {
+            steps: 200,
+            epoch_length: 100,
+            rollout_batch: 20,
+            horizon: 2,
+            eval_episodes: 1,
+            max_episode_steps: 10,
+            error_samples: 0,
+            // Every |mean Q| exceeds this.
+            max_abs_q: 0.0,
+            ..MopoConfig::default()
+        };
+        let mut state = MopoState::new(cfg);
+        let mut real = Replay::new(OBS_DIM, ACT_DIM, 10);
+        real.push(&[0.0; OBS_DIM], &[0.0; ACT_DIM], 1.0, &[0.0; OBS_DIM], false);
+        let sim = Arc::new(HalfCheetah::load_model().unwrap());
+        let out = train_mopo(&mut state, &model, &real, &[0.0; OBS_DIM], &sim, &mut Discard)
+            .unwrap();
+        assert_eq!(out, MopoOutcome::Completed);
+        assert_eq!(state.epoch, 2);
+        let b = state.q_blowup.expect("recorded");
+        assert_eq!(b.first_step, 1);
+        // A checkpoint keeps it.
+        let dir = tempfile::tempdir().unwrap();
+        state.save(&dir.path().join("c.h5")).unwrap();
+        let back = MopoState::load(&dir.path().join("c.h5")).unwrap();
+        assert_eq!(back.q_blowup, state.q_blowup);
     }
 }

@@ -126,6 +126,14 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     );
     bar.finish_and_clear();
     let step = state.epoch * state.cfg.mopo.epoch_length;
+    info.q_blowup = state.q_blowup;
+    if let Some(b) = state.q_blowup {
+        println!(
+            "train-policy: Q blew up (|mean Q| > {:.0e}) first at update {}, extreme {:.3e}; \
+             the run went on (recorded in run.json)",
+            state.cfg.mopo.max_abs_q, b.first_step, b.extreme_q
+        );
+    }
     match outcome {
         Ok(MopoOutcome::Completed) => {
             let snap = PolicySnapshot {

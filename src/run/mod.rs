@@ -64,6 +64,32 @@ impl PartialEq<&str> for RunStatus {
     }
 }
 
+/// |mean Q| beyond `max_abs_q`: when it first happened and how far it went.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct QBlowup {
+    pub first_step: u64,
+    pub extreme_q: f32,
+}
+
+impl QBlowup {
+    /// Records an update's mean Q at `step` when it exceeds `max_abs_q`.
+    pub fn record(slot: &mut Option<QBlowup>, step: u64, q_mean: f32, max_abs_q: f32) {
+        if q_mean.abs() <= max_abs_q {
+            return;
+        }
+        match slot {
+            None => {
+                *slot = Some(QBlowup {
+                    first_step: step,
+                    extreme_q: q_mean,
+                })
+            }
+            Some(b) if q_mean.abs() > b.extreme_q.abs() => b.extreme_q = q_mean,
+            Some(_) => {}
+        }
+    }
+}
+
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RunInfo {
     /// "train-demo", "train-model", "train-policy", …
@@ -79,6 +105,9 @@ pub struct RunInfo {
     pub started_unix: u64,
     pub finished_unix: Option<u64>,
     pub wall_s: f64,
+    /// A policy run whose Q values ran away (recorded; the run went on).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q_blowup: Option<QBlowup>,
 }
 
 pub fn now_unix() -> u64 {
