@@ -6,7 +6,7 @@ use clap::Args;
 use crate::config;
 use crate::policy::demo_run::{DemoStart, train_demo_run};
 use crate::policy::online::DemoConfig;
-use crate::policy::sac::{Flavour, SacConfig};
+use crate::policy::sac::Flavour;
 
 #[derive(Debug, Args)]
 pub struct TrainDemoArgs {
@@ -26,7 +26,8 @@ pub struct TrainDemoArgs {
     /// Snapshot steps, comma-separated (train.snapshots), e.g. 100000,250000.
     #[arg(long, value_delimiter = ',')]
     pub snapshots: Option<Vec<u64>>,
-    /// SAC implementation: softlearning (actor every step) or delayed (every 2nd step).
+    /// SAC implementation: softlearning (actor every step), delayed (every 2nd step) or d3rlpy
+    /// (the author's d3rlpy fork: temperature first, summed critic MSE, policy warm-up).
     #[arg(long, value_enum)]
     pub flavour: Option<Flavour>,
     /// Seed (train.seed).
@@ -40,14 +41,10 @@ pub struct TrainDemoArgs {
 fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
     let mut cfg: DemoConfig = match &a.config {
         Some(p) => config::load(p)?,
-        None => DemoConfig {
-            sac: SacConfig::for_flavour(a.flavour.unwrap_or(Flavour::Softlearning)),
-            ..DemoConfig::default()
-        },
+        None => DemoConfig::for_flavour(a.flavour.unwrap_or(Flavour::Softlearning)),
     };
     if let Some(f) = a.flavour {
-        cfg.train.flavour = f;
-        cfg.sac.policy_delay = SacConfig::for_flavour(f).policy_delay;
+        cfg.apply_flavour(f);
     }
     if let Some(s) = a.steps {
         cfg.train.steps = s;

@@ -176,7 +176,6 @@ pub enum TrainError {
     Invalid(String),
 }
 
-
 fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
     let mut out = Vec::with_capacity(rows.len() * dim);
     for &r in rows {
@@ -212,7 +211,11 @@ pub fn holdout_errors(
             s.0 += se / d as f64;
             s.1 += 1;
         }
-        per.push(sums.into_iter().map(|(k, (v, c))| (k, v / c as f64)).collect());
+        per.push(
+            sums.into_iter()
+                .map(|(k, (v, c))| (k, v / c as f64))
+                .collect(),
+        );
         pooled.push(all / (rows * d).max(1) as f64);
     }
     (per, pooled)
@@ -949,10 +952,22 @@ mod tests {
         let rex = RexConfig::default();
         let mut q = vec![BTreeMap::new(); 2];
         let (loss, w, risks) = batch_objective(&ell, &doms, plan, &rex, &mut q);
-        assert!((loss - ((6.0 + 10.0) + (7.0 + 22.5))).abs() < 1e-9, "{loss}");
+        assert!(
+            (loss - ((6.0 + 10.0) + (7.0 + 22.5))).abs() < 1e-9,
+            "{loss}"
+        );
         assert_eq!(risks[1][&0], 5.0);
         // ∂L_m/∂ℓ_i = (1 + β·2(R_e − R̄)/M) / n_e for row i of domain e.
-        let want = [-4.5, -4.5, 5.5, 5.5, 16.0, -14.0 / 3.0, -14.0 / 3.0, -14.0 / 3.0];
+        let want = [
+            -4.5,
+            -4.5,
+            5.5,
+            5.5,
+            16.0,
+            -14.0 / 3.0,
+            -14.0 / 3.0,
+            -14.0 / 3.0,
+        ];
         for (g, w) in w.iter().zip(want) {
             assert!((*g as f64 - w).abs() < 1e-5, "{g} vs {w}");
         }
@@ -1007,7 +1022,11 @@ mod tests {
         // ends on phase-1 weights, at the epoch of its best phase-1 metric.
         let (_, s, rows) = run(1e9, Selection::Best);
         assert_eq!(s.phase2_epochs, 6);
-        assert!(s.weight_source.iter().all(|w| w.phase == 1), "{:?}", s.weight_source);
+        assert!(
+            s.weight_source.iter().all(|w| w.phase == 1),
+            "{:?}",
+            s.weight_source
+        );
         for (e, w) in s.weight_source.iter().enumerate() {
             let best = rows[..6]
                 .iter()
@@ -1021,7 +1040,11 @@ mod tests {
         let (_, s0, _) = run(0.0, Selection::Best);
         assert!(s0.weight_source.iter().any(|w| w.phase == 2));
         let (_, sl, _) = run(0.0, Selection::Last);
-        assert!(sl.weight_source.iter().all(|w| (w.phase, w.epoch) == (2, 11)));
+        assert!(
+            sl.weight_source
+                .iter()
+                .all(|w| (w.phase, w.epoch) == (2, 11))
+        );
         // Elites are the best members on the final metric.
         assert_eq!(s0.elites, select_elites(&s0.holdout_metric, 2));
     }

@@ -143,13 +143,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
         // The policy's dataset is its model's training data; its starts are D_env.
         let model_data = ModelRunSummary::read(&model_dir)
             .ok()
-            .map(|m| {
-                m.data
-                    .iter()
-                    .map(|x| stem(x))
-                    .collect::<Vec<_>>()
-                    .join("+")
-            })
+            .map(|m| m.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
             .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
         let metrics = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
         let final_return = metrics

@@ -670,9 +670,15 @@ mod tests {
             40,
         );
         assert_eq!(kept.len(), 40);
-        let from_starts = kept.iter().filter(|k| k.obs.iter().all(|&x| x == 0.1)).count();
+        let from_starts = kept
+            .iter()
+            .filter(|k| k.obs.iter().all(|&x| x == 0.1))
+            .count();
         // 40 of 200 transitions, 50 of them from step 1: about a quarter, never all.
-        assert!(from_starts > 0 && from_starts < 25, "{from_starts} of 40 from step 1");
+        assert!(
+            from_starts > 0 && from_starts < 25,
+            "{from_starts} of 40 from step 1"
+        );
         // Every kept transition is in the model buffer (penalised reward r − λu).
         for k in &kept {
             let hit = (0..buf.len).any(|i| {
@@ -709,10 +715,23 @@ mod tests {
         };
         let mut state = MopoState::new(cfg);
         let mut real = Replay::new(OBS_DIM, ACT_DIM, 10);
-        real.push(&[0.0; OBS_DIM], &[0.0; ACT_DIM], 1.0, &[0.0; OBS_DIM], false);
+        real.push(
+            &[0.0; OBS_DIM],
+            &[0.0; ACT_DIM],
+            1.0,
+            &[0.0; OBS_DIM],
+            false,
+        );
         let sim = Arc::new(HalfCheetah::load_model().unwrap());
-        let out = train_mopo(&mut state, &model, &real, &[0.0; OBS_DIM], &sim, &mut Discard)
-            .unwrap();
+        let out = train_mopo(
+            &mut state,
+            &model,
+            &real,
+            &[0.0; OBS_DIM],
+            &sim,
+            &mut Discard,
+        )
+        .unwrap();
         assert_eq!(out, MopoOutcome::Completed);
         assert_eq!(state.epoch, 2);
         let b = state.q_blowup.expect("recorded");

@@ -26,8 +26,14 @@ const RESET_STREAM: u64 = 0x5E7;
 pub struct OnlineConfig {
     /// Total env steps.
     pub steps: u64,
-    /// Uniform-random steps before learning starts (softlearning: 10 × 1000).
+    /// Steps before learning starts (softlearning: 10 × 1000; d3rlpy's `update_start_step`).
     pub warmup_steps: u64,
+    /// How warm-up steps act: uniformly at random (softlearning) or with the untrained policy
+    /// (d3rlpy: `random_steps = 0`).
+    pub warmup_policy: WarmupPolicy,
+    /// Whether the last transition of an episode cut by the time limit is stored (d3rlpy's
+    /// buffer skips it: "skip the timeout state").
+    pub store_timeout_transition: bool,
     pub replay_size: usize,
     pub log_every: u64,
     pub eval_every: u64,
@@ -47,6 +53,8 @@ impl Default for OnlineConfig {
         OnlineConfig {
             steps: 1_000_000,
             warmup_steps: 10_000,
+            warmup_policy: WarmupPolicy::Uniform,
+            store_timeout_transition: true,
             replay_size: 1_000_000,
             log_every: 1000,
             eval_every: 10_000,
@@ -61,6 +69,14 @@ impl Default for OnlineConfig {
     }
 }
 
+/// How the warm-up steps choose actions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WarmupPolicy {
+    Uniform,
+    Policy,
+}
+
 /// The resolved config of a `train-demo` run (`config.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -69,6 +85,29 @@ pub struct DemoConfig {
     pub train: OnlineConfig,
     #[serde(default)]
     pub sac: SacConfig,
+}
+
+impl DemoConfig {
+    /// The defaults of a flavour.
+    pub fn for_flavour(flavour: Flavour) -> DemoConfig {
+        let mut c = DemoConfig::default();
+        c.apply_flavour(flavour);
+        c
+    }
+
+    /// Sets every field in which the flavours differ (SAC's update and the warm-up).
+    pub fn apply_flavour(&mut self, flavour: Flavour) {
+        self.train.flavour = flavour;
+        self.sac.apply_flavour(flavour);
+        let d = OnlineConfig::default();
+        (
+            self.train.warmup_policy,
+            self.train.store_timeout_transition,
+        ) = match flavour {
+            Flavour::D3rlpy => (WarmupPolicy::Policy, false),
+            _ => (d.warmup_policy, d.store_timeout_transition),
+        };
+    }
 }
 
 impl Default for DemoConfig {
@@ -244,7 +283,7 @@ pub fn train(
     let mut window_steps = 0u64;
     let mut last_eval: Option<f64> = None;
     while state.step < tc.steps {
-        if state.step < tc.warmup_steps {
+        if state.step < tc.warmup_steps && tc.warmup_policy == WarmupPolicy::Uniform {
             for a in act32.iter_mut() {
                 *a = state.rng.uniform_range(-1.0, 1.0) as f32;
             }
@@ -257,9 +296,11 @@ pub fn train(
         }
         let s = env.step(&action);
         let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
-        state
-            .replay
-            .push(&obs, &act32, s.reward as f32, &next, s.terminated);
+        if tc.store_timeout_transition || s.terminated || !s.truncated {
+            state
+                .replay
+                .push(&obs, &act32, s.reward as f32, &next, s.terminated);
+        }
         state.episode_return += s.reward;
         state.episode_step += 1;
         if s.terminated || s.truncated {
@@ -359,4 +400,57 @@ pub fn train(
         sink.progress(t, last_eval);
     }
     Ok(Outcome::Completed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Discard;
+    impl OnlineSink for Discard {
+        fn metrics(&mut self, _: &OnlineMetrics) -> Result<(), SinkError> {
+            Ok(())
+        }
+        fn snapshot(&mut self, _: u64, _: &PolicySnapshot) -> Result<(), SinkError> {
+            Ok(())
+        }
+        fn checkpoint(&mut self, _: &OnlineState) -> Result<(), SinkError> {
+            Ok(())
+        }
+    }
+
+    fn tiny(flavour: Flavour) -> DemoConfig {
+        let mut c = DemoConfig::for_flavour(flavour);
+        c.sac.hidden = vec![16];
+        c.sac.batch_size = 16;
+        c.train.steps = 600;
+        c.train.warmup_steps = 300;
+        c.train.max_episode_steps = 250;
+        c.train.eval_every = 0;
+        c.train.eval_episodes = 1;
+        c.train.snapshots = vec![];
+        c.train.checkpoint_every = 0;
+        c
+    }
+
+    #[test]
+    fn d3rlpy_drops_the_time_limit_transition_and_warms_up_with_its_policy() {
+        let model = Arc::new(HalfCheetah::load_model().unwrap());
+        let cfg = tiny(Flavour::D3rlpy);
+        assert_eq!(cfg.train.warmup_policy, WarmupPolicy::Policy);
+        let mut st = OnlineState::new(cfg);
+        let out = train(&mut st, &model, &mut Discard).unwrap();
+        assert_eq!(out, Outcome::Completed);
+        // Two episodes hit the 250-step limit; their last transitions are not stored.
+        assert_eq!((st.step, st.replay.len), (600, 598));
+        let mut soft = OnlineState::new(tiny(Flavour::Softlearning));
+        train(&mut soft, &model, &mut Discard).unwrap();
+        assert_eq!(soft.replay.len, 600);
+        // Uniform warm-up actions are spread over [−1, 1]; the untrained tanh-Gaussian policy's
+        // differ from them.
+        assert_ne!(
+            soft.replay.act[..300 * ACT_DIM],
+            st.replay.act[..300 * ACT_DIM]
+        );
+    }
 }

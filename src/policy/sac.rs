@@ -8,6 +8,11 @@
 //!    mean(α log π(ã|s) − min_i Q_i(s, ã)), ã ~ π(·|s) reparameterised
 //! 4. temperature: −mean(log α · (log π(ã|s) + target_entropy))
 //! 5. targets: Q̄ ← τ Q + (1 − τ) Q̄
+//!
+//! The `d3rlpy` flavour follows the author's d3rlpy fork (`d3rlpy/algos/torch/sac_impl.py`, as
+//! `dogo/sac_trainer/sac_trainer.py` ran it): the temperature first, on a fresh sample, with
+//! loss −mean(α·(log π + target_entropy)); then the critics (with the new α, loss Σ_i MSE, no ½);
+//! then the actor; then the targets — every part on every update.
 use serde::{Deserialize, Serialize};
 
 use super::actor::{Actor, ActorConfig, ActorSample};
@@ -25,6 +30,8 @@ pub enum Flavour {
     Softlearning,
     /// Delayed actor/α updates: every 2nd critic step (twice, as CleanRL).
     Delayed,
+    /// The author's d3rlpy 1.1 fork as he ran it (the study's second implementation).
+    D3rlpy,
 }
 
 impl Flavour {
@@ -32,6 +39,7 @@ impl Flavour {
         match self {
             Flavour::Softlearning => "softlearning",
             Flavour::Delayed => "delayed",
+            Flavour::D3rlpy => "d3rlpy",
         }
     }
 }
@@ -58,6 +66,19 @@ pub struct SacConfig {
     pub reward_scale: f32,
     /// Actor and α are updated every `policy_delay` critic updates (1 = every update).
     pub policy_delay: usize,
+    /// When and how the temperature is learned.
+    pub temperature: TemperatureRule,
+}
+
+/// The temperature update.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TemperatureRule {
+    /// softlearning: after the actor, on the actor's sample: −mean(log α·(log π + H̄)).
+    AfterActor,
+    /// d3rlpy: before the critics, on a fresh sample: −mean(α·(log π + H̄)), so its gradient in
+    /// log α carries a factor α.
+    FirstScaled,
 }
 
 impl Default for SacConfig {
@@ -77,6 +98,7 @@ impl Default for SacConfig {
             q_loss_scale: 0.5,
             reward_scale: 1.0,
             policy_delay: 1,
+            temperature: TemperatureRule::AfterActor,
         }
     }
 }
@@ -84,10 +106,25 @@ impl Default for SacConfig {
 impl SacConfig {
     pub fn for_flavour(flavour: Flavour) -> SacConfig {
         let mut c = SacConfig::default();
-        if flavour == Flavour::Delayed {
-            c.policy_delay = 2;
-        }
+        c.apply_flavour(flavour);
         c
+    }
+
+    /// Sets the fields in which the flavours differ.
+    pub fn apply_flavour(&mut self, flavour: Flavour) {
+        let d = SacConfig::default();
+        self.policy_delay = d.policy_delay;
+        self.q_loss_scale = d.q_loss_scale;
+        self.temperature = d.temperature;
+        match flavour {
+            Flavour::Softlearning => {}
+            Flavour::Delayed => self.policy_delay = 2,
+            Flavour::D3rlpy => {
+                // d3rlpy's `EnsembleQFunction.compute_error` sums the critics' plain MSEs.
+                self.q_loss_scale = 1.0;
+                self.temperature = TemperatureRule::FirstScaled;
+            }
+        }
     }
 }
 
@@ -197,6 +234,11 @@ impl Sac {
     pub fn update(&mut self, b: &Batch, rng: &mut Rng) -> SacStats {
         let n = b.len;
         let (od, ad) = (self.critic.obs_dim, self.critic.act_dim);
+        let first_alpha_loss = if self.cfg.temperature == TemperatureRule::FirstScaled {
+            Some(self.temperature_first(b, rng))
+        } else {
+            None
+        };
         let alpha = self.alpha();
         let cfg = &self.cfg;
         let s = &mut self.scratch;
@@ -243,7 +285,7 @@ impl Sac {
         let mut stats = SacStats {
             critic_loss: critic_loss as f32,
             actor_loss: f32::NAN,
-            alpha_loss: f32::NAN,
+            alpha_loss: first_alpha_loss.unwrap_or(f32::NAN),
             alpha,
             q_mean: (q_sum / (2 * n) as f64) as f32,
             log_prob_mean: f32::NAN,
@@ -254,6 +296,9 @@ impl Sac {
                 let (al, lp) = self.actor_step(b, rng, od, ad);
                 stats.actor_loss = al;
                 stats.log_prob_mean = lp;
+                if first_alpha_loss.is_some() {
+                    continue;
+                }
                 // Temperature: ∂/∂log α of −mean(log α (log π + H̄)) = −mean(log π + H̄).
                 let g = -(lp + self.cfg.target_entropy);
                 stats.alpha_loss = -self.log_alpha * (lp + self.cfg.target_entropy);
@@ -271,6 +316,23 @@ impl Sac {
         );
         self.updates += 1;
         stats
+    }
+
+    /// d3rlpy's temperature step, before the critics: loss −mean(α·(log π(ã|s) + H̄)) on a fresh
+    /// sample ã ~ π(·|s) of the batch states; returns the loss.
+    fn temperature_first(&mut self, b: &Batch, rng: &mut Rng) -> f32 {
+        let n = b.len;
+        let s = &mut self.scratch;
+        self.actor
+            .sample(&b.obs, n, rng, &mut s.actor_cache, &mut s.sample);
+        let lp = (s.sample.log_probs.iter().map(|&x| x as f64).sum::<f64>() / n as f64) as f32;
+        let alpha = self.alpha();
+        let h = lp + self.cfg.target_entropy;
+        // ∂/∂log α of −α·h is −α·h.
+        let mut la = [self.log_alpha];
+        self.alpha_opt.update(&mut la, &[-alpha * h]);
+        self.log_alpha = la[0];
+        -alpha * h
     }
 
     /// One actor step; returns (actor loss, mean log π).
@@ -434,5 +496,55 @@ mod tests {
         assert!(s0.actor_loss.is_finite() && s1.actor_loss.is_nan());
         assert_eq!(before, sac.actor.net.params);
         assert_eq!(sac.actor_opt.step, 2); // two actor steps on update 0
+    }
+
+    #[test]
+    fn d3rlpy_updates_the_temperature_first_with_the_alpha_scaled_loss() {
+        let cfg = SacConfig {
+            hidden: vec![16],
+            target_entropy: -2.0,
+            ..SacConfig::for_flavour(Flavour::D3rlpy)
+        };
+        assert_eq!((cfg.q_loss_scale, cfg.policy_delay), (1.0, 1));
+        let b = toy_batch(&mut Rng::new(1), 32);
+        let mut sac = Sac::new(cfg.clone(), 3, 2, &mut Rng::new(7));
+        let before = sac.log_alpha;
+        let st = sac.update(&b, &mut Rng::new(2));
+        // The critics and actor already used the new α.
+        assert_eq!(st.alpha, sac.alpha());
+        assert_ne!(sac.log_alpha, before);
+        // Its loss is −α·(log π + H̄) at α = 1 on a fresh sample; Adam's first step moves log α
+        // by lr against the sign of that gradient.
+        let mut probe = Sac::new(cfg, 3, 2, &mut Rng::new(7));
+        let mut r = Rng::new(2);
+        probe.actor.sample(
+            &b.obs,
+            32,
+            &mut r,
+            &mut probe.scratch.actor_cache,
+            &mut probe.scratch.sample,
+        );
+        let lp: f32 = probe.scratch.sample.log_probs.iter().sum::<f32>() / 32.0;
+        assert!((st.alpha_loss - (-(lp - 2.0))).abs() < 1e-4);
+        let want = before - 3e-4 * (-(lp - 2.0)).signum();
+        assert!(
+            (sac.log_alpha - want).abs() < 1e-6,
+            "{} vs {want}",
+            sac.log_alpha
+        );
+        // softlearning records the α its update started from.
+        let mut soft = Sac::new(
+            SacConfig {
+                hidden: vec![16],
+                ..SacConfig::default()
+            },
+            3,
+            2,
+            &mut Rng::new(7),
+        );
+        let a0 = soft.alpha();
+        let st = soft.update(&b, &mut Rng::new(2));
+        assert_eq!(st.alpha, a0);
+        assert_ne!(soft.alpha(), a0);
     }
 }
