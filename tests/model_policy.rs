@@ -178,7 +178,33 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
 }
 
 #[test]
-fn exploding_q_ends_the_run_as_diverged_with_exit_0() {
+fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 100, 6);
+    let m = dir.path().join("m");
+    train_model(&[&data], &m, &["--objective", "erm"]);
+    let out = dir.path().join("p");
+    bin()
+        .args(["train-policy", "--model"])
+        .arg(&m)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .args(["--steps", "400"])
+        // The first critic step throws the weights to ±1e38; the actor step after it overflows.
+        .args(tiny_policy(&["--set", "sac.critic_lr=1e38"]))
+        .assert()
+        .success()
+        .stdout(contains("diverged at step 1"));
+    let info = RunInfo::read(&out).unwrap();
+    assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
+    assert!(info.message.contains("non-finite"), "{}", info.message);
+}
+
+#[test]
+fn exploding_q_is_recorded_and_the_run_completes() {
+    // Thesis §6.1: runs whose Q values run away but still act did complete.
     let dir = tempfile::tempdir().unwrap();
     let data = random_dataset(dir.path(), "d.h5", 2, 100, 6);
     let m = dir.path().join("m");
@@ -195,9 +221,13 @@ fn exploding_q_ends_the_run_as_diverged_with_exit_0() {
         .args(tiny_policy(&["--set", "mopo.max_abs_q=1e-9"]))
         .assert()
         .success()
-        .stdout(contains("diverged at step 1"));
+        .stdout(contains("Q blew up"));
     let info = RunInfo::read(&out).unwrap();
-    assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
+    assert_eq!((info.status.as_str(), info.step), ("completed", 400));
+    assert_eq!(info.q_blowup.expect("recorded").first_step, 1);
+    assert!(out.join("policy.h5").exists());
+    let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert!(metrics.lines().next().unwrap().contains("q_blowup"));
 }
 
 #[test]

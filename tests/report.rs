@@ -128,8 +128,8 @@ fn report_has_every_table_with_the_right_counts() {
     policy(
         "runs/pol-b0-s1",
         "0",
-        &["--seed", "1", "--set", "mopo.max_abs_q=1e-9"],
-    ); // diverges
+        &["--seed", "1", "--set", "sac.critic_lr=1e38"],
+    ); // diverges: the policy can no longer act
     policy("runs/pol-b10-s0", "10", &["--seed", "0"]);
     policy(
         "runs/pol-b10-ood",

@@ -196,7 +196,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         tables: BTreeMap::new(),
     };
     demonstrators(&runs, out, &mut rep)?;
-    let models = model_training(&runs, &mut rep);
+    let models = model_training(&runs, out, &mut rep)?;
     model_accuracy(&runs, &models, out, &mut rep)?;
     policies(&runs, out, &mut rep)?;
     policy_evaluations(&runs, &mut rep);
@@ -279,8 +279,48 @@ struct ModelIndex {
     data: BTreeMap<String, String>,
 }
 
-/// Model training runs grouped by (data, objective, β, k): epochs and elite holdout MSE.
-fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
+/// One model run as the training table sees it.
+struct ModelRow {
+    status: RunStatus,
+    epochs: f64,
+    elite_mse: f64,
+    /// Members whose final weights come from phase 1.
+    phase1_members: f64,
+    metrics: Vec<BTreeMap<String, String>>,
+}
+
+/// Per epoch, the mean over `rows` of column `key` (or of the mean of the columns `key`*).
+fn epoch_curve(rows: &[&ModelRow], key: &str, prefix: bool) -> Vec<(f64, f64)> {
+    let mut by_epoch: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for r in rows {
+        for m in &r.metrics {
+            let v = if prefix {
+                let vals: Vec<f64> = m
+                    .iter()
+                    .filter(|(k, _)| k.starts_with(key))
+                    .filter_map(|(_, v)| v.parse().ok())
+                    .collect();
+                vals.iter().sum::<f64>() / vals.len().max(1) as f64
+            } else {
+                f(m, key)
+            };
+            by_epoch.entry(f(m, "epoch") as u64).or_default().push(v);
+        }
+    }
+    by_epoch
+        .into_iter()
+        .map(|(e, v)| (e as f64, mean_std(&v).0))
+        .collect()
+}
+
+/// Model training runs grouped by (data, objective, β, k): epochs, elite holdout MSE, members
+/// kept on phase-1 weights, and the loss terms and holdout MSE per epoch through the phase
+/// switch.
+fn model_training(
+    runs: &[RunEntry],
+    out: &Path,
+    rep: &mut Report,
+) -> Result<ModelIndex, ReportError> {
     let md = &mut rep.markdown;
     let tables = &mut rep.tables;
     let mut t = Table::new(&[
@@ -291,10 +331,10 @@ fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
         "runs",
         "epochs (ERM + REx)",
         "elite holdout MSE",
+        "members on phase-1 weights",
         "completed/attempted",
     ]);
-    let mut groups: BTreeMap<(String, String, String, String), Vec<(RunStatus, f64, f64)>> =
-        BTreeMap::new();
+    let mut groups: BTreeMap<(String, String, String, String), Vec<ModelRow>> = BTreeMap::new();
     let mut index = ModelIndex::default();
     for r in runs.iter().filter(|r| r.info.kind == "train-model") {
         let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
@@ -305,13 +345,22 @@ fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
             .as_ref()
             .map(|s| s.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
             .unwrap_or_default();
-        let (epochs, mse) = summary.as_ref().map_or((f64::NAN, f64::NAN), |s| {
-            (
-                (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
-                s.summary.elite_holdout_mse,
-            )
-        });
-        let obj = format!("{:?}", cfg.rex.objective).to_lowercase();
+        let (epochs, mse, phase1_members) =
+            summary
+                .as_ref()
+                .map_or((f64::NAN, f64::NAN, f64::NAN), |s| {
+                    let w = &s.summary.weight_source;
+                    (
+                        (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
+                        s.summary.elite_holdout_mse,
+                        if w.is_empty() {
+                            f64::NAN
+                        } else {
+                            w.iter().filter(|w| w.phase == 1).count() as f64
+                        },
+                    )
+                });
+        let obj = cfg.rex.objective.name().to_string();
         let name = r
             .dir
             .file_name()
@@ -327,13 +376,23 @@ fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
                 cfg.rex.rex_epochs_multiplier.to_string(),
             ))
             .or_default()
-            .push((r.info.status, epochs, mse));
+            .push(ModelRow {
+                status: r.info.status,
+                epochs,
+                elite_mse: mse,
+                phase1_members,
+                metrics: read_csv_maps(&r.dir.join(crate::run::METRICS_CSV)),
+            });
     }
+    let (mut terms, mut holdout) = (Vec::new(), Vec::new());
     for ((data, obj, beta, k), v) in &groups {
-        let done: Vec<&(RunStatus, f64, f64)> =
-            v.iter().filter(|x| x.0 == RunStatus::Completed).collect();
-        let (em, _) = mean_std(&done.iter().map(|x| x.1).collect::<Vec<_>>());
-        let (mm, ms) = mean_std(&done.iter().map(|x| x.2).collect::<Vec<_>>());
+        let done: Vec<&ModelRow> = v
+            .iter()
+            .filter(|x| x.status == RunStatus::Completed)
+            .collect();
+        let (em, _) = mean_std(&done.iter().map(|x| x.epochs).collect::<Vec<_>>());
+        let (mm, ms) = mean_std(&done.iter().map(|x| x.elite_mse).collect::<Vec<_>>());
+        let (p1, _) = mean_std(&done.iter().map(|x| x.phase1_members).collect::<Vec<_>>());
         t.push(vec![
             data.clone(),
             obj.clone(),
@@ -342,14 +401,48 @@ fn model_training(runs: &[RunEntry], rep: &mut Report) -> ModelIndex {
             v.len().to_string(),
             format!("{em:.1}"),
             format!("{} ± {}", num(mm), num(ms)),
+            if p1.is_finite() {
+                format!("{p1:.1}")
+            } else {
+                "—".into()
+            },
             format!("{}/{}", done.len(), v.len()),
         ]);
+        let label = format!("{data} {obj} β={beta} k={k}");
+        terms.push((
+            format!("{label}: Σ_e R_e"),
+            epoch_curve(&done, "sum_risks", false),
+        ));
+        terms.push((
+            format!("{label}: Var_e R_e"),
+            epoch_curve(&done, "var_risks", false),
+        ));
+        holdout.push((label, epoch_curve(&done, "holdout_mse_", true)));
     }
-    md.push_str("\n## Dynamics models: training\n\n");
+    md.push_str("\n## Dynamics models: training\n\nMembers on phase-1 weights: how many of the ensemble's members end on a phase-1 snapshot because their phase-2 holdout metric (Σ_e MSE_e + β·Var_e MSE_e) never beat their phase-1 best (mean over seeds).\n\n");
     md.push_str(&t.to_markdown());
     tables.insert("model_training".to_string(), t);
+    if holdout.iter().any(|s| !s.1.is_empty()) {
+        plot::lines(
+            &out.join("plots/model_loss_terms"),
+            "Model training: risk terms per epoch (mean over members and seeds)",
+            "epoch (phase 1, then phase 2)",
+            "per-member risk term",
+            &terms,
+        )
+        .map_err(plot_err("model_loss_terms"))?;
+        plot::lines(
+            &out.join("plots/model_holdout_mse"),
+            "Model training: pooled holdout MSE (mean over members and seeds)",
+            "epoch (phase 1, then phase 2)",
+            "holdout MSE",
+            &holdout,
+        )
+        .map_err(plot_err("model_holdout_mse"))?;
+        md.push_str("\n![model loss terms](plots/model_loss_terms.png)\n\n![model holdout MSE](plots/model_holdout_mse.png)\n");
+    }
 
-    index
+    Ok(index)
 }
 
 /// Every model's ID/OOD accuracy (from `eval models` outputs), and the per-set plot.
