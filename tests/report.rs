@@ -93,7 +93,7 @@ fn report_has_every_table_with_the_right_counts() {
         );
     }
     let policy = |out: &str, beta: &str, extra: &[&str]| {
-        let mut a = vec!["train-policy", "--model", &format!("runs/model-b{beta}")]
+        let mut a = ["train-policy", "--model", &format!("runs/model-b{beta}")]
             .iter()
             .map(|s| s.to_string())
             .collect::<Vec<_>>();

@@ -115,7 +115,7 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
                 "  next_obs[i] vs obs[i+1] in episodes {:.3e}",
                 r.max_chain_dev
             );
-            if !(r.max_dev() <= tol) {
+            if r.max_dev().is_nan() || r.max_dev() > tol {
                 bail!(
                     "{}: deviation {:.3e} exceeds --tol {tol:e}",
                     file.display(),

@@ -88,7 +88,7 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
                     .out
                     .clone()
                     .context("--out is required without --resume")?,
-                cfg: resolve(&a)?,
+                cfg: Box::new(resolve(&a)?),
                 inputs: PolicyInputs {
                     model: a
                         .model

@@ -110,15 +110,15 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
                 .name
                 .clone()
                 .unwrap_or_else(|| src.domain_name(src_domain));
-            if let Some(prev) = meta.domain_names.get(&domain) {
-                if *prev != name {
-                    return Err(DataError::Spec {
-                        spec: spec.path.display().to_string(),
-                        problem: format!(
-                            "domain {domain} is already named `{prev}`, this part calls it `{name}`"
-                        ),
-                    });
-                }
+            if let Some(prev) = meta.domain_names.get(&domain)
+                && *prev != name
+            {
+                return Err(DataError::Spec {
+                    spec: spec.path.display().to_string(),
+                    problem: format!(
+                        "domain {domain} is already named `{prev}`, this part calls it `{name}`"
+                    ),
+                });
             }
             meta.domain_names.insert(domain, name);
             out.extend_from(&src, ep.start..end, domain);

@@ -866,7 +866,7 @@ mod tests {
             ..Default::default()
         };
         for i in 0..3000 {
-            let dom = (i % 2) as i32;
+            let dom = i % 2;
             let (lo, hi, sigma) = if dom == 0 {
                 (-1.0, 1.0, 0.05)
             } else {

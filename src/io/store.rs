@@ -178,10 +178,10 @@ impl StoreReader {
             .dataset(key)?
             .read_raw::<f32>()
             .map_err(|e| self.err(key, e.to_string()))?;
-        if let Some(n) = len {
-            if v.len() != n {
-                return Err(self.err(key, format!("has {} values, expected {n}", v.len())));
-            }
+        if let Some(n) = len
+            && v.len() != n
+        {
+            return Err(self.err(key, format!("has {} values, expected {n}", v.len())));
         }
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
             return Err(self.err(key, format!("non-finite value at index {i}")));

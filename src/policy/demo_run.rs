@@ -53,7 +53,7 @@ impl OnlineSink for FileSink {
         Ok(())
     }
     fn progress(&mut self, step: u64, last_eval: Option<f64>) {
-        if step % 100 == 0 {
+        if step.is_multiple_of(100) {
             self.bar.set_position(step);
             if let Some(e) = last_eval {
                 self.bar.set_message(format!("eval {e:.0}"));

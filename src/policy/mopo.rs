@@ -450,7 +450,7 @@ pub fn train_mopo(
         };
         sink.epoch(&m, &errors)?;
         if mc.checkpoint_every_epochs > 0
-            && (state.epoch % mc.checkpoint_every_epochs == 0 || state.epoch == epochs)
+            && (state.epoch.is_multiple_of(mc.checkpoint_every_epochs) || state.epoch == epochs)
             && state.sac.params_finite()
         {
             sink.checkpoint(state)?;

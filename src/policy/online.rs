@@ -80,6 +80,7 @@ pub enum WarmupPolicy {
 /// The resolved config of a `train-demo` run (`config.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[derive(Default)]
 pub struct DemoConfig {
     #[serde(default)]
     pub train: OnlineConfig,
@@ -107,15 +108,6 @@ impl DemoConfig {
             Flavour::D3rlpy => (WarmupPolicy::Policy, false),
             _ => (d.warmup_policy, d.store_timeout_transition),
         };
-    }
-}
-
-impl Default for DemoConfig {
-    fn default() -> DemoConfig {
-        DemoConfig {
-            train: OnlineConfig::default(),
-            sac: SacConfig::default(),
-        }
     }
 }
 
@@ -347,7 +339,7 @@ pub fn train(
 
         let snapshot_now = tc.snapshots.contains(&t);
         let mut eval = None;
-        if (tc.eval_every > 0 && t % tc.eval_every == 0) || snapshot_now || t == tc.steps {
+        if (tc.eval_every > 0 && t.is_multiple_of(tc.eval_every)) || snapshot_now || t == tc.steps {
             let r = evaluate(
                 &state.sac.actor,
                 model,
@@ -362,7 +354,7 @@ pub fn train(
             let r = eval.as_ref().expect("evaluated above");
             sink.snapshot(t, &state.policy_snapshot(r))?;
         }
-        if t % tc.log_every == 0 || t == tc.steps {
+        if t.is_multiple_of(tc.log_every) || t == tc.steps {
             let secs = window_start.elapsed().as_secs_f64().max(1e-9);
             let w = std::mem::take(&mut state.window);
             let m = OnlineMetrics {

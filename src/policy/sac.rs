@@ -291,7 +291,7 @@ impl Sac {
             log_prob_mean: f32::NAN,
         };
         let delay = cfg.policy_delay.max(1) as u64;
-        if self.updates % delay == 0 {
+        if self.updates.is_multiple_of(delay) {
             for _ in 0..delay {
                 let (al, lp) = self.actor_step(b, rng, od, ad);
                 stats.actor_loss = al;

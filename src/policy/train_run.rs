@@ -22,7 +22,7 @@ use crate::run::{CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs,
 pub enum PolicyStart {
     Fresh {
         out: PathBuf,
-        cfg: PolicyConfig,
+        cfg: Box<PolicyConfig>,
         inputs: PolicyInputs,
     },
     /// `steps` may extend the run.
@@ -90,7 +90,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
                 let _ = std::fs::remove_file(dir.join(f));
             }
             inputs.write(&dir)?;
-            (dir, MopoState::new(cfg), inputs)
+            (dir, MopoState::new(*cfg), inputs)
         }
     };
     let mut model = load_model(&inputs.model)?;
