@@ -1,5 +1,5 @@
 //! train-model and train-policy through the real binary, at tiny sizes.
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use mopo_rex::dynamics::GaussianEnsemble;
 use mopo_rex::io::store::StoreReader;
@@ -177,14 +177,15 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
     assert_eq!(RunInfo::read(&b).unwrap().status, "completed");
 }
 
-#[test]
-fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
+/// A tiny train-policy run (400 updates) on a one-domain ERM model with `extra` flags: the
+/// temporary directory, the run directory, and the command's assertion.
+fn tiny_policy_run(extra: &[&str]) -> (tempfile::TempDir, PathBuf, assert_cmd::assert::Assert) {
     let dir = tempfile::tempdir().unwrap();
     let data = random_dataset(dir.path(), "d.h5", 2, 100, 6);
     let m = dir.path().join("m");
     train_model(&[&data], &m, &["--objective", "erm"]);
     let out = dir.path().join("p");
-    bin()
+    let assert = bin()
         .args(["train-policy", "--model"])
         .arg(&m)
         .arg("--data")
@@ -192,11 +193,17 @@ fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
         .arg("--out")
         .arg(&out)
         .args(["--steps", "400"])
-        // The first critic step throws the weights to ±1e38; the actor step after it overflows.
-        .args(tiny_policy(&["--set", "sac.critic_lr=1e38"]))
+        .args(tiny_policy(extra))
         .assert()
-        .success()
-        .stdout(contains("diverged at step 1"));
+        .success();
+    (dir, out, assert)
+}
+
+#[test]
+fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
+    // The first critic step throws the weights to ±1e38; the actor step after it overflows.
+    let (_d, out, assert) = tiny_policy_run(&["--set", "sac.critic_lr=1e38"]);
+    assert.stdout(contains("diverged at step 1"));
     let info = RunInfo::read(&out).unwrap();
     assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
     assert!(info.message.contains("non-finite"), "{}", info.message);
@@ -205,23 +212,8 @@ fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
 #[test]
 fn exploding_q_is_recorded_and_the_run_completes() {
     // Thesis §6.1: runs whose Q values run away but still act did complete.
-    let dir = tempfile::tempdir().unwrap();
-    let data = random_dataset(dir.path(), "d.h5", 2, 100, 6);
-    let m = dir.path().join("m");
-    train_model(&[&data], &m, &["--objective", "erm"]);
-    let out = dir.path().join("p");
-    bin()
-        .args(["train-policy", "--model"])
-        .arg(&m)
-        .arg("--data")
-        .arg(&data)
-        .arg("--out")
-        .arg(&out)
-        .args(["--steps", "400"])
-        .args(tiny_policy(&["--set", "mopo.max_abs_q=1e-9"]))
-        .assert()
-        .success()
-        .stdout(contains("Q blew up"));
+    let (_d, out, assert) = tiny_policy_run(&["--set", "mopo.max_abs_q=1e-9"]);
+    assert.stdout(contains("Q blew up"));
     let info = RunInfo::read(&out).unwrap();
     assert_eq!((info.status.as_str(), info.step), ("completed", 400));
     assert_eq!(info.q_blowup.expect("recorded").first_step, 1);

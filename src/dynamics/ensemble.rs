@@ -401,6 +401,24 @@ pub fn load_model(dir_or_file: &std::path::Path) -> Result<GaussianEnsemble, Sto
     Ok(m)
 }
 
+/// A small untrained HalfCheetah ensemble (one hidden layer of 8) for other modules' tests.
+#[cfg(test)]
+pub(crate) fn tiny_for_tests(members: usize, elites: usize) -> GaussianEnsemble {
+    let cfg = EnsembleConfig {
+        members,
+        elites,
+        hidden: vec![8],
+        weight_decay: vec![0.0, 0.0],
+        ..Default::default()
+    };
+    GaussianEnsemble::new(
+        cfg,
+        crate::env::OBS_DIM,
+        crate::env::ACT_DIM,
+        &mut Rng::new(1),
+    )
+}
+
 /// Elites: the `k` members with the lowest `metric`, in member order.
 pub fn select_elites(metric: &[f64], k: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..metric.len()).collect();

@@ -70,19 +70,11 @@ impl<'a> ModelEnv<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::EnsembleConfig;
     use crate::env::{ACT_DIM, OBS_DIM};
 
     #[test]
     fn steps_like_the_ensemble_and_applies_the_injected_functions() {
-        let cfg = EnsembleConfig {
-            members: 3,
-            elites: 2,
-            hidden: vec![8],
-            weight_decay: vec![0.0, 0.0],
-            ..Default::default()
-        };
-        let model = GaussianEnsemble::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let model = crate::dynamics::ensemble::tiny_for_tests(3, 2);
         let obs = vec![0.2f32; 4 * OBS_DIM];
         let act = vec![0.5f32; 4 * ACT_DIM];
         let env = ModelEnv {

@@ -463,18 +463,10 @@ pub fn train_mopo(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::EnsembleConfig;
 
     #[test]
     fn rollout_uses_the_penalised_reward_and_never_terminates() {
-        let cfg = EnsembleConfig {
-            members: 3,
-            elites: 2,
-            hidden: vec![8],
-            weight_decay: vec![0.0, 0.0],
-            ..Default::default()
-        };
-        let model = GaussianEnsemble::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let model = crate::dynamics::ensemble::tiny_for_tests(3, 2);
         let mut sac = Sac::new(
             SacConfig {
                 hidden: vec![16],
@@ -527,16 +519,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn an_injected_nan_is_detected_as_divergence() {
-        let ecfg = EnsembleConfig {
-            members: 2,
-            elites: 1,
-            hidden: vec![8],
-            weight_decay: vec![0.0, 0.0],
-            ..Default::default()
-        };
-        let model = GaussianEnsemble::new(ecfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+    /// Two epochs of 100 updates on 20 rollouts of 2 steps.
+    fn tiny_state(max_abs_q: f32) -> MopoState {
         let mut cfg = PolicyConfig::default();
         cfg.sac.hidden = vec![16];
         cfg.mopo = MopoConfig {
@@ -547,10 +531,15 @@ mod tests {
             eval_episodes: 1,
             max_episode_steps: 10,
             error_samples: 0,
+            max_abs_q,
             ..MopoConfig::default()
         };
-        let mut state = MopoState::new(cfg);
-        state.sac.critic.net.params[5] = f32::NAN;
+        MopoState::new(cfg)
+    }
+
+    /// Trains `state` on an untrained 2-member model and one real transition.
+    fn run_tiny(state: &mut MopoState) -> MopoOutcome {
+        let model = crate::dynamics::ensemble::tiny_for_tests(2, 1);
         let mut real = Replay::new(OBS_DIM, ACT_DIM, 10);
         real.push(
             &[0.0; OBS_DIM],
@@ -560,15 +549,14 @@ mod tests {
             false,
         );
         let sim = Arc::new(HalfCheetah::load_model().unwrap());
-        let out = train_mopo(
-            &mut state,
-            &model,
-            &real,
-            &[0.0; OBS_DIM],
-            &sim,
-            &mut Discard,
-        )
-        .unwrap();
+        train_mopo(state, &model, &real, &[0.0; OBS_DIM], &sim, &mut Discard).unwrap()
+    }
+
+    #[test]
+    fn an_injected_nan_is_detected_as_divergence() {
+        let mut state = tiny_state(MopoConfig::default().max_abs_q);
+        state.sac.critic.net.params[5] = f32::NAN;
+        let out = run_tiny(&mut state);
         match out {
             MopoOutcome::Diverged { step, reason } => {
                 assert_eq!(step, 1);
@@ -640,14 +628,7 @@ mod tests {
 
     #[test]
     fn error_samples_come_from_every_rollout_step() {
-        let cfg = EnsembleConfig {
-            members: 3,
-            elites: 2,
-            hidden: vec![8],
-            weight_decay: vec![0.0, 0.0],
-            ..Default::default()
-        };
-        let model = GaussianEnsemble::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
+        let model = crate::dynamics::ensemble::tiny_for_tests(3, 2);
         let mut sac = Sac::new(
             SacConfig {
                 hidden: vec![16],
@@ -691,47 +672,9 @@ mod tests {
 
     #[test]
     fn a_q_blow_up_is_recorded_and_the_run_completes() {
-        let ecfg = EnsembleConfig {
-            members: 2,
-            elites: 1,
-            hidden: vec![8],
-            weight_decay: vec![0.0, 0.0],
-            ..Default::default()
-        };
-        let model = GaussianEnsemble::new(ecfg, OBS_DIM, ACT_DIM, &mut Rng::new(1));
-        let mut cfg = PolicyConfig::default();
-        cfg.sac.hidden = vec![16];
-        cfg.mopo = MopoConfig {
-            steps: 200,
-            epoch_length: 100,
-            rollout_batch: 20,
-            horizon: 2,
-            eval_episodes: 1,
-            max_episode_steps: 10,
-            error_samples: 0,
-            // Every |mean Q| exceeds this.
-            max_abs_q: 0.0,
-            ..MopoConfig::default()
-        };
-        let mut state = MopoState::new(cfg);
-        let mut real = Replay::new(OBS_DIM, ACT_DIM, 10);
-        real.push(
-            &[0.0; OBS_DIM],
-            &[0.0; ACT_DIM],
-            1.0,
-            &[0.0; OBS_DIM],
-            false,
-        );
-        let sim = Arc::new(HalfCheetah::load_model().unwrap());
-        let out = train_mopo(
-            &mut state,
-            &model,
-            &real,
-            &[0.0; OBS_DIM],
-            &sim,
-            &mut Discard,
-        )
-        .unwrap();
+        // Every |mean Q| exceeds 0.
+        let mut state = tiny_state(0.0);
+        let out = run_tiny(&mut state);
         assert_eq!(out, MopoOutcome::Completed);
         assert_eq!(state.epoch, 2);
         let b = state.q_blowup.expect("recorded");
