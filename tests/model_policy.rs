@@ -286,3 +286,120 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
         .failure()
         .stderr(contains("at least two domains"));
 }
+
+/// model.h5's arrays and metrics.csv without its timing column.
+fn model_and_metrics(dir: &Path) -> (Vec<f32>, Vec<usize>, Vec<Vec<String>>) {
+    let m = GaussianEnsemble::load(&dir.join("model.h5")).unwrap();
+    let mut r = csv::Reader::from_path(dir.join("metrics.csv")).unwrap();
+    let h = r.headers().unwrap().clone();
+    let rows = r
+        .records()
+        .map(|rec| {
+            let rec = rec.unwrap();
+            (0..h.len())
+                .filter(|&i| &h[i] != "epoch_s")
+                .map(|i| rec[i].to_string())
+                .collect()
+        })
+        .collect();
+    (m.net.params, m.elites, rows)
+}
+
+#[test]
+fn a_killed_train_model_resumes_to_the_uninterrupted_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 5, 1000, 1);
+    let b = dir.path().join("b.h5");
+    bin()
+        .args(["collect", "--policy", "random", "--episodes", "5"])
+        .args(["--steps-per-episode", "1000", "--seed", "2"])
+        .args(["--domain", "3", "--name", "other", "--out"])
+        .arg(&b)
+        .assert()
+        .success();
+    let args = |out: &Path| -> Vec<String> {
+        let mut v: Vec<String> = ["train-model", "--data"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.push(a.display().to_string());
+        v.push("--data".into());
+        v.push(b.display().to_string());
+        for s in [
+            "--beta",
+            "1",
+            "--max-epochs",
+            "8",
+            "--set",
+            "ensemble.hidden=[64, 64]",
+            "--set",
+            "ensemble.weight_decay=[0.0, 0.0, 0.0]",
+            "--set",
+            "train.checkpoint_every=1",
+            "--out",
+        ] {
+            v.push(s.into());
+        }
+        v.push(out.display().to_string());
+        v
+    };
+    let whole = dir.path().join("whole");
+    bin().args(args(&whole)).assert().success();
+    assert!(!whole.join("checkpoint.h5").exists());
+
+    // The same run, killed (SIGKILL) once a few epochs are checkpointed, then resumed.
+    let cut = dir.path().join("cut");
+    let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("mopo-rex"))
+        .args(args(&cut))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        let step = RunInfo::read(&cut).map(|i| i.step).unwrap_or(0);
+        if step >= 3 && cut.join("checkpoint.h5").exists() {
+            break;
+        }
+        assert!(t0.elapsed().as_secs() < 120, "no checkpoint appeared");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let info = RunInfo::read(&cut).unwrap();
+    assert_eq!(
+        info.status.as_str(),
+        "running",
+        "the run ended before it was killed"
+    );
+    assert_eq!(info.observed().to_string(), "interrupted");
+    // A fresh start into it is refused and points at --resume.
+    bin()
+        .args(args(&cut))
+        .assert()
+        .failure()
+        .stderr(contains("--resume"));
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&cut)
+        .assert()
+        .success();
+    assert_eq!(model_and_metrics(&cut), model_and_metrics(&whole));
+    assert_eq!(RunInfo::read(&cut).unwrap().status.as_str(), "completed");
+    // The finished run is now refused too, and --overwrite moves it aside.
+    bin()
+        .args(args(&cut))
+        .assert()
+        .failure()
+        .stderr(contains("finished train-model run"));
+    let mut again = args(&cut);
+    again.extend(["--overwrite".to_string()]);
+    bin().args(again).assert().success();
+    let aside: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("cut.replaced-"))
+        .collect();
+    assert_eq!(aside.len(), 1);
+    assert!(aside[0].path().join("model.h5").exists());
+}

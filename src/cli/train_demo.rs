@@ -14,6 +14,10 @@ pub struct TrainDemoArgs {
     /// checkpoint.h5).
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
+    /// Replace a finished or foreign run in --out: the old folder is moved aside to
+    /// OUT.replaced-<unix time>, never deleted.
+    #[arg(long, conflicts_with = "resume")]
+    pub overwrite: bool,
     /// Continue an interrupted run from DIR/checkpoint.h5 (same config; --steps may extend it).
     #[arg(long, conflicts_with_all = ["out", "config", "flavour", "seed", "snapshots", "set"])]
     pub resume: Option<PathBuf>,
@@ -74,6 +78,7 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
                 .clone()
                 .context("--out is required without --resume")?,
             cfg: resolve(&a)?,
+            overwrite: a.overwrite,
         },
     };
     train_demo_run(start)

@@ -1,20 +1,29 @@
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::Args;
 
 use crate::config;
-use crate::dynamics::train_run::train_model_run;
+use crate::dynamics::train_run::{ModelStart, train_model};
 use crate::dynamics::{ModelConfig, Objective};
 
 #[derive(Debug, Args)]
 pub struct TrainModelArgs {
     /// Training dataset(s); domains come from each file's `domains` column (a file without one
     /// is one domain). Repeat for several files.
-    #[arg(long = "data", required = true)]
+    #[arg(long = "data", required_unless_present = "resume")]
     pub data: Vec<PathBuf>,
-    /// Run directory (config.toml, run.json, metrics.csv, model.h5, summary.json).
+    /// Run directory (config.toml, run.json, metrics.csv, model.h5, summary.json; checkpoint.h5
+    /// while it trains).
+    #[arg(long, required_unless_present = "resume")]
+    pub out: Option<PathBuf>,
+    /// Continue an interrupted run from DIR/checkpoint.h5, bit-identically.
+    #[arg(long, conflicts_with_all = ["data", "out", "config", "objective", "beta", "tau", "rex_epochs_multiplier", "lambda_min", "eta", "stratified", "max_epochs", "seed", "set", "overwrite"])]
+    pub resume: Option<PathBuf>,
+    /// Replace a finished or foreign run in --out: the old folder is moved aside to
+    /// OUT.replaced-<unix time>, never deleted.
     #[arg(long)]
-    pub out: PathBuf,
+    pub overwrite: bool,
     /// TOML config with [ensemble], [train] and [rex] sections.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -87,6 +96,17 @@ fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
 }
 
 pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {
-    let cfg = resolve(&a)?;
-    train_model_run(&a.data, &a.out, &cfg)
+    let start = match &a.resume {
+        Some(dir) => ModelStart::Resume { dir: dir.clone() },
+        None => ModelStart::Fresh {
+            data: a.data.clone(),
+            out: a
+                .out
+                .clone()
+                .context("--out is required without --resume")?,
+            cfg: Box::new(resolve(&a)?),
+            overwrite: a.overwrite,
+        },
+    };
+    train_model(start)
 }

@@ -25,6 +25,10 @@ pub struct TrainPolicyArgs {
     /// checkpoint.h5).
     #[arg(long, required_unless_present = "resume")]
     pub out: Option<PathBuf>,
+    /// Replace a finished or foreign run in --out: the old folder is moved aside to
+    /// OUT.replaced-<unix time>, never deleted.
+    #[arg(long, conflicts_with = "resume")]
+    pub overwrite: bool,
     /// Continue an interrupted run from DIR/checkpoint.h5 (--steps may extend it).
     #[arg(long, conflicts_with_all = ["out", "config", "lambda", "horizon", "seed", "set"])]
     pub resume: Option<PathBuf>,
@@ -89,6 +93,7 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
                     .clone()
                     .context("--out is required without --resume")?,
                 cfg: Box::new(resolve(&a)?),
+                overwrite: a.overwrite,
                 inputs: PolicyInputs {
                     model: a
                         .model

@@ -3,15 +3,19 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ensemble::select_elites;
-use super::trainer::{EpochMetrics, TrainError, train_ensemble};
+use super::trainer::{EpochMetrics, TrainError, Trainer, train_ensemble_resumable};
 use super::{ModelConfig, Objective, TrainData};
 use crate::data::{Dataset, load_training_sets};
+use crate::io::store::{StoreReader, StoreWriter};
 use crate::io::write_text;
-use crate::run::{CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo};
+use crate::run::{
+    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, Observed, RunInfo,
+    RunStatus, claim_run_dir,
+};
 
 /// One `metrics.csv` row: fixed columns, one risk column per domain, one holdout-MSE column per
 /// member, and the elites that MSE would pick.
@@ -95,22 +99,126 @@ pub fn resolve_objective(cfg: &ModelConfig, domains: usize) -> ModelConfig {
     cfg
 }
 
+/// A new train-model run, or the continuation of an interrupted one from its checkpoint.
+pub enum ModelStart {
+    Fresh {
+        data: Vec<PathBuf>,
+        out: PathBuf,
+        cfg: Box<ModelConfig>,
+        /// Move a finished or foreign run in `out` aside instead of refusing.
+        overwrite: bool,
+    },
+    Resume {
+        dir: PathBuf,
+    },
+}
+
+/// Keeps the metrics rows of epochs before `epoch` (the second column): a resumed run logs the
+/// rest again.
+fn truncate_metrics(path: &Path, epoch: usize) -> std::io::Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let mut out = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let keep = i == 0
+            || line
+                .split(',')
+                .nth(1)
+                .and_then(|s| s.parse::<usize>().ok())
+                .is_some_and(|e| e < epoch);
+        if keep {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    write_text(path, &out)
+}
+
 /// Trains a model on `data` with `cfg` into the run directory `out`.
 pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyhow::Result<()> {
-    let (sets, names) = load_training_sets(data)?;
+    train_model(ModelStart::Fresh {
+        data: data.to_vec(),
+        out: out.to_path_buf(),
+        cfg: Box::new(cfg.clone()),
+        overwrite: false,
+    })
+}
+
+/// Trains (or continues) a model in its run directory; checkpoints every
+/// `train.checkpoint_every` epochs and at the phase switch.
+pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
+    // Everything is read and checked before the run directory is created or touched.
+    let (data, out, cfg, resume) = match start {
+        ModelStart::Fresh {
+            data,
+            out,
+            cfg,
+            overwrite,
+        } => {
+            claim_run_dir(&out, "train-model", overwrite)?;
+            (data, out, *cfg, None)
+        }
+        ModelStart::Resume { dir } => {
+            if let Ok(info) = RunInfo::read(&dir)
+                && info.observed() == Observed::Recorded(RunStatus::Running)
+            {
+                bail!(
+                    "{} is in use by a live run (pid {} on {})",
+                    dir.display(),
+                    info.pid,
+                    info.host
+                );
+            }
+            let ck = dir.join(CHECKPOINT);
+            let r = StoreReader::open(&ck).with_context(|| {
+                format!(
+                    "resuming {}: no usable checkpoint (a model run checkpoints every \
+                     train.checkpoint_every epochs)",
+                    dir.display()
+                )
+            })?;
+            let data: Vec<PathBuf> = r.json("run/data")?;
+            let cfg: ModelConfig = r.json("run/config")?;
+            (data, dir, cfg, Some(r))
+        }
+    };
+    let (sets, names) = load_training_sets(&data)?;
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
-    let cfg = &resolve_objective(cfg, names.len());
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let cfg = &resolve_objective(&cfg, names.len());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let out = out.as_path();
     write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
     let mut info = RunInfo::new("train-model", cfg.train.seed, 1);
     info.write(out)?;
 
     let metrics_path = out.join(METRICS_CSV);
+    let resume_epoch = match &resume {
+        Some(r) => {
+            r.json::<(usize, u8, usize, usize, usize, usize)>("trainer/counters")?
+                .2
+        }
+        None => 0,
+    };
+    if resume.is_some() {
+        truncate_metrics(&metrics_path, resume_epoch)?;
+    } else {
+        let _ = std::fs::remove_file(&metrics_path);
+    }
     // Streamed row by row (flushed), so a long run can be watched and a crash keeps its epochs.
-    let mut w = csv::Writer::from_path(&metrics_path)
+    let metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
         .with_context(|| format!("writing {}", metrics_path.display()))?;
-    let mut wrote_header = false;
+    let mut wrote_header = metrics_file
+        .metadata()
+        .map(|m| m.len() > 0)
+        .unwrap_or(false);
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(metrics_file);
     let bar = ProgressBar::new_spinner().with_style(
         ProgressStyle::with_template("train-model {spinner} epoch {pos}  {msg}  {elapsed}")
             .expect("static template"),
@@ -125,27 +233,47 @@ pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyho
     );
     let t0 = std::time::Instant::now();
     let mut io_err: Option<anyhow::Error> = None;
-    let result = train_ensemble(&rows, cfg, names.clone(), &mut |m| {
-        let (h, v) = csv_row(m, &names, cfg.ensemble.elites);
-        if !wrote_header {
-            if let Err(e) = w.write_record(&h) {
+    let ck_path = out.join(CHECKPOINT);
+    let info_cell = std::cell::RefCell::new(&mut info);
+    let mut save = |t: &Trainer| -> Result<(), String> {
+        let mut w = StoreWriter::new();
+        w.json("run/config", cfg).json("run/data", &data);
+        t.save_state(&mut w);
+        w.write(&ck_path).map_err(|e| e.to_string())?;
+        info_cell
+            .borrow_mut()
+            .checkpointed(out, t.epoch as u64, t0)
+            .map_err(|e| e.to_string())
+    };
+    let result = train_ensemble_resumable(
+        &rows,
+        cfg,
+        names.clone(),
+        resume.as_ref(),
+        &mut |m| {
+            let (h, v) = csv_row(m, &names, cfg.ensemble.elites);
+            if !wrote_header {
+                if let Err(e) = w.write_record(&h) {
+                    io_err.get_or_insert(e.into());
+                }
+                wrote_header = true;
+            }
+            if let Err(e) = w
+                .write_record(&v)
+                .and_then(|_| w.flush().map_err(csv::Error::from))
+            {
                 io_err.get_or_insert(e.into());
             }
-            wrote_header = true;
-        }
-        if let Err(e) = w
-            .write_record(&v)
-            .and_then(|_| w.flush().map_err(csv::Error::from))
-        {
-            io_err.get_or_insert(e.into());
-        }
-        let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
-        bar.set_position(m.epoch as u64 + 1);
-        bar.set_message(format!(
-            "phase {}  best holdout MSE {best:.4}  loss {:.3}",
-            m.phase, m.loss
-        ));
-    });
+            let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
+            bar.set_position(m.epoch as u64 + 1);
+            bar.set_message(format!(
+                "phase {}  best holdout MSE {best:.4}  loss {:.3}",
+                m.phase, m.loss
+            ));
+        },
+        &mut save,
+    );
+    drop(info_cell);
     bar.finish_and_clear();
     drop(w);
     if let Some(e) = io_err {
@@ -163,6 +291,8 @@ pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyho
             .write(out)?;
             let epochs = (summary.phase1_epochs + summary.phase2_epochs) as u64;
             info.finish(out, &Ending::Completed, epochs, t0)?;
+            // model.h5 holds the result; a finished model cannot be continued.
+            let _ = std::fs::remove_file(&ck_path);
             let kept_phase1 = summary
                 .weight_source
                 .iter()

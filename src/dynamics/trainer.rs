@@ -22,6 +22,7 @@ use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache,
 use super::normalizer::Normalizer;
 use super::objective::{Objective, RexConfig, Selection, group_dro, mean_var, mmrex, vrex};
 use crate::data::Dataset;
+use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
 
@@ -40,6 +41,9 @@ pub struct DynTrainConfig {
     /// Cap on phase-1 epochs (0 = none, as MOPO).
     pub max_epochs: usize,
     pub seed: u64,
+    /// Write the full training state to checkpoint.h5 every this many epochs (and at the
+    /// phase switch); 0 = never.
+    pub checkpoint_every: usize,
 }
 
 impl Default for DynTrainConfig {
@@ -53,6 +57,7 @@ impl Default for DynTrainConfig {
             patience: 5,
             max_epochs: 0,
             seed: 0,
+            checkpoint_every: 10,
         }
     }
 }
@@ -174,6 +179,8 @@ pub enum TrainError {
     },
     #[error("{0}")]
     Invalid(String),
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
 }
 
 fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
@@ -691,6 +698,89 @@ impl<'a> Trainer<'a> {
         true
     }
 
+    /// Everything that changes during training, under `trainer/` of a checkpoint. The holdout
+    /// split, the normaliser and the data are not saved: [`Trainer::new`] rebuilds them from
+    /// the same data and seed.
+    pub fn save_state(&self, w: &mut StoreWriter) {
+        let counters = (
+            self.stale,
+            self.phase,
+            self.epoch,
+            self.phase1_epochs,
+            self.phase2_target,
+            self.phase2_done,
+        );
+        w.f32("trainer/net", &self.model.net.params)
+            .f32("trainer/best", &self.best.params)
+            .f32("trainer/max_logvar", &self.model.max_logvar)
+            .f32("trainer/min_logvar", &self.model.min_logvar)
+            .json("trainer/counters", &counters)
+            .json("trainer/best_metric", &self.best_metric)
+            .json("trainer/source", &self.source)
+            .json("trainer/q_dro", &self.q_dro)
+            .json("trainer/rng", &self.rng);
+        for (name, opt) in [("net", &self.opt_net), ("bounds", &self.opt_bounds)] {
+            w.f32(&format!("trainer/adam_{name}/m"), &opt.m)
+                .f32(&format!("trainer/adam_{name}/v"), &opt.v)
+                .json(&format!("trainer/adam_{name}/step"), &opt.step);
+        }
+        for (e, b) in self.boot.iter().enumerate() {
+            let idx: Vec<u32> = b.iter().map(|&i| i as u32).collect();
+            w.u32s(&format!("trainer/boot/{e}"), &idx);
+        }
+    }
+
+    /// Continues from a state written by [`save_state`](Self::save_state) for the same data and
+    /// config.
+    pub fn restore_state(&mut self, r: &StoreReader) -> Result<(), StoreError> {
+        let np = self.model.net.params.len();
+        let d = self.data.out_dim();
+        self.model.net.params = r.f32("trainer/net", Some(np))?;
+        self.best.params = r.f32("trainer/best", Some(np))?;
+        self.model.max_logvar = r.f32("trainer/max_logvar", Some(d))?;
+        self.model.min_logvar = r.f32("trainer/min_logvar", Some(d))?;
+        (
+            self.stale,
+            self.phase,
+            self.epoch,
+            self.phase1_epochs,
+            self.phase2_target,
+            self.phase2_done,
+        ) = r.json("trainer/counters")?;
+        self.best_metric = r.json("trainer/best_metric")?;
+        self.source = r.json("trainer/source")?;
+        self.q_dro = r.json("trainer/q_dro")?;
+        self.rng = r.json("trainer/rng")?;
+        for (name, opt) in [("net", &mut self.opt_net), ("bounds", &mut self.opt_bounds)] {
+            let n = opt.m.len();
+            opt.m = r.f32(&format!("trainer/adam_{name}/m"), Some(n))?;
+            opt.v = r.f32(&format!("trainer/adam_{name}/v"), Some(n))?;
+            opt.step = r.json(&format!("trainer/adam_{name}/step"))?;
+        }
+        let n_train = self.n_train;
+        for (e, b) in self.boot.iter_mut().enumerate() {
+            let idx = r.u32s(&format!("trainer/boot/{e}"), n_train)?;
+            if let Some(&bad) = idx.iter().find(|&&i| i as usize >= self.data.len()) {
+                return Err(StoreError::Key {
+                    file: std::path::PathBuf::new(),
+                    key: format!("trainer/boot/{e}"),
+                    problem: format!("row {bad} beyond the data's {} rows", self.data.len()),
+                });
+            }
+            *b = idx.into_iter().map(|i| i as usize).collect();
+        }
+        if self.best_metric.len() != self.cfg.ensemble.members
+            || self.source.len() != self.cfg.ensemble.members
+        {
+            return Err(StoreError::Key {
+                file: std::path::PathBuf::new(),
+                key: "trainer/best_metric".into(),
+                problem: "member count differs from the config's".into(),
+            });
+        }
+        Ok(())
+    }
+
     /// Final weights per the selection rule, and elites on the final metric.
     pub fn finish(mut self) -> (GaussianEnsemble, TrainSummary) {
         let e_n = self.cfg.ensemble.members;
@@ -746,7 +836,25 @@ pub fn train_ensemble(
     domain_names: BTreeMap<i32, String>,
     on_epoch: &mut dyn FnMut(&EpochMetrics),
 ) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
+    train_ensemble_resumable(data, cfg, domain_names, None, on_epoch, &mut |_| Ok(()))
+}
+
+/// As [`train_ensemble`], continuing from `resume` when given, and handing the trainer to
+/// `checkpoint` every `train.checkpoint_every` epochs and at the phase switch.
+pub fn train_ensemble_resumable(
+    data: &TrainData,
+    cfg: &ModelConfig,
+    domain_names: BTreeMap<i32, String>,
+    resume: Option<&StoreReader>,
+    on_epoch: &mut dyn FnMut(&EpochMetrics),
+    checkpoint: &mut dyn FnMut(&Trainer) -> Result<(), String>,
+) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
     let mut t = Trainer::new(data, cfg, domain_names)?;
+    if let Some(r) = resume {
+        t.restore_state(r)
+            .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    }
+    let every = cfg.train.checkpoint_every;
     loop {
         let t0 = Instant::now();
         let plan = t.plan();
@@ -754,8 +862,12 @@ pub fn train_ensemble(
         t.evaluate(&mut m)?;
         m.epoch_s = t0.elapsed().as_secs_f64();
         on_epoch(&m);
+        let phase = t.phase;
         if !t.after_epoch(&m) {
             break;
+        }
+        if every > 0 && (t.epoch.is_multiple_of(every) || t.phase != phase) {
+            checkpoint(&t).map_err(TrainError::Checkpoint)?;
         }
     }
     Ok(t.finish())

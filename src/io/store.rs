@@ -34,6 +34,7 @@ impl From<std::io::Error> for StoreError {
 pub struct StoreWriter {
     f32s: Vec<(String, Vec<f32>)>,
     u8s: Vec<(String, Vec<u8>)>,
+    u32s: Vec<(String, Vec<u32>)>,
     strs: Vec<(String, String)>,
 }
 
@@ -48,6 +49,11 @@ impl StoreWriter {
     pub fn bools(&mut self, key: &str, data: &[bool]) -> &mut Self {
         self.u8s
             .push((key.to_string(), data.iter().map(|&b| b as u8).collect()));
+        self
+    }
+    /// Indices (row numbers of a bootstrap, …).
+    pub fn u32s(&mut self, key: &str, data: &[u32]) -> &mut Self {
+        self.u32s.push((key.to_string(), data.to_vec()));
         self
     }
     /// A UTF-8 string (JSON for structured values: configs, RNG states, counters).
@@ -93,6 +99,13 @@ impl StoreWriter {
         };
         let leaf = |key: &str| key.rsplit('/').next().unwrap().to_string();
         for (k, v) in &self.f32s {
+            group_of(k)?
+                .new_dataset_builder()
+                .with_data(ArrayView1::from(v))
+                .create(leaf(k).as_str())
+                .map_err(|e| err(k, e))?;
+        }
+        for (k, v) in &self.u32s {
             group_of(k)?
                 .new_dataset_builder()
                 .with_data(ArrayView1::from(v))
@@ -198,6 +211,18 @@ impl StoreReader {
             return Err(self.err(key, format!("has {} values, expected {len}", v.len())));
         }
         Ok(v.into_iter().map(|b| b != 0).collect())
+    }
+
+    /// An index array that must hold exactly `len` values.
+    pub fn u32s(&self, key: &str, len: usize) -> Result<Vec<u32>, StoreError> {
+        let v = self
+            .dataset(key)?
+            .read_raw::<u32>()
+            .map_err(|e| self.err(key, e.to_string()))?;
+        if v.len() != len {
+            return Err(self.err(key, format!("has {} values, expected {len}", v.len())));
+        }
+        Ok(v)
     }
 
     pub fn text(&self, key: &str) -> Result<String, StoreError> {

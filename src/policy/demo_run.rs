@@ -12,25 +12,28 @@ use super::online::{
 use super::snapshot::PolicySnapshot;
 use crate::env::HalfCheetah;
 use crate::io::{CsvLog, write_text};
-use crate::run::{CHECKPOINT, CONFIG_TOML, METRICS_CSV, RunInfo};
+use crate::run::{
+    CHECKPOINT, CONFIG_TOML, METRICS_CSV, Observed, RunInfo, RunStatus, claim_run_dir,
+};
 
 /// A new run or the continuation of an interrupted one.
 pub enum DemoStart {
     Fresh {
         out: PathBuf,
         cfg: DemoConfig,
+        /// Move a finished or foreign run in `out` aside instead of refusing.
+        overwrite: bool,
     },
     /// `steps` may extend the run.
-    Resume {
-        dir: PathBuf,
-        steps: Option<u64>,
-    },
+    Resume { dir: PathBuf, steps: Option<u64> },
 }
 
 struct FileSink {
     dir: PathBuf,
     metrics: CsvLog,
     bar: ProgressBar,
+    info: RunInfo,
+    started: std::time::Instant,
 }
 
 impl OnlineSink for FileSink {
@@ -50,6 +53,8 @@ impl OnlineSink for FileSink {
     }
     fn checkpoint(&mut self, state: &OnlineState) -> Result<(), SinkError> {
         state.save(&self.dir.join(CHECKPOINT))?;
+        self.info
+            .checkpointed(&self.dir, state.step, self.started)?;
         Ok(())
     }
     fn progress(&mut self, step: u64, last_eval: Option<f64>) {
@@ -66,6 +71,16 @@ impl OnlineSink for FileSink {
 pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
     let (dir, mut state) = match start {
         DemoStart::Resume { dir, steps } => {
+            if let Ok(info) = RunInfo::read(&dir)
+                && info.observed() == Observed::Recorded(RunStatus::Running)
+            {
+                bail!(
+                    "{} is in use by a live run (pid {} on {})",
+                    dir.display(),
+                    info.pid,
+                    info.host
+                );
+            }
             let ck = dir.join(CHECKPOINT);
             let mut state = OnlineState::load(&ck)
                 .with_context(|| format!("resuming from {}", ck.display()))?;
@@ -75,14 +90,12 @@ pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
             CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.step)?;
             (dir, state)
         }
-        DemoStart::Fresh { out: dir, cfg } => {
-            if dir.join(CHECKPOINT).exists() {
-                bail!(
-                    "{} already holds a run; use --resume {} to continue it",
-                    dir.display(),
-                    dir.display()
-                );
-            }
+        DemoStart::Fresh {
+            out: dir,
+            cfg,
+            overwrite,
+        } => {
+            claim_run_dir(&dir, "train-demo", overwrite)?;
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let _ = std::fs::remove_file(dir.join(METRICS_CSV));
             (dir, OnlineState::new(cfg))
@@ -101,13 +114,16 @@ pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
         .expect("static template"),
     );
     bar.set_position(state.step);
+    let t0 = std::time::Instant::now();
     let mut sink = FileSink {
         dir: dir.clone(),
         metrics: CsvLog::new(dir.join(METRICS_CSV)),
         bar: bar.clone(),
+        info,
+        started: t0,
     };
-    let t0 = std::time::Instant::now();
     let outcome = train(&mut state, &model, &mut sink);
+    let mut info = sink.info;
     bar.finish_and_clear();
     match outcome {
         Ok(ending) => {

@@ -16,7 +16,10 @@ use crate::data::hdf5_io;
 use crate::dynamics::load_model;
 use crate::env::HalfCheetah;
 use crate::io::{CsvLog, write_text};
-use crate::run::{CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs, RunInfo};
+use crate::run::{
+    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, Observed, PolicyInputs, RunInfo, RunStatus,
+    claim_run_dir,
+};
 
 /// A new run or the continuation of an interrupted one.
 pub enum PolicyStart {
@@ -24,6 +27,8 @@ pub enum PolicyStart {
         out: PathBuf,
         cfg: Box<PolicyConfig>,
         inputs: PolicyInputs,
+        /// Move a finished or foreign run in `out` aside instead of refusing.
+        overwrite: bool,
     },
     /// `steps` may extend the run.
     Resume { dir: PathBuf, steps: Option<u64> },
@@ -34,6 +39,8 @@ struct FileSink {
     metrics: CsvLog,
     errors: CsvLog,
     bar: ProgressBar,
+    info: RunInfo,
+    started: std::time::Instant,
 }
 
 impl MopoSink for FileSink {
@@ -46,6 +53,9 @@ impl MopoSink for FileSink {
     }
     fn checkpoint(&mut self, s: &MopoState) -> Result<(), SinkError> {
         s.save(&self.dir.join(CHECKPOINT))?;
+        let step = s.epoch * s.cfg.mopo.epoch_length;
+        self.info.q_blowup = s.q_blowup;
+        self.info.checkpointed(&self.dir, step, self.started)?;
         Ok(())
     }
     fn progress(&mut self, step: u64, last_eval: f64) {
@@ -57,8 +67,19 @@ impl MopoSink for FileSink {
 /// Trains a policy into its run directory; model rollouts use `threads` (results do not
 /// depend on it).
 pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()> {
-    let (dir, mut state, inputs) = match start {
+    // Everything is read and checked before a run directory is created or touched.
+    let (dir, mut state, inputs, fresh) = match start {
         PolicyStart::Resume { dir, steps } => {
+            if let Ok(info) = RunInfo::read(&dir)
+                && info.observed() == Observed::Recorded(RunStatus::Running)
+            {
+                bail!(
+                    "{} is in use by a live run (pid {} on {})",
+                    dir.display(),
+                    info.pid,
+                    info.host
+                );
+            }
             let ck = dir.join(CHECKPOINT);
             let mut state =
                 MopoState::load(&ck).with_context(|| format!("resuming from {}", ck.display()))?;
@@ -66,31 +87,19 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
                 state.cfg.mopo.steps = s;
             }
             let inputs = PolicyInputs::read(&dir).map_err(anyhow::Error::msg)?;
-            CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.epoch)?;
-            truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
-            (dir, state, inputs)
+            (dir, state, inputs, false)
         }
         PolicyStart::Fresh {
             out: dir,
             cfg,
             inputs,
+            overwrite,
         } => {
-            if dir.join(CHECKPOINT).exists() {
-                bail!(
-                    "{} already holds a run; use --resume {} to continue it",
-                    dir.display(),
-                    dir.display()
-                );
-            }
             if cfg.mopo.horizon == 0 || cfg.mopo.rollout_batch == 0 || cfg.mopo.epoch_length == 0 {
                 bail!("mopo.horizon, mopo.rollout_batch and mopo.epoch_length must be positive");
             }
-            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            for f in [METRICS_CSV, ERRORS_CSV] {
-                let _ = std::fs::remove_file(dir.join(f));
-            }
-            inputs.write(&dir)?;
-            (dir, MopoState::new(*cfg), inputs)
+            claim_run_dir(&dir, "train-policy", overwrite)?;
+            (dir, MopoState::new(*cfg), inputs, true)
         }
     };
     let mut model = load_model(&inputs.model)?;
@@ -99,6 +108,16 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
         .with_context(|| format!("reading {}", inputs.data.display()))?;
     let starts = hdf5_io::read(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
+    if fresh {
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        for f in [METRICS_CSV, ERRORS_CSV] {
+            let _ = std::fs::remove_file(dir.join(f));
+        }
+        inputs.write(&dir)?;
+    } else {
+        CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.epoch)?;
+        truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
+    }
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
     let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
     info.step = state.epoch * state.cfg.mopo.epoch_length;
@@ -109,13 +128,15 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
         ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} updates  eta {eta}  {msg}")
             .expect("static template"),
     );
+    let t0 = std::time::Instant::now();
     let mut sink = FileSink {
         dir: dir.clone(),
         metrics: CsvLog::new(dir.join(METRICS_CSV)),
         errors: CsvLog::new(dir.join(ERRORS_CSV)),
         bar: bar.clone(),
+        info,
+        started: t0,
     };
-    let t0 = std::time::Instant::now();
     let outcome = train_mopo(
         &mut state,
         &model,
@@ -125,6 +146,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
         &mut sink,
     );
     bar.finish_and_clear();
+    let mut info = sink.info;
     let step = state.epoch * state.cfg.mopo.epoch_length;
     info.q_blowup = state.q_blowup;
     if let Some(b) = state.q_blowup {

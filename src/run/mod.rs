@@ -108,6 +108,52 @@ pub struct RunInfo {
     /// A policy run whose Q values ran away (recorded; the run went on).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q_blowup: Option<QBlowup>,
+    /// The process that writes this run, and where: a `running` run whose process is gone was
+    /// interrupted.
+    #[serde(default)]
+    pub pid: u32,
+    #[serde(default)]
+    pub host: String,
+    /// Last time the run wrote run.json (every checkpoint).
+    #[serde(default)]
+    pub heartbeat_unix: u64,
+}
+
+/// This machine's name (for run.json and lock files).
+pub fn host_name() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}
+
+/// Whether process `pid` on `host` is alive, as far as this machine can tell: on another host
+/// it is assumed alive (a cluster job may be running there).
+pub fn process_alive(pid: u32, host: &str) -> bool {
+    if pid == 0 {
+        return false;
+    }
+    if !host.is_empty() && host != host_name() {
+        return true;
+    }
+    crate::io::atomic::pid_alive(pid)
+}
+
+/// Where a run stands as seen from outside: its recorded status, or `Interrupted` when it
+/// says running but its process is gone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Observed {
+    Recorded(RunStatus),
+    Interrupted,
+}
+
+impl std::fmt::Display for Observed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Observed::Recorded(s) => s.fmt(f),
+            Observed::Interrupted => f.write_str("interrupted"),
+        }
+    }
 }
 
 pub fn now_unix() -> u64 {
@@ -134,6 +180,9 @@ impl RunInfo {
             threads,
             status: RunStatus::Running,
             started_unix: now_unix(),
+            heartbeat_unix: now_unix(),
+            pid: std::process::id(),
+            host: host_name(),
             ..RunInfo::default()
         }
     }
@@ -141,6 +190,28 @@ impl RunInfo {
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
         write_text(&dir.join(RUN_JSON), &text)
+    }
+
+    /// Records progress at a checkpoint: the step reached, wall time so far, a heartbeat.
+    pub fn checkpointed(
+        &mut self,
+        dir: &Path,
+        step: u64,
+        started: std::time::Instant,
+    ) -> std::io::Result<()> {
+        self.step = step;
+        self.wall_s = started.elapsed().as_secs_f64();
+        self.heartbeat_unix = now_unix();
+        self.write(dir)
+    }
+
+    /// The status as seen from outside (a dead `running` run is interrupted).
+    pub fn observed(&self) -> Observed {
+        if self.status == RunStatus::Running && !process_alive(self.pid, &self.host) {
+            Observed::Interrupted
+        } else {
+            Observed::Recorded(self.status)
+        }
     }
 
     /// Records how a training run ended (wall time since `started`, step reached) and prints
@@ -244,6 +315,131 @@ impl PolicyInputs {
 fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T, String> {
     let text = std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?;
     serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+/// Why a directory cannot take a new run.
+#[derive(Debug, thiserror::Error)]
+pub enum ClaimError {
+    #[error(
+        "{dir} holds a finished {kind} run (status {status}); choose another --out, or pass \
+         --overwrite to move it aside{more}"
+    )]
+    Finished {
+        dir: PathBuf,
+        kind: String,
+        status: RunStatus,
+        /// How to extend it, where it can be.
+        more: String,
+    },
+    #[error("{dir} holds a {found} run, not a {wanted} run; choose another --out")]
+    Foreign {
+        dir: PathBuf,
+        found: String,
+        wanted: String,
+    },
+    #[error("{dir} is in use by a live run (pid {pid} on {host})")]
+    Live {
+        dir: PathBuf,
+        pid: u32,
+        host: String,
+    },
+    #[error(
+        "{dir} holds an interrupted {kind} run at step {step}; continue it with --resume {dir}, \
+         or pass --overwrite to move it aside"
+    )]
+    Interrupted {
+        dir: PathBuf,
+        kind: String,
+        step: u64,
+    },
+    #[error(
+        "{dir} exists and is not a run directory ({entries} entries, no run.json); choose a new \
+         or empty directory, or pass --overwrite to move it aside"
+    )]
+    NotARun { dir: PathBuf, entries: usize },
+    #[error("{dir}: {problem}")]
+    Io { dir: PathBuf, problem: String },
+}
+
+/// Checks that `dir` may take a new run of `kind`, before anything is written. A new or empty
+/// directory, or one whose earlier run of the same kind failed, may. A finished run, a foreign
+/// run or folder, or an interrupted run is refused — unless `overwrite`, which moves it aside to
+/// `DIR.replaced-<unix time>` (never deletes it) and says so. A live run is always refused.
+pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), ClaimError> {
+    let io = |e: std::io::Error| ClaimError::Io {
+        dir: dir.to_path_buf(),
+        problem: e.to_string(),
+    };
+    if !dir.exists() {
+        return Ok(());
+    }
+    let refusal = match RunInfo::read(dir) {
+        Ok(info) => match info.observed() {
+            _ if info.kind != kind => Some(ClaimError::Foreign {
+                dir: dir.to_path_buf(),
+                found: info.kind.clone(),
+                wanted: kind.to_string(),
+            }),
+            Observed::Recorded(RunStatus::Running) => {
+                return Err(ClaimError::Live {
+                    dir: dir.to_path_buf(),
+                    pid: info.pid,
+                    host: info.host,
+                });
+            }
+            Observed::Recorded(RunStatus::Failed) => None,
+            Observed::Interrupted if dir.join(CHECKPOINT).exists() => {
+                Some(ClaimError::Interrupted {
+                    dir: dir.to_path_buf(),
+                    kind: info.kind.clone(),
+                    step: info.step,
+                })
+            }
+            Observed::Interrupted => None,
+            Observed::Recorded(status) => Some(ClaimError::Finished {
+                dir: dir.to_path_buf(),
+                kind: info.kind.clone(),
+                status,
+                more: if dir.join(CHECKPOINT).exists() {
+                    format!(
+                        "; to train it further: --resume {} --steps N",
+                        dir.display()
+                    )
+                } else {
+                    String::new()
+                },
+            }),
+        },
+        Err(_) => {
+            let entries = std::fs::read_dir(dir)
+                .map_err(io)?
+                .filter_map(|e| e.ok())
+                // Our own leftovers of an interrupted atomic write do not make it foreign.
+                .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+                .count();
+            (entries > 0).then(|| ClaimError::NotARun {
+                dir: dir.to_path_buf(),
+                entries,
+            })
+        }
+    };
+    match refusal {
+        None => {
+            crate::io::atomic::remove_stale_temps(dir, None);
+            Ok(())
+        }
+        Some(e) if !overwrite => Err(e),
+        Some(_) => {
+            let aside = PathBuf::from(format!("{}.replaced-{}", dir.display(), now_unix()));
+            std::fs::rename(dir, &aside).map_err(io)?;
+            eprintln!(
+                "note: moved the previous contents of {} to {}",
+                dir.display(),
+                aside.display()
+            );
+            Ok(())
+        }
+    }
 }
 
 /// A run's display name: its directory name (for a file, its parent's).
