@@ -273,7 +273,6 @@ pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
         },
         &mut save,
     );
-    drop(info_cell);
     bar.finish_and_clear();
     drop(w);
     if let Some(e) = io_err {
