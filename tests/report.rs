@@ -217,3 +217,55 @@ fn report_has_every_table_with_the_right_counts() {
         assert!(md.contains(&format!("plots/{p}.png")));
     }
 }
+
+#[test]
+fn report_and_eval_never_touch_other_files_or_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let runs = d.join("runs");
+    let run = runs.join("model-x");
+    std::fs::create_dir_all(&run).unwrap();
+    mopo_rex::run::RunInfo::new("train-model", 0, 1)
+        .finish(
+            &run,
+            &mopo_rex::run::Ending::Completed,
+            3,
+            std::time::Instant::now(),
+        )
+        .unwrap();
+    std::fs::write(run.join("model.h5"), b"not read here").unwrap();
+    std::fs::write(runs.join("notes.txt"), b"mine").unwrap();
+    // `report runs --out runs` once deleted every run folder; now it only adds its files.
+    ok(&["report", "runs", "--out", "runs"], d);
+    assert!(run.join("model.h5").exists() && runs.join("notes.txt").exists());
+    assert!(runs.join("report.md").exists() && runs.join("plots").is_dir());
+    ok(&["report", "runs", "--out", "runs"], d);
+    // A run's own folder is not a report folder, nor an eval output folder.
+    bin()
+        .current_dir(d)
+        .args(["report", "runs", "--out", "runs/model-x"])
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("run directory"));
+    bin()
+        .current_dir(d)
+        .args([
+            "eval",
+            "models",
+            "--models",
+            "runs/model-x",
+            "--datasets",
+            "x.h5",
+        ])
+        .args(["--out", "runs/model-x"])
+        .assert()
+        .failure()
+        .stderr(predicates::str::contains("holds a train-model run"));
+    assert!(!d.join("runs/model-x/scores.csv").exists());
+    assert!(run.join("model.h5").exists());
+    let info = mopo_rex::run::RunInfo::read(&run).unwrap();
+    assert_eq!(
+        (info.kind.as_str(), info.status.as_str()),
+        ("train-model", "completed")
+    );
+}

@@ -7,7 +7,8 @@ use clap::Args;
 pub struct ReportArgs {
     /// Directory holding run directories (searched recursively for run.json).
     pub runs_dir: PathBuf,
-    /// Report directory (report.md, one CSV per table, plots/); replaced atomically.
+    /// Report directory: report.md, one CSV per table and plots/ are written into it (each file
+    /// atomically); nothing else in it is touched.
     #[arg(long)]
     pub out: PathBuf,
 }

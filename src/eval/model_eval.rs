@@ -145,8 +145,16 @@ fn model_summary_table(scores: &[SetScore]) -> Table {
 /// `eval models`: scores.csv (every model × set), models.csv/.md (the ID/OOD summary) and the
 /// per-set plots in `out`.
 pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::Result<()> {
-    let info = RunInfo::begin_output(out, "eval-models")
-        .with_context(|| format!("creating {}", out.display()))?;
+    // Inputs first: a run folder is not refused, nor an output folder made, for bad inputs.
+    if let Ok(i) = RunInfo::read(out)
+        && i.kind != "eval-models"
+    {
+        anyhow::bail!(
+            "{} holds a {} run, not an eval-models output",
+            out.display(),
+            i.kind
+        );
+    }
     let loaded: Vec<(String, GaussianEnsemble)> = models
         .iter()
         .map(|p| Ok((run_name(p), load_model(p)?)))
@@ -160,6 +168,8 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
             ))
         })
         .collect::<anyhow::Result<_>>()?;
+    let info = RunInfo::begin_output(out, "eval-models")
+        .with_context(|| format!("creating {}", out.display()))?;
     let mut scores = Vec::new();
     for (mname, m) in &loaded {
         for (sname, ds) in &sets {

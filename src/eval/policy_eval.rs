@@ -135,13 +135,13 @@ pub fn eval_policies(
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let info = RunInfo::begin_output(out, "eval-policies")
-        .with_context(|| format!("creating {}", out.display()))?;
     let sim = Arc::new(HalfCheetah::load_model()?);
     let cross: Vec<(String, GaussianEnsemble)> = models
         .iter()
         .map(|p| Ok((run_name(p), load_model(p)?)))
         .collect::<anyhow::Result<_>>()?;
+    let info = RunInfo::begin_output(out, "eval-policies")
+        .with_context(|| format!("creating {}", out.display()))?;
     let mut table = Table::new(&[
         "policy",
         "real return",

@@ -702,10 +702,17 @@ fn policy_evaluations(runs: &[RunEntry], rep: &mut Report) {
     }
 }
 
-/// Builds the report in a temporary sibling directory and swaps it into place.
+/// Builds the report in a temporary sibling directory, then moves each of its files into
+/// `out` (one rename each). Files of `out` that the report does not write are left alone, and
+/// nothing is deleted; a run's own folder is refused.
 pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
+    if out.join(crate::run::RUN_JSON).exists() {
+        return Err(ReportError::Run {
+            path: out.to_path_buf(),
+            problem: "is a run directory (it has a run.json); write the report elsewhere".into(),
+        });
+    }
     let tmp = crate::io::atomic::temp_path_for(out);
-    let _ = std::fs::remove_dir_all(&tmp);
     let report = match build(root, &tmp) {
         Ok(r) => r,
         Err(e) => {
@@ -713,17 +720,23 @@ pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
             return Err(e);
         }
     };
-    for (name, t) in &report.tables {
-        t.write_csv(&tmp.join(format!("{name}.csv")))?;
-    }
-    crate::io::atomic::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
-    if out.exists() {
-        let old = crate::io::atomic::temp_path_for(out);
-        std::fs::rename(out, &old)?;
-        std::fs::rename(&tmp, out)?;
-        let _ = std::fs::remove_dir_all(old);
-    } else {
-        std::fs::rename(&tmp, out)?;
-    }
-    Ok(report)
+    let moved = (|| -> Result<(), ReportError> {
+        for (name, t) in &report.tables {
+            t.write_csv(&tmp.join(format!("{name}.csv")))?;
+        }
+        crate::io::atomic::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
+        std::fs::create_dir_all(out.join("plots"))?;
+        for sub in ["", "plots"] {
+            for e in std::fs::read_dir(tmp.join(sub))? {
+                let e = e?;
+                if e.file_type()?.is_file() {
+                    std::fs::rename(e.path(), out.join(sub).join(e.file_name()))?;
+                }
+            }
+        }
+        Ok(())
+    })();
+    // Only the temporary directory, which this call made, is removed.
+    let _ = std::fs::remove_dir_all(&tmp);
+    moved.map(|()| report)
 }

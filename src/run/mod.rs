@@ -245,8 +245,26 @@ impl RunInfo {
         Ok(())
     }
 
-    /// Starts an output directory of an `eval` command: created, with a running run.json.
+    /// Starts an output directory of an `eval` command: created, with a running run.json. Its
+    /// files are derived and cheap to remake, so an earlier output of the same kind is replaced;
+    /// another run's folder is refused.
     pub fn begin_output(out: &Path, kind: &str) -> std::io::Result<RunInfo> {
+        if let Ok(info) = RunInfo::read(out) {
+            if info.kind != kind {
+                return Err(std::io::Error::other(ClaimError::Foreign {
+                    dir: out.to_path_buf(),
+                    found: info.kind,
+                    wanted: kind.to_string(),
+                }));
+            }
+            if info.observed() == Observed::Recorded(RunStatus::Running) {
+                return Err(std::io::Error::other(ClaimError::Live {
+                    dir: out.to_path_buf(),
+                    pid: info.pid,
+                    host: info.host,
+                }));
+            }
+        }
         std::fs::create_dir_all(out)?;
         let info = RunInfo::new(kind, 0, 1);
         info.write(out)?;
