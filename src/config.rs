@@ -1,5 +1,8 @@
 //! TOML configs: every default is a named field; files and `--set key=value` overrides go
 //! through serde with `deny_unknown_fields`, so a typo is an error that names the key.
+//! [`Validate`] then checks every value against its allowed range before any work starts, so a
+//! bad value fails at once with its key instead of panicking (or running wrong) hours later.
+use std::fmt::Display;
 use std::path::Path;
 
 use serde::Serialize;
@@ -11,6 +14,74 @@ pub enum ConfigError {
     File { file: String, problem: String },
     #[error("--set {arg}: {problem}")]
     Override { arg: String, problem: String },
+    #[error("`{key}` = {value}: must be {allowed}")]
+    Invalid {
+        key: String,
+        value: String,
+        allowed: String,
+    },
+}
+
+/// A config whose every value can be checked before it is used.
+pub trait Validate {
+    fn validate(&self) -> Result<(), ConfigError>;
+}
+
+/// `Ok` when `ok`, else the error naming `key`, `value` and what is `allowed`.
+pub fn check(
+    ok: bool,
+    key: &str,
+    value: impl Display,
+    allowed: impl Display,
+) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            key: key.to_string(),
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        })
+    }
+}
+
+pub fn at_least<T: PartialOrd + Display>(key: &str, v: T, min: T) -> Result<(), ConfigError> {
+    check(v >= min, key, &v, format!("≥ {min}"))
+}
+
+/// `lo ≤ v ≤ hi` (NaN fails).
+pub fn in_range<T: PartialOrd + Display>(key: &str, v: T, lo: T, hi: T) -> Result<(), ConfigError> {
+    check(v >= lo && v <= hi, key, &v, format!("in [{lo}, {hi}]"))
+}
+
+pub fn finite<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
+    check(v.into().is_finite(), key, v, "finite")
+}
+
+/// Finite and ≥ 0.
+pub fn non_negative<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
+    finite(key, v)?;
+    check(v.into() >= 0.0, key, v, "≥ 0")
+}
+
+/// Finite and > 0.
+pub fn positive<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
+    finite(key, v)?;
+    check(v.into() > 0.0, key, v, "> 0")
+}
+
+/// A non-empty list of hidden-layer widths, each ≥ 1.
+pub fn widths(key: &str, hidden: &[usize]) -> Result<(), ConfigError> {
+    check(
+        !hidden.is_empty(),
+        key,
+        "[]",
+        "a non-empty list of layer widths",
+    )?;
+    for (i, &w) in hidden.iter().enumerate() {
+        at_least(&format!("{key}[{i}]"), w, 1)?;
+    }
+    Ok(())
 }
 
 /// Reads a TOML file into `T` (unknown keys are errors).
@@ -100,6 +171,29 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("sac.gama"), "{e}");
+    }
+
+    #[test]
+    fn invalid_values_name_key_value_and_range() {
+        let e = at_least("train.batch_size", 0usize, 1)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "`train.batch_size` = 0: must be ≥ 1");
+        let e = in_range("mopo.real_ratio", 2.0, 0.0, 1.0)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "`mopo.real_ratio` = 2: must be in [0, 1]");
+        assert!(in_range("x", f64::NAN, 0.0, 1.0).is_err());
+        let e = non_negative("rex.beta", -1.0).unwrap_err().to_string();
+        assert_eq!(e, "`rex.beta` = -1: must be ≥ 0");
+        let e = positive("train.lr", f32::INFINITY).unwrap_err().to_string();
+        assert_eq!(e, "`train.lr` = inf: must be finite");
+        assert!(positive("train.lr", 0.0f32).is_err() && positive("train.lr", 1e-3f32).is_ok());
+        assert!(finite("rex.lambda_min", -5.0).is_ok());
+        let e = widths("sac.hidden", &[]).unwrap_err().to_string();
+        assert!(e.contains("`sac.hidden` = []"), "{e}");
+        let e = widths("sac.hidden", &[8, 0]).unwrap_err().to_string();
+        assert!(e.contains("`sac.hidden[1]` = 0"), "{e}");
     }
 
     #[test]

@@ -111,13 +111,16 @@ fn ci_study_runs_end_to_end_skips_what_is_done_and_resumes() {
 fn a_failing_job_does_not_stop_the_others() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    // The β = 10 model gets an unknown config key and fails; its policies are blocked; the
-    // β = 0 chain still completes; the exit code says something failed.
+    // The β = 10 model cannot create its run directory (a file is in the way: a failure no
+    // up-front check can see) and fails; its policies are blocked; the β = 0 chain still
+    // completes; the exit code says something failed.
     let bad = CI.replace(
         "betas = [0.0, 10.0]\nseeds = [0]\nset = [\"train.max_epochs=2\"",
         "betas = [0.0]\nseeds = [0]\nset = [\"train.max_epochs=2\"",
-    ) + "\n[[models]]\nname = \"broken\"\ndata = [\"mix\"]\nobjective = \"vrex\"\nbetas = [10.0]\nseeds = [0]\nset = [\"train.no_such_key=1\"]\n\n[[policies]]\nname = \"broken\"\nmodel = \"broken\"\ndata = \"mix\"\nlambdas = [1.0]\nhorizons = [2]\nseeds = [0]\nsteps = 200\n";
+    ) + "\n[[models]]\nname = \"broken\"\ndata = [\"mix\"]\nobjective = \"vrex\"\nbetas = [10.0]\nseeds = [0]\nset = [\"train.max_epochs=2\"]\n\n[[policies]]\nname = \"broken\"\nmodel = \"broken\"\ndata = \"mix\"\nlambdas = [1.0]\nhorizons = [2]\nseeds = [0]\nsteps = 200\n";
     std::fs::write(d.join("bad.toml"), bad).unwrap();
+    std::fs::create_dir_all(d.join("runs/ci")).unwrap();
+    std::fs::write(d.join("runs/ci/model-broken-vrex-b10-s0"), "in the way").unwrap();
     bin()
         .current_dir(d)
         .args(["pipeline", "--config", "bad.toml", "--jobs", "2"])

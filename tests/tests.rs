@@ -7,3 +7,4 @@ mod model_policy;
 mod pipeline;
 mod report;
 mod train_demo;
+mod validate;

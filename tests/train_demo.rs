@@ -95,7 +95,7 @@ fn resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert_eq!((info.status.as_str(), info.step), ("completed", 1500));
     // A second start into the same directory is refused rather than overwriting it.
     bin()
-        .args(["train-demo", "--steps", "10", "--out"])
+        .args(["train-demo", "--steps", "10", "--snapshots", "10", "--out"])
         .arg(&a)
         .assert()
         .failure()
@@ -159,7 +159,14 @@ fn divergence_is_recorded_not_a_crash() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("div");
     bin()
-        .args(["train-demo", "--steps", "1000", "--out"])
+        .args([
+            "train-demo",
+            "--steps",
+            "1000",
+            "--snapshots",
+            "1000",
+            "--out",
+        ])
         .arg(&run)
         .args(TINY)
         .args(["--set", "train.max_abs_q=1e-6"])

@@ -67,6 +67,33 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// Resolves and validates a command line (without the binary name) exactly as the command would
+/// before its first write, and runs nothing. Returns the notices the command would print. Only
+/// the training commands have configs; every other command line is checked by clap alone.
+pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
+    let cli =
+        Cli::try_parse_from(std::iter::once("mopo-rex").chain(args.iter().map(|s| s.as_str())))
+            .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim()))?;
+    Ok(match &cli.command {
+        Command::TrainDemo(a) if a.resume.is_none() => {
+            train_demo::resolve(a)?;
+            vec![]
+        }
+        Command::TrainModel(a) => {
+            train_model::resolve(a)?;
+            vec![]
+        }
+        Command::TrainPolicy(a) if a.resume.is_none() => {
+            train_policy::resolve(a)?.1.into_iter().collect()
+        }
+        Command::SelectBeta(a) => {
+            select_beta::resolve(a)?;
+            vec![]
+        }
+        _ => vec![],
+    })
+}
+
 /// Entry point of the binary: 0 on success, 1 on a failed run, 2 on a usage error (clap).
 pub fn main() -> ExitCode {
     let cli = Cli::parse();

@@ -3,8 +3,8 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use clap::Args;
 
-use crate::config;
-use crate::pipeline::jobs::JobState;
+use crate::config::{self, Validate};
+use crate::pipeline::jobs::{Job, JobState};
 use crate::pipeline::runner::run_jobs;
 use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, expand, slurm};
 
@@ -34,9 +34,30 @@ pub fn load(path: &Option<PathBuf>) -> anyhow::Result<StudyConfig> {
     })
 }
 
+/// Checks every job's command line as its command would (flags, `--set` keys and values), so
+/// a bad value fails the whole study before its first job instead of one job hours in. Prints
+/// each distinct notice once, on stderr.
+fn check_jobs(jobs: &[Job]) -> anyhow::Result<()> {
+    let mut notes: Vec<(String, usize)> = Vec::new();
+    for j in jobs {
+        for n in super::check_command(&j.args).with_context(|| format!("job {}", j.id))? {
+            match notes.iter_mut().find(|(m, _)| *m == n) {
+                Some((_, k)) => *k += 1,
+                None => notes.push((n, 1)),
+            }
+        }
+    }
+    for (n, k) in notes {
+        eprintln!("note: {n} ({k} job{})", if k == 1 { "" } else { "s" });
+    }
+    Ok(())
+}
+
 pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     let cfg = load(&a.config)?;
+    cfg.validate()?;
     let jobs = expand(&cfg)?;
+    check_jobs(&jobs)?;
     if let Some(e) = &a.emit {
         if e[0] != "slurm" {
             bail!("--emit supports `slurm`, not `{}`", e[0]);

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use crate::config;
+use crate::config::{self, Validate};
 use crate::dynamics::ModelConfig;
 use crate::dynamics::select_beta::select_beta;
 
@@ -28,10 +28,21 @@ pub struct SelectBetaArgs {
 /// Leave-one-domain-out cross-validation over β, then a retrained model (see
 /// [`crate::dynamics::select_beta`]).
 pub fn run(a: SelectBetaArgs) -> anyhow::Result<()> {
+    let cfg = resolve(&a)?;
+    select_beta(&a.data, &a.betas, &cfg, &a.out)
+}
+
+/// The validated model config, every candidate β checked as `rex.beta` would be.
+pub(super) fn resolve(a: &SelectBetaArgs) -> anyhow::Result<ModelConfig> {
     let cfg: ModelConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => ModelConfig::default(),
     };
     let cfg = config::apply_overrides(&cfg, &a.set)?;
-    select_beta(&a.data, &a.betas, &cfg, &a.out)
+    cfg.validate()?;
+    config::check(!a.betas.is_empty(), "--betas", "[]", "a non-empty list")?;
+    for (i, &b) in a.betas.iter().enumerate() {
+        config::non_negative(&format!("--betas[{i}]"), b)?;
+    }
+    Ok(cfg)
 }

@@ -1,9 +1,9 @@
 use std::path::PathBuf;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Args;
 
-use crate::config;
+use crate::config::{self, Validate};
 use crate::policy::demo_run::{DemoStart, train_demo_run};
 use crate::policy::online::DemoConfig;
 use crate::policy::sac::Flavour;
@@ -38,7 +38,8 @@ pub struct TrainDemoArgs {
     pub set: Vec<String>,
 }
 
-fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
+/// The validated config of a fresh run, before anything is written.
+pub(super) fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
     let mut cfg: DemoConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => DemoConfig::for_flavour(a.flavour.unwrap_or(Flavour::Softlearning)),
@@ -56,9 +57,7 @@ fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
         cfg.train.seed = s;
     }
     let cfg = config::apply_overrides(&cfg, &a.set)?;
-    if cfg.sac.batch_size == 0 || cfg.train.log_every == 0 {
-        bail!("sac.batch_size and train.log_every must be positive");
-    }
+    cfg.validate()?;
     Ok(cfg)
 }
 

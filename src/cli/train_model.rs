@@ -2,7 +2,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use crate::config;
+use crate::config::{self, Validate};
 use crate::dynamics::train_run::train_model_run;
 use crate::dynamics::{ModelConfig, Objective};
 
@@ -51,7 +51,8 @@ pub struct TrainModelArgs {
     pub set: Vec<String>,
 }
 
-fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
+/// The validated config of the run, before anything is written.
+pub(super) fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
     let mut c: ModelConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => ModelConfig::default(),
@@ -83,7 +84,9 @@ fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
     if let Some(v) = a.seed {
         c.train.seed = v;
     }
-    Ok(config::apply_overrides(&c, &a.set)?)
+    let c = config::apply_overrides(&c, &a.set)?;
+    c.validate()?;
+    Ok(c)
 }
 
 pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {

@@ -51,7 +51,8 @@ pub struct TrainPolicyArgs {
     pub set: Vec<String>,
 }
 
-fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<PolicyConfig> {
+/// The validated config of a fresh run and the notice to print when `--steps` was rounded up.
+pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Option<String>)> {
     let mut cfg: PolicyConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => PolicyConfig::default(),
@@ -69,7 +70,7 @@ fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<PolicyConfig> {
         cfg.mopo.seed = v;
     }
     let cfg = config::apply_overrides(&cfg, &a.set)?;
-    Ok(cfg)
+    Ok(cfg.resolved()?)
 }
 
 pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
@@ -79,6 +80,10 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
             steps: a.steps,
         },
         None => {
+            let (cfg, note) = resolve(&a)?;
+            if let Some(n) = note {
+                eprintln!("note: {n}");
+            }
             let data = a
                 .data
                 .clone()
@@ -88,7 +93,7 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
                     .out
                     .clone()
                     .context("--out is required without --resume")?,
-                cfg: Box::new(resolve(&a)?),
+                cfg: Box::new(cfg),
                 inputs: PolicyInputs {
                     model: a
                         .model

@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::normalizer::Normalizer;
+use crate::config::{self, ConfigError, Validate, at_least, check, finite, in_range, non_negative};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Activation, Cache, EnsembleMlp, softplus};
 use crate::rng::Rng;
@@ -39,6 +40,37 @@ impl Default for EnsembleConfig {
             min_logvar_init: -10.0,
             logvar_bound_coef: 0.01,
         }
+    }
+}
+
+impl Validate for EnsembleConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        at_least("ensemble.members", self.members, 1)?;
+        in_range("ensemble.elites", self.elites, 1, self.members)?;
+        config::widths("ensemble.hidden", &self.hidden)?;
+        // One coefficient per weight matrix: the hidden layers and the output layer.
+        check(
+            self.weight_decay.len() == self.hidden.len() + 1,
+            "ensemble.weight_decay",
+            format!("{:?}", self.weight_decay),
+            format!(
+                "{} coefficients (one per hidden layer of ensemble.hidden = {:?}, then the output layer)",
+                self.hidden.len() + 1,
+                self.hidden
+            ),
+        )?;
+        for (i, &c) in self.weight_decay.iter().enumerate() {
+            non_negative(&format!("ensemble.weight_decay[{i}]"), c)?;
+        }
+        non_negative("ensemble.logvar_bound_coef", self.logvar_bound_coef)?;
+        finite("ensemble.min_logvar_init", self.min_logvar_init)?;
+        finite("ensemble.max_logvar_init", self.max_logvar_init)?;
+        check(
+            self.max_logvar_init > self.min_logvar_init,
+            "ensemble.max_logvar_init",
+            self.max_logvar_init,
+            format!("> ensemble.min_logvar_init = {}", self.min_logvar_init),
+        )
     }
 }
 
@@ -523,5 +555,52 @@ mod tests {
         assert!(s.member.iter().all(|e| [0, 2].contains(e)));
         assert_eq!(s.next_obs.len(), b * 2);
         assert_eq!(s.reward.len(), b);
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut EnsembleConfig)) -> String {
+        let mut c = EnsembleConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        assert!(EnsembleConfig::default().validate().is_ok());
+        let e = err(|c| c.members = 0);
+        assert!(
+            e.contains("`ensemble.members` = 0") && e.contains("≥ 1"),
+            "{e}"
+        );
+        let e = err(|c| c.elites = 0);
+        assert!(
+            e.contains("`ensemble.elites` = 0") && e.contains("[1, 7]"),
+            "{e}"
+        );
+        let e = err(|c| c.elites = 8);
+        assert!(e.contains("`ensemble.elites` = 8"), "{e}");
+        let e = err(|c| c.hidden.clear());
+        assert!(e.contains("`ensemble.hidden` = []"), "{e}");
+        let e = err(|c| c.hidden[2] = 0);
+        assert!(e.contains("`ensemble.hidden[2]` = 0"), "{e}");
+        let e = err(|c| {
+            c.weight_decay.pop();
+        });
+        assert!(
+            e.contains("`ensemble.weight_decay`") && e.contains("5 coefficients"),
+            "{e}"
+        );
+        let e = err(|c| c.weight_decay[1] = -1.0);
+        assert!(e.contains("`ensemble.weight_decay[1]` = -1"), "{e}");
+        let e = err(|c| c.logvar_bound_coef = -0.5);
+        assert!(e.contains("`ensemble.logvar_bound_coef` = -0.5"), "{e}");
+        let e = err(|c| c.max_logvar_init = -20.0);
+        assert!(e.contains("`ensemble.max_logvar_init` = -20"), "{e}");
+        let e = err(|c| c.min_logvar_init = f32::NAN);
+        assert!(e.contains("`ensemble.min_logvar_init` = NaN"), "{e}");
     }
 }

@@ -6,6 +6,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ConfigError, Validate, finite, non_negative, positive};
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -97,6 +99,17 @@ impl Default for RexConfig {
             reset_optimizer: false,
             selection: Selection::Best,
         }
+    }
+}
+
+impl Validate for RexConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        non_negative("rex.beta", self.beta)?;
+        positive("rex.tau", self.tau)?;
+        non_negative("rex.rex_epochs_multiplier", self.rex_epochs_multiplier)?;
+        // Negative λ_min is MM-REx's extrapolation, so only finiteness is required.
+        finite("rex.lambda_min", self.lambda_min)?;
+        non_negative("rex.eta", self.eta)
     }
 }
 
@@ -202,5 +215,41 @@ mod tests {
         }
         assert!(q[&1] > 0.99 * (q[&0] + q[&1]) - 0.2 && q[&1] > q[&0]);
         assert!((q.values().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut RexConfig)) -> String {
+        let mut c = RexConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        assert!(RexConfig::default().validate().is_ok());
+        let e = err(|c| c.beta = -1.0);
+        assert_eq!(e, "`rex.beta` = -1: must be ≥ 0");
+        let e = err(|c| c.beta = f64::INFINITY);
+        assert!(
+            e.contains("`rex.beta` = inf") && e.contains("finite"),
+            "{e}"
+        );
+        let e = err(|c| c.tau = 0.0);
+        assert!(e.contains("`rex.tau` = 0") && e.contains("> 0"), "{e}");
+        let e = err(|c| c.rex_epochs_multiplier = -1.0);
+        assert!(e.contains("`rex.rex_epochs_multiplier` = -1"), "{e}");
+        let e = err(|c| c.lambda_min = f64::NAN);
+        assert!(e.contains("`rex.lambda_min` = NaN"), "{e}");
+        let e = err(|c| c.eta = -0.1);
+        assert!(e.contains("`rex.eta` = -0.1"), "{e}");
+        let neg = RexConfig {
+            lambda_min: -3.0,
+            ..RexConfig::default()
+        };
+        assert!(neg.validate().is_ok(), "negative λ_min extrapolates");
     }
 }

@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache, select_elites};
 use super::normalizer::Normalizer;
 use super::objective::{Objective, RexConfig, Selection, group_dro, mean_var, mmrex, vrex};
+use crate::config::{ConfigError, Validate, at_least, check, non_negative, positive};
 use crate::data::Dataset;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
@@ -67,6 +68,31 @@ pub struct ModelConfig {
     pub train: DynTrainConfig,
     #[serde(default)]
     pub rex: RexConfig,
+}
+
+impl Validate for DynTrainConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        at_least("train.batch_size", self.batch_size, 1)?;
+        positive("train.lr", self.lr)?;
+        // An empty holdout scores every member 0.0, so elites and early stopping would be
+        // arbitrary; an all-holdout split leaves nothing to train on.
+        check(
+            self.holdout_ratio > 0.0 && self.holdout_ratio < 1.0,
+            "train.holdout_ratio",
+            self.holdout_ratio,
+            "in (0, 1)",
+        )?;
+        at_least("train.max_holdout", self.max_holdout, 1)?;
+        non_negative("train.improvement", self.improvement)
+    }
+}
+
+impl Validate for ModelConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        self.ensemble.validate()?;
+        self.train.validate()?;
+        self.rex.validate()
+    }
 }
 
 /// Rows for model learning: inputs (obs ++ act), targets (Δobs ++ reward), domain ids.
@@ -1047,5 +1073,44 @@ mod tests {
         );
         // Elites are the best members on the final metric.
         assert_eq!(s0.elites, select_elites(&s0.holdout_metric, 2));
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut ModelConfig)) -> String {
+        let mut c = ModelConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        assert!(ModelConfig::default().validate().is_ok());
+        let e = err(|c| c.train.batch_size = 0);
+        assert_eq!(e, "`train.batch_size` = 0: must be ≥ 1");
+        let e = err(|c| c.train.lr = -1e-3);
+        assert!(
+            e.contains("`train.lr` = -0.001") && e.contains("> 0"),
+            "{e}"
+        );
+        let e = err(|c| c.train.holdout_ratio = 0.0);
+        assert!(
+            e.contains("`train.holdout_ratio` = 0") && e.contains("(0, 1)"),
+            "{e}"
+        );
+        let e = err(|c| c.train.holdout_ratio = 1.0);
+        assert!(e.contains("`train.holdout_ratio` = 1"), "{e}");
+        let e = err(|c| c.train.max_holdout = 0);
+        assert!(e.contains("`train.max_holdout` = 0"), "{e}");
+        let e = err(|c| c.train.improvement = -0.01);
+        assert!(e.contains("`train.improvement` = -0.01"), "{e}");
+        // The sections are checked too.
+        let e = err(|c| c.ensemble.members = 0);
+        assert!(e.contains("`ensemble.members`"), "{e}");
+        let e = err(|c| c.rex.beta = -1.0);
+        assert!(e.contains("`rex.beta` = -1"), "{e}");
     }
 }

@@ -3,6 +3,7 @@
 //! run execute the same command lines.
 use serde::{Deserialize, Serialize};
 
+use crate::config::{ConfigError, Validate, at_least, check, non_negative};
 use crate::dynamics::Objective;
 use crate::policy::sac::Flavour;
 
@@ -26,6 +27,72 @@ pub struct StudyConfig {
     pub eval: EvalSpec,
     #[serde(default)]
     pub slurm: SlurmSpec,
+}
+
+/// The study's own values; each job's command line is then checked as its command would check
+/// it (`pipeline` does both before anything runs). An empty list would silently drop its
+/// part of the grid, so lists must be non-empty.
+impl Validate for StudyConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        check(
+            !self.runs_dir.is_empty(),
+            "runs_dir",
+            "\"\"",
+            "a non-empty path",
+        )?;
+        for (i, d) in self.demonstrators.iter().enumerate() {
+            let key = |f: &str| format!("demonstrators[{i}].{f}");
+            at_least(&key("steps"), d.steps, 1)?;
+            non_empty(&key("seeds"), &d.seeds)?;
+            for (k, &s) in d.snapshots.iter().enumerate() {
+                check(
+                    (1..=d.steps).contains(&s),
+                    &key(&format!("snapshots[{k}]")),
+                    s,
+                    format!("in [1, {}] (steps)", d.steps),
+                )?;
+            }
+        }
+        for (i, d) in self.datasets.iter().enumerate() {
+            at_least(&format!("datasets[{i}].episodes"), d.episodes, 1)?;
+            at_least(
+                &format!("datasets[{i}].steps_per_episode"),
+                d.steps_per_episode,
+                1,
+            )?;
+        }
+        for (i, m) in self.mixes.iter().enumerate() {
+            non_empty(&format!("mixes[{i}].parts"), &m.parts)?;
+        }
+        for (i, m) in self.models.iter().enumerate() {
+            let key = |f: &str| format!("models[{i}].{f}");
+            non_empty(&key("data"), &m.data)?;
+            non_empty(&key("betas"), &m.betas)?;
+            for (k, &b) in m.betas.iter().enumerate() {
+                non_negative(&key(&format!("betas[{k}]")), b)?;
+            }
+            non_empty(&key("seeds"), &m.seeds)?;
+            non_negative(&key("rex_epochs_multiplier"), m.rex_epochs_multiplier)?;
+        }
+        for (i, p) in self.policies.iter().enumerate() {
+            let key = |f: &str| format!("policies[{i}].{f}");
+            non_empty(&key("lambdas"), &p.lambdas)?;
+            for (k, &l) in p.lambdas.iter().enumerate() {
+                non_negative(&key(&format!("lambdas[{k}]")), l)?;
+            }
+            non_empty(&key("horizons"), &p.horizons)?;
+            for (k, &h) in p.horizons.iter().enumerate() {
+                at_least(&key(&format!("horizons[{k}]")), h, 1)?;
+            }
+            non_empty(&key("seeds"), &p.seeds)?;
+            at_least(&key("steps"), p.steps, 1)?;
+        }
+        at_least("slurm.cpus_per_task", self.slurm.cpus_per_task, 1)
+    }
+}
+
+fn non_empty<T>(key: &str, v: &[T]) -> Result<(), ConfigError> {
+    check(!v.is_empty(), key, "[]", "a non-empty list")
 }
 
 /// SAC demonstrators: one run per seed, snapshotted at `snapshots`.
@@ -183,6 +250,48 @@ mod tests {
             let cfg: StudyConfig = crate::config::parse(&toml, "ci.toml").unwrap();
             assert_eq!(cfg.models[0].objective, *o);
         }
+    }
+
+    #[test]
+    fn study_values_are_validated_with_their_keys() {
+        for (text, name) in [(CI, "ci"), (QUICKSTART, "quickstart"), (STUDY, "study")] {
+            let cfg: StudyConfig = crate::config::parse(text, name).unwrap();
+            cfg.validate().unwrap();
+        }
+        let ci: StudyConfig = crate::config::parse(CI, "ci.toml").unwrap();
+        let err = |f: &dyn Fn(&mut StudyConfig)| {
+            let mut c = ci.clone();
+            f(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        let e = err(&|c| c.policies[0].horizons = vec![2, 0]);
+        assert_eq!(e, "`policies[0].horizons[1]` = 0: must be ≥ 1");
+        let e = err(&|c| c.policies[0].horizons.clear());
+        assert!(e.contains("`policies[0].horizons` = []"), "{e}");
+        let e = err(&|c| c.policies[0].lambdas = vec![-1.0]);
+        assert!(e.contains("`policies[0].lambdas[0]` = -1"), "{e}");
+        let e = err(&|c| c.policies[0].seeds.clear());
+        assert!(e.contains("`policies[0].seeds`"), "{e}");
+        let e = err(&|c| c.policies[0].steps = 0);
+        assert!(e.contains("`policies[0].steps` = 0"), "{e}");
+        let e = err(&|c| c.models[0].betas = vec![0.0, -10.0]);
+        assert!(e.contains("`models[0].betas[1]` = -10"), "{e}");
+        let e = err(&|c| c.models[0].seeds.clear());
+        assert!(e.contains("`models[0].seeds`"), "{e}");
+        let e = err(&|c| c.models[0].rex_epochs_multiplier = -1.0);
+        assert!(e.contains("`models[0].rex_epochs_multiplier` = -1"), "{e}");
+        let e = err(&|c| c.datasets[1].episodes = 0);
+        assert!(e.contains("`datasets[1].episodes` = 0"), "{e}");
+        let e = err(&|c| c.datasets[0].steps_per_episode = 0);
+        assert!(e.contains("`datasets[0].steps_per_episode` = 0"), "{e}");
+        let e = err(&|c| c.demonstrators[0].steps = 0);
+        assert!(e.contains("`demonstrators[0].steps` = 0"), "{e}");
+        let e = err(&|c| c.demonstrators[0].snapshots = vec![1000, 2000]);
+        assert!(e.contains("`demonstrators[0].snapshots[1]` = 2000"), "{e}");
+        let e = err(&|c| c.mixes[0].parts.clear());
+        assert!(e.contains("`mixes[0].parts`"), "{e}");
+        let e = err(&|c| c.slurm.cpus_per_task = 0);
+        assert!(e.contains("`slurm.cpus_per_task` = 0"), "{e}");
     }
 
     #[test]

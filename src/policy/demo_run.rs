@@ -72,6 +72,7 @@ pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
             if let Some(s) = steps {
                 state.cfg.train.steps = s;
             }
+            crate::config::Validate::validate(&state.cfg)?;
             CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.step)?;
             (dir, state)
         }

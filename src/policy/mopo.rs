@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::evaluate::{EvalResult, evaluate};
 use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
+use crate::config::{ConfigError, Validate, at_least, check, in_range, non_negative};
 use crate::data::Dataset;
 use crate::dynamics::{GaussianEnsemble, ModelEnv};
 use crate::env::mujoco::Model;
@@ -90,6 +91,65 @@ impl Default for PolicyConfig {
             mopo: MopoConfig::default(),
             sac: mopo_sac(),
         }
+    }
+}
+
+impl Validate for MopoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        at_least("mopo.steps", self.steps, 1)?;
+        at_least("mopo.epoch_length", self.epoch_length, 1)?;
+        // Training runs whole epochs; a remainder would be dropped without a word.
+        check(
+            self.steps.is_multiple_of(self.epoch_length),
+            "mopo.steps",
+            self.steps,
+            format!("a multiple of mopo.epoch_length = {}", self.epoch_length),
+        )?;
+        at_least("mopo.rollout_batch", self.rollout_batch, 1)?;
+        at_least("mopo.horizon", self.horizon, 1)?;
+        non_negative("mopo.lambda", self.lambda)?;
+        at_least("mopo.retain_epochs", self.retain_epochs, 1)?;
+        // Above 1 the batch's model share underflows (a multi-GB allocation, then an abort).
+        in_range("mopo.real_ratio", self.real_ratio, 0.0, 1.0)?;
+        at_least("mopo.eval_episodes", self.eval_episodes, 1)?;
+        at_least("mopo.max_episode_steps", self.max_episode_steps, 1)?;
+        // Infinity is allowed: it never records a blow-up.
+        check(
+            self.max_abs_q > 0.0,
+            "mopo.max_abs_q",
+            self.max_abs_q,
+            "> 0",
+        )
+    }
+}
+
+impl Validate for PolicyConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        self.mopo.validate()?;
+        self.sac.validate()
+    }
+}
+
+impl PolicyConfig {
+    /// The config a run uses: `mopo.steps` rounded up to a whole number of epochs, then
+    /// validated. Every caller (train-policy, its `--resume`, the pipeline's dry run) goes
+    /// through here so they agree; the notice, when steps were rounded, is for stderr.
+    pub fn resolved(mut self) -> Result<(PolicyConfig, Option<String>), ConfigError> {
+        let m = &mut self.mopo;
+        let mut note = None;
+        if m.epoch_length >= 1 && !m.steps.is_multiple_of(m.epoch_length) {
+            // On overflow the steps stay as they are and validation names them.
+            if let Some(up) = m.steps.checked_next_multiple_of(m.epoch_length) {
+                note = Some(format!(
+                    "mopo.steps (--steps) {} rounded up to {up}, a multiple of \
+                     mopo.epoch_length = {}",
+                    m.steps, m.epoch_length
+                ));
+                m.steps = up;
+            }
+        }
+        self.validate()?;
+        Ok((self, note))
     }
 }
 
@@ -684,5 +744,77 @@ mod tests {
         state.save(&dir.path().join("c.h5")).unwrap();
         let back = MopoState::load(&dir.path().join("c.h5")).unwrap();
         assert_eq!(back.q_blowup, state.q_blowup);
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut PolicyConfig)) -> String {
+        let mut c = PolicyConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        assert!(PolicyConfig::default().validate().is_ok());
+        let e = err(|c| c.mopo.steps = 0);
+        assert_eq!(e, "`mopo.steps` = 0: must be ≥ 1");
+        let e = err(|c| c.mopo.epoch_length = 0);
+        assert!(e.contains("`mopo.epoch_length` = 0"), "{e}");
+        let e = err(|c| c.mopo.steps = 1500);
+        assert!(
+            e.contains("`mopo.steps` = 1500") && e.contains("multiple"),
+            "{e}"
+        );
+        let e = err(|c| c.mopo.rollout_batch = 0);
+        assert!(e.contains("`mopo.rollout_batch` = 0"), "{e}");
+        let e = err(|c| c.mopo.horizon = 0);
+        assert!(e.contains("`mopo.horizon` = 0"), "{e}");
+        let e = err(|c| c.mopo.lambda = -1.0);
+        assert!(e.contains("`mopo.lambda` = -1"), "{e}");
+        let e = err(|c| c.mopo.retain_epochs = 0);
+        assert!(e.contains("`mopo.retain_epochs` = 0"), "{e}");
+        let e = err(|c| c.mopo.real_ratio = 2.0);
+        assert_eq!(e, "`mopo.real_ratio` = 2: must be in [0, 1]");
+        let e = err(|c| c.mopo.real_ratio = -0.05);
+        assert!(e.contains("`mopo.real_ratio` = -0.05"), "{e}");
+        let e = err(|c| c.mopo.eval_episodes = 0);
+        assert!(e.contains("`mopo.eval_episodes` = 0"), "{e}");
+        let e = err(|c| c.mopo.max_episode_steps = 0);
+        assert!(e.contains("`mopo.max_episode_steps` = 0"), "{e}");
+        let e = err(|c| c.mopo.max_abs_q = 0.0);
+        assert!(e.contains("`mopo.max_abs_q` = 0"), "{e}");
+        let e = err(|c| c.sac.gamma = 2.0);
+        assert!(e.contains("`sac.gamma` = 2"), "{e}");
+    }
+
+    #[test]
+    fn steps_round_up_to_whole_epochs_with_a_notice() {
+        let with_steps = |steps, epoch_length| {
+            let mut c = PolicyConfig::default();
+            c.mopo.steps = steps;
+            c.mopo.epoch_length = epoch_length;
+            c.resolved()
+        };
+        let (c, note) = with_steps(150, 100).unwrap();
+        assert_eq!(c.mopo.steps, 200);
+        let note = note.unwrap();
+        assert!(
+            note.contains("150 rounded up to 200") && note.contains("= 100"),
+            "{note}"
+        );
+        // Fewer steps than one epoch train one epoch, not none.
+        assert_eq!(with_steps(50, 100).unwrap().0.mopo.steps, 100);
+        let (c, note) = with_steps(300, 100).unwrap();
+        assert_eq!((c.mopo.steps, note), (300, None));
+        let e = with_steps(0, 100).unwrap_err().to_string();
+        assert!(e.contains("`mopo.steps` = 0"), "{e}");
+        let e = with_steps(150, 0).unwrap_err().to_string();
+        assert!(e.contains("`mopo.epoch_length` = 0"), "{e}");
+        let e = with_steps(u64::MAX, 1000).unwrap_err().to_string();
+        assert!(e.contains("`mopo.steps`"), "{e}");
     }
 }

@@ -14,6 +14,7 @@ use super::evaluate::{EvalResult, evaluate};
 use super::replay::{Batch, Replay};
 use super::sac::{Flavour, Sac, SacConfig, SacStats};
 use super::snapshot::{PolicyMeta, PolicySnapshot};
+use crate::config::{ConfigError, Validate, at_least, check};
 use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
@@ -108,6 +109,39 @@ impl DemoConfig {
             Flavour::D3rlpy => (WarmupPolicy::Policy, false),
             _ => (d.warmup_policy, d.store_timeout_transition),
         };
+    }
+}
+
+impl Validate for OnlineConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        at_least("train.steps", self.steps, 1)?;
+        at_least("train.replay_size", self.replay_size, 1)?;
+        at_least("train.log_every", self.log_every, 1)?;
+        at_least("train.eval_episodes", self.eval_episodes, 1)?;
+        at_least("train.max_episode_steps", self.max_episode_steps, 1)?;
+        // A snapshot outside the run would be skipped without a word, and the datasets
+        // collected from it would have no policy to load.
+        for (i, &s) in self.snapshots.iter().enumerate() {
+            check(
+                (1..=self.steps).contains(&s),
+                &format!("train.snapshots[{i}]"),
+                s,
+                format!("in [1, {}] (train.steps)", self.steps),
+            )?;
+        }
+        check(
+            self.max_abs_q > 0.0,
+            "train.max_abs_q",
+            self.max_abs_q,
+            "> 0",
+        )
+    }
+}
+
+impl Validate for DemoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        self.train.validate()?;
+        self.sac.validate()
     }
 }
 
@@ -444,5 +478,50 @@ mod tests {
             soft.replay.act[..300 * ACT_DIM],
             st.replay.act[..300 * ACT_DIM]
         );
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut DemoConfig)) -> String {
+        let mut c = DemoConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        for f in [Flavour::Softlearning, Flavour::Delayed, Flavour::D3rlpy] {
+            DemoConfig::for_flavour(f).validate().unwrap();
+        }
+        let e = err(|c| c.train.steps = 0);
+        assert!(e.contains("`train.steps` = 0"), "{e}");
+        let e = err(|c| c.train.replay_size = 0);
+        assert_eq!(e, "`train.replay_size` = 0: must be ≥ 1");
+        let e = err(|c| c.train.log_every = 0);
+        assert!(e.contains("`train.log_every` = 0"), "{e}");
+        let e = err(|c| c.train.eval_episodes = 0);
+        assert!(e.contains("`train.eval_episodes` = 0"), "{e}");
+        let e = err(|c| c.train.max_episode_steps = 0);
+        assert!(e.contains("`train.max_episode_steps` = 0"), "{e}");
+        let e = err(|c| c.train.steps = 600_000);
+        assert_eq!(
+            e,
+            "`train.snapshots[3]` = 1000000: must be in [1, 600000] (train.steps)"
+        );
+        let e = err(|c| c.train.snapshots = vec![0]);
+        assert!(e.contains("`train.snapshots[0]` = 0"), "{e}");
+        let e = err(|c| c.train.max_abs_q = -1.0);
+        assert!(e.contains("`train.max_abs_q` = -1"), "{e}");
+        let e = err(|c| c.sac.batch_size = 0);
+        assert!(e.contains("`sac.batch_size` = 0"), "{e}");
+        // No snapshots and no checkpoints are fine.
+        let mut c = DemoConfig::default();
+        c.train.snapshots.clear();
+        c.train.checkpoint_every = 0;
+        c.train.eval_every = 0;
+        assert!(c.validate().is_ok());
     }
 }

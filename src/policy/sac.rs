@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::actor::{Actor, ActorConfig, ActorSample};
 use super::critic::TwinCritic;
 use super::replay::Batch;
+use crate::config::{self, ConfigError, Validate, at_least, check, finite, positive};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Adam, Cache, EnsembleMlp, polyak};
 use crate::rng::Rng;
@@ -125,6 +126,42 @@ impl SacConfig {
                 self.temperature = TemperatureRule::FirstScaled;
             }
         }
+    }
+}
+
+/// Keys are under `sac.`, the section every config holding a `SacConfig` gives it.
+impl Validate for SacConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        config::widths("sac.hidden", &self.hidden)?;
+        positive("sac.actor_lr", self.actor_lr)?;
+        positive("sac.critic_lr", self.critic_lr)?;
+        positive("sac.alpha_lr", self.alpha_lr)?;
+        check(
+            self.gamma > 0.0 && self.gamma <= 1.0,
+            "sac.gamma",
+            self.gamma,
+            "in (0, 1]",
+        )?;
+        check(
+            self.tau > 0.0 && self.tau <= 1.0,
+            "sac.tau",
+            self.tau,
+            "in (0, 1]",
+        )?;
+        at_least("sac.batch_size", self.batch_size, 1)?;
+        finite("sac.target_entropy", self.target_entropy)?;
+        finite("sac.init_log_alpha", self.init_log_alpha)?;
+        finite("sac.log_std_min", self.log_std_min)?;
+        finite("sac.log_std_max", self.log_std_max)?;
+        check(
+            self.log_std_min < self.log_std_max,
+            "sac.log_std_min",
+            self.log_std_min,
+            format!("< sac.log_std_max = {}", self.log_std_max),
+        )?;
+        positive("sac.q_loss_scale", self.q_loss_scale)?;
+        finite("sac.reward_scale", self.reward_scale)?;
+        at_least("sac.policy_delay", self.policy_delay, 1)
     }
 }
 
@@ -546,5 +583,58 @@ mod tests {
         let st = soft.update(&b, &mut Rng::new(2));
         assert_eq!(st.alpha, a0);
         assert_ne!(soft.alpha(), a0);
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    fn err(f: impl FnOnce(&mut SacConfig)) -> String {
+        let mut c = SacConfig::default();
+        f(&mut c);
+        c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn every_rule_names_its_key_and_value() {
+        for f in [Flavour::Softlearning, Flavour::Delayed, Flavour::D3rlpy] {
+            SacConfig::for_flavour(f).validate().unwrap();
+        }
+        let e = err(|c| c.hidden.clear());
+        assert!(e.contains("`sac.hidden` = []"), "{e}");
+        let e = err(|c| c.hidden = vec![0]);
+        assert!(e.contains("`sac.hidden[0]` = 0"), "{e}");
+        let e = err(|c| c.actor_lr = 0.0);
+        assert!(e.contains("`sac.actor_lr` = 0") && e.contains("> 0"), "{e}");
+        let e = err(|c| c.critic_lr = -1.0);
+        assert!(e.contains("`sac.critic_lr` = -1"), "{e}");
+        let e = err(|c| c.alpha_lr = f32::NAN);
+        assert!(e.contains("`sac.alpha_lr` = NaN"), "{e}");
+        let e = err(|c| c.gamma = 1.5);
+        assert_eq!(e, "`sac.gamma` = 1.5: must be in (0, 1]");
+        assert!(
+            SacConfig {
+                gamma: 1.0,
+                ..SacConfig::default()
+            }
+            .validate()
+            .is_ok()
+        );
+        let e = err(|c| c.tau = 0.0);
+        assert!(e.contains("`sac.tau` = 0"), "{e}");
+        let e = err(|c| c.batch_size = 0);
+        assert!(e.contains("`sac.batch_size` = 0"), "{e}");
+        let e = err(|c| c.log_std_min = 3.0);
+        assert!(
+            e.contains("`sac.log_std_min` = 3") && e.contains("< sac.log_std_max = 2"),
+            "{e}"
+        );
+        let e = err(|c| c.q_loss_scale = 0.0);
+        assert!(e.contains("`sac.q_loss_scale` = 0"), "{e}");
+        let e = err(|c| c.reward_scale = f32::INFINITY);
+        assert!(e.contains("`sac.reward_scale` = inf"), "{e}");
+        let e = err(|c| c.policy_delay = 0);
+        assert!(e.contains("`sac.policy_delay` = 0"), "{e}");
     }
 }

@@ -65,6 +65,11 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
             if let Some(s) = steps {
                 state.cfg.mopo.steps = s;
             }
+            let (cfg, note) = state.cfg.clone().resolved()?;
+            if let Some(n) = note {
+                eprintln!("note: {n}");
+            }
+            state.cfg = cfg;
             let inputs = PolicyInputs::read(&dir).map_err(anyhow::Error::msg)?;
             CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.epoch)?;
             truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
