@@ -37,7 +37,7 @@ pub struct TrainPolicyArgs {
     /// Rollout length h (mopo.horizon).
     #[arg(long)]
     pub horizon: Option<usize>,
-    /// Total SAC updates (mopo.steps).
+    /// Total SAC updates (mopo.steps), rounded up to a multiple of mopo.epoch_length.
     #[arg(long)]
     pub steps: Option<u64>,
     /// Seed (mopo.seed).
