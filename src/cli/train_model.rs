@@ -3,7 +3,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use crate::config;
+use crate::config::{self, Validate};
 use crate::dynamics::train_run::{ModelStart, train_model};
 use crate::dynamics::{ModelConfig, Objective};
 
@@ -60,7 +60,8 @@ pub struct TrainModelArgs {
     pub set: Vec<String>,
 }
 
-fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
+/// The validated config of the run, before anything is written.
+pub(super) fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
     let mut c: ModelConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => ModelConfig::default(),
@@ -92,7 +93,9 @@ fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
     if let Some(v) = a.seed {
         c.train.seed = v;
     }
-    Ok(config::apply_overrides(&c, &a.set)?)
+    let c = config::apply_overrides(&c, &a.set)?;
+    c.validate()?;
+    Ok(c)
 }
 
 pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {

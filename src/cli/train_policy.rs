@@ -41,7 +41,7 @@ pub struct TrainPolicyArgs {
     /// Rollout length h (mopo.horizon).
     #[arg(long)]
     pub horizon: Option<usize>,
-    /// Total SAC updates (mopo.steps).
+    /// Total SAC updates (mopo.steps), rounded up to a multiple of mopo.epoch_length.
     #[arg(long)]
     pub steps: Option<u64>,
     /// Seed (mopo.seed).
@@ -55,7 +55,8 @@ pub struct TrainPolicyArgs {
     pub set: Vec<String>,
 }
 
-fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<PolicyConfig> {
+/// The validated config of a fresh run and the notice to print when `--steps` was rounded up.
+pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Option<String>)> {
     let mut cfg: PolicyConfig = match &a.config {
         Some(p) => config::load(p)?,
         None => PolicyConfig::default(),
@@ -73,7 +74,7 @@ fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<PolicyConfig> {
         cfg.mopo.seed = v;
     }
     let cfg = config::apply_overrides(&cfg, &a.set)?;
-    Ok(cfg)
+    Ok(cfg.resolved()?)
 }
 
 pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
@@ -83,6 +84,10 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
             steps: a.steps,
         },
         None => {
+            let (cfg, note) = resolve(&a)?;
+            if let Some(n) = note {
+                eprintln!("note: {n}");
+            }
             let data = a
                 .data
                 .clone()
@@ -92,7 +97,7 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
                     .out
                     .clone()
                     .context("--out is required without --resume")?,
-                cfg: Box::new(resolve(&a)?),
+                cfg: Box::new(cfg),
                 overwrite: a.overwrite,
                 inputs: PolicyInputs {
                     model: a

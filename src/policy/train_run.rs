@@ -86,6 +86,11 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
             if let Some(s) = steps {
                 state.cfg.mopo.steps = s;
             }
+            let (cfg, note) = state.cfg.clone().resolved()?;
+            if let Some(n) = note {
+                eprintln!("note: {n}");
+            }
+            state.cfg = cfg;
             let inputs = PolicyInputs::read(&dir).map_err(anyhow::Error::msg)?;
             (dir, state, inputs, false)
         }
