@@ -184,6 +184,37 @@ fn slurm_scripts_chain_stages_and_their_commands_run_locally() {
         }
     }
     assert!(d.join("runs/ci/report/report.md").exists());
+    let task = |stage: &str, i: usize| {
+        std::process::Command::new("bash")
+            .current_dir(d)
+            .env("MOPO_REX", &exe)
+            .env("SLURM_ARRAY_TASK_ID", i.to_string())
+            .arg(format!("slurm/{stage}.sbatch"))
+            .output()
+            .unwrap()
+    };
+    // A resubmitted task whose job is complete does nothing.
+    let again = task("policy", 0);
+    assert!(again.status.success());
+    assert!(String::from_utf8_lossy(&again.stdout).contains("already complete"));
+    // A requeued task whose run was killed (status running, its process gone) resumes it from
+    // its checkpoint instead of failing with "already holds a run".
+    let first = std::fs::read_to_string(d.join("slurm/policy.jobs")).unwrap();
+    let id = first.lines().next().unwrap();
+    let run = d.join("runs/ci").join(id.replace("policy/", "policy-"));
+    let mut info = mopo_rex::run::RunInfo::read(&run).unwrap();
+    info.status = mopo_rex::run::RunStatus::Running;
+    info.pid = 0;
+    info.write(&run).unwrap();
+    std::fs::remove_file(run.join("policy.h5")).unwrap();
+    let requeued = task("policy", 0);
+    assert!(
+        requeued.status.success(),
+        "{}",
+        String::from_utf8_lossy(&requeued.stderr)
+    );
+    assert!(String::from_utf8_lossy(&requeued.stdout).contains("--resume"));
+    assert!(run.join("policy.h5").exists());
     // The cluster-made runs are complete in the local runner's eyes.
     bin()
         .current_dir(d)

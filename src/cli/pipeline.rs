@@ -1,10 +1,11 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::Args;
 
 use crate::config::{self, Validate};
 use crate::pipeline::jobs::{Job, JobState};
+use crate::pipeline::lock::RunnerLock;
 use crate::pipeline::runner::run_jobs;
 use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, expand, slurm};
 
@@ -22,6 +23,11 @@ pub struct PipelineArgs {
     /// List the jobs and their commands without running anything.
     #[arg(long)]
     pub dry_run: bool,
+    /// Run one job by its id (as `--dry-run` lists them), the way the runner would: skip it when
+    /// its outputs are complete, resume it from its checkpoint when it has one. What each Slurm
+    /// array task runs, so a requeued or resubmitted task continues.
+    #[arg(long, conflicts_with_all = ["dry_run", "emit", "only"])]
+    pub job: Option<String>,
     /// Write cluster scripts instead of running: `--emit slurm OUT_DIR`.
     #[arg(long, num_args = 2, value_names = ["FORMAT", "OUT_DIR"])]
     pub emit: Option<Vec<String>>,
@@ -53,6 +59,35 @@ fn check_jobs(jobs: &[Job]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--job ID`: one job, skipped when done, resumed when it can be.
+fn run_one(jobs: &[Job], id: &str, exe: &Path) -> anyhow::Result<()> {
+    let Some(job) = jobs.iter().find(|j| j.id == id) else {
+        bail!("no job `{id}` in this study (`--dry-run` lists them)");
+    };
+    for d in &job.deps {
+        if let Some(dep) = jobs.iter().find(|j| &j.id == d)
+            && dep.stage != Stage::Report
+            && dep.state() != JobState::Done
+        {
+            bail!("job {id}: its dependency {d} is not complete");
+        }
+    }
+    if job.stage != Stage::Report && job.state() == JobState::Done {
+        println!("job {id}: already complete");
+        return Ok(());
+    }
+    let cmd = job.command();
+    println!("job {id}: {}", cmd.join(" "));
+    let st = std::process::Command::new(exe)
+        .args(&cmd)
+        .status()
+        .with_context(|| format!("starting job {id}"))?;
+    if !st.success() {
+        bail!("job {id} failed ({st})");
+    }
+    Ok(())
+}
+
 pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     let cfg = load(&a.config)?;
     cfg.validate()?;
@@ -64,7 +99,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         }
         let out = PathBuf::from(&e[1]);
         let cwd = std::env::current_dir()?;
-        let stages = slurm::emit(&cfg, &jobs, &out, &cwd)
+        let stages = slurm::emit(&cfg, a.config.as_deref(), &jobs, &out, &cwd)
             .with_context(|| format!("writing {}", out.display()))?;
         for (s, n) in stages {
             println!(
@@ -81,12 +116,22 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
             if a.only.is_some_and(|s| s != j.stage) {
                 continue;
             }
+            let live = match &j.output {
+                crate::pipeline::jobs::Output::RunDir(d) => {
+                    crate::run::RunInfo::read(d).is_ok_and(|i| {
+                        i.observed()
+                            == crate::run::Observed::Recorded(crate::run::RunStatus::Running)
+                    })
+                }
+                _ => false,
+            };
             let st = match j.state() {
+                _ if live => "running",
                 JobState::Done => "done",
                 JobState::Resumable => "resume",
                 JobState::Fresh => "todo",
             };
-            println!("[{st:<6}] {:<48} {}", j.id, slurm::job_line(j));
+            println!("[{st:<7}] {:<48} {}", j.id, slurm::job_line(j));
         }
         for s in Stage::ALL {
             let n = jobs.iter().filter(|j| j.stage == s).count();
@@ -97,6 +142,10 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
+    if let Some(id) = &a.job {
+        return run_one(&jobs, id, &exe);
+    }
+    let _lock = RunnerLock::acquire(Path::new(&cfg.runs_dir))?;
     let logs = PathBuf::from(&cfg.runs_dir).join("logs");
     println!(
         "pipeline {}: {} jobs, {} workers, logs in {}",
@@ -108,12 +157,17 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     let sum = run_jobs(&jobs, a.jobs, &exe, &logs, a.only);
     println!(
-        "pipeline {}: {} ran, {} already complete, {} failed, {} blocked, in {:.0} s",
+        "pipeline {}: {} ran, {} already complete, {} failed, {} blocked{}, in {:.0} s",
         cfg.name,
         sum.succeeded.len(),
         sum.skipped.len(),
         sum.failed.len(),
         sum.blocked.len(),
+        if sum.other_stage.is_empty() {
+            String::new()
+        } else {
+            format!(", {} of other stages not run", sum.other_stage.len())
+        },
         t0.elapsed().as_secs_f64()
     );
     for (j, why) in &sum.failed {

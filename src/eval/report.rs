@@ -195,6 +195,17 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         ),
         tables: BTreeMap::new(),
     };
+    let interrupted: Vec<String> = runs
+        .iter()
+        .filter(|r| r.info.observed() == crate::run::Observed::Interrupted)
+        .map(|r| format!("`{}` (step {})", r.dir.display(), r.info.step))
+        .collect();
+    if !interrupted.is_empty() {
+        rep.markdown.push_str(&format!(
+            "**Interrupted runs** (status running, process gone; continue them with `--resume`): {}.\n\n",
+            interrupted.join(", ")
+        ));
+    }
     demonstrators(&runs, out, &mut rep)?;
     let models = model_training(&runs, out, &mut rep)?;
     model_accuracy(&runs, &models, out, &mut rep)?;

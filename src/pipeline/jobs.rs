@@ -71,18 +71,54 @@ pub enum JobState {
     Fresh,
 }
 
+/// Whether a file a job made is whole: a dataset's arrays all hold the same (non-zero) row
+/// count; any other file is non-empty. A truncated or half-copied file is not done.
+pub fn file_complete(p: &Path) -> bool {
+    if p.extension().is_none_or(|e| e != "h5") {
+        return std::fs::metadata(p).is_ok_and(|m| m.len() > 0);
+    }
+    let Ok(f) = crate::io::h5::open_existing(p) else {
+        return false;
+    };
+    let rows = |k: &str| f.dataset(k).ok().and_then(|d| d.shape().first().copied());
+    let n = rows("rewards");
+    n.is_some_and(|n| n > 0)
+        && [
+            "observations",
+            "actions",
+            "next_observations",
+            "terminals",
+            "timeouts",
+        ]
+        .iter()
+        .all(|k| rows(k) == n)
+}
+
+/// Whether a finished run directory holds what its kind makes (a model, a policy).
+pub fn run_complete(d: &Path, info: &RunInfo) -> bool {
+    use crate::run::{MODEL_FILE, POLICY_FILE, RunStatus};
+    if info.status != RunStatus::Completed {
+        return info.status.is_final();
+    }
+    match info.kind.as_str() {
+        "train-model" => crate::io::h5::open_existing(&d.join(MODEL_FILE)).is_ok(),
+        "train-policy" | "train-demo" => crate::io::h5::open_existing(&d.join(POLICY_FILE)).is_ok(),
+        _ => true,
+    }
+}
+
 impl Job {
     pub fn state(&self) -> JobState {
         match &self.output {
             Output::File(p) => {
-                if p.exists() {
+                if file_complete(p) {
                     JobState::Done
                 } else {
                     JobState::Fresh
                 }
             }
             Output::RunDir(d) => match RunInfo::read(d) {
-                Ok(i) if i.status.is_final() => JobState::Done,
+                Ok(i) if i.status.is_final() && run_complete(d, &i) => JobState::Done,
                 _ if self.resume_args.is_some() && d.join(CHECKPOINT).exists() => {
                     JobState::Resumable
                 }
@@ -175,7 +211,26 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
     };
     jobs.extend(evals);
     jobs.push(report_job(&root, report_deps));
+    unique_outputs(&jobs)?;
     Ok(jobs)
+}
+
+/// No two jobs may write the same file or run directory (e.g. a mix named like a dataset).
+fn unique_outputs(jobs: &[Job]) -> Result<(), ExpandError> {
+    let mut seen: BTreeMap<&Path, &str> = BTreeMap::new();
+    for j in jobs {
+        let p = match &j.output {
+            Output::File(p) | Output::RunDir(p) => p.as_path(),
+        };
+        if let Some(other) = seen.insert(p, &j.id) {
+            return Err(ExpandError(format!(
+                "jobs {other} and {} would both write {}; give them different names",
+                j.id,
+                p.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// One `train-demo` run per demonstrator × seed.
@@ -313,7 +368,15 @@ pub fn dataset_jobs(
             deps,
             output: Output::File(file.clone()),
         });
-        files.insert(ds.name.clone(), Made { id, path: file });
+        if files
+            .insert(ds.name.clone(), Made { id, path: file })
+            .is_some()
+        {
+            return Err(ExpandError(format!(
+                "two datasets are named `{}`; names must be unique",
+                ds.name
+            )));
+        }
     }
     Ok((jobs, files))
 }
@@ -357,7 +420,16 @@ pub fn mix_jobs(
             deps,
             output: Output::File(file.clone()),
         });
-        data.insert(m.name.clone(), Made { id, path: file });
+        if data
+            .insert(m.name.clone(), Made { id, path: file })
+            .is_some()
+        {
+            return Err(ExpandError(format!(
+                "mix `{}` is named like a dataset or another mix; names must be unique (both \
+                 would write the same file)",
+                m.name
+            )));
+        }
     }
     Ok(jobs)
 }
@@ -645,5 +717,37 @@ mod tests {
             with_eval.last().unwrap().deps,
             ["eval/models", "eval/policies"]
         );
+    }
+
+    #[test]
+    fn a_truncated_data_file_is_not_done_and_outputs_are_unique() {
+        use crate::data::{Dataset, Metadata, dataset::Row};
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("d.h5");
+        let mut ds = Dataset::empty(Metadata::default());
+        for _ in 0..20 {
+            ds.push(Row {
+                obs: &[0.0; 17],
+                action: &[0.0; 6],
+                reward: 0.5,
+                next_obs: &[0.0; 17],
+                terminal: false,
+                timeout: false,
+                domain: 0,
+                qpos: &[0.0; 9],
+                qvel: &[0.0; 9],
+            });
+        }
+        crate::data::hdf5_io::write(&p, &ds).unwrap();
+        assert!(file_complete(&p));
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(!file_complete(&p));
+        // A mix named like a dataset would write the same file.
+        let mut cfg: StudyConfig =
+            crate::config::parse(include_str!("../../configs/ci.toml"), "ci.toml").unwrap();
+        cfg.mixes[0].name = "random".into();
+        let e = expand(&cfg).unwrap_err().to_string();
+        assert!(e.contains("names must be unique"), "{e}");
     }
 }

@@ -4,6 +4,7 @@
 //! Jobs are `mopo-rex` command lines, so both ways run identical commands.
 pub mod config;
 pub mod jobs;
+pub mod lock;
 pub mod runner;
 pub mod slurm;
 

@@ -15,6 +15,8 @@ enum St {
     Running,
     Ok,
     Skipped,
+    /// Not this run's stage (`--only`): taken as done, not counted as complete.
+    OtherStage,
     Failed(String),
     Blocked,
 }
@@ -23,6 +25,8 @@ enum St {
 pub struct RunSummary {
     /// Jobs whose outputs were already complete.
     pub skipped: Vec<String>,
+    /// Jobs of other stages than `--only`'s.
+    pub other_stage: Vec<String>,
     pub succeeded: Vec<String>,
     /// (job, reason)
     pub failed: Vec<(String, String)>,
@@ -51,7 +55,9 @@ pub fn run_jobs(
         // An existing report.md says nothing about whether the runs it summarises changed since,
         // so the report is always rebuilt.
         let done = j.stage != Stage::Report && j.state() == JobState::Done;
-        init.push(if other_stage || done {
+        init.push(if other_stage {
+            St::OtherStage
+        } else if done {
             St::Skipped
         } else {
             St::Pending
@@ -101,9 +107,9 @@ pub fn run_jobs(
                             let ready = (0..jobs.len()).find(|&i| {
                                 st[i] == St::Pending
                                     && jobs[i].deps.iter().all(|d| {
-                                        index
-                                            .get(d.as_str())
-                                            .is_none_or(|&k| matches!(st[k], St::Ok | St::Skipped))
+                                        index.get(d.as_str()).is_none_or(|&k| {
+                                            matches!(st[k], St::Ok | St::Skipped | St::OtherStage)
+                                        })
                                     })
                             });
                             if let Some(i) = ready {
@@ -156,6 +162,7 @@ pub fn run_jobs(
         match s {
             St::Ok => sum.succeeded.push(j.id.clone()),
             St::Skipped => sum.skipped.push(j.id.clone()),
+            St::OtherStage => sum.other_stage.push(j.id.clone()),
             St::Failed(why) => sum.failed.push((j.id.clone(), why)),
             St::Blocked => sum.blocked.push(j.id.clone()),
             St::Pending | St::Running => unreachable!("every job ends"),

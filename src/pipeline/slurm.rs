@@ -1,7 +1,9 @@
 //! `--emit slurm`: one sbatch job-array script per stage, chained with
-//! `--dependency=afterok`; array task i runs line i of the stage's job list, which is the command
-//! line the local runner starts that job with (a Slurm task always starts it fresh: only the
-//! local runner switches an interrupted run to its `--resume` form).
+//! `--dependency=afterok`. Array task i runs job i of the stage's list (`STAGE.jobs`, job ids)
+//! through `mopo-rex pipeline --job ID`, which does what the local runner does: skips the job
+//! when its outputs are complete and resumes it from its checkpoint when it has one — so a
+//! requeued or resubmitted task continues instead of failing. `STAGE.commands` lists the
+//! command lines themselves.
 use std::path::Path;
 
 use super::config::StudyConfig;
@@ -33,10 +35,15 @@ pub fn job_line(j: &Job) -> String {
 /// stages written, in order, with their job counts.
 pub fn emit(
     cfg: &StudyConfig,
+    config_path: Option<&Path>,
     jobs: &[Job],
     out: &Path,
     workdir: &Path,
 ) -> std::io::Result<Vec<(Stage, usize)>> {
+    let config_arg = match config_path {
+        Some(p) => format!(" --config {}", quote(&p.display().to_string())),
+        None => String::new(),
+    };
     std::fs::create_dir_all(out)?;
     let mut stages = Vec::new();
     let mut submit = String::from(
@@ -48,8 +55,10 @@ pub fn emit(
             continue;
         }
         let name = stage.name();
+        let ids: String = of.iter().map(|j| j.id.clone() + "\n").collect();
+        write_bytes(&out.join(format!("{name}.jobs")), ids.as_bytes())?;
         let lines: String = of.iter().map(|j| job_line(j) + "\n").collect();
-        write_bytes(&out.join(format!("{name}.jobs")), lines.as_bytes())?;
+        write_bytes(&out.join(format!("{name}.commands")), lines.as_bytes())?;
         let sl = &cfg.slurm;
         let mut sb = String::from("#!/bin/bash\n");
         sb.push_str(&format!("#SBATCH --job-name={}-{name}\n", cfg.name));
@@ -73,10 +82,12 @@ pub fn emit(
         sb.push_str("set -euo pipefail\n");
         sb.push_str(&format!("cd {}\n", quote(&workdir.display().to_string())));
         sb.push_str(&format!(
-            "line=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
+            "job=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
             quote(&out.join(format!("{name}.jobs")).display().to_string())
         ));
-        sb.push_str("eval \"$line\"\n");
+        sb.push_str(&format!(
+            "\"${{MOPO_REX:-mopo-rex}}\" pipeline{config_arg} --job \"$job\"\n"
+        ));
         write_bytes(&out.join(format!("{name}.sbatch")), sb.as_bytes())?;
         submit.push_str(&format!(
             "jid=$(sbatch --parsable ${{prev:+--dependency=afterok:$prev}} {name}.sbatch)\necho \"{name}: $jid ({} tasks)\"\nprev=$jid\n",
