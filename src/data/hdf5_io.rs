@@ -165,37 +165,72 @@ fn write_metadata(path: &Path, f: &hdf5::File, m: &Metadata) -> Result<(), DataE
     Ok(())
 }
 
+/// An open dataset file with what every read checks against: its path (for messages) and its
+/// size on disk (the bound on any array it can hold).
+struct Source<'a> {
+    path: &'a Path,
+    f: hdf5::File,
+    size: u64,
+}
+
+impl Source<'_> {
+    fn err(&self, key: &str, problem: impl Into<String>) -> DataError {
+        DataError::invalid(self.path, key, problem)
+    }
+
+    /// The dataset at `key` with its type, once its claimed size has been checked against the
+    /// file: nothing is allocated for a shape the file cannot back.
+    fn open(&self, key: &str) -> Result<(hdf5::Dataset, TypeDescriptor), DataError> {
+        let d = self.f.dataset(key).map_err(|e| h5err(self.path, key, e))?;
+        let desc = d
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| self.err(key, format!("unreadable type ({e})")))?;
+        crate::io::h5::checked_len(&d, self.size).map_err(|p| self.err(key, p))?;
+        Ok((d, desc))
+    }
+
+    fn exists(&self, key: &str) -> bool {
+        // link_exists on a nested path fails when a parent is absent.
+        match key.split_once('/') {
+            Some((parent, _)) => self.f.link_exists(parent) && self.f.link_exists(key),
+            None => self.f.link_exists(key),
+        }
+    }
+}
+
 /// Reads and validates a dataset file (ours or D4RL's).
 pub fn read(path: &Path) -> Result<Dataset, DataError> {
     let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
         file: path.to_path_buf(),
         problem,
     })?;
-    let rewards = read_floats(path, &f, "rewards", None)?;
+    let src = Source {
+        path,
+        f,
+        size: crate::io::h5::file_size(path),
+    };
+    let rewards = read_floats(&src, "rewards", None)?;
     let n = rewards.len();
-    let observations = read_floats(path, &f, "observations", Some((n, OBS_DIM)))?;
-    let actions = read_floats(path, &f, "actions", Some((n, ACT_DIM)))?;
-    let terminals = read_flags(path, &f, "terminals", n)?.unwrap_or_else(|| vec![false; n]);
-    let timeouts = match read_flags(path, &f, "timeouts", n)? {
+    let observations = read_floats(&src, "observations", Some((n, OBS_DIM)))?;
+    let actions = read_floats(&src, "actions", Some((n, ACT_DIM)))?;
+    let terminals = read_flags(&src, "terminals", n)?.unwrap_or_else(|| vec![false; n]);
+    let timeouts = match read_flags(&src, "timeouts", n)? {
         Some(t) => t,
         None => default_timeouts(&terminals),
     };
-    let domains = if f.link_exists("domains") {
-        let d = f
-            .dataset("domains")
-            .map_err(|e| h5err(path, "domains", e))?;
-        check_vector_shape(path, "domains", &d.shape(), n)?;
-        d.read_raw::<i32>().map_err(|e| h5err(path, "domains", e))?
+    let domains = if src.exists("domains") {
+        read_domains(&src, "domains", Some(n))?
     } else {
         vec![0; n]
     };
     let mut qpos = None;
     let mut qvel = None;
-    if f.link_exists("infos") && f.link_exists("infos/qpos") && f.link_exists("infos/qvel") {
-        qpos = Some(read_f64(path, &f, "infos/qpos", (n, NQ))?);
-        qvel = Some(read_f64(path, &f, "infos/qvel", (n, NV))?);
+    if src.exists("infos/qpos") && src.exists("infos/qvel") {
+        qpos = Some(read_f64(&src, "infos/qpos", (n, NQ))?);
+        qvel = Some(read_f64(&src, "infos/qvel", (n, NV))?);
     }
-    let mut metadata = read_metadata(path, &f)?;
+    let mut metadata = read_metadata(&src)?;
     if metadata.domain_names.is_empty() {
         let name = if metadata.demonstrator.is_empty() {
             path.file_stem()
@@ -211,10 +246,10 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
             metadata.domain_names.insert(id, name.clone());
         }
     }
-    let has_next = f.link_exists("next_observations");
+    let has_next = src.exists("next_observations");
     let mut ds = Dataset {
         next_observations: if has_next {
-            read_floats(path, &f, "next_observations", Some((n, OBS_DIM)))?
+            read_floats(&src, "next_observations", Some((n, OBS_DIM)))?
         } else {
             Vec::new()
         },
@@ -251,49 +286,41 @@ fn check_vector_shape(path: &Path, key: &str, shape: &[usize], n: usize) -> Resu
     }
 }
 
-fn check_float(path: &Path, key: &str, d: &hdf5::Dataset) -> Result<(), DataError> {
-    let desc = d
-        .dtype()
-        .and_then(|t| t.to_descriptor())
-        .map_err(|e| h5err(path, key, e))?;
-    match desc {
-        TypeDescriptor::Float(_) | TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
-            Ok(())
-        }
-        other => Err(DataError::invalid(
-            path,
-            key,
-            format!("type {other:?}, expected float32 or float64"),
-        )),
+fn is_number(desc: &TypeDescriptor) -> bool {
+    matches!(
+        desc,
+        TypeDescriptor::Float(_) | TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_)
+    )
+}
+
+fn check_float(src: &Source, key: &str, desc: &TypeDescriptor) -> Result<(), DataError> {
+    if is_number(desc) {
+        Ok(())
+    } else {
+        Err(src.err(key, format!("type {desc:?}, expected float32 or float64")))
     }
 }
 
 /// Reads a float array. `shape = None` means a vector of any length (N or N×1).
 fn read_floats(
-    path: &Path,
-    f: &hdf5::File,
+    src: &Source,
     key: &str,
     shape: Option<(usize, usize)>,
 ) -> Result<Vec<f32>, DataError> {
-    if !f.link_exists(key) {
-        return Err(DataError::invalid(
-            path,
-            key,
-            "missing (required in the D4RL layout)",
-        ));
+    if !src.exists(key) {
+        return Err(src.err(key, "missing (required in the D4RL layout)"));
     }
-    let d = f.dataset(key).map_err(|e| h5err(path, key, e))?;
-    check_float(path, key, &d)?;
+    let (d, desc) = src.open(key)?;
+    check_float(src, key, &desc)?;
     let s = d.shape();
     match shape {
         None => {
             let n = s.first().copied().unwrap_or(0);
-            check_vector_shape(path, key, &s, n)?;
+            check_vector_shape(src.path, key, &s, n)?;
         }
         Some((n, cols)) => {
             if s != [n, cols] {
-                return Err(DataError::invalid(
-                    path,
+                return Err(src.err(
                     key,
                     format!(
                         "shape {s:?}, expected [{n}, {cols}] (rows must match `rewards`, {cols} columns for HalfCheetah)"
@@ -302,60 +329,92 @@ fn read_floats(
             }
         }
     }
-    d.read_raw::<f32>().map_err(|e| h5err(path, key, e))
+    d.read_raw::<f32>().map_err(|e| h5err(src.path, key, e))
 }
 
-fn read_f64(
-    path: &Path,
-    f: &hdf5::File,
-    key: &str,
-    (n, cols): (usize, usize),
-) -> Result<Vec<f64>, DataError> {
-    let d = f.dataset(key).map_err(|e| h5err(path, key, e))?;
-    check_float(path, key, &d)?;
+fn read_f64(src: &Source, key: &str, (n, cols): (usize, usize)) -> Result<Vec<f64>, DataError> {
+    let (d, desc) = src.open(key)?;
+    check_float(src, key, &desc)?;
     let s = d.shape();
     if s != [n, cols] {
-        return Err(DataError::invalid(
-            path,
-            key,
-            format!("shape {s:?}, expected [{n}, {cols}]"),
-        ));
+        return Err(src.err(key, format!("shape {s:?}, expected [{n}, {cols}]")));
     }
-    d.read_raw::<f64>().map_err(|e| h5err(path, key, e))
+    d.read_raw::<f64>().map_err(|e| h5err(src.path, key, e))
 }
 
-fn read_flags(
-    path: &Path,
-    f: &hdf5::File,
-    key: &str,
-    n: usize,
-) -> Result<Option<Vec<bool>>, DataError> {
-    if !f.link_exists(key) {
-        return Ok(None);
+/// Domain ids: integers, or floats that hold integers (as numpy writes them by default); a
+/// fractional or out-of-range id is an error rather than silently truncated. `n = None`: any
+/// length (the ids of `metadata/domain_ids`).
+fn read_domains(src: &Source, key: &str, n: Option<usize>) -> Result<Vec<i32>, DataError> {
+    let (d, desc) = src.open(key)?;
+    let s = d.shape();
+    match n {
+        Some(n) => check_vector_shape(src.path, key, &s, n)?,
+        None => {
+            if s.len() != 1 {
+                return Err(src.err(key, format!("shape {s:?}, expected a vector")));
+            }
+        }
     }
-    let d = f.dataset(key).map_err(|e| h5err(path, key, e))?;
-    check_vector_shape(path, key, &d.shape(), n)?;
-    let desc = d
-        .dtype()
-        .and_then(|t| t.to_descriptor())
-        .map_err(|e| h5err(path, key, e))?;
-    let flags = match desc {
-        TypeDescriptor::Boolean => d.read_raw::<bool>(),
-        TypeDescriptor::Float(_) => d
-            .read_raw::<f64>()
-            .map(|v| v.into_iter().map(|x| x != 0.0).collect()),
+    let values: Vec<f64> = match desc {
         TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => d
             .read_raw::<i64>()
-            .map(|v| v.into_iter().map(|x| x != 0).collect()),
+            .map(|v| v.into_iter().map(|x| x as f64).collect()),
+        TypeDescriptor::Float(_) => d.read_raw::<f64>(),
         other => {
-            return Err(DataError::invalid(
-                path,
-                key,
-                format!("type {other:?}, expected bool"),
-            ));
+            return Err(src.err(key, format!("type {other:?}, expected integer ids")));
         }
-    };
-    flags.map(Some).map_err(|e| h5err(path, key, e))
+    }
+    .map_err(|e| h5err(src.path, key, e))?;
+    values
+        .iter()
+        .enumerate()
+        .map(|(row, &x)| {
+            if x.fract() == 0.0 && x >= i32::MIN as f64 && x <= i32::MAX as f64 {
+                Ok(x as i32)
+            } else {
+                Err(src.err(
+                    key,
+                    format!("row {row}: domain id {x} is not an integer in the i32 range"),
+                ))
+            }
+        })
+        .collect()
+}
+
+fn read_flags(src: &Source, key: &str, n: usize) -> Result<Option<Vec<bool>>, DataError> {
+    if !src.exists(key) {
+        return Ok(None);
+    }
+    let (d, desc) = src.open(key)?;
+    check_vector_shape(src.path, key, &d.shape(), n)?;
+    let boolean = matches!(desc, TypeDescriptor::Boolean);
+    let values: Vec<f64> = match desc {
+        // Read as numbers, never as `bool`: a corrupt byte in the file would otherwise become
+        // an invalid Rust `bool` (the crate copies enum bytes unchecked).
+        TypeDescriptor::Boolean | TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => d
+            .read_raw::<i64>()
+            .map(|v| v.into_iter().map(|x| x as f64).collect()),
+        TypeDescriptor::Float(_) => d.read_raw::<f64>(),
+        other => {
+            return Err(src.err(key, format!("type {other:?}, expected bool")));
+        }
+    }
+    .map_err(|e| h5err(src.path, key, e))?;
+    values
+        .iter()
+        .enumerate()
+        .map(|(row, &x)| {
+            // Numeric flags follow numpy (non-zero is true); a bool holding anything but 0 or 1
+            // is a corrupt file.
+            if x.is_nan() || (boolean && x != 0.0 && x != 1.0) {
+                Err(src.err(key, format!("row {row}: value {x} is not a flag")))
+            } else {
+                Ok(x != 0.0)
+            }
+        })
+        .collect::<Result<Vec<bool>, _>>()
+        .map(Some)
 }
 
 /// Without `timeouts`, an episode is cut after every 1000 consecutive non-terminal steps.
@@ -403,57 +462,83 @@ fn derive_next_observations(ds: &Dataset) -> Dataset {
     out
 }
 
-fn read_metadata(path: &Path, f: &hdf5::File) -> Result<Metadata, DataError> {
+fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
     let mut m = Metadata::default();
-    if !f.link_exists("metadata") {
+    if !src.exists("metadata") {
         return Ok(m);
     }
-    let g = f
-        .group("metadata")
-        .map_err(|e| h5err(path, "metadata", e))?;
-    let text = |key: &str| -> Option<String> {
-        let d = g.dataset(key).ok()?;
-        match d.dtype().ok()?.to_descriptor().ok()? {
-            TypeDescriptor::VarLenUnicode => {
-                d.read_scalar::<VarLenUnicode>().ok().map(|s| s.to_string())
-            }
-            TypeDescriptor::VarLenAscii => {
-                d.read_scalar::<VarLenAscii>().ok().map(|s| s.to_string())
-            }
-            _ => None,
+    // Foreign files keep odd things under metadata/; a field that is absent or of another type
+    // is left at its default, but a string that is there must be valid.
+    let text = |key: &str| -> Result<Option<String>, DataError> {
+        let key = format!("metadata/{key}");
+        if !src.exists(&key) {
+            return Ok(None);
         }
+        let Ok((d, desc)) = src.open(&key) else {
+            return Ok(None);
+        };
+        let bytes = match desc {
+            TypeDescriptor::VarLenUnicode => d
+                .read_scalar::<VarLenUnicode>()
+                .ok()
+                .map(|s| s.as_bytes().to_vec()),
+            TypeDescriptor::VarLenAscii => d
+                .read_scalar::<VarLenAscii>()
+                .ok()
+                .map(|s| s.as_bytes().to_vec()),
+            _ => None,
+        };
+        bytes
+            .map(|b| crate::io::h5::utf8(&b).map_err(|p| src.err(&key, p)))
+            .transpose()
     };
-    let int = |key: &str| -> Option<i64> { g.dataset(key).ok()?.read_scalar::<i64>().ok() };
-    m.demonstrator = text("demonstrator").unwrap_or_default();
-    m.algorithm = text("algorithm").unwrap_or_default();
-    m.flavour = text("flavour").unwrap_or_default();
-    m.tool_version = text("tool_version").unwrap_or_default();
-    m.source = text("source").unwrap_or_default();
+    let int = |key: &str| -> Option<i64> {
+        let key = format!("metadata/{key}");
+        if !src.exists(&key) {
+            return None;
+        }
+        let (d, desc) = src.open(&key).ok()?;
+        if !is_number(&desc) {
+            return None;
+        }
+        d.read_scalar::<i64>().ok()
+    };
+    m.demonstrator = text("demonstrator")?.unwrap_or_default();
+    m.algorithm = text("algorithm")?.unwrap_or_default();
+    m.flavour = text("flavour")?.unwrap_or_default();
+    m.tool_version = text("tool_version")?.unwrap_or_default();
+    m.source = text("source")?.unwrap_or_default();
     m.training_steps = int("training_steps").unwrap_or(0).max(0) as u64;
     m.seed = int("seed").unwrap_or(0).max(0) as u64;
     m.episodes = int("episodes").unwrap_or(0).max(0) as u64;
     m.steps_per_episode = int("steps_per_episode").unwrap_or(0).max(0) as u64;
     m.deterministic = int("deterministic").unwrap_or(0) != 0;
-    if g.link_exists("domain_ids") && g.link_exists("domain_names") {
-        let ids = g
-            .dataset("domain_ids")
-            .and_then(|d| d.read_raw::<i32>())
-            .map_err(|e| h5err(path, "metadata/domain_ids", e))?;
-        let names = g
-            .dataset("domain_names")
-            .and_then(|d| d.read_raw::<VarLenUnicode>())
-            .map_err(|e| h5err(path, "metadata/domain_names", e))?;
+    let (ids_key, names_key) = ("metadata/domain_ids", "metadata/domain_names");
+    if src.exists(ids_key) && src.exists(names_key) {
+        let ids = read_domains(src, ids_key, None)?;
+        let (d, desc) = src.open(names_key)?;
+        if !matches!(
+            desc,
+            TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
+        ) {
+            return Err(src.err(names_key, format!("type {desc:?}, expected strings")));
+        }
+        let names = d
+            .read_raw::<VarLenUnicode>()
+            .map_err(|e| h5err(src.path, names_key, e))?;
         if ids.len() != names.len() {
-            return Err(DataError::invalid(
-                path,
-                "metadata/domain_names",
-                "length differs from metadata/domain_ids",
-            ));
+            return Err(src.err(names_key, "length differs from metadata/domain_ids"));
         }
         m.domain_names = ids
             .into_iter()
-            .zip(names.iter().map(|s| s.to_string()))
-            .collect::<BTreeMap<_, _>>();
+            .zip(names.iter())
+            .enumerate()
+            .map(|(row, (id, s))| {
+                crate::io::h5::utf8(s.as_bytes())
+                    .map(|s| (id, s))
+                    .map_err(|p| src.err(names_key, format!("row {row}: {p}")))
+            })
+            .collect::<Result<BTreeMap<_, _>, _>>()?;
     }
     Ok(m)
 }

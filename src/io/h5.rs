@@ -29,3 +29,49 @@ pub fn open_existing(path: &Path) -> Result<hdf5::File, String> {
     }
     open(path).map_err(|e| format!("not a readable HDF5 file ({e})"))
 }
+
+/// Deflate cannot shrink data more than about 1032:1, so a compressed dataset claiming more
+/// than this many bytes per stored byte has a corrupt header (or a filter we would not trust).
+const MAX_COMPRESSION: u64 = 1100;
+
+/// The number of elements of `d`, after checking that its claimed shape could be backed by
+/// what the file stores. A corrupt or hostile header can claim any shape; reading it would
+/// allocate shape × element size bytes before HDF5 notices that the data is not there.
+pub fn checked_len(d: &hdf5::Dataset, file_size: u64) -> Result<usize, String> {
+    let shape = d.shape();
+    let elems = shape
+        .iter()
+        .try_fold(1usize, |acc, &x| acc.checked_mul(x))
+        .ok_or_else(|| format!("shape {shape:?} overflows"))?;
+    let elem_size = d
+        .dtype()
+        .map_err(|e| format!("unreadable type ({e})"))?
+        .size() as u64;
+    let claimed = (elems as u64)
+        .checked_mul(elem_size)
+        .ok_or_else(|| format!("shape {shape:?} overflows"))?;
+    let stored = d.storage_size().min(file_size);
+    let ratio = if d.filters().is_empty() {
+        1
+    } else {
+        MAX_COMPRESSION
+    };
+    if claimed > stored.saturating_mul(ratio) {
+        return Err(format!(
+            "shape {shape:?} claims {claimed} bytes, the file stores {stored} bytes for it \
+             (truncated or corrupt file)"
+        ));
+    }
+    Ok(elems)
+}
+
+/// HDF5 strings are not checked for valid UTF-8 by the `hdf5` crate (its `as_str` assumes it),
+/// so a corrupt byte must be caught here before the string is used.
+pub fn utf8(bytes: &[u8]) -> Result<String, String> {
+    String::from_utf8(bytes.to_vec()).map_err(|e| format!("invalid UTF-8 ({e})"))
+}
+
+/// Size of the file on disk, the upper bound of what any dataset in it can store.
+pub fn file_size(path: &Path) -> u64 {
+    std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
+}

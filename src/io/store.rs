@@ -3,7 +3,7 @@
 //! array's length and name the file and key when something is off.
 use std::path::{Path, PathBuf};
 
-use hdf5::types::VarLenUnicode;
+use hdf5::types::{TypeDescriptor, VarLenUnicode};
 use ndarray::ArrayView1;
 
 use crate::io::atomic::write_atomically;
@@ -123,9 +123,26 @@ impl StoreWriter {
     }
 }
 
+/// What a key must hold.
+#[derive(Clone, Copy, Debug)]
+enum Class {
+    Number,
+    Text,
+}
+
+impl Class {
+    fn name(self) -> &'static str {
+        match self {
+            Class::Number => "a numeric array",
+            Class::Text => "a UTF-8 string",
+        }
+    }
+}
+
 pub struct StoreReader {
     path: PathBuf,
     file: hdf5::File,
+    file_size: u64,
 }
 
 impl StoreReader {
@@ -137,6 +154,7 @@ impl StoreReader {
         Ok(StoreReader {
             path: path.to_path_buf(),
             file,
+            file_size: crate::io::h5::file_size(path),
         })
     }
 
@@ -148,13 +166,40 @@ impl StoreReader {
         }
     }
 
-    fn dataset(&self, key: &str) -> Result<hdf5::Dataset, StoreError> {
+    /// The dataset, its element count checked against the file's size (so that no read can
+    /// allocate more than the file could hold) and its type class against `want`.
+    fn dataset(&self, key: &str, want: Class) -> Result<(hdf5::Dataset, usize), StoreError> {
         if !self.has(key) {
             return Err(self.err(key, "missing"));
         }
-        self.file
+        let d = self
+            .file
             .dataset(key)
-            .map_err(|e| self.err(key, e.to_string()))
+            .map_err(|e| self.err(key, e.to_string()))?;
+        let desc = d
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| self.err(key, format!("unreadable type ({e})")))?;
+        let ok = match want {
+            Class::Number => matches!(
+                desc,
+                TypeDescriptor::Float(_) | TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_)
+            ),
+            Class::Text => matches!(
+                desc,
+                TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
+            ),
+        };
+        if !ok {
+            return Err(self.err(key, format!("type {desc:?}, expected {}", want.name())));
+        }
+        let n = crate::io::h5::checked_len(&d, self.file_size).map_err(|p| self.err(key, p))?;
+        Ok((d, n))
+    }
+
+    /// How many values `key` holds, without reading them.
+    pub fn len(&self, key: &str) -> Result<usize, StoreError> {
+        Ok(self.dataset(key, Class::Number)?.1)
     }
 
     pub fn has(&self, key: &str) -> bool {
@@ -175,7 +220,8 @@ impl StoreReader {
     /// A float array that must hold exactly `len` values (None: any length).
     pub fn f32(&self, key: &str, len: Option<usize>) -> Result<Vec<f32>, StoreError> {
         let v = self
-            .dataset(key)?
+            .dataset(key, Class::Number)?
+            .0
             .read_raw::<f32>()
             .map_err(|e| self.err(key, e.to_string()))?;
         if let Some(n) = len
@@ -191,7 +237,8 @@ impl StoreReader {
 
     pub fn bools(&self, key: &str, len: usize) -> Result<Vec<bool>, StoreError> {
         let v = self
-            .dataset(key)?
+            .dataset(key, Class::Number)?
+            .0
             .read_raw::<u8>()
             .map_err(|e| self.err(key, e.to_string()))?;
         if v.len() != len {
@@ -202,10 +249,11 @@ impl StoreReader {
 
     pub fn text(&self, key: &str) -> Result<String, StoreError> {
         let s = self
-            .dataset(key)?
+            .dataset(key, Class::Text)?
+            .0
             .read_scalar::<VarLenUnicode>()
             .map_err(|e| self.err(key, e.to_string()))?;
-        Ok(s.to_string())
+        crate::io::h5::utf8(s.as_bytes()).map_err(|p| self.err(key, p))
     }
 
     pub fn json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, StoreError> {
