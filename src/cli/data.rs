@@ -48,6 +48,9 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
     match c {
         DataCommand::Info { file, json } => {
             let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            if let Some(w) = ds.empty_warning(&file) {
+                eprintln!("{w}");
+            }
             let stats = ds.domain_stats();
             if json {
                 let v = serde_json::json!({
@@ -96,6 +99,9 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
         }
         DataCommand::Verify { file, tol, threads } => {
             let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            if let Some(w) = ds.empty_warning(&file) {
+                eprintln!("{w}");
+            }
             let r = verify(&ds, &file, threads)
                 .with_context(|| format!("verifying {}", file.display()))?;
             println!("{}: {} rows re-simulated", file.display(), r.rows);
@@ -134,6 +140,9 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
                     .unwrap_or_default()
             });
             let ds = combine(&specs, &name)?;
+            if let Some(w) = ds.empty_warning(&out) {
+                eprintln!("{w}");
+            }
             hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "wrote {} ({} rows, {} episodes)",

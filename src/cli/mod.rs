@@ -68,15 +68,41 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 /// Entry point of the binary: 0 on success, 1 on a failed run, 2 on a usage error (clap).
+/// A closed stdout (`mopo-rex report … | head`) ends the program quietly with 0.
 pub fn main() -> ExitCode {
+    // `println!` panics when the reader of stdout has gone, and Rust ignores SIGPIPE. Resetting
+    // SIGPIPE needs unsafe code, so that one panic is recognised instead: silenced here, and
+    // caught below, which covers every `println!` of every command.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !info.payload_as_str().is_some_and(is_broken_stdout) {
+            default_hook(info);
+        }
+    }));
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
             eprintln!("error: {e:#}");
             ExitCode::from(1)
         }
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| payload.downcast_ref::<&str>().copied());
+            if msg.is_some_and(is_broken_stdout) {
+                ExitCode::SUCCESS
+            } else {
+                std::panic::resume_unwind(payload)
+            }
+        }
     }
+}
+
+/// The message of `println!`'s panic on EPIPE.
+fn is_broken_stdout(msg: &str) -> bool {
+    msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe")
 }
 
 #[cfg(test)]

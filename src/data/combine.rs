@@ -85,6 +85,9 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
     let mut episodes = 0u64;
     for (k, spec) in specs.iter().enumerate() {
         let src = hdf5_io::read(&spec.path)?;
+        if let Some(w) = src.empty_warning(&spec.path) {
+            eprintln!("{w}");
+        }
         let eps = src.episodes();
         let take = spec.episodes.unwrap_or(eps.len());
         if take > eps.len() {

@@ -190,6 +190,24 @@ impl Dataset {
         }
     }
 
+    /// Training on no rows would fail later with a far less clear message (or not at all).
+    pub fn require_rows(&self, file: &Path) -> Result<(), DataError> {
+        if self.is_empty() {
+            return Err(DataError::File {
+                file: file.to_path_buf(),
+                problem: "the dataset has no rows (nothing to train on)".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// What `data info`, `verify` and `combine` print for a file without rows: it is a valid
+    /// file, but almost certainly not the one meant.
+    pub fn empty_warning(&self, file: &Path) -> Option<String> {
+        self.is_empty()
+            .then(|| format!("warning: {}: the dataset has no rows", file.display()))
+    }
+
     /// Checks shapes, row counts across keys and finiteness. `file` is only used in messages.
     pub fn validate(&self, file: &Path) -> Result<(), DataError> {
         let n = self.len();

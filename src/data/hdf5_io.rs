@@ -199,6 +199,13 @@ impl Source<'_> {
     }
 }
 
+/// [`read`] for training: a file without rows is an error, not an empty run.
+pub fn read_nonempty(path: &Path) -> Result<Dataset, DataError> {
+    let ds = read(path)?;
+    ds.require_rows(path)?;
+    Ok(ds)
+}
+
 /// Reads and validates a dataset file (ours or D4RL's).
 pub fn read(path: &Path) -> Result<Dataset, DataError> {
     let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {

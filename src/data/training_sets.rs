@@ -13,7 +13,7 @@ pub fn load_training_sets(
     let mut names: BTreeMap<i32, String> = BTreeMap::new();
     let mut sets = Vec::new();
     for p in paths {
-        let mut ds = hdf5_io::read(p)?;
+        let mut ds = hdf5_io::read_nonempty(p)?;
         let mut remap: BTreeMap<i32, i32> = BTreeMap::new();
         for id in ds.domain_ids() {
             let name = ds.domain_name(id);

@@ -354,6 +354,34 @@ impl GaussianEnsemble {
         let r = StoreReader::open(path)?;
         let cfg: EnsembleConfig = r.json("ensemble_config")?;
         let (obs_dim, act_dim): (usize, usize) = r.json("dims")?;
+        // `new` asserts what a trained model always satisfies; a file is checked here first.
+        let sizes = obs_dim.checked_add(act_dim).and_then(|i| {
+            let o = obs_dim.checked_add(1)?.checked_mul(2)?;
+            Some([&[i][..], &cfg.hidden, &[o]].concat())
+        });
+        let Some(sizes) = sizes else {
+            return Err(r.invalid("dims", format!("({obs_dim}, {act_dim}) overflows")));
+        };
+        if cfg.weight_decay.len() != sizes.len() - 1 {
+            return Err(r.invalid(
+                "ensemble_config",
+                format!(
+                    "{} weight-decay coefficients for {} layers",
+                    cfg.weight_decay.len(),
+                    sizes.len() - 1
+                ),
+            ));
+        }
+        if cfg.elites == 0 || cfg.elites > cfg.members {
+            return Err(r.invalid(
+                "ensemble_config",
+                format!("{} elites of {} members", cfg.elites, cfg.members),
+            ));
+        }
+        r.expect_len(
+            "net/params",
+            crate::nn::mlp::param_count(cfg.members, &sizes),
+        )?;
         let mut m = GaussianEnsemble::new(cfg, obs_dim, act_dim, &mut Rng::new(0));
         m.net.params = r.f32("net/params", Some(m.net.params.len()))?;
         m.max_logvar = r.f32("max_logvar", Some(m.out_dim()))?;

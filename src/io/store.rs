@@ -197,6 +197,28 @@ impl StoreReader {
         Ok((d, n))
     }
 
+    /// Checks, before a network is built from a file's config, that `key` holds as many values
+    /// as that config needs (`None`: the config describes no buildable network).
+    pub fn expect_len(&self, key: &str, needed: Option<usize>) -> Result<(), StoreError> {
+        let stored = self.len(key)?;
+        match needed {
+            Some(n) if n == stored => Ok(()),
+            Some(n) => Err(self.err(
+                key,
+                format!("has {stored} values, its stored config needs {n}"),
+            )),
+            None => Err(self.err(
+                key,
+                format!("has {stored} values, its stored config describes no valid network"),
+            )),
+        }
+    }
+
+    /// A problem with the stored value of `key` found by the caller.
+    pub fn invalid(&self, key: &str, problem: impl Into<String>) -> StoreError {
+        self.err(key, problem)
+    }
+
     /// How many values `key` holds, without reading them.
     pub fn len(&self, key: &str) -> Result<usize, StoreError> {
         Ok(self.dataset(key, Class::Number)?.1)

@@ -51,6 +51,19 @@ impl Cache {
     }
 }
 
+/// Length of the flat parameter vector of `members` MLPs with layer widths `sizes`; `None` when
+/// it is no architecture (no members, fewer than two layers, a zero width) or overflows. Loaders
+/// compare it with the stored length before building a network from a file's config.
+pub fn param_count(members: usize, sizes: &[usize]) -> Option<usize> {
+    if members == 0 || sizes.len() < 2 || sizes.contains(&0) {
+        return None;
+    }
+    sizes.windows(2).try_fold(0usize, |acc, w| {
+        let per_member = w[0].checked_mul(w[1])?.checked_add(w[1])?;
+        acc.checked_add(members.checked_mul(per_member)?)
+    })
+}
+
 impl EnsembleMlp {
     /// All-zero parameters; call an `init_*` method.
     pub fn new(members: usize, sizes: &[usize], activation: Activation) -> EnsembleMlp {

@@ -50,14 +50,31 @@ impl Replay {
         obs_dim: usize,
         act_dim: usize,
     ) -> Result<Replay, StoreError> {
-        let (capacity, ptr, len): (usize, usize, usize) = r.json(&format!("{prefix}/meta"))?;
+        let meta = format!("{prefix}/meta");
+        let (capacity, ptr, len): (usize, usize, usize) = r.json(&meta)?;
+        // Indexing later relies on these; a file may hold anything.
+        let ptr_ok = if len < capacity {
+            ptr == len
+        } else {
+            ptr < capacity
+        };
+        if capacity == 0 || len > capacity || !ptr_ok {
+            return Err(r.invalid(
+                &meta,
+                format!("capacity {capacity}, ptr {ptr}, len {len} is no valid ring state"),
+            ));
+        }
         let mut b = Replay::new(obs_dim, act_dim, capacity);
         b.ptr = ptr;
         b.len = len;
-        b.obs = r.f32(&format!("{prefix}/obs"), Some(len * obs_dim))?;
-        b.act = r.f32(&format!("{prefix}/act"), Some(len * act_dim))?;
+        let rows = |w: usize| {
+            len.checked_mul(w)
+                .ok_or_else(|| r.invalid(&meta, format!("len {len} overflows")))
+        };
+        b.obs = r.f32(&format!("{prefix}/obs"), Some(rows(obs_dim)?))?;
+        b.act = r.f32(&format!("{prefix}/act"), Some(rows(act_dim)?))?;
         b.rew = r.f32(&format!("{prefix}/rew"), Some(len))?;
-        b.next_obs = r.f32(&format!("{prefix}/next_obs"), Some(len * obs_dim))?;
+        b.next_obs = r.f32(&format!("{prefix}/next_obs"), Some(rows(obs_dim)?))?;
         b.done = r.bools(&format!("{prefix}/done"), len)?;
         Ok(b)
     }

@@ -410,6 +410,16 @@ impl Sac {
         act_dim: usize,
     ) -> Result<Sac, StoreError> {
         let cfg: SacConfig = r.json(&format!("{prefix}/config"))?;
+        // The networks' sizes come from the file: checked before they are built.
+        let count = |members: usize, input: Option<usize>, out: Option<usize>| {
+            let (i, o) = (input?, out?);
+            crate::nn::mlp::param_count(members, &[&[i][..], &cfg.hidden, &[o]].concat())
+        };
+        let actor_len = count(1, Some(obs_dim), act_dim.checked_mul(2));
+        let critic_len = count(2, obs_dim.checked_add(act_dim), Some(1));
+        r.expect_len(&format!("{prefix}/actor"), actor_len)?;
+        r.expect_len(&format!("{prefix}/critic"), critic_len)?;
+        r.expect_len(&format!("{prefix}/target"), critic_len)?;
         let mut sac = Sac::new(cfg, obs_dim, act_dim, &mut Rng::new(0));
         sac.actor.net.params =
             r.f32(&format!("{prefix}/actor"), Some(sac.actor.net.params.len()))?;
@@ -423,6 +433,22 @@ impl Sac {
         sac.alpha_opt = r.json(&format!("{prefix}/alpha_opt"))?;
         sac.log_alpha = r.json(&format!("{prefix}/log_alpha"))?;
         sac.updates = r.json(&format!("{prefix}/updates"))?;
+        for (key, opt, n) in [
+            ("actor_opt", &sac.actor_opt, sac.actor.net.params.len()),
+            ("critic_opt", &sac.critic_opt, sac.critic.net.params.len()),
+            ("alpha_opt", &sac.alpha_opt, 1),
+        ] {
+            if opt.m.len() != n || opt.v.len() != n {
+                return Err(r.invalid(
+                    &format!("{prefix}/{key}"),
+                    format!(
+                        "moments of {} and {} values, the parameters have {n}",
+                        opt.m.len(),
+                        opt.v.len()
+                    ),
+                ));
+            }
+        }
         Ok(sac)
     }
 }

@@ -49,11 +49,12 @@ impl PolicySnapshot {
         let path = policy_path(path);
         let r = StoreReader::open(&path)?;
         let cfg: ActorConfig = r.json("actor/config")?;
-        let expect = Actor::new(cfg.clone(), &mut crate::rng::Rng::new(0))
-            .net
-            .params
-            .len();
-        let params = r.f32("actor/params", Some(expect))?;
+        // Checked before the actor is built: its size comes from the file.
+        let needed = cfg.act_dim.checked_mul(2).and_then(|out| {
+            crate::nn::mlp::param_count(1, &[&[cfg.obs_dim][..], &cfg.hidden, &[out]].concat())
+        });
+        r.expect_len("actor/params", needed)?;
+        let params = r.f32("actor/params", needed)?;
         Ok(PolicySnapshot {
             actor: Actor::with_params(cfg, params),
             meta: r.json("meta")?,

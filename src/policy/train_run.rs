@@ -95,7 +95,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     };
     let mut model = load_model(&inputs.model)?;
     model.threads = threads;
-    let real = hdf5_io::read(&inputs.data)
+    let real = hdf5_io::read_nonempty(&inputs.data)
         .with_context(|| format!("reading {}", inputs.data.display()))?;
     let starts = hdf5_io::read(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
