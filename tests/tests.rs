@@ -3,6 +3,7 @@ mod util;
 
 mod data_cli;
 mod dataset_files;
+mod fuzz;
 mod model_policy;
 mod pipeline;
 mod report;

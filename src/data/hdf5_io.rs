@@ -484,6 +484,12 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
         let Ok((d, desc)) = src.open(&key) else {
             return Ok(None);
         };
+        if matches!(
+            desc,
+            TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
+        ) {
+            crate::io::h5::check_vlen_refs(src.path, &d, src.size).map_err(|p| src.err(&key, p))?;
+        }
         let bytes = match desc {
             TypeDescriptor::VarLenUnicode => d
                 .read_scalar::<VarLenUnicode>()
@@ -530,6 +536,8 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
         ) {
             return Err(src.err(names_key, format!("type {desc:?}, expected strings")));
         }
+        crate::io::h5::check_vlen_refs(src.path, &d, src.size)
+            .map_err(|p| src.err(names_key, p))?;
         let names = d
             .read_raw::<VarLenUnicode>()
             .map_err(|e| h5err(src.path, names_key, e))?;

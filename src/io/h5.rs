@@ -75,3 +75,83 @@ pub fn utf8(bytes: &[u8]) -> Result<String, String> {
 pub fn file_size(path: &Path) -> u64 {
     std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
 }
+
+/// Checks the global-heap references of a variable-length string dataset before HDF5 reads
+/// them. HDF5 1.10 trusts a heap object's index and size (it only asserts them), so a corrupt
+/// byte in a heap collection makes `H5Dread` read out of bounds and crash the process; no
+/// error can be caught after that. Assumes the default 8-byte offsets and lengths, little
+/// endian (what HDF5 and h5py write); anything else is refused rather than risked.
+pub fn check_vlen_refs(path: &Path, d: &hdf5::Dataset, file_size: u64) -> Result<(), String> {
+    use std::collections::HashMap;
+    use std::collections::hash_map::Entry;
+    use std::io::{Read, Seek, SeekFrom};
+
+    let n = checked_len(d, file_size)?;
+    if n == 0 {
+        // Nothing to read, and no storage allocated (so no offset either).
+        return Ok(());
+    }
+    // On disk each string is 16 bytes (length, heap collection address, object index),
+    // whatever the in-memory type size.
+    let Some(offset) = d.offset() else {
+        return Err("variable-length strings not stored contiguously (cannot be checked)".into());
+    };
+    let mut file = std::fs::File::open(path).map_err(|e| e.to_string())?;
+    let mut read_at = |at: u64, len: u64| -> Result<Vec<u8>, String> {
+        if at.checked_add(len).is_none_or(|end| end > file_size) {
+            return Err(format!("points past the end of the file (offset {at})"));
+        }
+        let mut buf = vec![0u8; len as usize];
+        file.seek(SeekFrom::Start(at))
+            .and_then(|_| file.read_exact(&mut buf))
+            .map_err(|e| e.to_string())?;
+        Ok(buf)
+    };
+    let refs = read_at(offset, n as u64 * 16)?;
+    let u64_at = |b: &[u8], i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or([0; 8]));
+    let mut heaps: HashMap<u64, HashMap<u16, u64>> = HashMap::new();
+    for (row, r) in refs.chunks_exact(16).enumerate() {
+        let len = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
+        let addr = u64_at(r, 4);
+        let idx = u32::from_le_bytes([r[12], r[13], r[14], r[15]]);
+        if addr == 0 && len == 0 {
+            continue;
+        }
+        let bad = |p: String| format!("row {row}: corrupt string storage ({p})");
+        let objects = match heaps.entry(addr) {
+            Entry::Occupied(e) => e.into_mut(),
+            Entry::Vacant(slot) => {
+                let head = read_at(addr, 16).map_err(bad)?;
+                let size = u64_at(&head, 8);
+                if &head[..4] != b"GCOL" || head[4] != 1 || size < 16 {
+                    return Err(bad(format!("no heap collection at {addr}")));
+                }
+                let heap = read_at(addr, size).map_err(bad)?;
+                let mut objects = HashMap::new();
+                let mut p = 16usize;
+                while p + 16 <= heap.len() {
+                    let id = u16::from_le_bytes([heap[p], heap[p + 1]]);
+                    if id == 0 {
+                        break;
+                    }
+                    let obj = u64_at(&heap, p + 8);
+                    let need = obj
+                        .checked_add(7)
+                        .map(|x| x / 8 * 8 + 16)
+                        .filter(|&need| p as u64 + need <= size)
+                        .ok_or_else(|| bad(format!("heap object {id} overruns its collection")))?;
+                    objects.insert(id, obj);
+                    p += need as usize;
+                }
+                slot.insert(objects)
+            }
+        };
+        let size = u16::try_from(idx)
+            .ok()
+            .and_then(|i| objects.get(&i).copied());
+        if size != Some(len) {
+            return Err(bad(format!("heap object {idx} of {len} bytes not found")));
+        }
+    }
+    Ok(())
+}

@@ -194,6 +194,10 @@ impl StoreReader {
             return Err(self.err(key, format!("type {desc:?}, expected {}", want.name())));
         }
         let n = crate::io::h5::checked_len(&d, self.file_size).map_err(|p| self.err(key, p))?;
+        if let Class::Text = want {
+            crate::io::h5::check_vlen_refs(&self.path, &d, self.file_size)
+                .map_err(|p| self.err(key, p))?;
+        }
         Ok((d, n))
     }
 
