@@ -288,14 +288,12 @@ impl StoreReader {
 
     /// An index array that must hold exactly `len` values.
     pub fn u32s(&self, key: &str, len: usize) -> Result<Vec<u32>, StoreError> {
-        let v = self
-            .dataset(key)?
-            .read_raw::<u32>()
-            .map_err(|e| self.err(key, e.to_string()))?;
-        if v.len() != len {
-            return Err(self.err(key, format!("has {} values, expected {len}", v.len())));
+        let (d, n) = self.dataset(key, Class::Number)?;
+        if n != len {
+            return Err(self.err(key, format!("has {n} values, expected {len}")));
         }
-        Ok(v)
+        d.read_raw::<u32>()
+            .map_err(|e| self.err(key, e.to_string()))
     }
 
     pub fn text(&self, key: &str) -> Result<String, StoreError> {

@@ -111,7 +111,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     model.threads = threads;
     let real = hdf5_io::read_nonempty(&inputs.data)
         .with_context(|| format!("reading {}", inputs.data.display()))?;
-    let starts = hdf5_io::read(&inputs.start_data)
+    let starts = hdf5_io::read_nonempty(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
     if fresh {
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
