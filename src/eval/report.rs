@@ -33,14 +33,22 @@ pub struct RunEntry {
 
 /// Every run directory under `root` (a directory with a run.json).
 pub fn scan(root: &Path) -> Vec<RunEntry> {
+    scan_with_problems(root).0
+}
+
+/// As [`scan`], plus the run.json files that could not be read (path: problem).
+pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
     let mut out = Vec::new();
+    let mut problems = Vec::new();
     let mut stack = vec![(root.to_path_buf(), 0usize)];
     while let Some((d, depth)) = stack.pop() {
-        if let Ok(info) = RunInfo::read(&d) {
-            out.push(RunEntry {
+        match RunInfo::read(&d) {
+            Ok(info) => out.push(RunEntry {
                 dir: d.clone(),
                 info,
-            });
+            }),
+            Err(e) if d.join(crate::run::RUN_JSON).exists() => problems.push(e),
+            Err(_) => {}
         }
         if depth >= 6 {
             continue;
@@ -61,7 +69,8 @@ pub fn scan(root: &Path) -> Vec<RunEntry> {
         }
     }
     out.sort_by(|a, b| a.dir.cmp(&b.dir));
-    out
+    problems.sort();
+    (out, problems)
 }
 
 fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, ReportError> {
@@ -186,7 +195,10 @@ fn plot_err(name: &str) -> impl Fn(Box<dyn std::error::Error + Send + Sync>) -> 
 /// Builds every table and plot into `out` (a fresh directory): one section after another.
 pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     std::fs::create_dir_all(out.join("plots"))?;
-    let runs = scan(root);
+    let (runs, unreadable) = scan_with_problems(root);
+    for p in &unreadable {
+        eprintln!("warning: skipping a run with an unreadable run.json: {p}");
+    }
     let mut rep = Report {
         markdown: format!(
             "# mopo-rex report\n\nRuns found under `{}`: {}.\n\n",
@@ -195,6 +207,12 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         ),
         tables: BTreeMap::new(),
     };
+    if !unreadable.is_empty() {
+        rep.markdown.push_str(&format!(
+            "**Skipped, unreadable run.json**: {}.\n\n",
+            unreadable.join("; ")
+        ));
+    }
     let interrupted: Vec<String> = runs
         .iter()
         .filter(|r| r.info.observed() == crate::run::Observed::Interrupted)
