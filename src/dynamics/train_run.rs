@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ensemble::select_elites;
@@ -13,8 +13,8 @@ use crate::data::{Dataset, load_training_sets};
 use crate::io::store::{StoreReader, StoreWriter};
 use crate::io::write_text;
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, Observed, RunInfo,
-    RunStatus, claim_run_dir,
+    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo,
+    claim_run_dir, refuse_if_live,
 };
 
 /// One `metrics.csv` row: fixed columns, one risk column per domain, one holdout-MSE column per
@@ -160,16 +160,7 @@ pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
             (data, out, *cfg, None)
         }
         ModelStart::Resume { dir } => {
-            if let Ok(info) = RunInfo::read(&dir)
-                && info.observed() == Observed::Recorded(RunStatus::Running)
-            {
-                bail!(
-                    "{} is in use by a live run (pid {} on {})",
-                    dir.display(),
-                    info.pid,
-                    info.host
-                );
-            }
+            refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let r = StoreReader::open(&ck).with_context(|| {
                 format!(

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::online::{
@@ -12,9 +12,7 @@ use super::online::{
 use super::snapshot::PolicySnapshot;
 use crate::env::HalfCheetah;
 use crate::io::{CsvLog, write_text};
-use crate::run::{
-    CHECKPOINT, CONFIG_TOML, METRICS_CSV, Observed, RunInfo, RunStatus, claim_run_dir,
-};
+use crate::run::{CHECKPOINT, CONFIG_TOML, METRICS_CSV, RunInfo, claim_run_dir, refuse_if_live};
 
 /// A new run or the continuation of an interrupted one.
 pub enum DemoStart {
@@ -71,16 +69,7 @@ impl OnlineSink for FileSink {
 pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
     let (dir, mut state) = match start {
         DemoStart::Resume { dir, steps } => {
-            if let Ok(info) = RunInfo::read(&dir)
-                && info.observed() == Observed::Recorded(RunStatus::Running)
-            {
-                bail!(
-                    "{} is in use by a live run (pid {} on {})",
-                    dir.display(),
-                    info.pid,
-                    info.host
-                );
-            }
+            refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let mut state = OnlineState::load(&ck)
                 .with_context(|| format!("resuming from {}", ck.display()))?;

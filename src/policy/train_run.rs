@@ -17,8 +17,8 @@ use crate::dynamics::load_model;
 use crate::env::HalfCheetah;
 use crate::io::{CsvLog, write_text};
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, Observed, PolicyInputs, RunInfo, RunStatus,
-    claim_run_dir,
+    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs, RunInfo, claim_run_dir,
+    refuse_if_live,
 };
 
 /// A new run or the continuation of an interrupted one.
@@ -70,16 +70,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     // Everything is read and checked before a run directory is created or touched.
     let (dir, mut state, inputs, fresh) = match start {
         PolicyStart::Resume { dir, steps } => {
-            if let Ok(info) = RunInfo::read(&dir)
-                && info.observed() == Observed::Recorded(RunStatus::Running)
-            {
-                bail!(
-                    "{} is in use by a live run (pid {} on {})",
-                    dir.display(),
-                    info.pid,
-                    info.host
-                );
-            }
+            refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let mut state =
                 MopoState::load(&ck).with_context(|| format!("resuming from {}", ck.display()))?;

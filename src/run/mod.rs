@@ -379,6 +379,20 @@ pub enum ClaimError {
     Io { dir: PathBuf, problem: String },
 }
 
+/// Refuses to continue a run in `dir` while its process is alive (a resume would race it).
+pub fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
+    match RunInfo::read(dir) {
+        Ok(info) if info.observed() == Observed::Recorded(RunStatus::Running) => {
+            Err(ClaimError::Live {
+                dir: dir.to_path_buf(),
+                pid: info.pid,
+                host: info.host,
+            })
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Checks that `dir` may take a new run of `kind`, before anything is written. A new or empty
 /// directory, or one whose earlier run of the same kind failed, may. A finished run, a foreign
 /// run or folder, or an interrupted run is refused — unless `overwrite`, which moves it aside to
