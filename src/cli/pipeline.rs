@@ -59,6 +59,30 @@ fn check_jobs(jobs: &[Job]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The plan: jobs, what each stage feeds, and estimated CPU-hours (see `pipeline::plan`).
+fn print_plan(cfg: &StudyConfig) {
+    let lines = crate::pipeline::plan::plan(cfg);
+    println!("\nplan (CPU-hours estimated from this project's benchmark rates, ± about 2×):");
+    println!(
+        "{:<7} {:<28} {:>5} {:>10}  feeds",
+        "stage", "spec", "jobs", "CPU-h"
+    );
+    for l in &lines {
+        println!(
+            "{:<7} {:<28} {:>5} {:>10.2}  {}",
+            l.stage, l.name, l.jobs, l.cpu_hours, l.feeds
+        );
+    }
+    let total: f64 = lines.iter().map(|l| l.cpu_hours).sum();
+    println!(
+        "total   {:<28} {:>5} {:>10.2}  (≈ {:.1} h of wall time on 2 cores)",
+        "",
+        lines.iter().map(|l| l.jobs).sum::<usize>(),
+        total,
+        total / 2.0
+    );
+}
+
 /// `--job ID`: one job, skipped when done, resumed when it can be.
 fn run_one(jobs: &[Job], id: &str, exe: &Path) -> anyhow::Result<()> {
     let Some(job) = jobs.iter().find(|j| j.id == id) else {
@@ -139,6 +163,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
                 println!("{:<7} {n} jobs", s.name());
             }
         }
+        print_plan(&cfg);
         return Ok(());
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;

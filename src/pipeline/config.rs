@@ -99,6 +99,9 @@ fn non_empty<T>(key: &str, v: &[T]) -> Result<(), ConfigError> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DemoSpec {
+    /// The thesis table or figure this stage feeds (shown by `--dry-run`), e.g. "Table 6.3".
+    #[serde(default)]
+    pub feeds: String,
     pub name: String,
     pub flavour: Flavour,
     pub steps: u64,
@@ -114,6 +117,9 @@ pub struct DemoSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetSpec {
+    /// The thesis table or figure this stage feeds (shown by `--dry-run`), e.g. "Table 6.3".
+    #[serde(default)]
+    pub feeds: String,
     pub name: String,
     pub policy: String,
     #[serde(default)]
@@ -134,6 +140,9 @@ fn thousand() -> usize {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MixSpec {
+    /// The thesis table or figure this stage feeds (shown by `--dry-run`), e.g. "Table 6.3".
+    #[serde(default)]
+    pub feeds: String,
     pub name: String,
     pub parts: Vec<String>,
 }
@@ -142,6 +151,9 @@ pub struct MixSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSpec {
+    /// The thesis table or figure this stage feeds (shown by `--dry-run`), e.g. "Table 6.3".
+    #[serde(default)]
+    pub feeds: String,
     pub name: String,
     pub data: Vec<String>,
     pub objective: Objective,
@@ -162,6 +174,9 @@ fn one() -> f64 {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySpec {
+    /// The thesis table or figure this stage feeds (shown by `--dry-run`), e.g. "Table 6.3".
+    #[serde(default)]
+    pub feeds: String,
     pub name: String,
     /// A `models` entry's name.
     pub model: String,

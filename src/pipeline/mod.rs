@@ -5,6 +5,7 @@
 pub mod config;
 pub mod jobs;
 pub mod lock;
+pub mod plan;
 pub mod runner;
 pub mod slurm;
 
