@@ -6,3 +6,4 @@ pub mod penalty;
 pub mod plot;
 pub mod policy_eval;
 pub mod report;
+pub mod thesis;

@@ -1,0 +1,248 @@
+//! The thesis's published numbers (`assets/thesis_tables.toml`, transcribed from its Tables
+//! 3.1–6.4 and B.1) set beside a run's, so a reader sees at a glance what reproduces. A run's
+//! cell is matched to a published row by the table's keys (dataset, λ, h, β, …); the
+//! difference is given in units of the pooled standard deviation √((s_run² + s_thesis²)/2).
+use std::collections::BTreeMap;
+
+use crate::io::table::{Table, mean_std};
+
+/// The transcription, embedded so a report needs no file beside the binary.
+pub const TABLES_TOML: &str = include_str!("../../assets/thesis_tables.toml");
+
+/// A published value: mean, and std where printed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Published {
+    pub mean: f64,
+    pub std: Option<f64>,
+    pub completed: Option<u64>,
+    pub attempted: Option<u64>,
+}
+
+/// One of a run's table cells: the thesis table it belongs to, its keys, the column, and the
+/// values over seeds (and how many runs were attempted, for completion counts).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunCell {
+    pub table: &'static str,
+    pub keys: Vec<(&'static str, String)>,
+    pub column: &'static str,
+    pub values: Vec<f64>,
+    pub attempted: usize,
+}
+
+/// A key value as the comparison sees it: numbers by value, text lowercased.
+pub fn key_text(v: &toml::Value) -> String {
+    match v {
+        toml::Value::Integer(i) => format!("{}", *i as f64),
+        toml::Value::Float(f) => format!("{f}"),
+        toml::Value::String(s) => s.to_lowercase(),
+        other => other.to_string(),
+    }
+}
+
+/// A number as [`key_text`] renders it, for run-side keys.
+pub fn num_key(x: f64) -> String {
+    format!("{x}")
+}
+
+fn published(v: &toml::Value) -> Option<Published> {
+    match v {
+        toml::Value::Float(f) => Some(Published {
+            mean: *f,
+            std: None,
+            completed: None,
+            attempted: None,
+        }),
+        toml::Value::Integer(i) => Some(Published {
+            mean: *i as f64,
+            std: None,
+            completed: None,
+            attempted: None,
+        }),
+        toml::Value::Table(t) => {
+            let f = |k: &str| {
+                t.get(k)
+                    .and_then(|x| x.as_float().or(x.as_integer().map(|i| i as f64)))
+            };
+            Some(Published {
+                mean: f("mean")?,
+                std: f("std"),
+                completed: t
+                    .get("completed")
+                    .and_then(|x| x.as_integer())
+                    .map(|i| i as u64),
+                attempted: t
+                    .get("attempted")
+                    .and_then(|x| x.as_integer())
+                    .map(|i| i as u64),
+            })
+        }
+        _ => None,
+    }
+}
+
+/// Published rows by (table id, keys, column).
+pub fn load() -> BTreeMap<(String, Vec<(String, String)>, String), Published> {
+    let mut out = BTreeMap::new();
+    let Ok(doc) = TABLES_TOML.parse::<toml::Table>() else {
+        return out;
+    };
+    let Some(tables) = doc.get("table").and_then(|t| t.as_array()) else {
+        return out;
+    };
+    for t in tables {
+        let id = t
+            .get("id")
+            .and_then(|x| x.as_str())
+            .unwrap_or("")
+            .to_string();
+        let keys: Vec<String> = t
+            .get("keys")
+            .and_then(|k| k.as_array())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let cols: Vec<String> = t
+            .get("columns")
+            .and_then(|k| k.as_array())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        for row in t
+            .get("row")
+            .and_then(|r| r.as_array())
+            .into_iter()
+            .flatten()
+        {
+            let Some(row) = row.as_table() else { continue };
+            let mut k: Vec<(String, String)> = keys
+                .iter()
+                .filter_map(|name| row.get(name).map(|v| (name.clone(), key_text(v))))
+                .collect();
+            k.sort();
+            for c in &cols {
+                if let Some(p) = row.get(c).and_then(published) {
+                    out.insert((id.clone(), k.clone(), c.clone()), p);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The comparison table: one row per run cell that the thesis published.
+pub fn beside(cells: &[RunCell]) -> Table {
+    let pubs = load();
+    let mut t = Table::new(&[
+        "thesis table",
+        "row",
+        "column",
+        "this run (mean ± std, n)",
+        "thesis (mean ± std)",
+        "difference / pooled std",
+        "completed (run / thesis)",
+    ]);
+    for c in cells {
+        let mut keys: Vec<(String, String)> = c
+            .keys
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_lowercase()))
+            .collect();
+        keys.sort();
+        let Some(p) = pubs.get(&(c.table.to_string(), keys, c.column.to_string())) else {
+            continue;
+        };
+        let finite: Vec<f64> = c.values.iter().copied().filter(|v| v.is_finite()).collect();
+        let (m, s) = mean_std(&finite);
+        let pooled = ((s * s + p.std.unwrap_or(0.0).powi(2)) / 2.0).sqrt();
+        let z = if finite.is_empty() {
+            String::new()
+        } else if pooled > 0.0 {
+            format!("{:+.2}", (m - p.mean) / pooled)
+        } else {
+            "n/a (no spread)".into()
+        };
+        let row = c
+            .keys
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        t.push(vec![
+            c.table.to_string(),
+            row,
+            c.column.to_string(),
+            if finite.is_empty() {
+                "no completed run".into()
+            } else {
+                format!("{} ± {} ({})", fmt(m), fmt(s), finite.len())
+            },
+            match p.std {
+                Some(sd) => format!("{} ± {}", fmt(p.mean), fmt(sd)),
+                None => fmt(p.mean),
+            },
+            z,
+            format!(
+                "{}/{} / {}",
+                finite.len(),
+                c.attempted,
+                match (p.completed, p.attempted) {
+                    (Some(a), Some(b)) => format!("{a}/{b}"),
+                    (None, Some(b)) => format!("?/{b}"),
+                    _ => String::new(),
+                }
+            ),
+        ]);
+    }
+    t
+}
+
+fn fmt(x: f64) -> String {
+    if x.abs() >= 100.0 {
+        format!("{x:.0}")
+    } else {
+        format!("{x:.3}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_transcription_loads_and_a_run_cell_meets_its_published_row() {
+        let pubs = load();
+        assert!(pubs.len() > 100, "{} published cells", pubs.len());
+        let cell = RunCell {
+            table: "6.3",
+            keys: vec![
+                ("dataset", "Novice".into()),
+                ("lambda", num_key(0.0)),
+                ("h", num_key(5.0)),
+                ("beta", num_key(10.0)),
+            ],
+            column: "return",
+            values: vec![7186.0 + 227.0, 7186.0 - 227.0],
+            attempted: 2,
+        };
+        let t = beside(&[cell]);
+        assert_eq!(t.rows.len(), 1);
+        assert_eq!(t.rows[0][4], "7186 ± 227");
+        // Run mean equals the thesis's: zero difference.
+        assert_eq!(t.rows[0][5], "+0.00");
+        // A cell the thesis did not publish is left out.
+        let none = RunCell {
+            table: "6.3",
+            keys: vec![("dataset", "novice".into())],
+            column: "return",
+            values: vec![1.0],
+            attempted: 1,
+        };
+        assert!(beside(&[none]).rows.is_empty());
+    }
+}
