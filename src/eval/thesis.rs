@@ -80,8 +80,11 @@ fn published(v: &toml::Value) -> Option<Published> {
     }
 }
 
-/// Published rows by (table id, keys, column).
-pub fn load() -> BTreeMap<(String, Vec<(String, String)>, String), Published> {
+/// (table id, sorted (key, value) pairs, column): where a published value sits.
+pub type CellId = (String, Vec<(String, String)>, String);
+
+/// Published rows by their cell id.
+pub fn load() -> BTreeMap<CellId, Published> {
     let mut out = BTreeMap::new();
     let Ok(doc) = TABLES_TOML.parse::<toml::Table>() else {
         return out;
