@@ -229,6 +229,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     model_accuracy(&runs, &models, out, &mut rep)?;
     policies(&runs, out, &mut rep)?;
     policy_evaluations(&runs, &mut rep);
+    beside_the_thesis(&runs, &mut rep);
     Ok(rep)
 }
 
@@ -718,6 +719,17 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
     }
 
     Ok(())
+}
+
+/// The thesis's published values beside this run's (Tables 4.1, 5.2, 6.3, 6.4).
+fn beside_the_thesis(runs: &[RunEntry], rep: &mut Report) {
+    let t = super::thesis::beside(&super::thesis::cells_from_runs(runs));
+    if t.rows.is_empty() {
+        return;
+    }
+    rep.markdown.push_str("\n## Beside the thesis\n\nEach cell of this run that the thesis published (`assets/thesis_tables.toml`), with the difference in units of the pooled standard deviation √((s_run² + s_thesis²)/2): |difference| ≲ 1 reproduces within the spread. The thesis's numbers come from its full scale (3 seeds, 0.5M-update policies, 0.1M-row datasets); a reduced run is expected to differ where scale matters.\n\n");
+    rep.markdown.push_str(&t.to_markdown());
+    rep.tables.insert("thesis_comparison".to_string(), t);
 }
 
 /// `eval policies` outputs, pasted as they are.

@@ -205,6 +205,192 @@ pub fn beside(cells: &[RunCell]) -> Table {
     t
 }
 
+/// Rows of a CSV file as column → text maps (missing file: none).
+fn csv_rows(path: &std::path::Path) -> Vec<BTreeMap<String, String>> {
+    let Ok(mut r) = csv::Reader::from_path(path) else {
+        return Vec::new();
+    };
+    let Ok(h) = r.headers().cloned() else {
+        return Vec::new();
+    };
+    r.records()
+        .filter_map(|x| x.ok())
+        .map(|rec| {
+            h.iter()
+                .zip(rec.iter())
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        })
+        .collect()
+}
+
+fn stem(p: &str) -> String {
+    std::path::Path::new(p)
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_lowercase())
+        .unwrap_or_default()
+}
+
+/// A rollout start set's name in the thesis's Table 6.4 terms.
+fn start_key(stem: &str) -> String {
+    if stem.starts_with("random") {
+        "random".into()
+    } else if stem.contains("medium-replay") || stem.contains("mixed-replay") {
+        "d4rl_mixed_replay".into()
+    } else {
+        stem.into()
+    }
+}
+
+/// Every cell of Tables 4.1, 5.2, 6.3 and 6.4 that the runs under a report's root fill.
+pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
+    use crate::dynamics::ModelConfig;
+    use crate::policy::mopo::PolicyConfig;
+    use crate::policy::online::DemoConfig;
+    use crate::run::{CONFIG_TOML, METRICS_CSV, ModelRunSummary, PolicyInputs, RunStatus};
+    let mut cells: BTreeMap<(&'static str, Vec<(&'static str, String)>, &'static str), RunCell> =
+        BTreeMap::new();
+    let mut push = |table, keys: Vec<(&'static str, String)>, column, v: Option<f64>| {
+        let c = cells
+            .entry((table, keys.clone(), column))
+            .or_insert_with(|| RunCell {
+                table,
+                keys,
+                column,
+                values: Vec::new(),
+                attempted: 0,
+            });
+        c.attempted += 1;
+        if let Some(v) = v {
+            c.values.push(v);
+        }
+    };
+    // run directory name → (training data, β) of every model.
+    let mut models: BTreeMap<String, (String, f64)> = BTreeMap::new();
+    for r in runs {
+        let cfg_path = r.dir.join(CONFIG_TOML);
+        match r.info.kind.as_str() {
+            "train-demo" => {
+                let Ok(cfg) = crate::config::load::<DemoConfig>(&cfg_path) else {
+                    continue;
+                };
+                let Ok(rd) = std::fs::read_dir(r.dir.join("snapshots")) else {
+                    continue;
+                };
+                for e in rd.filter_map(|e| e.ok()) {
+                    if let Ok(snap) = crate::policy::snapshot::PolicySnapshot::load(&e.path()) {
+                        push(
+                            "4.1",
+                            vec![
+                                ("flavour", cfg.train.flavour.name().to_string()),
+                                ("steps", num_key(snap.meta.training_steps as f64)),
+                            ],
+                            "return",
+                            Some(snap.meta.eval_return_mean),
+                        );
+                    }
+                }
+            }
+            "train-model" => {
+                let (Ok(cfg), Ok(sum)) = (
+                    crate::config::load::<ModelConfig>(&cfg_path),
+                    ModelRunSummary::read(&r.dir),
+                ) else {
+                    continue;
+                };
+                let data = sum
+                    .data
+                    .iter()
+                    .map(|d| stem(d))
+                    .collect::<Vec<_>>()
+                    .join("+");
+                let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned());
+                models.insert(name.unwrap_or_default(), (data, cfg.rex.beta));
+            }
+            _ => {}
+        }
+    }
+    for r in runs {
+        match r.info.kind.as_str() {
+            "eval-models" => {
+                let scores: Vec<super::model_eval::SetScore> = csv_rows(&r.dir.join("scores.csv"))
+                    .into_iter()
+                    .filter_map(|row| {
+                        let f = |k: &str| row.get(k).and_then(|v| v.parse::<f64>().ok());
+                        Some(super::model_eval::SetScore {
+                            model: row.get("model")?.clone(),
+                            set: row.get("set")?.clone(),
+                            in_distribution: row.get("split")? == "ID",
+                            rows: f("rows")? as usize,
+                            mse: f("mse")?,
+                            mse_of_mean: f("mse_of_elite_mean").unwrap_or(f64::NAN),
+                            log_likelihood: f("log_likelihood")?,
+                            mean_variance: f("mean_variance").unwrap_or(f64::NAN),
+                        })
+                    })
+                    .collect();
+                for m in super::model_eval::summarize(&scores) {
+                    let Some((data, beta)) = models.get(&m.model) else {
+                        continue;
+                    };
+                    let keys = vec![("dataset", data.clone()), ("beta", num_key(*beta))];
+                    for (col, v) in [
+                        ("id_mse", m.id_mse),
+                        ("ood_mse_avg", m.ood_mse_avg),
+                        ("ood_mse_worst", m.ood_mse_worst),
+                        ("id_loglik", m.id_ll),
+                        ("ood_loglik_avg", m.ood_ll_avg),
+                        ("ood_loglik_worst", m.ood_ll_worst),
+                    ] {
+                        push("5.2", keys.clone(), col, v.is_finite().then_some(v));
+                    }
+                }
+            }
+            "train-policy" => {
+                let (Ok(cfg), Ok(inputs)) = (
+                    crate::config::load::<PolicyConfig>(&r.dir.join(CONFIG_TOML)),
+                    PolicyInputs::read(&r.dir),
+                ) else {
+                    continue;
+                };
+                let model_name = if inputs.model.is_dir() {
+                    inputs.model.file_name()
+                } else {
+                    inputs.model.parent().and_then(|p| p.file_name())
+                }
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+                let Some((data, beta)) = models.get(&model_name) else {
+                    continue;
+                };
+                let start = stem(&inputs.start_data.to_string_lossy());
+                let ret = (r.info.status == RunStatus::Completed)
+                    .then(|| {
+                        csv_rows(&r.dir.join(METRICS_CSV))
+                            .last()
+                            .and_then(|m| m.get("eval_return_mean")?.parse::<f64>().ok())
+                    })
+                    .flatten();
+                let mut keys = vec![
+                    ("dataset", data.clone()),
+                    ("lambda", num_key(cfg.mopo.lambda as f64)),
+                    ("h", num_key(cfg.mopo.horizon as f64)),
+                    ("beta", num_key(*beta)),
+                ];
+                let table = if start == *data {
+                    "6.3"
+                } else {
+                    keys.push(("start_data", start_key(&start)));
+                    "6.4"
+                };
+                push(table, keys, "return", ret);
+            }
+            _ => {}
+        }
+    }
+    cells.into_values().collect()
+}
+
 fn fmt(x: f64) -> String {
     if x.abs() >= 100.0 {
         format!("{x:.0}")
