@@ -248,8 +248,8 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
     use crate::policy::mopo::PolicyConfig;
     use crate::policy::online::DemoConfig;
     use crate::run::{CONFIG_TOML, METRICS_CSV, ModelRunSummary, PolicyInputs, RunStatus};
-    let mut cells: BTreeMap<(&'static str, Vec<(&'static str, String)>, &'static str), RunCell> =
-        BTreeMap::new();
+    type Key = (&'static str, Vec<(&'static str, String)>, &'static str);
+    let mut cells: BTreeMap<Key, RunCell> = BTreeMap::new();
     let mut push = |table, keys: Vec<(&'static str, String)>, column, v: Option<f64>| {
         let c = cells
             .entry((table, keys.clone(), column))
@@ -392,7 +392,9 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
 }
 
 fn fmt(x: f64) -> String {
-    if x.abs() >= 100.0 {
+    if x == 0.0 {
+        "0".into()
+    } else if x.abs() >= 100.0 {
         format!("{x:.0}")
     } else {
         format!("{x:.3}")
