@@ -37,8 +37,11 @@ pub enum EvalCommand {
         #[arg(long, default_value_t = 10)]
         episodes: usize,
         /// Steps per episode.
-        #[arg(long, default_value_t = 1000)]
-        steps: usize,
+        #[arg(long, default_value_t = 1000, conflicts_with = "steps")]
+        steps_per_episode: usize,
+        /// Old name of --steps-per-episode (accepted for one more release, with a notice).
+        #[arg(long, hide = true)]
+        steps: Option<usize>,
         /// Seed of the start states.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -69,10 +72,19 @@ pub fn run(c: EvalCommand) -> anyhow::Result<()> {
             policies,
             models,
             episodes,
+            steps_per_episode,
             steps,
             seed,
             out,
-        } => eval_policies(&policies, &models, episodes, steps, seed, &out),
+        } => {
+            if let Some(n) =
+                super::renamed_notice(steps.is_some(), "--steps", "--steps-per-episode")
+            {
+                eprintln!("note: {n}");
+            }
+            let steps = steps.unwrap_or(steps_per_episode);
+            eval_policies(&policies, &models, episodes, steps, seed, &out)
+        }
         EvalCommand::Penalty { policy_run, out } => {
             let out = out.unwrap_or_else(|| policy_run.join("penalty_fit"));
             eval_penalty(&policy_run, &out)

@@ -77,21 +77,30 @@ pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
     Ok(match &cli.command {
         Command::TrainDemo(a) if a.resume.is_none() => {
             train_demo::resolve(a)?;
-            vec![]
+            a.notices()
         }
         Command::TrainModel(a) => {
             train_model::resolve(a)?;
             vec![]
         }
         Command::TrainPolicy(a) if a.resume.is_none() => {
-            train_policy::resolve(a)?.1.into_iter().collect()
+            let mut n = a.notices();
+            n.extend(train_policy::resolve(a)?.1);
+            n
         }
+        Command::TrainDemo(a) => a.notices(),
+        Command::TrainPolicy(a) => a.notices(),
         Command::SelectBeta(a) => {
             select_beta::resolve(a)?;
             vec![]
         }
         _ => vec![],
     })
+}
+
+/// The notice for a flag given by its old name, which goes in the next release.
+fn renamed_notice(used_old: bool, old: &str, new: &str) -> Option<String> {
+    used_old.then(|| format!("{old} is now {new}; the old name goes in the next release"))
 }
 
 /// Entry point of the binary: 0 on success, 1 on a failed run, 2 on a usage error (clap).

@@ -12,34 +12,69 @@ use crate::policy::sac::Flavour;
 pub struct TrainDemoArgs {
     /// Run directory to create (config.toml, run.json, metrics.csv, snapshots/STEP/policy.h5,
     /// checkpoint.h5).
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub out: Option<PathBuf>,
     /// Replace a finished or foreign run in --out: the old folder is moved aside to
     /// OUT.replaced-<unix time>, never deleted.
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
-    /// Continue an interrupted run from DIR/checkpoint.h5 (same config; --steps may extend it).
-    #[arg(long, conflicts_with_all = ["out", "config", "flavour", "seed", "snapshots", "set"])]
+    /// Continue an interrupted run from DIR/checkpoint.h5 (same config; --env-steps may extend
+    /// it).
+    #[arg(long, conflicts_with_all = ["out", "config", "flavour", "seed", "snapshots", "warmup_steps", "set", "print_config"])]
     pub resume: Option<PathBuf>,
     /// TOML config with [train] and [sac] sections (defaults: softlearning's SAC).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Total env steps (train.steps).
-    #[arg(long)]
+    /// Total env steps (train.steps) [default: 1000000].
+    #[arg(long, conflicts_with = "steps")]
+    pub env_steps: Option<u64>,
+    /// Old name of --env-steps (accepted for one more release, with a notice).
+    #[arg(long, hide = true)]
     pub steps: Option<u64>,
-    /// Snapshot steps, comma-separated (train.snapshots), e.g. 100000,250000.
+    /// Snapshot steps, comma-separated (train.snapshots), e.g. 100000,250000 [default:
+    /// 100000,250000,500000,1000000].
     #[arg(long, value_delimiter = ',')]
     pub snapshots: Option<Vec<u64>>,
     /// SAC implementation: softlearning (actor every step), delayed (every 2nd step) or d3rlpy
-    /// (the author's d3rlpy fork: temperature first, summed critic MSE, policy warm-up).
+    /// (the author's d3rlpy fork: temperature first, summed critic MSE, policy warm-up)
+    /// [default: softlearning].
     #[arg(long, value_enum)]
     pub flavour: Option<Flavour>,
-    /// Seed (train.seed).
+    /// Env steps before learning starts (train.warmup_steps) [default: 10000].
+    #[arg(long)]
+    pub warmup_steps: Option<u64>,
+    /// Seed (train.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Threads, for the same command line as the other training commands. Unused for now:
+    /// SAC updates, env steps and evaluation episodes all run on one thread (results never
+    /// depend on it).
+    #[arg(long, default_value_t = crate::config::default_threads())]
+    pub threads: usize,
+    /// Also write TensorBoard scalars (episodic and eval return, losses, α, Q, SPS) to an event
+    /// file in DIR (`tensorboard --logdir DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub tensorboard: Option<PathBuf>,
+    /// Print the resolved config as TOML and exit without training.
+    #[arg(long)]
+    pub print_config: bool,
     /// Override any config field, e.g. --set sac.actor_lr=1e-3 --set train.eval_every=5000.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+}
+
+impl TrainDemoArgs {
+    /// --env-steps, or its old name.
+    fn env_steps(&self) -> Option<u64> {
+        self.env_steps.or(self.steps)
+    }
+
+    /// The notices of the command line (old flag names).
+    pub(super) fn notices(&self) -> Vec<String> {
+        super::renamed_notice(self.steps.is_some(), "--steps", "--env-steps")
+            .into_iter()
+            .collect()
+    }
 }
 
 /// The validated config of a fresh run, before anything is written.
@@ -51,11 +86,14 @@ pub(super) fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
     if let Some(f) = a.flavour {
         cfg.apply_flavour(f);
     }
-    if let Some(s) = a.steps {
+    if let Some(s) = a.env_steps() {
         cfg.train.steps = s;
     }
     if let Some(s) = &a.snapshots {
         cfg.train.snapshots = s.clone();
+    }
+    if let Some(s) = a.warmup_steps {
+        cfg.train.warmup_steps = s;
     }
     if let Some(s) = a.seed {
         cfg.train.seed = s;
@@ -66,10 +104,17 @@ pub(super) fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
 }
 
 pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
+    for n in a.notices() {
+        eprintln!("note: {n}");
+    }
+    if a.print_config {
+        print!("{}", config::to_toml(&resolve(&a)?));
+        return Ok(());
+    }
     let start = match &a.resume {
         Some(dir) => DemoStart::Resume {
             dir: dir.clone(),
-            steps: a.steps,
+            steps: a.env_steps(),
         },
         None => DemoStart::Fresh {
             out: a
@@ -80,5 +125,5 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
             overwrite: a.overwrite,
         },
     };
-    train_demo_run(start)
+    train_demo_run(start, a.tensorboard.as_deref())
 }

@@ -11,14 +11,14 @@ use crate::dynamics::{ModelConfig, Objective};
 pub struct TrainModelArgs {
     /// Training dataset(s); domains come from each file's `domains` column (a file without one
     /// is one domain). Repeat for several files.
-    #[arg(long = "data", required_unless_present = "resume")]
+    #[arg(long = "data", required_unless_present_any = ["resume", "print_config"])]
     pub data: Vec<PathBuf>,
     /// Run directory (config.toml, run.json, metrics.csv, model.h5, summary.json; checkpoint.h5
     /// while it trains).
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub out: Option<PathBuf>,
     /// Continue an interrupted run from DIR/checkpoint.h5, bit-identically.
-    #[arg(long, conflicts_with_all = ["data", "out", "config", "objective", "beta", "tau", "rex_epochs_multiplier", "lambda_min", "eta", "stratified", "max_epochs", "seed", "set", "overwrite"])]
+    #[arg(long, conflicts_with_all = ["data", "out", "config", "objective", "beta", "tau", "rex_epochs_multiplier", "lambda_min", "eta", "stratified", "max_epochs", "seed", "set", "overwrite", "print_config"])]
     pub resume: Option<PathBuf>,
     /// Replace a finished or foreign run in --out: the old folder is moved aside to
     /// OUT.replaced-<unix time>, never deleted.
@@ -27,34 +27,42 @@ pub struct TrainModelArgs {
     /// TOML config with [ensemble], [train] and [rex] sections.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Objective: auto (default: vrex with two or more training domains, erm with one), erm
-    /// (MOPO), vrex (the study), mmrex, groupdro.
+    /// Objective: auto (vrex with two or more training domains, erm with one), erm (MOPO), vrex
+    /// (the study), mmrex, groupdro (rex.objective) [default: auto].
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
-    /// V-REx penalty weight β (rex.beta).
+    /// V-REx penalty weight β (rex.beta) [default: 0].
     #[arg(long)]
     pub beta: Option<f64>,
-    /// Scale τ of the phase-2 loss (rex.tau).
+    /// Scale τ of the phase-2 loss (rex.tau) [default: 1].
     #[arg(long)]
     pub tau: Option<f64>,
-    /// Phase-2 epochs as a multiple k of the phase-1 epochs (rex.rex_epochs_multiplier).
+    /// Phase-2 epochs as a multiple k of the phase-1 epochs (rex.rex_epochs_multiplier) [default: 1].
     #[arg(long)]
     pub rex_epochs_multiplier: Option<f64>,
-    /// MM-REx λ_min (rex.lambda_min).
+    /// MM-REx λ_min (rex.lambda_min) [default: -1].
     #[arg(long)]
     pub lambda_min: Option<f64>,
-    /// Group DRO step size η (rex.eta).
+    /// Group DRO step size η (rex.eta) [default: 0.01].
     #[arg(long)]
     pub eta: Option<f64>,
     /// Equal rows per domain in every minibatch (rex.stratified).
     #[arg(long)]
     pub stratified: bool,
-    /// Cap on phase-1 epochs (train.max_epochs; 0 = early stopping only).
+    /// Cap on phase-1 epochs (train.max_epochs; 0 = early stopping only) [default: 0].
     #[arg(long)]
     pub max_epochs: Option<usize>,
-    /// Seed (train.seed).
+    /// Seed (train.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Also write TensorBoard scalars (loss, Σ and Var of the domain risks, per-domain risks,
+    /// holdout MSE) to an event file in DIR (`tensorboard --logdir DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub tensorboard: Option<PathBuf>,
+    /// Print the resolved config as TOML and exit without training (rex.objective = "auto"
+    /// is resolved from the data's domains when training starts).
+    #[arg(long)]
+    pub print_config: bool,
     /// Override any config field, e.g. --set ensemble.members=5 --set train.lr=3e-4.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
@@ -99,6 +107,10 @@ pub(super) fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
 }
 
 pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {
+    if a.print_config {
+        print!("{}", config::to_toml(&resolve(&a)?));
+        return Ok(());
+    }
     let start = match &a.resume {
         Some(dir) => ModelStart::Resume { dir: dir.clone() },
         None => ModelStart::Fresh {
@@ -111,5 +123,5 @@ pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {
             overwrite: a.overwrite,
         },
     };
-    train_model(start)
+    train_model(start, a.tensorboard.as_deref())
 }

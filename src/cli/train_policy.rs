@@ -11,11 +11,11 @@ use crate::run::PolicyInputs;
 #[derive(Debug, Args)]
 pub struct TrainPolicyArgs {
     /// Trained dynamics model (a train-model run directory or its model.h5).
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub model: Option<PathBuf>,
     /// D_env (thesis Algorithm 1): the rollout start states and the real 5 % of every SAC
     /// batch; any dataset, in- or out-of-distribution for the model.
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub data: Option<PathBuf>,
     /// Start rollouts from this set instead of --data (an extra beyond the thesis, where one
     /// set serves both).
@@ -23,39 +23,65 @@ pub struct TrainPolicyArgs {
     pub start_data: Option<PathBuf>,
     /// Run directory (config.toml, run.json, metrics.csv, penalty_error.csv, policy.h5,
     /// checkpoint.h5).
-    #[arg(long, required_unless_present = "resume")]
+    #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub out: Option<PathBuf>,
     /// Replace a finished or foreign run in --out: the old folder is moved aside to
     /// OUT.replaced-<unix time>, never deleted.
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
-    /// Continue an interrupted run from DIR/checkpoint.h5 (--steps may extend it).
-    #[arg(long, conflicts_with_all = ["out", "config", "lambda", "horizon", "seed", "set"])]
+    /// Continue an interrupted run from DIR/checkpoint.h5 (--updates may extend it).
+    #[arg(long, conflicts_with_all = ["out", "config", "lambda", "horizon", "seed", "set", "print_config"])]
     pub resume: Option<PathBuf>,
     /// TOML config with [mopo] and [sac] sections.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Penalty coefficient λ (mopo.lambda; 0 = MBPO).
+    /// Penalty coefficient λ (mopo.lambda; 0 = MBPO) [default: 1].
     #[arg(long)]
     pub lambda: Option<f32>,
-    /// Rollout length h (mopo.horizon).
+    /// Rollout length h (mopo.horizon) [default: 5].
     #[arg(long)]
     pub horizon: Option<usize>,
-    /// Total SAC updates (mopo.steps), rounded up to a multiple of mopo.epoch_length.
-    #[arg(long)]
+    /// Total SAC updates (mopo.steps), rounded up to a multiple of mopo.epoch_length [default:
+    /// 500000].
+    #[arg(long, conflicts_with = "steps")]
+    pub updates: Option<u64>,
+    /// Old name of --updates (accepted for one more release, with a notice).
+    #[arg(long, hide = true)]
     pub steps: Option<u64>,
-    /// Seed (mopo.seed).
+    /// Seed (mopo.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
     /// Threads for the model rollouts (results do not depend on it; SAC updates use one).
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub threads: usize,
+    /// Also write TensorBoard scalars (eval return, losses, α, Q, penalty, model reward, SPS)
+    /// to an event file in DIR (`tensorboard --logdir DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub tensorboard: Option<PathBuf>,
+    /// Print the resolved config as TOML and exit without training.
+    #[arg(long)]
+    pub print_config: bool,
     /// Override any config field, e.g. --set mopo.rollout_batch=10000 --set sac.actor_lr=1e-4.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }
 
-/// The validated config of a fresh run and the notice to print when `--steps` was rounded up.
+impl TrainPolicyArgs {
+    /// --updates, or its old name.
+    fn updates(&self) -> Option<u64> {
+        self.updates.or(self.steps)
+    }
+
+    /// The notices of the command line (old flag names).
+    pub(super) fn notices(&self) -> Vec<String> {
+        super::renamed_notice(self.steps.is_some(), "--steps", "--updates")
+            .into_iter()
+            .collect()
+    }
+}
+
+/// The validated config of a fresh run and the notice to print when `--updates` was rounded
+/// up.
 pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Option<String>)> {
     let mut cfg: PolicyConfig = match &a.config {
         Some(p) => config::load(p)?,
@@ -67,7 +93,7 @@ pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Opti
     if let Some(v) = a.horizon {
         cfg.mopo.horizon = v;
     }
-    if let Some(v) = a.steps {
+    if let Some(v) = a.updates() {
         cfg.mopo.steps = v;
     }
     if let Some(v) = a.seed {
@@ -78,10 +104,21 @@ pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Opti
 }
 
 pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
+    for n in a.notices() {
+        eprintln!("note: {n}");
+    }
+    if a.print_config {
+        let (cfg, note) = resolve(&a)?;
+        if let Some(n) = note {
+            eprintln!("note: {n}");
+        }
+        print!("{}", config::to_toml(&cfg));
+        return Ok(());
+    }
     let start = match &a.resume {
         Some(dir) => PolicyStart::Resume {
             dir: dir.clone(),
-            steps: a.steps,
+            steps: a.updates(),
         },
         None => {
             let (cfg, note) = resolve(&a)?;
@@ -110,5 +147,5 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
             }
         }
     };
-    train_policy_run(start, a.threads)
+    train_policy_run(start, a.threads, a.tensorboard.as_deref())
 }

@@ -4,13 +4,14 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ensemble::select_elites;
 use super::trainer::{EpochMetrics, TrainError, Trainer, train_ensemble_resumable};
 use super::{ModelConfig, Objective, TrainData};
 use crate::data::{Dataset, load_training_sets};
+use crate::io::progress::{Progress, ProgressSpec};
 use crate::io::store::{StoreReader, StoreWriter};
+use crate::io::tensorboard::Scalars;
 use crate::io::write_text;
 use crate::run::{
     CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo,
@@ -137,17 +138,21 @@ fn truncate_metrics(path: &Path, epoch: usize) -> std::io::Result<()> {
 
 /// Trains a model on `data` with `cfg` into the run directory `out`.
 pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyhow::Result<()> {
-    train_model(ModelStart::Fresh {
-        data: data.to_vec(),
-        out: out.to_path_buf(),
-        cfg: Box::new(cfg.clone()),
-        overwrite: false,
-    })
+    train_model(
+        ModelStart::Fresh {
+            data: data.to_vec(),
+            out: out.to_path_buf(),
+            cfg: Box::new(cfg.clone()),
+            overwrite: false,
+        },
+        None,
+    )
 }
 
 /// Trains (or continues) a model in its run directory; checkpoints every
-/// `train.checkpoint_every` epochs and at the phase switch.
-pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
+/// `train.checkpoint_every` epochs and at the phase switch. With `tensorboard`, scalars also go
+/// to an event file in that directory.
+pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Result<()> {
     // Everything is read and checked before the run directory is created or touched.
     let (data, out, cfg, resume) = match start {
         ModelStart::Fresh {
@@ -210,10 +215,22 @@ pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
     let mut w = csv::WriterBuilder::new()
         .has_headers(false)
         .from_writer(metrics_file);
-    let bar = ProgressBar::new_spinner().with_style(
-        ProgressStyle::with_template("train-model {spinner} epoch {pos}  {msg}  {elapsed}")
-            .expect("static template"),
+    let mut scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;
+    let progress = Progress::new(
+        ProgressSpec {
+            label: "train-model",
+            noun: "epoch",
+            total: None,
+            rate: Some("epochs/s"),
+            every_n: 10,
+            template: "train-model {spinner} epoch {pos}  {msg}  {elapsed}",
+        },
+        resume_epoch as u64,
     );
+    if let Some(p) = scalars.path() {
+        progress.log(format!("train-model: TensorBoard {}", p.display()));
+    }
+    let mut last_phase: Option<u8> = None;
     println!(
         "train-model: {} rows, {} domains ({}), objective {:?}, β = {}",
         rows.len(),
@@ -234,7 +251,12 @@ pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
         info_cell
             .borrow_mut()
             .checkpointed(out, t.epoch as u64, t0)
-            .map_err(|e| e.to_string())
+            .map_err(|e| e.to_string())?;
+        progress.log(format!(
+            "train-model checkpoint at epoch {} (phase {})",
+            t.epoch, t.phase
+        ));
+        Ok(())
     };
     let result = train_ensemble_resumable(
         &rows,
@@ -256,15 +278,47 @@ pub fn train_model(start: ModelStart) -> anyhow::Result<()> {
                 io_err.get_or_insert(e.into());
             }
             let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
-            bar.set_position(m.epoch as u64 + 1);
-            bar.set_message(format!(
-                "phase {}  best holdout MSE {best:.4}  loss {:.3}",
-                m.phase, m.loss
+            let el = select_elites(&m.holdout_metric, cfg.ensemble.elites);
+            let elite_mse =
+                el.iter().map(|&e| m.holdout_mse[e]).sum::<f64>() / el.len().max(1) as f64;
+            if last_phase != Some(m.phase) {
+                let what = if m.phase == 1 {
+                    "phase 1 (maximum likelihood, early stopping)".to_string()
+                } else {
+                    format!(
+                        "phase 2 ({}, β = {}, {} × the phase-1 epochs)",
+                        cfg.rex.objective.name(),
+                        cfg.rex.beta,
+                        cfg.rex.rex_epochs_multiplier
+                    )
+                };
+                progress.event(format!("train-model: {what} from epoch {}", m.epoch));
+                last_phase = Some(m.phase);
+            }
+            let mut tags: Vec<(String, Option<f64>)> = vec![
+                ("losses/train_loss".into(), Some(m.loss)),
+                ("losses/sum_risks".into(), Some(m.sum_risks)),
+                ("losses/var_risks".into(), Some(m.var_risks)),
+                ("charts/holdout_mse".into(), Some(elite_mse)),
+                ("charts/best_holdout_mse".into(), Some(best)),
+                ("charts/strength".into(), Some(m.strength)),
+                ("charts/phase".into(), Some(m.phase as f64)),
+            ];
+            for (id, name) in &names {
+                tags.push((format!("losses/risk_{name}"), m.risks.get(id).copied()));
+            }
+            let refs: Vec<(&str, Option<f64>)> =
+                tags.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+            scalars.write(m.epoch as u64, &refs);
+            progress.set_message(format!(
+                "phase {} loss {:.3} sum risks {:.3} var risks {:.4} holdout MSE elites {elite_mse:.4} best {best:.4}",
+                m.phase, m.loss, m.sum_risks, m.var_risks
             ));
+            progress.set_position(m.epoch as u64 + 1);
         },
         &mut save,
     );
-    bar.finish_and_clear();
+    progress.finish();
     drop(w);
     if let Some(e) = io_err {
         return Err(e.context(format!("writing {}", metrics_path.display())));

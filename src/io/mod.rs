@@ -1,10 +1,13 @@
 //! File I/O shared by every stage: atomic writes, HDF5 without file locks, the tensor store
-//! behind checkpoints and weight files, and streamed CSV logs.
+//! behind checkpoints and weight files, streamed CSV logs, progress
+//! lines for batch logs and TensorBoard event files.
 pub mod atomic;
 pub mod csv_log;
 pub mod h5;
+pub mod progress;
 pub mod store;
 pub mod table;
+pub mod tensorboard;
 
 pub use atomic::{write_bytes, write_text};
 pub use csv_log::CsvLog;

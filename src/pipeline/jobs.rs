@@ -254,7 +254,7 @@ pub fn demo_jobs(cfg: &StudyConfig, root: &Path) -> (Vec<Job>, DemoRuns) {
                     p(&dir),
                     s("--flavour"),
                     cli_value(&d.flavour),
-                    s("--steps"),
+                    s("--env-steps"),
                     s(d.steps),
                     s("--snapshots"),
                     snaps.clone(),
@@ -267,7 +267,7 @@ pub fn demo_jobs(cfg: &StudyConfig, root: &Path) -> (Vec<Job>, DemoRuns) {
                 s("train-demo"),
                 s("--resume"),
                 p(&dir),
-                s("--steps"),
+                s("--env-steps"),
                 s(d.steps),
             ];
             jobs.push(Job {
@@ -543,7 +543,7 @@ pub fn policy_jobs(
                                     s(lambda),
                                     s("--horizon"),
                                     s(h),
-                                    s("--steps"),
+                                    s("--updates"),
                                     s(pol.steps),
                                     s("--seed"),
                                     s(seed),
@@ -556,7 +556,7 @@ pub fn policy_jobs(
                                 s("train-policy"),
                                 s("--resume"),
                                 p(&dir),
-                                s("--steps"),
+                                s("--updates"),
                                 s(pol.steps),
                             ];
                             let deps = vec![model.made.id.clone(), start_file.id.clone()];

@@ -5,7 +5,9 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::{Condvar, Mutex};
 
-use indicatif::{ProgressBar, ProgressStyle};
+use std::time::Instant;
+
+use crate::io::progress::{Progress, ProgressSpec, fmt_duration};
 
 use super::jobs::{Job, JobState, Stage};
 
@@ -64,12 +66,26 @@ pub fn run_jobs(
         });
     }
     let to_run = init.iter().filter(|s| **s == St::Pending).count();
+    let init_done = init.iter().filter(|s| **s == St::Skipped).count();
     let state = Mutex::new(init);
     let cv = Condvar::new();
-    let bar = ProgressBar::new(to_run as u64).with_style(
-        ProgressStyle::with_template("pipeline {bar:30} {pos}/{len} jobs  {elapsed}  {msg}")
-            .expect("static template"),
+    let bar = Progress::new(
+        ProgressSpec {
+            label: "pipeline",
+            noun: "jobs",
+            total: Some(to_run as u64),
+            rate: None,
+            every_n: 1,
+            template: "pipeline {bar:30} {pos}/{len} jobs  {elapsed}  {msg}",
+        },
+        0,
     );
+    bar.log(format!(
+        "pipeline: {to_run} jobs to run ({} already complete), {} workers, logs in {}",
+        init_done,
+        workers.max(1),
+        log_dir.display()
+    ));
     let running_msg = |st: &[St]| -> String {
         let r: Vec<&str> = jobs
             .iter()
@@ -100,6 +116,10 @@ pub fn run_jobs(
                                     {
                                         st[i] = St::Blocked;
                                         changed = true;
+                                        bar.log(format!(
+                                            "job {} blocked: a dependency failed",
+                                            jobs[i].id
+                                        ));
                                         bar.inc(1);
                                     }
                                 }
@@ -129,6 +149,8 @@ pub fn run_jobs(
                     };
                     let job = &jobs[i];
                     let log = log_dir.join(format!("{}.log", job.id.replace('/', "__")));
+                    bar.log(format!("job {} started (log {})", job.id, log.display()));
+                    let started = Instant::now();
                     let result = std::fs::File::create(&log).and_then(|f| {
                         let f2 = f.try_clone()?;
                         Command::new(exe)
@@ -143,19 +165,23 @@ pub fn run_jobs(
                         Ok(s) => St::Failed(format!("exit status {s}; log {}", log.display())),
                         Err(e) => St::Failed(format!("could not start: {e}")),
                     };
-                    if let St::Failed(why) = &outcome {
-                        bar.println(format!("job {} failed: {why}", job.id));
+                    let took = fmt_duration(started.elapsed().as_secs_f64());
+                    match &outcome {
+                        St::Failed(why) => {
+                            bar.event(format!("job {} failed after {took}: {why}", job.id))
+                        }
+                        _ => bar.log(format!("job {} done in {took}", job.id)),
                     }
                     let mut st = state.lock().unwrap();
                     st[i] = outcome;
-                    bar.inc(1);
                     bar.set_message(running_msg(&st));
+                    bar.inc(1);
                     cv.notify_all();
                 }
             });
         }
     });
-    bar.finish_and_clear();
+    bar.finish();
     let st = state.into_inner().unwrap();
     let mut sum = RunSummary::default();
     for (j, s) in jobs.iter().zip(st) {

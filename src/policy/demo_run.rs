@@ -4,13 +4,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::online::{
     DemoConfig, OnlineMetrics, OnlineSink, OnlineState, Outcome, SinkError, train,
 };
 use super::snapshot::PolicySnapshot;
 use crate::env::HalfCheetah;
+use crate::io::progress::{Progress, ProgressSpec};
+use crate::io::tensorboard::Scalars;
 use crate::io::{CsvLog, write_text};
 use crate::run::{CHECKPOINT, CONFIG_TOML, METRICS_CSV, RunInfo, claim_run_dir, refuse_if_live};
 
@@ -29,21 +30,53 @@ pub enum DemoStart {
 struct FileSink {
     dir: PathBuf,
     metrics: CsvLog,
-    bar: ProgressBar,
+    progress: Progress,
+    scalars: Scalars,
     info: RunInfo,
     started: std::time::Instant,
+    last_eval: Option<f64>,
 }
 
 impl OnlineSink for FileSink {
     fn metrics(&mut self, m: &OnlineMetrics) -> Result<(), SinkError> {
         self.metrics.append(m)?;
+        self.scalars.write(
+            m.step,
+            &[
+                ("charts/episodic_return", m.episode_return_mean),
+                ("charts/eval_return", m.eval_return_mean),
+                ("charts/SPS", Some(m.env_steps_per_s)),
+                ("charts/updates_per_s", Some(m.updates_per_s)),
+                ("losses/qf_loss", m.critic_loss),
+                ("losses/actor_loss", m.actor_loss),
+                ("losses/alpha_loss", m.alpha_loss),
+                ("losses/alpha", Some(m.alpha)),
+                ("charts/q_mean", m.q_mean),
+                ("charts/log_prob_mean", m.log_prob_mean),
+            ],
+        );
+        if m.eval_return_mean.is_some() {
+            self.last_eval = m.eval_return_mean;
+        }
+        let mut msg = format!("episodes {}", m.episodes);
+        if let Some(r) = m.episode_return_last {
+            msg += &format!(" return {r:.1}");
+        }
+        if let Some(e) = self.last_eval {
+            msg += &format!(" eval {e:.1}");
+        }
+        if let Some(q) = m.q_mean {
+            msg += &format!(" q {q:.2}");
+        }
+        msg += &format!(" alpha {:.3}", m.alpha);
+        self.progress.set_message(msg);
         Ok(())
     }
     fn snapshot(&mut self, step: u64, s: &PolicySnapshot) -> Result<(), SinkError> {
         let dir = self.dir.join("snapshots").join(step.to_string());
         std::fs::create_dir_all(&dir)?;
         s.save(&dir)?;
-        self.bar.println(format!(
+        self.progress.event(format!(
             "snapshot {step}: eval return {:.1} ± {:.1}",
             s.meta.eval_return_mean, s.meta.eval_return_std
         ));
@@ -53,20 +86,25 @@ impl OnlineSink for FileSink {
         state.save(&self.dir.join(CHECKPOINT))?;
         self.info
             .checkpointed(&self.dir, state.step, self.started)?;
+        self.progress.log(format!(
+            "train-demo checkpoint at step {} ({} episodes)",
+            state.step, state.episodes
+        ));
         Ok(())
     }
     fn progress(&mut self, step: u64, last_eval: Option<f64>) {
+        if last_eval.is_some() {
+            self.last_eval = last_eval;
+        }
         if step.is_multiple_of(100) {
-            self.bar.set_position(step);
-            if let Some(e) = last_eval {
-                self.bar.set_message(format!("eval {e:.0}"));
-            }
+            self.progress.set_position(step);
         }
     }
 }
 
-/// Trains a demonstrator into its run directory.
-pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
+/// Trains a demonstrator into its run directory; with `tensorboard`, scalars also go to an
+/// event file in that directory.
+pub fn train_demo_run(start: DemoStart, tensorboard: Option<&Path>) -> anyhow::Result<()> {
     let (dir, mut state) = match start {
         DemoStart::Resume { dir, steps } => {
             refuse_if_live(&dir)?;
@@ -97,31 +135,52 @@ pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
     info.write(&dir)?;
 
     let model = Arc::new(HalfCheetah::load_model()?);
-    let bar = ProgressBar::new(state.cfg.train.steps).with_style(
-        ProgressStyle::with_template(
-            "train-demo {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
-        )
-        .expect("static template"),
+    let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;
+    let total = state.cfg.train.steps;
+    let progress = Progress::new(
+        ProgressSpec {
+            label: "train-demo",
+            noun: "step",
+            total: Some(total),
+            rate: Some("steps/s"),
+            every_n: ProgressSpec::twentieths(total),
+            template: "train-demo {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+        },
+        state.step,
     );
-    bar.set_position(state.step);
+    progress.log(format!(
+        "train-demo: {} → {}, steps {}..{total}, seed {}{}",
+        state.cfg.train.flavour.name(),
+        dir.display(),
+        state.step,
+        state.cfg.train.seed,
+        scalars
+            .path()
+            .map(|p| format!(", TensorBoard {}", p.display()))
+            .unwrap_or_default()
+    ));
     let t0 = std::time::Instant::now();
     let mut sink = FileSink {
         dir: dir.clone(),
         metrics: CsvLog::new(dir.join(METRICS_CSV)),
-        bar: bar.clone(),
+        progress,
+        scalars,
         info,
         started: t0,
+        last_eval: None,
     };
     let outcome = train(&mut state, &model, &mut sink);
+    sink.progress.set_position(state.step);
+    sink.progress.finish();
     let mut info = sink.info;
-    bar.finish_and_clear();
     match outcome {
         Ok(ending) => {
             if ending == Outcome::Completed {
                 final_policy(&dir, &state)?;
             }
             info.finish(&dir, &ending, state.step, t0)?;
-            if ending != Outcome::Completed {
+            if let Outcome::Diverged { step, reason } = &ending {
+                println!("train-demo: diverged at step {step}: {reason} (recorded in run.json)");
                 return Ok(());
             }
             println!(

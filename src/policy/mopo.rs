@@ -141,7 +141,7 @@ impl PolicyConfig {
             // On overflow the steps stay as they are and validation names them.
             if let Some(up) = m.steps.checked_next_multiple_of(m.epoch_length) {
                 note = Some(format!(
-                    "mopo.steps (--steps) {} rounded up to {up}, a multiple of \
+                    "mopo.steps (--updates) {} rounded up to {up}, a multiple of \
                      mopo.epoch_length = {}",
                     m.steps, m.epoch_length
                 ));

@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::mopo::{
     ErrorSample, MopoMetrics, MopoOutcome, MopoSink, MopoState, PolicyConfig, SinkError,
@@ -15,6 +14,8 @@ use super::snapshot::{PolicyMeta, PolicySnapshot};
 use crate::data::hdf5_io;
 use crate::dynamics::load_model;
 use crate::env::HalfCheetah;
+use crate::io::progress::{Progress, ProgressSpec};
+use crate::io::tensorboard::Scalars;
 use crate::io::{CsvLog, write_text};
 use crate::run::{
     CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs, RunInfo, claim_run_dir,
@@ -38,7 +39,8 @@ struct FileSink {
     dir: PathBuf,
     metrics: CsvLog,
     errors: CsvLog,
-    bar: ProgressBar,
+    progress: Progress,
+    scalars: Scalars,
     info: RunInfo,
     started: std::time::Instant,
 }
@@ -49,6 +51,36 @@ impl MopoSink for FileSink {
         for e in errors {
             self.errors.append(e)?;
         }
+        self.scalars.write(
+            m.step,
+            &[
+                ("charts/eval_return", Some(m.eval_return_mean)),
+                ("charts/d4rl_score", Some(m.d4rl_score)),
+                ("charts/SPS", Some(m.updates_per_s)),
+                ("losses/qf_loss", Some(m.critic_loss)),
+                ("losses/actor_loss", Some(m.actor_loss)),
+                ("losses/alpha", Some(m.alpha)),
+                ("charts/q_mean", Some(m.q_mean)),
+                ("charts/q_abs_max", Some(m.q_abs_max)),
+                ("charts/penalty_mean", Some(m.penalty_mean)),
+                ("charts/model_reward_mean", Some(m.model_reward_mean)),
+                (
+                    "charts/penalised_reward_mean",
+                    Some(m.penalised_reward_mean),
+                ),
+                ("charts/rollout_s", Some(m.rollout_s)),
+            ],
+        );
+        self.progress.set_message(format!(
+            "epoch {} eval {:.1} (d4rl {:.1}) q {:.2} penalty {:.4} model reward {:.3} rollout {:.1}s",
+            m.epoch,
+            m.eval_return_mean,
+            m.d4rl_score,
+            m.q_mean,
+            m.penalty_mean,
+            m.model_reward_mean,
+            m.rollout_s
+        ));
         Ok(())
     }
     fn checkpoint(&mut self, s: &MopoState) -> Result<(), SinkError> {
@@ -56,17 +88,24 @@ impl MopoSink for FileSink {
         let step = s.epoch * s.cfg.mopo.epoch_length;
         self.info.q_blowup = s.q_blowup;
         self.info.checkpointed(&self.dir, step, self.started)?;
+        self.progress.log(format!(
+            "train-policy checkpoint at step {step} (epoch {})",
+            s.epoch
+        ));
         Ok(())
     }
-    fn progress(&mut self, step: u64, last_eval: f64) {
-        self.bar.set_position(step);
-        self.bar.set_message(format!("eval {last_eval:.0}"));
+    fn progress(&mut self, step: u64, _last_eval: f64) {
+        self.progress.set_position(step);
     }
 }
 
 /// Trains a policy into its run directory; model rollouts use `threads` (results do not
-/// depend on it).
-pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()> {
+/// depend on it). With `tensorboard`, scalars also go to an event file in that directory.
+pub fn train_policy_run(
+    start: PolicyStart,
+    threads: usize,
+    tensorboard: Option<&Path>,
+) -> anyhow::Result<()> {
     // Everything is read and checked before a run directory is created or touched.
     let (dir, mut state, inputs, fresh) = match start {
         PolicyStart::Resume { dir, steps } => {
@@ -120,16 +159,41 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     info.write(&dir)?;
 
     let sim = Arc::new(HalfCheetah::load_model()?);
-    let bar = ProgressBar::new(state.cfg.mopo.steps).with_style(
-        ProgressStyle::with_template("train-policy {bar:30} {pos}/{len} updates  eta {eta}  {msg}")
-            .expect("static template"),
+    let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;
+    let total = state.cfg.mopo.steps;
+    let epochs = total / state.cfg.mopo.epoch_length;
+    let progress = Progress::new(
+        ProgressSpec {
+            label: "train-policy",
+            noun: "step",
+            total: Some(total),
+            rate: Some("updates/s"),
+            every_n: ProgressSpec::twentieths(epochs) * state.cfg.mopo.epoch_length,
+            template: "train-policy {bar:30} {pos}/{len} updates  eta {eta}  {msg}",
+        },
+        info.step,
     );
+    progress.log(format!(
+        "train-policy: λ = {}, h = {}, updates {}..{total} ({} per epoch), seed {}, {threads} \
+         threads → {}{}",
+        state.cfg.mopo.lambda,
+        state.cfg.mopo.horizon,
+        info.step,
+        state.cfg.mopo.epoch_length,
+        state.cfg.mopo.seed,
+        dir.display(),
+        scalars
+            .path()
+            .map(|p| format!(", TensorBoard {}", p.display()))
+            .unwrap_or_default()
+    ));
     let t0 = std::time::Instant::now();
     let mut sink = FileSink {
         dir: dir.clone(),
         metrics: CsvLog::new(dir.join(METRICS_CSV)),
         errors: CsvLog::new(dir.join(ERRORS_CSV)),
-        bar: bar.clone(),
+        progress,
+        scalars,
         info,
         started: t0,
     };
@@ -141,7 +205,7 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
         &sim,
         &mut sink,
     );
-    bar.finish_and_clear();
+    sink.progress.finish();
     let mut info = sink.info;
     let step = state.epoch * state.cfg.mopo.epoch_length;
     info.q_blowup = state.q_blowup;
@@ -183,6 +247,11 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
         }
         Ok(ending) => {
             info.finish(&dir, &ending, step, t0)?;
+            if let MopoOutcome::Diverged { step, reason } = &ending {
+                println!(
+                    "train-policy: diverged at update {step}: {reason} (recorded in run.json)"
+                );
+            }
             Ok(())
         }
         Err(e) => {
