@@ -4,6 +4,7 @@ mod util;
 mod data_cli;
 mod dataset_files;
 mod fuzz;
+mod logs;
 mod model_policy;
 mod pipeline;
 mod report;

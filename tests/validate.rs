@@ -121,7 +121,7 @@ fn train_policy_rounds_steps_up_to_whole_epochs_with_a_notice() {
         .assert()
         .code(1)
         .stderr(contains(
-            "note: mopo.steps (--steps) 150 rounded up to 200, a multiple of \
+            "note: mopo.steps (--updates) 150 rounded up to 200, a multiple of \
              mopo.epoch_length = 100",
         ));
 }

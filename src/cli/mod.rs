@@ -168,6 +168,88 @@ mod tests {
         walk(&Cli::command());
     }
 
+    /// Every "[default: X]" in the help of a flag whose default comes from the config is the
+    /// config's default.
+    #[test]
+    fn documented_defaults_are_the_configs() {
+        use crate::dynamics::ModelConfig;
+        use crate::policy::mopo::PolicyConfig;
+        use crate::policy::online::DemoConfig;
+        let (d, m, p) = (
+            DemoConfig::default(),
+            ModelConfig::default(),
+            PolicyConfig::default(),
+        );
+        let snaps: Vec<String> = d.train.snapshots.iter().map(|x| x.to_string()).collect();
+        let expect: Vec<(&str, &str, String)> = vec![
+            ("train-demo", "env_steps", d.train.steps.to_string()),
+            ("train-demo", "snapshots", snaps.join(",")),
+            ("train-demo", "flavour", d.train.flavour.name().into()),
+            (
+                "train-demo",
+                "warmup_steps",
+                d.train.warmup_steps.to_string(),
+            ),
+            ("train-demo", "seed", d.train.seed.to_string()),
+            ("train-model", "objective", m.rex.objective.name().into()),
+            ("train-model", "beta", m.rex.beta.to_string()),
+            ("train-model", "tau", m.rex.tau.to_string()),
+            (
+                "train-model",
+                "rex_epochs_multiplier",
+                m.rex.rex_epochs_multiplier.to_string(),
+            ),
+            ("train-model", "lambda_min", m.rex.lambda_min.to_string()),
+            ("train-model", "eta", m.rex.eta.to_string()),
+            ("train-model", "max_epochs", m.train.max_epochs.to_string()),
+            ("train-model", "seed", m.train.seed.to_string()),
+            ("train-policy", "lambda", p.mopo.lambda.to_string()),
+            ("train-policy", "horizon", p.mopo.horizon.to_string()),
+            ("train-policy", "updates", p.mopo.steps.to_string()),
+            ("train-policy", "seed", p.mopo.seed.to_string()),
+        ];
+        let mut cli = Cli::command();
+        cli.build();
+        for (cmd, id, want) in &expect {
+            let sub = cli.find_subcommand(cmd).unwrap();
+            let arg = sub.get_arguments().find(|a| a.get_id() == *id).unwrap();
+            let help = arg.get_help().unwrap().to_string();
+            let help = help.split_whitespace().collect::<Vec<_>>().join(" ");
+            let got = help
+                .split("[default: ")
+                .nth(1)
+                .and_then(|r| r.split(']').next());
+            assert_eq!(got, Some(want.as_str()), "{cmd} --{id}: {help}");
+        }
+        // Every other visible flag of the three that takes a value and has no default of its
+        // own is a path, a list of overrides, or one of the above.
+        for cmd in ["train-demo", "train-model", "train-policy"] {
+            let sub = cli.find_subcommand(cmd).unwrap();
+            for a in sub.get_arguments() {
+                let id = a.get_id().as_str();
+                let takes_value = a.get_action().takes_values();
+                if a.is_hide_set() || !takes_value || !a.get_default_values().is_empty() {
+                    continue;
+                }
+                let listed = expect.iter().any(|(c, i, _)| c == &cmd && i == &id);
+                let no_default = [
+                    "out",
+                    "resume",
+                    "config",
+                    "set",
+                    "data",
+                    "model",
+                    "start_data",
+                    "tensorboard",
+                ];
+                assert!(
+                    listed || no_default.contains(&id),
+                    "{cmd} --{id}: say its default"
+                );
+            }
+        }
+    }
+
     #[test]
     fn parses_collect() {
         let c = Cli::try_parse_from([

@@ -179,8 +179,7 @@ pub fn train_demo_run(start: DemoStart, tensorboard: Option<&Path>) -> anyhow::R
                 final_policy(&dir, &state)?;
             }
             info.finish(&dir, &ending, state.step, t0)?;
-            if let Outcome::Diverged { step, reason } = &ending {
-                println!("train-demo: diverged at step {step}: {reason} (recorded in run.json)");
+            if ending != Outcome::Completed {
                 return Ok(());
             }
             println!(

@@ -247,11 +247,6 @@ pub fn train_policy_run(
         }
         Ok(ending) => {
             info.finish(&dir, &ending, step, t0)?;
-            if let MopoOutcome::Diverged { step, reason } = &ending {
-                println!(
-                    "train-policy: diverged at update {step}: {reason} (recorded in run.json)"
-                );
-            }
             Ok(())
         }
         Err(e) => {
