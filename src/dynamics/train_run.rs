@@ -227,9 +227,6 @@ pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Res
         },
         resume_epoch as u64,
     );
-    if let Some(p) = scalars.path() {
-        progress.log(format!("train-model: TensorBoard {}", p.display()));
-    }
     let mut last_phase: Option<u8> = None;
     println!(
         "train-model: {} rows, {} domains ({}), objective {:?}, β = {}",
@@ -239,6 +236,9 @@ pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Res
         cfg.rex.objective,
         cfg.rex.beta
     );
+    if let Some(p) = scalars.path() {
+        progress.log(format!("train-model: TensorBoard {}", p.display()));
+    }
     let t0 = std::time::Instant::now();
     let mut io_err: Option<anyhow::Error> = None;
     let ck_path = out.join(CHECKPOINT);
