@@ -93,7 +93,11 @@ pub fn run_jobs(
             .filter(|(_, s)| **s == St::Running)
             .map(|(j, _)| j.id.as_str())
             .collect();
-        format!("running: {}", r.join(", "))
+        if r.is_empty() {
+            String::new()
+        } else {
+            format!("running: {}", r.join(", "))
+        }
     };
     std::thread::scope(|scope| {
         for _ in 0..workers.max(1) {
