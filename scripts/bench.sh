@@ -19,7 +19,7 @@ $B bench ensemble --json | tee "$OUT/ensemble.json"
 $B bench mopo-epoch --json | tee "$OUT/mopo_epoch.json"
 # End to end: 5000 env steps + 5000 updates after 1000 warm-up steps, as sb3_bench.py measures.
 rm -rf "$OUT/demo-e2e"
-$B train-demo --out "$OUT/demo-e2e" --steps 6000 --snapshots 6000 --set train.warmup_steps=1000 \
+$B train-demo --out "$OUT/demo-e2e" --env-steps 6000 --snapshots 6000 --set train.warmup_steps=1000 \
   --set train.eval_every=0 --set train.log_every=1000 > /dev/null
 python3 - "$OUT" <<'PY'
 import csv, json, sys

@@ -10,8 +10,8 @@ set -euo pipefail
 R=${1:-runs/real}
 B=${MOPO_REX:-./target/release/mopo-rex}
 mkdir -p "$R/data"
-$B train-demo --out "$R/demo-softlearning-s0" --steps 150000 --snapshots 20000,50000,100000,150000 --flavour softlearning --seed 0 &
-$B train-demo --out "$R/demo-delayed-s0" --steps 100000 --snapshots 20000,50000,100000 --flavour delayed --seed 0 &
+$B train-demo --out "$R/demo-softlearning-s0" --env-steps 150000 --snapshots 20000,50000,100000,150000 --flavour softlearning --seed 0 &
+$B train-demo --out "$R/demo-delayed-s0" --env-steps 100000 --snapshots 20000,50000,100000 --flavour delayed --seed 0 &
 wait
 $B collect --policy random --episodes 100 --seed 100 --out "$R/data/random-100x1000.h5" --name random
 $B collect --policy "$R/demo-softlearning-s0/snapshots/100000" --episodes 100 --seed 101 --domain 1 --out "$R/data/sac-0.1M-100x1000.h5"
@@ -21,7 +21,7 @@ $B collect --policy "$R/demo-delayed-s0/snapshots/50000" --episodes 10 --seed 20
 $B train-model --data "$R/data/random-100x1000.h5" --objective erm --seed 0 --out "$R/models/erm-random-s0" &
 $B train-model --data "$R/data/sac-0.1M-100x1000.h5" --objective erm --seed 0 --out "$R/models/erm-sac0.1M-s0" &
 wait
-$B train-policy --model "$R/models/erm-sac0.1M-s0" --data "$R/data/sac-0.1M-100x1000.h5" --horizon 5 --lambda 1 --steps 50000 --seed 0 --out "$R/policies/mopo-sac0.1M-h5-l1-s0"
+$B train-policy --model "$R/models/erm-sac0.1M-s0" --data "$R/data/sac-0.1M-100x1000.h5" --horizon 5 --lambda 1 --updates 50000 --seed 0 --out "$R/policies/mopo-sac0.1M-h5-l1-s0"
 $B eval models --models "$R/models/erm-random-s0" "$R/models/erm-sac0.1M-s0" --datasets "$R/data/random-eval.h5" "$R/data/sac-0.1M-eval.h5" "$R/data/delayed-50k-eval.h5" --out "$R/eval-models"
 $B eval policies --policies "$R/policies/mopo-sac0.1M-h5-l1-s0" --models "$R/models/erm-random-s0" "$R/models/erm-sac0.1M-s0" --episodes 10 --out "$R/eval-policies"
 $B eval penalty --policy-run "$R/policies/mopo-sac0.1M-h5-l1-s0"
