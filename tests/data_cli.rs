@@ -134,3 +134,108 @@ fn usage_errors_are_clear() {
         .stderr(contains("unknown --policy"));
     bin().args(["collect", "--episodes", "1"]).assert().code(2);
 }
+
+#[test]
+fn minari_export_and_import_give_back_the_same_arrays() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 3, 40, 1);
+    let b = random_dataset(dir.path(), "b.h5", 2, 30, 2);
+    let mix = dir.path().join("mix.h5");
+    // Two domains, a cut episode (ends in a timeout) and an incomplete-free file.
+    bin()
+        .args(["data", "combine", "--out"])
+        .arg(&mix)
+        .arg(format!("{}:domain=3,name=alpha", a.display()))
+        .arg(format!(
+            "{}:episodes=1,steps=25,domain=5,name=beta",
+            b.display()
+        ))
+        .assert()
+        .success();
+    let mds = dir.path().join("minari");
+    bin()
+        .args(["data", "export", "--minari"])
+        .arg(&mds)
+        .arg(&mix)
+        .assert()
+        .success()
+        .stdout(contains("mopo-rex/mix-v0"))
+        .stdout(contains("4 episodes, 145 steps"));
+    let data = mds.join("data");
+    assert!(data.join("main_data.hdf5").is_file());
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("metadata.json")).unwrap())
+            .unwrap();
+    assert_eq!(meta["dataset_id"], "mopo-rex/mix-v0");
+    assert_eq!(meta["total_episodes"], 4);
+    assert_eq!(meta["total_steps"], 145);
+    assert_eq!(meta["data_format"], "hdf5");
+    assert_eq!(meta["minari_version"], "0.5.4");
+    assert!(
+        meta["env_spec"]
+            .as_str()
+            .unwrap()
+            .contains("\"id\": \"HalfCheetah-v5\"")
+    );
+    assert!(
+        meta["observation_space"]
+            .as_str()
+            .unwrap()
+            .starts_with("{\"type\": \"Box\", \"dtype\": \"float64\", \"shape\": [17]")
+    );
+    assert_eq!(meta["mopo_rex"]["demonstrator"], "mix");
+    // Minari's episode layout: T+1 observations, T of the rest.
+    let f = mopo_rex::io::h5::open(&data.join("main_data.hdf5")).unwrap();
+    let ep = f.group("episode_3").unwrap();
+    assert_eq!(ep.dataset("observations").unwrap().shape(), vec![26, 17]);
+    assert_eq!(ep.dataset("actions").unwrap().shape(), vec![25, 6]);
+    assert_eq!(ep.dataset("rewards").unwrap().shape(), vec![25]);
+    assert!(
+        ep.dataset("truncations")
+            .unwrap()
+            .read_raw::<bool>()
+            .unwrap()[24]
+    );
+    assert_eq!(
+        ep.attr("total_steps")
+            .unwrap()
+            .read_scalar::<i64>()
+            .unwrap(),
+        25
+    );
+    assert_eq!(ep.attr("id").unwrap().read_scalar::<i64>().unwrap(), 3);
+    assert_eq!(ep.attr("domain").unwrap().read_scalar::<i32>().unwrap(), 5);
+    drop(f);
+
+    let back = dir.path().join("back.h5");
+    bin()
+        .args(["data", "import", "--minari"])
+        .arg(&mds)
+        .arg("--out")
+        .arg(&back)
+        .assert()
+        .success()
+        .stdout(contains("145 rows, 4 episodes"));
+    let (orig, back) = (hdf5_io::read(&mix).unwrap(), hdf5_io::read(&back).unwrap());
+    // Every array and the metadata (demonstrator, domain names, env id) come back exactly.
+    assert_eq!(orig, back);
+    assert_eq!(back.metadata.env_id, "HalfCheetah-v5");
+    assert_eq!(back.domain_name(5), "beta");
+
+    // A dataset directory is never overwritten.
+    bin()
+        .args(["data", "export", "--minari"])
+        .arg(&mds)
+        .arg(&mix)
+        .assert()
+        .failure()
+        .stderr(contains("already exists"));
+    bin()
+        .args(["data", "import", "--minari"])
+        .arg(dir.path())
+        .arg("--out")
+        .arg(dir.path().join("x.h5"))
+        .assert()
+        .failure()
+        .stderr(contains("not a Minari dataset"));
+}

@@ -100,6 +100,24 @@ fn d4rl_style_float64_file_without_domains_loads() {
     bin().args(["data", "info"]).arg(&p).assert().success();
 }
 
+#[test]
+fn files_without_env_id_still_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("old.h5");
+    let mut ds = small();
+    ds.metadata.env_id = "HalfCheetah-v5".into();
+    hdf5_io::write(&p, &ds).unwrap();
+    assert_eq!(hdf5_io::read(&p).unwrap().metadata.env_id, "HalfCheetah-v5");
+    // Files written before the field existed have no metadata/env_id.
+    let f = mopo_rex::io::h5::open_rw(&p).unwrap();
+    f.unlink("metadata/env_id").unwrap();
+    f.close().unwrap();
+    let back = hdf5_io::read(&p).unwrap();
+    assert_eq!(back.metadata.env_id, "");
+    ds.metadata.env_id.clear();
+    assert_eq!(back, ds);
+}
+
 fn rewrite(p: &Path, key: &str, f: impl FnOnce(&hdf5::File)) {
     let file = mopo_rex::io::h5::open_rw(p).unwrap();
     file.unlink(key).unwrap();

@@ -108,6 +108,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         steps_per_episode: a.steps_per_episode as u64,
         tool_version: env!("CARGO_PKG_VERSION").into(),
         source: a.policy.clone(),
+        env_id: crate::data::dataset::HALF_CHEETAH_ENV_ID.into(),
         domain_names: [(a.domain, name)].into_iter().collect(),
     };
     let cfg = CollectConfig {

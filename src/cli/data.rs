@@ -4,8 +4,8 @@ use anyhow::{Context, bail};
 use clap::Subcommand;
 
 use crate::data::combine::{CombineSpec, combine};
-use crate::data::hdf5_io;
 use crate::data::verify::verify;
+use crate::data::{hdf5_io, minari};
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
@@ -41,6 +41,28 @@ pub enum DataCommand {
         /// PATH, each cut to its first S steps, labelled domain D.
         #[arg(required = true)]
         specs: Vec<String>,
+    },
+    /// Write a dataset in another format: `--minari DIR` writes a Minari dataset
+    /// (DIR/data/main_data.hdf5 and DIR/data/metadata.json, Minari's hdf5 format).
+    Export {
+        /// Minari dataset directory to create (DIR/data must not exist yet).
+        #[arg(long, value_name = "DIR")]
+        minari: PathBuf,
+        /// Minari dataset id, `(namespace/)name-vN` (default: mopo-rex/<demonstrator>-v0).
+        #[arg(long)]
+        dataset_id: Option<String>,
+        /// Dataset file (ours or D4RL's).
+        file: PathBuf,
+    },
+    /// Read a dataset from another format: `--minari DIR` reads a Minari dataset (hdf5 format)
+    /// of HalfCheetah into an HDF5 file of this tool's layout.
+    Import {
+        /// Minari dataset directory (the one holding `data/`, or `data/` itself).
+        #[arg(long, value_name = "DIR")]
+        minari: PathBuf,
+        /// Output file (written atomically).
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -129,6 +151,40 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
                 );
             }
             println!("  ok (tolerance {tol:e})");
+            Ok(())
+        }
+        DataCommand::Export {
+            minari: dir,
+            dataset_id,
+            file,
+        } => {
+            let ds = hdf5_io::read_nonempty(&file)
+                .with_context(|| format!("reading {}", file.display()))?;
+            let s = minari::export(&dir, &ds, dataset_id.as_deref())
+                .with_context(|| format!("exporting to {}", dir.display()))?;
+            println!(
+                "wrote Minari dataset {} to {} ({} episodes, {} steps)",
+                s.dataset_id,
+                s.data_dir.display(),
+                s.episodes,
+                s.steps
+            );
+            Ok(())
+        }
+        DataCommand::Import { minari: dir, out } => {
+            let ds =
+                minari::import(&dir).with_context(|| format!("importing {}", dir.display()))?;
+            if let Some(w) = ds.empty_warning(&out) {
+                eprintln!("{w}");
+            }
+            hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "wrote {} ({} rows, {} episodes) from {}",
+                out.display(),
+                ds.len(),
+                ds.episodes().len(),
+                dir.display()
+            );
             Ok(())
         }
         DataCommand::Combine { out, name, specs } => {

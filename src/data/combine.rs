@@ -97,6 +97,21 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
                 format!("spec asks for {take} episodes, the file has {}", eps.len()),
             ));
         }
+        // Parts from different environments cannot make one dataset; a part that does not
+        // say (a D4RL file, an older file) is taken to be from the others' environment.
+        if !src.metadata.env_id.is_empty() {
+            if meta.env_id.is_empty() {
+                meta.env_id = src.metadata.env_id.clone();
+            } else if meta.env_id != src.metadata.env_id {
+                return Err(DataError::Spec {
+                    spec: spec.path.display().to_string(),
+                    problem: format!(
+                        "the part is from {}, the parts before it from {}",
+                        src.metadata.env_id, meta.env_id
+                    ),
+                });
+            }
+        }
         let src_ids = src.domain_ids();
         for ep in &eps[..take] {
             let end = match spec.steps {

@@ -140,6 +140,7 @@ fn write_metadata(path: &Path, f: &hdf5::File, m: &Metadata) -> Result<(), DataE
     put_str("flavour", &m.flavour)?;
     put_str("tool_version", &m.tool_version)?;
     put_str("source", &m.source)?;
+    put_str("env_id", &m.env_id)?;
     put_int("training_steps", m.training_steps as i64)?;
     put_int("seed", m.seed as i64)?;
     put_int("episodes", m.episodes as i64)?;
@@ -521,6 +522,8 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
     m.flavour = text("flavour")?.unwrap_or_default();
     m.tool_version = text("tool_version")?.unwrap_or_default();
     m.source = text("source")?.unwrap_or_default();
+    // Absent in files written before it was recorded.
+    m.env_id = text("env_id")?.unwrap_or_default();
     m.training_steps = int("training_steps").unwrap_or(0).max(0) as u64;
     m.seed = int("seed").unwrap_or(0).max(0) as u64;
     m.episodes = int("episodes").unwrap_or(0).max(0) as u64;
