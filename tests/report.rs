@@ -181,17 +181,20 @@ fn report_has_every_table_with_the_right_counts() {
     };
     let demo = rows("demonstrators");
     assert_eq!(demo.len(), 2);
-    assert_eq!((demo[0][1].as_str(), demo[1][1].as_str()), ("250", "500"));
+    // demonstrator, flavour, snapshot_step, then the return's mean, std and n.
+    assert_eq!((demo[0][2].as_str(), demo[1][2].as_str()), ("250", "500"));
+    assert!(demo[0][3].parse::<f64>().is_ok(), "{:?}", demo[0]);
     assert_eq!(rows("model_training").len(), 2);
     let acc = rows("model_accuracy");
     assert_eq!(acc.len(), 2);
     assert_eq!(acc[0].len(), 9);
     let pol = rows("policies");
     assert_eq!(pol.len(), 2);
+    // ..., completed and attempted as integer columns (10, 11).
     let b0 = pol.iter().find(|r| r[3] == "0").unwrap();
-    assert_eq!(b0[6], "(1/2)");
+    assert_eq!((b0[10].as_str(), b0[11].as_str()), ("1", "2"));
     let b10 = pol.iter().find(|r| r[3] == "10").unwrap();
-    assert_eq!(b10[6], "(1/1)");
+    assert_eq!((b10[10].as_str(), b10[11].as_str()), ("1", "1"));
     let ood = rows("policies_ood_starts");
     assert_eq!(ood.len(), 1);
     assert_eq!(ood[0][1], "random");
@@ -207,7 +210,7 @@ fn report_has_every_table_with_the_right_counts() {
     }
     for p in [
         "demo_learning_curves",
-        "risk_plane",
+        "loglik_per_set",
         "policy_learning_curves",
         "trace_q",
         "trace_penalty",

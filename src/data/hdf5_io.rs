@@ -294,6 +294,25 @@ fn check_vector_shape(path: &Path, key: &str, shape: &[usize], n: usize) -> Resu
     }
 }
 
+/// A type's name for messages. Never the `Debug` form: the names of an enum's or compound's
+/// members come from the file unchecked (a corrupt byte makes an invalid `String`, whose
+/// `Debug` panics).
+pub(crate) fn type_name(desc: &TypeDescriptor) -> String {
+    match desc {
+        TypeDescriptor::Integer(s) => format!("int{}", *s as usize * 8),
+        TypeDescriptor::Unsigned(s) => format!("uint{}", *s as usize * 8),
+        TypeDescriptor::Float(s) => format!("float{}", *s as usize * 8),
+        TypeDescriptor::Boolean => "bool".into(),
+        TypeDescriptor::Enum(_) => "enum".into(),
+        TypeDescriptor::Compound(_) => "compound".into(),
+        TypeDescriptor::FixedArray(..) => "fixed array".into(),
+        TypeDescriptor::FixedAscii(_) | TypeDescriptor::FixedUnicode(_) => "fixed string".into(),
+        TypeDescriptor::VarLenArray(_) => "variable-length array".into(),
+        TypeDescriptor::VarLenAscii | TypeDescriptor::VarLenUnicode => "string".into(),
+        _ => "unsupported".into(),
+    }
+}
+
 fn is_number(desc: &TypeDescriptor) -> bool {
     matches!(
         desc,
@@ -305,7 +324,10 @@ fn check_float(src: &Source, key: &str, desc: &TypeDescriptor) -> Result<(), Dat
     if is_number(desc) {
         Ok(())
     } else {
-        Err(src.err(key, format!("type {desc:?}, expected float32 or float64")))
+        Err(src.err(
+            key,
+            format!("type {}, expected float32 or float64", type_name(desc)),
+        ))
     }
 }
 
@@ -370,7 +392,10 @@ fn read_domains(src: &Source, key: &str, n: Option<usize>) -> Result<Vec<i32>, D
             .map(|v| v.into_iter().map(|x| x as f64).collect()),
         TypeDescriptor::Float(_) => d.read_raw::<f64>(),
         other => {
-            return Err(src.err(key, format!("type {other:?}, expected integer ids")));
+            return Err(src.err(
+                key,
+                format!("type {}, expected integer ids", type_name(&other)),
+            ));
         }
     }
     .map_err(|e| h5err(src.path, key, e))?;
@@ -405,7 +430,7 @@ fn read_flags(src: &Source, key: &str, n: usize) -> Result<Option<Vec<bool>>, Da
             .map(|v| v.into_iter().map(|x| x as f64).collect()),
         TypeDescriptor::Float(_) => d.read_raw::<f64>(),
         other => {
-            return Err(src.err(key, format!("type {other:?}, expected bool")));
+            return Err(src.err(key, format!("type {}, expected bool", type_name(&other))));
         }
     }
     .map_err(|e| h5err(src.path, key, e))?;
@@ -537,7 +562,10 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
             desc,
             TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
         ) {
-            return Err(src.err(names_key, format!("type {desc:?}, expected strings")));
+            return Err(src.err(
+                names_key,
+                format!("type {}, expected strings", type_name(&desc)),
+            ));
         }
         crate::io::h5::check_vlen_refs(src.path, &d, src.size)
             .map_err(|p| src.err(names_key, p))?;

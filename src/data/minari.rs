@@ -448,7 +448,10 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
                     return Err(DataError::invalid(
                         &main,
                         &full,
-                        format!("type {other:?}, expected numbers"),
+                        format!(
+                            "type {}, expected numbers",
+                            super::hdf5_io::type_name(&other)
+                        ),
                     ));
                 }
             };

@@ -14,7 +14,7 @@ use super::plot;
 use crate::data::{Dataset, hdf5_io};
 pub use crate::dynamics::accuracy::score;
 use crate::dynamics::{GaussianEnsemble, load_model};
-use crate::io::table::Table;
+use crate::io::table::{Cell, Col, TypedTable};
 use crate::io::write_text;
 use crate::run::{RunInfo, run_name};
 
@@ -46,17 +46,22 @@ pub struct ModelSummary {
 }
 
 impl ModelSummary {
-    pub const HEADERS: [&'static str; 6] = [
-        "ID MSE",
-        "OOD MSE (avg)",
-        "OOD MSE (worst)",
-        "ID log-lik",
-        "OOD log-lik (avg)",
-        "OOD log-lik (worst)",
-    ];
+    /// The summary's columns: Markdown titles and snake_case CSV headers.
+    pub fn columns() -> Vec<Col> {
+        [
+            ("ID MSE", "id_mse"),
+            ("OOD MSE (avg)", "ood_mse_avg"),
+            ("OOD MSE (worst)", "ood_mse_worst"),
+            ("ID log-lik", "id_loglik"),
+            ("OOD log-lik (avg)", "ood_loglik_avg"),
+            ("OOD log-lik (worst)", "ood_loglik_worst"),
+        ]
+        .into_iter()
+        .map(|(t, k)| Col::new(t, k))
+        .collect()
+    }
 
-    pub fn cells(&self) -> Vec<String> {
-        use crate::io::table::num;
+    pub fn typed_cells(&self) -> Vec<Cell> {
         [
             self.id_mse,
             self.ood_mse_avg,
@@ -66,7 +71,7 @@ impl ModelSummary {
             self.ood_ll_worst,
         ]
         .into_iter()
-        .map(num)
+        .map(Cell::num_or_missing)
         .collect()
     }
 }
@@ -130,13 +135,13 @@ fn set_name(p: &Path) -> String {
         .unwrap_or_default()
 }
 
-fn model_summary_table(scores: &[SetScore]) -> Table {
-    let mut hdr = vec!["model"];
-    hdr.extend(ModelSummary::HEADERS);
-    let mut t = Table::new(&hdr);
+fn model_summary_table(scores: &[SetScore]) -> TypedTable {
+    let mut cols = vec![Col::new("model", "model")];
+    cols.extend(ModelSummary::columns());
+    let mut t = TypedTable::new(cols);
     for m in summarize(scores) {
-        let mut row = vec![m.model.clone()];
-        row.extend(m.cells());
+        let mut row = vec![Cell::Text(m.model.clone())];
+        row.extend(m.typed_cells());
         t.push(row);
     }
     t
@@ -186,30 +191,31 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
             });
         }
     }
-    let mut matrix = Table::new(&[
-        "model",
-        "set",
-        "split",
-        "rows",
-        "mse",
-        "mse_of_elite_mean",
-        "log_likelihood",
-        "mean_variance",
-    ]);
+    let mut matrix = TypedTable::new(
+        [
+            "model",
+            "set",
+            "split",
+            "rows",
+            "mse",
+            "mse_of_elite_mean",
+            "log_likelihood",
+            "mean_variance",
+        ]
+        .into_iter()
+        .map(|k| Col::new(k, k))
+        .collect(),
+    );
     for s in &scores {
         matrix.push(vec![
-            s.model.clone(),
-            s.set.clone(),
-            if s.in_distribution {
-                "ID".into()
-            } else {
-                "OOD".into()
-            },
-            s.rows.to_string(),
-            s.mse.to_string(),
-            s.mse_of_mean.to_string(),
-            s.log_likelihood.to_string(),
-            s.mean_variance.to_string(),
+            Cell::Text(s.model.clone()),
+            Cell::Text(s.set.clone()),
+            if s.in_distribution { "ID" } else { "OOD" }.into(),
+            Cell::Int(s.rows as i64),
+            Cell::num_or_missing(s.mse),
+            Cell::num_or_missing(s.mse_of_mean),
+            Cell::num_or_missing(s.log_likelihood),
+            Cell::num_or_missing(s.mean_variance),
         ]);
     }
     matrix.write_csv(&out.join("scores.csv"))?;
@@ -233,19 +239,19 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
             })
             .collect()
     };
-    plot::category_lines(
+    plot::category_points(
         &out.join("loglik_per_set"),
         "Log-likelihood per evaluation set",
         &cats,
-        "log-likelihood",
+        "log-likelihood per row (nats)",
         &series(|s| s.log_likelihood),
     )
     .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
-    plot::category_lines(
+    plot::category_points(
         &out.join("variance_per_set"),
         "Mean predicted variance per evaluation set",
         &cats,
-        "mean σ²",
+        "mean predicted variance σ² (per output)",
         &series(|s| s.mean_variance),
     )
     .map_err(|e| anyhow::anyhow!("plot: {e}"))?;

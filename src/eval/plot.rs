@@ -3,9 +3,9 @@
 use std::path::Path;
 use std::sync::Once;
 
-use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
@@ -58,11 +58,121 @@ fn bounds(series: &[(String, Vec<(f64, f64)>)]) -> ((f64, f64), (f64, f64)) {
     if !x0.is_finite() {
         return ((0.0, 1.0), (0.0, 1.0));
     }
-    if x1 - x0 < 1e-12 {
-        x1 = x0 + 1.0;
+    let (x0, x1) = if x1 - x0 < 1e-12 * x0.abs().max(1.0) {
+        // One x value: a symmetric range around it.
+        let d = widen(x0, x1);
+        (x0 - d, x1 + d)
+    } else {
+        (x0, x1)
+    };
+    let (y0, y1) = if y1 - y0 < 1e-9 * y0.abs().max(1.0) {
+        let d = widen(y0, y1);
+        (y0 - d, y1 + d)
+    } else {
+        let pad = (y1 - y0) * 0.05;
+        (y0 - pad, y1 + pad)
+    };
+    ((x0, x1), (y0, y1))
+}
+
+/// Half-width of the range drawn around a single value: 10 % of it (1 around 0), so that the
+/// ticks read distinct values.
+fn widen(lo: f64, hi: f64) -> f64 {
+    let m = lo.abs().max(hi.abs());
+    if m > 0.0 { m * 0.1 } else { 1.0 }
+}
+
+/// Whether every finite x is a whole number (steps, epochs): ticks are then written without
+/// decimals and only at whole numbers.
+fn integer_x(series: &[(String, Vec<(f64, f64)>)]) -> bool {
+    series
+        .iter()
+        .flat_map(|s| s.1.iter())
+        .filter(|p| p.0.is_finite())
+        .all(|p| p.0.fract() == 0.0)
+}
+
+/// Decimals that tell ticks over a range of width `span` apart (about ten ticks).
+fn tick_decimals(span: f64) -> usize {
+    if !(span.is_finite() && span > 0.0) {
+        return 1;
     }
-    let pad = ((y1 - y0) * 0.05).max(1e-9);
-    ((x0, x1), (y0 - pad, y1 + pad))
+    (-(span / 8.0).log10()).ceil().clamp(0.0, 12.0) as usize
+}
+
+/// A tick value with `decimals` decimals, trailing zeros dropped ("1500", not "1500.0").
+fn tick(v: f64, decimals: usize) -> String {
+    let s = format!("{v:.decimals$}");
+    let s = if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    };
+    if s == "-0" { "0".into() } else { s }
+}
+
+/// Legend entries below the plot (never over the data): a swatch (a line, or a dot for
+/// marker-only series) and the name, wrapped into rows. Returns the area left for the chart.
+fn legend_below<DB: DrawingBackend>(
+    root: &Area<DB>,
+    entries: &[(String, RGBColor, bool)],
+) -> Result<Area<DB>, String>
+where
+    DB::ErrorType: 'static,
+{
+    if entries.is_empty() {
+        return Ok(root.clone());
+    }
+    let (w, h) = root.dim_in_pixel();
+    let (w, h) = (w as i32, h as i32);
+    let width = |name: &str| name.chars().count() as i32 * 8 + 44;
+    // Lay the entries out in rows.
+    let (mut rows, mut x) = (vec![Vec::new()], 0);
+    for (i, e) in entries.iter().enumerate() {
+        let ew = width(&e.0);
+        if x > 0 && x + ew > w - 40 {
+            rows.push(Vec::new());
+            x = 0;
+        }
+        rows.last_mut().expect("a row").push((i, x));
+        x += ew;
+    }
+    let row_h = 22;
+    let strip = rows.len() as i32 * row_h + 12;
+    let (top, bottom) = root.split_vertically(h - strip);
+    let font = ("sans-serif", 14).into_font().color(&BLACK);
+    for (r, row) in rows.iter().enumerate() {
+        let used = row
+            .last()
+            .map(|&(i, x)| x + width(&entries[i].0))
+            .unwrap_or(0);
+        let x0 = ((w - used) / 2).max(4);
+        let y = 6 + r as i32 * row_h + row_h / 2;
+        for &(i, x) in row {
+            let (name, color, dot) = &entries[i];
+            let x = x0 + x;
+            if *dot {
+                bottom
+                    .draw(&Circle::new((x + 10, y), 5, color.filled()))
+                    .map_err(|e| e.to_string())?;
+            } else {
+                bottom
+                    .draw(&PathElement::new(
+                        vec![(x, y), (x + 22, y)],
+                        color.stroke_width(3),
+                    ))
+                    .map_err(|e| e.to_string())?;
+            }
+            bottom
+                .draw(&Text::new(
+                    name.clone(),
+                    (x + 28, y),
+                    font.clone().pos(Pos::new(HPos::Left, VPos::Center)),
+                ))
+                .map_err(|e| e.to_string())?;
+        }
+    }
+    Ok(top)
 }
 
 type Area<DB> = DrawingArea<DB, plotters::coord::Shift>;
@@ -117,9 +227,10 @@ pub fn lines(
     )
 }
 
-/// Lines over categories (x = 0, 1, … labelled with `categories`), written as `stem.png` and
-/// `stem.svg`.
-pub fn category_lines(
+/// One marker per series and category (x = 0, 1, … labelled with `categories`; the series
+/// side by side within a category), no line across them (the categories are not ordered);
+/// written as `stem.png` and `stem.svg`.
+pub fn category_points(
     stem: &Path,
     title: &str,
     categories: &[String],
@@ -158,26 +269,43 @@ impl Figure for Lines<'_> {
             series,
             categories,
         } = *self;
-        let ((x0, x1), (y0, y1)) = bounds(series);
-        let (x0, x1) = if categories.is_some() {
-            (-0.3, x1 + 0.3)
+        let named = series.len() > 1 || series.first().is_some_and(|s| !s.0.is_empty());
+        let entries: Vec<(String, RGBColor, bool)> = if named {
+            series
+                .iter()
+                .enumerate()
+                .map(|(i, s)| (s.0.clone(), palette(i), categories.is_some()))
+                .collect()
         } else {
-            (x0, x1)
+            Vec::new()
+        };
+        let root = &legend_below(root, &entries)?;
+        let ((x0, x1), (y0, y1)) = bounds(series);
+        let (x0, x1) = match categories {
+            Some(c) => (-0.5, c.len().max(1) as f64 - 0.5),
+            None => (x0, x1),
         };
         let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 22))
             .margin(14)
-            .x_label_area_size(if categories.is_some() { 70 } else { 45 })
-            .y_label_area_size(70)
+            // Room for the last x tick label, centred on the right edge.
+            .margin_right(36)
+            .x_label_area_size(if categories.is_some() { 70 } else { 50 })
+            // Room for tick labels and, apart from them, the axis name.
+            .y_label_area_size(95)
             .build_cartesian_2d(x0..x1, y0..y1)
             .map_err(|e| e.to_string())?;
         let cats: Vec<String> = categories.map(|c| c.to_vec()).unwrap_or_default();
+        let whole = integer_x(series);
+        let (xd, yd) = (tick_decimals(x1 - x0), tick_decimals(y1 - y0));
+        let y_fmt = |v: &f64| tick(*v, yd);
         let mut mesh = chart.configure_mesh();
         mesh.x_desc(x_label)
             .y_desc(y_label)
             .label_style(("sans-serif", 14))
-            .axis_desc_style(("sans-serif", 16));
-        let fmt = |v: &f64| {
+            .axis_desc_style(("sans-serif", 16))
+            .y_label_formatter(&y_fmt);
+        let cat_fmt = |v: &f64| {
             let i = v.round();
             if (v - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cats.len() {
                 cats[i as usize].clone()
@@ -185,10 +313,26 @@ impl Figure for Lines<'_> {
                 String::new()
             }
         };
+        let int_fmt = |v: &f64| {
+            if (v - v.round()).abs() < 1e-6 * v.abs().max(1.0) {
+                format!("{:.0}", v.round())
+            } else {
+                String::new()
+            }
+        };
+        let real_fmt = |v: &f64| tick(*v, xd);
         if categories.is_some() {
-            mesh.x_labels(cats.len().max(2) * 4).x_label_formatter(&fmt);
+            // Ticks at the categories only; no vertical grid lines between them.
+            mesh.x_labels(cats.len().max(1) * 2 + 1)
+                .x_label_formatter(&cat_fmt)
+                .disable_x_mesh();
+        } else if whole {
+            mesh.x_label_formatter(&int_fmt);
+        } else {
+            mesh.x_label_formatter(&real_fmt);
         }
         mesh.draw().map_err(|e| e.to_string())?;
+        let n = series.len();
         for (i, (name, pts)) in series.iter().enumerate() {
             let color = palette(i);
             let pts: Vec<(f64, f64)> = pts
@@ -196,6 +340,23 @@ impl Figure for Lines<'_> {
                 .copied()
                 .filter(|p| p.0.is_finite() && p.1.is_finite())
                 .collect();
+            if categories.is_some() {
+                // Side by side within a category, so that equal values stay visible.
+                let dx = if n > 1 {
+                    (i as f64 - (n - 1) as f64 / 2.0) * (0.5 / n as f64)
+                } else {
+                    0.0
+                };
+                chart
+                    .draw_series(
+                        pts.iter()
+                            .map(|&(x, y)| Circle::new((x + dx, y), 6, color.filled())),
+                    )
+                    .map_err(|e| e.to_string())?
+                    .label(name.clone())
+                    .legend(move |(x, y)| Circle::new((x + 9, y), 5, color.filled()));
+                continue;
+            }
             chart
                 .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
                 .map_err(|e| e.to_string())?
@@ -203,30 +364,14 @@ impl Figure for Lines<'_> {
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
                 });
-            if categories.is_some() || pts.len() < 30 {
+            if pts.len() < 30 {
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
                     .map_err(|e| e.to_string())?;
             }
         }
-        if series.len() > 1 || series.first().is_some_and(|s| !s.0.is_empty()) {
-            draw_legend(&mut chart)?;
-        }
         Ok(())
     }
-}
-
-/// The series legend, as every plot here draws it.
-fn draw_legend<'a, DB: DrawingBackend + 'a>(
-    chart: &mut ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>,
-) -> Result<(), String> {
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(|e| e.to_string())
 }
 
 /// Scatter of points with a fitted line y = a·x + b over [0, 1], written as `stem.png` and
@@ -271,11 +416,16 @@ impl Figure for ScatterFit<'_> {
             pts,
             fit: (a, b),
         } = *self;
+        let root = &legend_below(
+            root,
+            &[(format!("fit: y = {a:.3}·x + {b:.3}"), palette(3), false)],
+        )?;
         let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 22))
             .margin(14)
-            .x_label_area_size(45)
-            .y_label_area_size(60)
+            .margin_right(36)
+            .x_label_area_size(50)
+            .y_label_area_size(80)
             .build_cartesian_2d(-0.02f64..1.02, -0.02f64..1.02)
             .map_err(|e| e.to_string())?;
         chart
@@ -297,24 +447,77 @@ impl Figure for ScatterFit<'_> {
                 vec![(0.0, b), (1.0, a + b)],
                 palette(3).stroke_width(2),
             ))
-            .map_err(|e| e.to_string())?
-            .label(format!("fit: y = {a:.3}·x + {b:.3}"))
-            .legend(|(x, y)| {
-                PathElement::new(vec![(x, y), (x + 18, y)], palette(3).stroke_width(2))
-            });
-        draw_legend(&mut chart)?;
+            .map_err(|e| e.to_string())?;
         Ok(())
     }
 }
 
-/// Heat map of `values[row][col]` with the numbers written in the cells, written as `stem.png`
-/// and `stem.svg`.
+/// Viridis (matplotlib's perceptually uniform, colour-blind-safe sequential map) at t ∈ [0, 1],
+/// interpolated between nine of its colours.
+pub fn viridis(t: f64) -> RGBColor {
+    const V: [(f64, f64, f64); 9] = [
+        (68.0, 1.0, 84.0),
+        (72.0, 40.0, 120.0),
+        (62.0, 74.0, 137.0),
+        (49.0, 104.0, 142.0),
+        (38.0, 130.0, 142.0),
+        (31.0, 158.0, 137.0),
+        (53.0, 183.0, 121.0),
+        (109.0, 205.0, 89.0),
+        (253.0, 231.0, 37.0),
+    ];
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let x = t * (V.len() - 1) as f64;
+    let i = (x.floor() as usize).min(V.len() - 2);
+    let f = x - i as f64;
+    let mix = |a: f64, b: f64| (a + (b - a) * f).round() as u8;
+    let (a, b) = (V[i], V[i + 1]);
+    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+}
+
+/// Black or white, whichever reads better on `bg` (by its relative luminance).
+fn text_on(bg: RGBColor) -> RGBColor {
+    let lin = |c: u8| {
+        let c = c as f64 / 255.0;
+        if c <= 0.04045 {
+            c / 12.92
+        } else {
+            ((c + 0.055) / 1.055).powf(2.4)
+        }
+    };
+    let l = 0.2126 * lin(bg.0) + 0.7152 * lin(bg.1) + 0.0722 * lin(bg.2);
+    // Contrast with black (l + 0.05) / 0.05 against white 1.05 / (l + 0.05).
+    if (l + 0.05) / 0.05 > 1.05 / (l + 0.05) {
+        BLACK
+    } else {
+        WHITE
+    }
+}
+
+/// A cell value as written in the heat map.
+fn cell_label(v: f64) -> String {
+    if !v.is_finite() {
+        "—".into()
+    } else if v.abs() >= 100.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.1}")
+    }
+}
+
+/// Heat map of `values[row][col]` (viridis, with a colour bar naming `value_label`) with the
+/// numbers written in the cells, written as `stem.png` and `stem.svg`.
 pub fn heatmap(
     stem: &Path,
     title: &str,
     rows: &[String],
     cols: &[String],
     values: &[Vec<f64>],
+    value_label: &str,
 ) -> PlotResult {
     png_and_svg(
         stem,
@@ -323,6 +526,7 @@ pub fn heatmap(
             rows,
             cols,
             values,
+            value_label,
         },
     )
 }
@@ -332,6 +536,7 @@ struct Heatmap<'a> {
     rows: &'a [String],
     cols: &'a [String],
     values: &'a [Vec<f64>],
+    value_label: &'a str,
 }
 
 impl Figure for Heatmap<'_> {
@@ -344,18 +549,33 @@ impl Figure for Heatmap<'_> {
             rows,
             cols,
             values,
+            value_label,
         } = *self;
         let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
         let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
             (a.min(v), b.max(v))
         });
-        let span = if hi > lo { hi - lo } else { 1.0 };
+        let (lo, hi) = if !lo.is_finite() {
+            (0.0, 1.0)
+        } else if hi - lo < 1e-9 * lo.abs().max(1.0) {
+            let d = widen(lo, hi);
+            (lo - d, hi + d)
+        } else {
+            (lo, hi)
+        };
+        let span = hi - lo;
         let (nr, nc) = (rows.len(), cols.len());
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, ("sans-serif", 22))
+        let root = root
+            .margin(10, 0, 0, 0)
+            .titled(title, ("sans-serif", 22))
+            .map_err(|e| e.to_string())?;
+        let (w, _) = root.dim_in_pixel();
+        let (main, bar) = root.split_horizontally(w as i32 - 150);
+        let longest = rows.iter().map(|r| r.chars().count()).max().unwrap_or(0);
+        let mut chart = ChartBuilder::on(&main)
             .margin(14)
             .x_label_area_size(60)
-            .y_label_area_size(250)
+            .y_label_area_size((longest as u32 * 8 + 40).clamp(80, 320))
             .build_cartesian_2d(0f64..nc as f64, 0f64..nr as f64)
             .map_err(|e| e.to_string())?;
         let (rl, cl) = (rows.to_vec(), cols.to_vec());
@@ -389,13 +609,8 @@ impl Figure for Heatmap<'_> {
         for (r, row) in values.iter().enumerate() {
             for (c, &v) in row.iter().enumerate() {
                 let y = (nr - 1 - r) as f64;
-                let t = if v.is_finite() { (v - lo) / span } else { 0.0 };
                 let color = if v.is_finite() {
-                    RGBColor(
-                        (255.0 * t) as u8,
-                        (90.0 + 100.0 * (1.0 - t)) as u8,
-                        (255.0 * (1.0 - t)) as u8,
-                    )
+                    viridis((v - lo) / span)
                 } else {
                     RGBColor(200, 200, 200)
                 };
@@ -405,20 +620,48 @@ impl Figure for Heatmap<'_> {
                         color.filled(),
                     )))
                     .map_err(|e| e.to_string())?;
-                let label = if v.is_finite() {
-                    format!("{v:.0}")
-                } else {
-                    "—".into()
-                };
+                let fg = text_on(color);
+                let style = TextStyle::from(("sans-serif", 16).into_font())
+                    .color(&fg)
+                    .pos(Pos::new(HPos::Center, VPos::Center));
                 chart
                     .draw_series(std::iter::once(Text::new(
-                        label,
-                        (c as f64 + 0.35, y + 0.55),
-                        ("sans-serif", 15).into_font().color(&WHITE),
+                        cell_label(v),
+                        (c as f64 + 0.5, y + 0.5),
+                        style,
                     )))
                     .map_err(|e| e.to_string())?;
             }
         }
+        // The colour bar: the map from low (bottom) to high (top), its values on the right.
+        let mut cb = ChartBuilder::on(&bar)
+            .margin_top(14)
+            .margin_bottom(74)
+            .margin_right(8)
+            .margin_left(10)
+            .y_label_area_size(0)
+            .right_y_label_area_size(95)
+            .build_cartesian_2d(0f64..1f64, lo..hi)
+            .map_err(|e| e.to_string())?;
+        cb.configure_mesh()
+            .disable_mesh()
+            .disable_x_axis()
+            .y_desc(value_label)
+            .y_label_formatter(&|v| tick(*v, tick_decimals(span)))
+            .label_style(("sans-serif", 13))
+            .axis_desc_style(("sans-serif", 15))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        let steps = 100;
+        cb.draw_series((0..steps).map(|i| {
+            let a = lo + span * i as f64 / steps as f64;
+            let b = lo + span * (i + 1) as f64 / steps as f64;
+            Rectangle::new(
+                [(0.0, a), (1.0, b)],
+                viridis((i as f64 + 0.5) / steps as f64).filled(),
+            )
+        }))
+        .map_err(|e| e.to_string())?;
         Ok(())
     }
 }
@@ -435,7 +678,7 @@ mod tests {
             ("b".to_string(), vec![(0.0, 2.0), (2.0, 0.5)]),
         ];
         lines(&dir.path().join("l"), "title", "x", "y", &s).unwrap();
-        category_lines(
+        category_points(
             &dir.path().join("c"),
             "t",
             &["s1".into(), "s2".into(), "s3".into()],
@@ -458,6 +701,16 @@ mod tests {
             &["p1".into()],
             &["m1".into(), "m2".into()],
             &[vec![1.0, f64::NAN]],
+            "return",
+        )
+        .unwrap();
+        // One point: a range around it.
+        lines(
+            &dir.path().join("one"),
+            "t",
+            "x",
+            "y",
+            &[("a".into(), vec![(400.0, 3.37)])],
         )
         .unwrap();
         for f in [
@@ -468,5 +721,34 @@ mod tests {
                 "{f}"
             );
         }
+    }
+
+    #[test]
+    fn ranges_ticks_and_colours() {
+        // A single point gets a symmetric range with distinct ticks.
+        let one = vec![("a".to_string(), vec![(400.0, 3.37)])];
+        let ((x0, x1), (y0, y1)) = bounds(&one);
+        assert!((x0 - 360.0).abs() < 1e-9 && (x1 - 440.0).abs() < 1e-9);
+        assert!((y0 - 3.033).abs() < 1e-9 && (y1 - 3.707).abs() < 1e-9);
+        let zero = vec![("a".to_string(), vec![(0.0, 0.0)])];
+        assert_eq!(bounds(&zero), ((-1.0, 1.0), (-1.0, 1.0)));
+        assert!(integer_x(&one));
+        assert!(!integer_x(&[("a".into(), vec![(0.5, 1.0)])]));
+        assert_eq!(tick(1500.0, 0), "1500");
+        assert_eq!(tick(1500.0, 2), "1500");
+        assert_eq!(tick(3.3695, 4), "3.3695");
+        assert_eq!(tick(-0.25, 3), "-0.25");
+        assert_eq!(tick(-0.0001, 2), "0");
+        // Ticks over a tiny range still differ.
+        assert_eq!(tick_decimals(0.00003), 6);
+        assert_eq!(tick_decimals(160.0), 0);
+        assert_eq!(tick_decimals(0.0045), 4);
+        assert_eq!(viridis(0.0), RGBColor(68, 1, 84));
+        assert_eq!(viridis(1.0), RGBColor(253, 231, 37));
+        // Dark end: white text; bright end: black text.
+        assert_eq!(text_on(viridis(0.0)), WHITE);
+        assert_eq!(text_on(viridis(1.0)), BLACK);
+        assert_eq!(cell_label(43.27), "43.3");
+        assert_eq!(cell_label(-660.2), "-660");
     }
 }

@@ -15,9 +15,9 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 
 use super::plot;
+use super::report::d4rl_cell;
 use crate::dynamics::load_model;
-use crate::env::half_cheetah::d4rl_score;
-use crate::io::table::{Table, num, pm};
+use crate::io::table::{Cell, Col, TypedTable};
 use crate::io::write_text;
 use crate::policy::evaluate::evaluate;
 use crate::policy::snapshot::PolicySnapshot;
@@ -108,15 +108,6 @@ pub fn model_returns(
 
 // ---- `eval policies`: real, own-model and cross-model returns as tables and a heatmap.
 
-/// A return with its D4RL-normalised score.
-fn with_score(r: f64) -> String {
-    if r.is_finite() {
-        format!("{r:.1} ({:.1})", d4rl_score(r))
-    } else {
-        "—".into()
-    }
-}
-
 /// The model a train-policy run was trained on (from its inputs.json).
 fn own_model(policy_run: &Path) -> Option<PathBuf> {
     PolicyInputs::read(policy_run).ok().map(|i| i.model)
@@ -142,14 +133,19 @@ pub fn eval_policies(
         .collect::<anyhow::Result<_>>()?;
     let info = RunInfo::begin_output(out, "eval-policies")
         .with_context(|| format!("creating {}", out.display()))?;
-    let mut table = Table::new(&[
-        "policy",
-        "real return",
-        "D4RL score",
-        "own model, learned reward (D4RL)",
-        "own model, true reward (D4RL)",
-        "own model − real",
-        "model episodes ended (state beyond ±100)",
+    let mut table = TypedTable::new(vec![
+        Col::new("policy", "policy"),
+        Col::mean_std("real return (mean ± std)", "real_return"),
+        Col::new("D4RL score", "real_d4rl_score"),
+        Col::new("own model, learned reward", "own_model_learned_return"),
+        Col::new("(D4RL)", "own_model_learned_d4rl_score"),
+        Col::new("own model, true reward", "own_model_true_return"),
+        Col::new("(D4RL)", "own_model_true_d4rl_score"),
+        Col::new("own model − real", "own_model_minus_real"),
+        Col {
+            title: "model episodes ended (state beyond ±100)".into(),
+            csv: vec!["model_episodes_ended".into(), "episodes".into()],
+        },
     ]);
     let mut matrix: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
@@ -163,10 +159,10 @@ pub fn eval_policies(
                 "skipping {}: no policy.h5 (run status: {status})",
                 p.display()
             );
-            let mut row = vec![run_name(p)];
+            let mut row = vec![Cell::Text(run_name(p))];
             row.extend(std::iter::repeat_n(
-                format!("— ({status})"),
-                table.headers.len() - 1,
+                Cell::Missing(status),
+                table.columns.len() - 1,
             ));
             table.push(row);
             continue;
@@ -182,18 +178,38 @@ pub fn eval_policies(
                 (
                     r.learned.mean,
                     r.truth.mean,
-                    format!("{}/{episodes}", r.ended),
+                    Cell::Count {
+                        done: r.ended,
+                        of: episodes,
+                    },
                 )
             }
-            None => (f64::NAN, f64::NAN, "—".into()),
+            None => (f64::NAN, f64::NAN, Cell::missing()),
         };
+        let ret = |x: f64| {
+            if x.is_finite() {
+                Cell::Fixed(x, 1)
+            } else {
+                Cell::missing()
+            }
+        };
+        let real_score = d4rl_cell(&mut table, real.mean, steps);
+        let learned_score = d4rl_cell(&mut table, own_l, steps);
+        let true_score = d4rl_cell(&mut table, own_t, steps);
         table.push(vec![
-            name.clone(),
-            pm(real.mean, real.std),
-            format!("{:.1}", d4rl_score(real.mean)),
-            with_score(own_l),
-            with_score(own_t),
-            num(own_l - real.mean),
+            Cell::Text(name.clone()),
+            Cell::MeanStd {
+                mean: real.mean,
+                std: real.std,
+                n: episodes,
+                decimals: Some(1),
+            },
+            real_score,
+            ret(own_l),
+            learned_score,
+            ret(own_t),
+            true_score,
+            Cell::num_or_missing(own_l - real.mean),
             ended,
         ]);
         matrix.push(
@@ -212,21 +228,25 @@ pub fn eval_policies(
     write_text(&out.join("policies.md"), &table.to_markdown())?;
     if !cross.is_empty() {
         let cols: Vec<String> = cross.iter().map(|c| c.0.clone()).collect();
-        let mut hdr = vec!["policy"];
-        hdr.extend(cols.iter().map(|s| s.as_str()));
-        let mut t = Table::new(&hdr);
+        // Model run names are the column headers (they name the models, not quantities).
+        let mut hdr = vec![Col::new("policy", "policy")];
+        hdr.extend(cols.iter().map(|s| Col::new(s, s)));
+        let mut t = TypedTable::new(hdr);
         for (n, row) in names.iter().zip(&matrix) {
-            let mut r = vec![n.clone()];
-            r.extend(row.iter().map(|v| v.to_string()));
+            let mut r = vec![Cell::Text(n.clone())];
+            r.extend(row.iter().map(|&v| Cell::num_or_missing(v)));
             t.push(r);
         }
         t.write_csv(&out.join("cross_model.csv"))?;
         plot::heatmap(
             &out.join("cross_model"),
-            "Return of each policy in each learned model",
+            &format!(
+                "Return of each policy in each learned model ({episodes} episodes of {steps} steps)"
+            ),
             &names,
             &cols,
             &matrix,
+            "return in the model (learned reward)",
         )
         .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
     }

@@ -9,7 +9,7 @@ use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
 use crate::dynamics::ModelConfig;
 use crate::env::half_cheetah::d4rl_score;
-use crate::io::table::{Table, mean_std, num, pm};
+use crate::io::table::{Cell, Col, TypedTable, mean_std};
 use crate::policy::mopo::PolicyConfig;
 use crate::policy::online::DemoConfig;
 use crate::policy::snapshot::PolicySnapshot;
@@ -124,6 +124,8 @@ pub struct PolicyRun {
     pub beta: f64,
     pub objective: String,
     pub seed: u64,
+    /// Steps of its evaluation episodes (`mopo.max_episode_steps`).
+    pub episode_steps: usize,
     pub final_return: f64,
     pub metrics: Vec<BTreeMap<String, String>>,
 }
@@ -173,6 +175,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
                 .map(|m| format!("{:?}", m.rex.objective).to_lowercase())
                 .unwrap_or_default(),
             seed: cfg.mopo.seed,
+            episode_steps: cfg.mopo.max_episode_steps,
             final_return,
             metrics,
         });
@@ -182,7 +185,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
 
 pub struct Report {
     pub markdown: String,
-    pub tables: BTreeMap<String, Table>,
+    pub tables: BTreeMap<String, TypedTable>,
 }
 
 fn plot_err(name: &str) -> impl Fn(Box<dyn std::error::Error + Send + Sync>) -> ReportError + '_ {
@@ -232,22 +235,71 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     Ok(rep)
 }
 
-/// Demonstrator snapshots' returns by flavour and step, and their learning curves.
+/// D4RL's normalised score is defined for 1000-step episodes (its reference returns are).
+const D4RL_EPISODE_STEPS: usize = crate::env::half_cheetah::MAX_EPISODE_STEPS;
+const SHORT_EPISODES_MARK: &str = "†";
+
+/// The D4RL score of mean return `m` over `steps`-step episodes, marked (and the table given a
+/// footnote) when the episodes are not 1000 steps long.
+pub fn d4rl_cell(t: &mut TypedTable, m: f64, steps: usize) -> Cell {
+    if !m.is_finite() {
+        return Cell::missing();
+    }
+    let c = Cell::Fixed(d4rl_score(m), 1);
+    if steps == D4RL_EPISODE_STEPS {
+        return c;
+    }
+    t.note(format!(
+        "{SHORT_EPISODES_MARK} computed on episodes of {steps} steps, not 1000: D4RL scores are \
+         defined for 1000-step episodes (their reference returns are), so these are not \
+         comparable with published ones."
+    ));
+    Cell::Marked(Box::new(c), SHORT_EPISODES_MARK.into())
+}
+
+/// A demonstrator's name from its run directory (`demo-NAME-sSEED` as the pipeline names it).
+fn demo_name(dir: &Path, seed: u64) -> String {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let short = name.strip_prefix("demo-").unwrap_or(&name);
+    let short = short.strip_suffix(&format!("-s{seed}")).unwrap_or(short);
+    if short.is_empty() {
+        name
+    } else {
+        short.to_string()
+    }
+}
+
+/// Number of distinct values.
+fn distinct<T: Ord + Clone>(xs: impl IntoIterator<Item = T>) -> usize {
+    xs.into_iter()
+        .collect::<std::collections::BTreeSet<T>>()
+        .len()
+}
+
+/// Demonstrator snapshots' returns by demonstrator, flavour and step, and their learning
+/// curves.
 fn demonstrators(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), ReportError> {
     let md = &mut rep.markdown;
     let tables = &mut rep.tables;
-    let mut demo: BTreeMap<(String, u64), Vec<f64>> = BTreeMap::new();
+    // (demonstrator, flavour, step) → (seed, return, episode steps) per run.
+    type Key = (String, String, u64);
+    let mut demo: BTreeMap<Key, Vec<(u64, f64, usize)>> = BTreeMap::new();
     let mut curves = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "train-demo") {
         let Ok(cfg) = read_toml::<DemoConfig>(&r.dir) else {
             continue;
         };
+        let (flavour, seed) = (cfg.train.flavour.name().to_string(), cfg.train.seed);
+        let name = demo_name(&r.dir, seed);
         if let Ok(rd) = std::fs::read_dir(r.dir.join("snapshots")) {
             for e in rd.filter_map(|e| e.ok()) {
                 if let Ok(s) = PolicySnapshot::load(&e.path()) {
-                    demo.entry((cfg.train.flavour.name().to_string(), s.meta.training_steps))
+                    demo.entry((name.clone(), flavour.clone(), s.meta.training_steps))
                         .or_default()
-                        .push(s.meta.eval_return_mean);
+                        .push((seed, s.meta.eval_return_mean, cfg.train.max_episode_steps));
                 }
             }
         }
@@ -257,38 +309,45 @@ fn demonstrators(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), 
             .filter(|row| row.get("eval_return_mean").is_some_and(|v| !v.is_empty()))
             .map(|row| (f(row, "step"), f(row, "eval_return_mean")))
             .collect();
-        curves.push((
-            format!("{} s{}", cfg.train.flavour.name(), cfg.train.seed),
-            pts,
-        ));
+        curves.push((format!("{name} ({flavour}, seed {seed})"), pts));
     }
-    let mut t = Table::new(&[
-        "flavour",
-        "snapshot step",
-        "eval return (mean ± std over seeds)",
-        "D4RL score",
-        "seeds",
+    let mut t = TypedTable::new(vec![
+        Col::new("demonstrator", "demonstrator"),
+        Col::new("flavour", "flavour"),
+        Col::new("snapshot step", "snapshot_step"),
+        Col::mean_std("eval return (mean ± std over runs)", "eval_return"),
+        Col::new("D4RL score", "d4rl_score"),
+        Col::new("episode steps", "episode_steps"),
+        Col::new("seeds", "seeds"),
+        Col::new("runs", "runs"),
     ]);
-    for ((fl, step), v) in &demo {
-        let (m, s) = mean_std(v);
+    for ((name, fl, step), v) in &demo {
+        let rets: Vec<f64> = v.iter().map(|x| x.1).collect();
+        let (m, _) = mean_std(&rets);
+        // Runs of one demonstrator share their config, so one episode length.
+        let steps = v.iter().map(|x| x.2).max().unwrap_or(D4RL_EPISODE_STEPS);
+        let score = d4rl_cell(&mut t, m, steps);
         t.push(vec![
-            fl.clone(),
-            step.to_string(),
-            pm(m, s),
-            format!("{:.1}", d4rl_score(m)),
-            v.len().to_string(),
+            name.as_str().into(),
+            fl.as_str().into(),
+            Cell::Int(*step as i64),
+            Cell::mean_std(&rets, Some(1)),
+            score,
+            Cell::Int(steps as i64),
+            Cell::Int(distinct(v.iter().map(|x| x.0)) as i64),
+            Cell::Int(v.len() as i64),
         ]);
     }
     md.push_str(
-        "## Demonstrators\n\nDeterministic evaluation return of each snapshot (mean over its evaluation episodes), mean ± std over seeds.\n\n",
+        "## Demonstrators\n\nDeterministic evaluation return of each snapshot (mean over its evaluation episodes), mean ± std over runs; seeds counts the distinct seeds among them.\n\n",
     );
     md.push_str(&t.to_markdown());
     if !curves.is_empty() {
         plot::lines(
             &out.join("plots/demo_learning_curves"),
-            "Demonstrator training (SAC, deterministic eval)",
+            "Demonstrator training (SAC, deterministic evaluation)",
             "env steps",
-            "eval return",
+            "return (mean over evaluation episodes)",
             &curves,
         )
         .map_err(plot_err("demo"))?;
@@ -311,6 +370,7 @@ struct ModelIndex {
 /// One model run as the training table sees it.
 struct ModelRow {
     status: RunStatus,
+    seed: u64,
     epochs: f64,
     elite_mse: f64,
     /// Members whose final weights come from phase 1.
@@ -352,16 +412,17 @@ fn model_training(
 ) -> Result<ModelIndex, ReportError> {
     let md = &mut rep.markdown;
     let tables = &mut rep.tables;
-    let mut t = Table::new(&[
-        "data",
-        "objective",
-        "β",
-        "k",
-        "runs",
-        "epochs (ERM + REx)",
-        "elite holdout MSE",
-        "members on phase-1 weights",
-        "completed/attempted",
+    let mut t = TypedTable::new(vec![
+        Col::new("data", "data"),
+        Col::new("objective", "objective"),
+        Col::new("β", "beta"),
+        Col::new("k", "rex_epochs_multiplier"),
+        Col::new("seeds", "seeds"),
+        Col::new("runs", "runs"),
+        Col::new("epochs (ERM + REx)", "epochs_mean"),
+        Col::mean_std("elite holdout MSE", "elite_holdout_mse"),
+        Col::new("members on phase-1 weights", "phase1_members_mean"),
+        Col::completed(),
     ]);
     let mut groups: BTreeMap<(String, String, String, String), Vec<ModelRow>> = BTreeMap::new();
     let mut index = ModelIndex::default();
@@ -407,6 +468,7 @@ fn model_training(
             .or_default()
             .push(ModelRow {
                 status: r.info.status,
+                seed: cfg.train.seed,
                 epochs,
                 elite_mse: mse,
                 phase1_members,
@@ -420,30 +482,37 @@ fn model_training(
             .filter(|x| x.status == RunStatus::Completed)
             .collect();
         let (em, _) = mean_std(&done.iter().map(|x| x.epochs).collect::<Vec<_>>());
-        let (mm, ms) = mean_std(&done.iter().map(|x| x.elite_mse).collect::<Vec<_>>());
+        let mses: Vec<f64> = done.iter().map(|x| x.elite_mse).collect();
         let (p1, _) = mean_std(&done.iter().map(|x| x.phase1_members).collect::<Vec<_>>());
-        t.push(vec![
-            data.clone(),
-            obj.clone(),
-            beta.clone(),
-            k.clone(),
-            v.len().to_string(),
-            format!("{em:.1}"),
-            format!("{} ± {}", num(mm), num(ms)),
-            if p1.is_finite() {
-                format!("{p1:.1}")
+        let opt = |x: f64| {
+            if x.is_finite() {
+                Cell::Fixed(x, 1)
             } else {
-                "—".into()
+                Cell::missing()
+            }
+        };
+        t.push(vec![
+            data.as_str().into(),
+            obj.as_str().into(),
+            beta.as_str().into(),
+            k.as_str().into(),
+            Cell::Int(distinct(v.iter().map(|x| x.seed)) as i64),
+            Cell::Int(v.len() as i64),
+            opt(em),
+            Cell::mean_std(&mses, None),
+            opt(p1),
+            Cell::Count {
+                done: done.len(),
+                of: v.len(),
             },
-            format!("{}/{}", done.len(), v.len()),
         ]);
         let label = format!("{data} {obj} β={beta} k={k}");
         terms.push((
-            format!("{label}: Σ_e R_e"),
+            format!("{label}: sum of risks Σ_e R_e"),
             epoch_curve(&done, "sum_risks", false),
         ));
         terms.push((
-            format!("{label}: Var_e R_e"),
+            format!("{label}: variance of risks Var_e R_e"),
             epoch_curve(&done, "var_risks", false),
         ));
         holdout.push((label, epoch_curve(&done, "holdout_mse_", true)));
@@ -456,7 +525,7 @@ fn model_training(
             &out.join("plots/model_loss_terms"),
             "Model training: risk terms per epoch (mean over members and seeds)",
             "epoch (phase 1, then phase 2)",
-            "per-member risk term",
+            "risk term (sum: MSE; variance: MSE²)",
             &terms,
         )
         .map_err(plot_err("model_loss_terms"))?;
@@ -499,15 +568,19 @@ fn model_accuracy(
         }
     }
     if !scores.is_empty() {
-        let mut hdr = vec!["model", "objective", "β"];
-        hdr.extend(ModelSummary::HEADERS);
-        let mut t = Table::new(&hdr);
+        let mut cols = vec![
+            Col::new("model", "model"),
+            Col::new("objective", "objective"),
+            Col::new("β", "beta"),
+        ];
+        cols.extend(ModelSummary::columns());
+        let mut t = TypedTable::new(cols);
         let mut summaries = summarize(&scores);
         summaries.sort_by(|a, b| a.model.cmp(&b.model));
         for m in summaries {
             let (obj, beta) = index.beta.get(&m.model).cloned().unwrap_or_default();
-            let mut row = vec![m.model.clone(), obj, beta.to_string()];
-            row.extend(m.cells());
+            let mut row = vec![m.model.as_str().into(), obj.into(), beta.to_string().into()];
+            row.extend(m.typed_cells());
             t.push(row);
         }
         let mut sets: Vec<String> = scores.iter().map(|s| s.set.clone()).collect();
@@ -539,15 +612,15 @@ fn model_accuracy(
                 )
             })
             .collect();
-        plot::category_lines(
-            &out.join("plots/risk_plane"),
-            "Log-likelihood per evaluation set, by β (mean over seeds)",
+        plot::category_points(
+            &out.join("plots/loglik_per_set"),
+            "Log-likelihood per evaluation set (mean over seeds)",
             &sets,
-            "log-likelihood",
+            "log-likelihood per row (nats)",
             &series,
         )
-        .map_err(plot_err("risk_plane"))?;
-        md.push_str("\n![risk plane](plots/risk_plane.png)\n");
+        .map_err(plot_err("loglik_per_set"))?;
+        md.push_str("\n![log-likelihood per evaluation set](plots/loglik_per_set.png)\n");
     }
 
     Ok(())
@@ -572,25 +645,28 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             .or_default()
             .push(p);
     }
-    let mut t = Table::new(&[
-        "dataset",
-        "λ",
-        "h",
-        "β",
-        "final return (mean ± std)",
-        "D4RL score",
-        "completed/attempted",
-        "Q blow-ups",
+    let mut t = TypedTable::new(vec![
+        Col::new("dataset", "dataset"),
+        Col::new("λ", "lambda"),
+        Col::new("h", "horizon"),
+        Col::new("β", "beta"),
+        Col::mean_std("final return (mean ± std)", "final_return"),
+        Col::new("D4RL score", "d4rl_score"),
+        Col::new("episode steps", "episode_steps"),
+        Col::new("seeds", "seeds"),
+        Col::completed(),
+        Col::new("Q blow-ups", "q_blowups"),
     ]);
-    let mut t_ood = Table::new(&[
-        "dataset",
-        "rollout starts",
-        "λ",
-        "h",
-        "β",
-        "final return (mean ± std)",
-        "completed/attempted",
-        "Q blow-ups",
+    let mut t_ood = TypedTable::new(vec![
+        Col::new("dataset", "dataset"),
+        Col::new("rollout starts", "rollout_starts"),
+        Col::new("λ", "lambda"),
+        Col::new("h", "horizon"),
+        Col::new("β", "beta"),
+        Col::mean_std("final return (mean ± std)", "final_return"),
+        Col::new("seeds", "seeds"),
+        Col::completed(),
+        Col::new("Q blow-ups", "q_blowups"),
     ]);
     let mut curves = Vec::new();
     let mut traces: BTreeMap<String, Vec<&PolicyRun>> = BTreeMap::new();
@@ -600,36 +676,53 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             .filter(|p| p.status == RunStatus::Completed)
             .map(|p| p.final_return)
             .collect();
-        let (m, s) = mean_std(&done);
-        let ca = format!("({}/{})", done.len(), v.len());
-        let qb = v.iter().filter(|p| p.q_blowup).count().to_string();
+        let (m, _) = mean_std(&done);
+        let ca = Cell::Count {
+            done: done.len(),
+            of: v.len(),
+        };
+        let qb = Cell::Int(v.iter().filter(|p| p.q_blowup).count() as i64);
+        let seeds = Cell::Int(distinct(v.iter().map(|p| p.seed)) as i64);
         if data == start {
+            let steps = v
+                .iter()
+                .map(|p| p.episode_steps)
+                .max()
+                .unwrap_or(D4RL_EPISODE_STEPS);
+            let score = d4rl_cell(&mut t, m, steps);
             t.push(vec![
-                data.clone(),
-                lambda.clone(),
-                h.to_string(),
-                beta.clone(),
-                pm(m, s),
-                if m.is_finite() {
-                    format!("{:.1}", d4rl_score(m))
-                } else {
-                    "—".into()
-                },
+                data.as_str().into(),
+                lambda.as_str().into(),
+                Cell::Int(*h as i64),
+                beta.as_str().into(),
+                Cell::mean_std(&done, Some(1)),
+                score,
+                Cell::Int(steps as i64),
+                seeds,
                 ca,
                 qb,
             ]);
         } else {
             t_ood.push(vec![
-                data.clone(),
-                start.clone(),
-                lambda.clone(),
-                h.to_string(),
-                beta.clone(),
-                pm(m, s),
+                data.as_str().into(),
+                start.as_str().into(),
+                lambda.as_str().into(),
+                Cell::Int(*h as i64),
+                beta.as_str().into(),
+                Cell::mean_std(&done, Some(1)),
+                seeds,
                 ca,
                 qb,
             ]);
         }
+        let label = format!(
+            "{data} λ={lambda} h={h} β={beta}{}",
+            if data == start {
+                String::new()
+            } else {
+                format!(" starts={start}")
+            }
+        );
         let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
         for p in v {
             for row in &p.metrics {
@@ -638,24 +731,17 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                     .or_default()
                     .push(f(row, "eval_return_mean"));
             }
-            traces.entry(format!("β = {beta}")).or_default().push(p);
+            traces.entry(label.clone()).or_default().push(p);
         }
         curves.push((
-            format!(
-                "{data} λ={lambda} h={h} β={beta}{}",
-                if data == start {
-                    String::new()
-                } else {
-                    format!(" starts={start}")
-                }
-            ),
+            label,
             by_step
                 .into_iter()
                 .map(|(k, v)| (k as f64, mean_std(&v).0))
                 .collect::<Vec<_>>(),
         ));
     }
-    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed seeds; (completed/attempted) counts as not completed the runs whose policy can no longer act (non-finite parameters, actions or losses: the thesis's rule); a run whose Q values ran away but still acted completed and is counted under Q blow-ups.\n\n");
+    md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed runs; seeds counts the distinct seeds among the attempted runs; completed/attempted counts as not completed the runs whose policy can no longer act (non-finite parameters, actions or losses: the thesis's rule); a run whose Q values ran away but still acted completed and is counted under Q blow-ups.\n\n");
     md.push_str(&t.to_markdown());
     md.push_str("\n## Policies with out-of-distribution rollout starts\n\n");
     md.push_str(&t_ood.to_markdown());
@@ -666,22 +752,29 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             &out.join("plots/policy_learning_curves"),
             "MOPO learning curves (mean over seeds)",
             "SAC updates",
-            "eval return",
+            "return (mean over evaluation episodes)",
             &curves,
         )
         .map_err(plot_err("policy curves"))?;
         md.push_str("\n![policy learning curves](plots/policy_learning_curves.png)\n");
-        for (key, title, file) in [
-            ("q_mean", "Mean Q-value during training, by β", "trace_q"),
+        for (key, title, file, y_label) in [
+            (
+                "q_mean",
+                "Mean Q-value during training (mean over seeds)",
+                "trace_q",
+                "mean Q-value",
+            ),
             (
                 "penalty_mean",
-                "Mean MOPO penalty (unscaled) of the rollouts, by β",
+                "Mean MOPO penalty (unscaled) of the rollouts (mean over seeds)",
                 "trace_penalty",
+                "mean penalty u(s, a) (unscaled)",
             ),
             (
                 "penalised_reward_mean",
-                "Mean penalised reward of the rollouts, by β",
+                "Mean penalised reward of the rollouts (mean over seeds)",
                 "trace_penalised_reward",
+                "mean penalised reward r − λu",
             ),
         ] {
             let series: Vec<(String, Vec<(f64, f64)>)> = traces
@@ -709,7 +802,7 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                 &out.join(format!("plots/{file}")),
                 title,
                 "SAC updates",
-                key,
+                y_label,
                 &series,
             )
             .map_err(plot_err(file))?;
