@@ -4,7 +4,7 @@
 //! difference is given in units of the pooled standard deviation √((s_run² + s_thesis²)/2).
 use std::collections::BTreeMap;
 
-use crate::io::table::{Table, mean_std};
+use crate::io::table::{Cell, Col, TypedTable, mean_std};
 
 /// The transcription, embedded so a report needs no file beside the binary.
 pub const TABLES_TOML: &str = include_str!("../../assets/thesis_tables.toml");
@@ -139,16 +139,19 @@ pub fn load() -> BTreeMap<CellId, Published> {
 }
 
 /// The comparison table: one row per run cell that the thesis published.
-pub fn beside(cells: &[RunCell]) -> Table {
+pub fn beside(cells: &[RunCell]) -> TypedTable {
     let pubs = load();
-    let mut t = Table::new(&[
-        "thesis table",
-        "row",
-        "column",
-        "this run (mean ± std, n)",
-        "thesis (mean ± std)",
-        "difference / pooled std",
-        "completed (run / thesis)",
+    let mut t = TypedTable::new(vec![
+        Col::new("thesis table", "thesis_table"),
+        Col::new("row", "row"),
+        Col::new("column", "column"),
+        Col::mean_std("this run", "run"),
+        Col::new("thesis mean", "thesis_mean"),
+        Col::new("thesis std", "thesis_std"),
+        Col::new("difference / pooled std", "z_pooled"),
+        Col::completed(),
+        Col::new("thesis completed", "thesis_completed"),
+        Col::new("thesis attempted", "thesis_attempted"),
     ]);
     for c in cells {
         let mut keys: Vec<(String, String)> = c
@@ -163,12 +166,10 @@ pub fn beside(cells: &[RunCell]) -> Table {
         let finite: Vec<f64> = c.values.iter().copied().filter(|v| v.is_finite()).collect();
         let (m, s) = mean_std(&finite);
         let pooled = ((s * s + p.std.unwrap_or(0.0).powi(2)) / 2.0).sqrt();
-        let z = if finite.is_empty() {
-            String::new()
-        } else if pooled > 0.0 {
-            format!("{:+.2}", (m - p.mean) / pooled)
+        let z = if !finite.is_empty() && pooled > 0.0 {
+            Cell::Fixed((m - p.mean) / pooled, 2)
         } else {
-            "n/a (no spread)".into()
+            Cell::missing()
         };
         let row = c
             .keys
@@ -176,30 +177,25 @@ pub fn beside(cells: &[RunCell]) -> Table {
             .map(|(k, v)| format!("{k}={v}"))
             .collect::<Vec<_>>()
             .join(" ");
+        let opt = |x: Option<u64>| x.map_or(Cell::missing(), |v| Cell::Int(v as i64));
         t.push(vec![
-            c.table.to_string(),
-            row,
-            c.column.to_string(),
+            Cell::Text(c.table.to_string()),
+            Cell::Text(row),
+            Cell::Text(c.column.to_string()),
             if finite.is_empty() {
-                "no completed run".into()
+                Cell::Missing("no completed run".into())
             } else {
-                format!("{} ± {} ({})", fmt(m), fmt(s), finite.len())
+                Cell::mean_std(&finite, None)
             },
-            match p.std {
-                Some(sd) => format!("{} ± {}", fmt(p.mean), fmt(sd)),
-                None => fmt(p.mean),
-            },
+            Cell::Num(p.mean),
+            p.std.map_or(Cell::missing(), Cell::Num),
             z,
-            format!(
-                "{}/{} / {}",
-                finite.len(),
-                c.attempted,
-                match (p.completed, p.attempted) {
-                    (Some(a), Some(b)) => format!("{a}/{b}"),
-                    (None, Some(b)) => format!("?/{b}"),
-                    _ => String::new(),
-                }
-            ),
+            Cell::Count {
+                done: finite.len(),
+                of: c.attempted,
+            },
+            opt(p.completed),
+            opt(p.attempted),
         ]);
     }
     t
@@ -391,16 +387,6 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
     cells.into_values().collect()
 }
 
-fn fmt(x: f64) -> String {
-    if x == 0.0 {
-        "0".into()
-    } else if x.abs() >= 100.0 {
-        format!("{x:.0}")
-    } else {
-        format!("{x:.3}")
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -423,9 +409,10 @@ mod tests {
         };
         let t = beside(&[cell]);
         assert_eq!(t.rows.len(), 1);
-        assert_eq!(t.rows[0][4], "7186 ± 227");
+        assert_eq!(t.rows[0][4], Cell::Num(7186.0));
+        assert_eq!(t.rows[0][5], Cell::Num(227.0));
         // Run mean equals the thesis's: zero difference.
-        assert_eq!(t.rows[0][5], "+0.00");
+        assert_eq!(t.rows[0][6], Cell::Fixed(0.0, 2));
         // A cell the thesis did not publish is left out.
         let none = RunCell {
             table: "6.3",
