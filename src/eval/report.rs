@@ -526,7 +526,7 @@ fn model_training(
             &out.join("plots/model_loss_terms"),
             "Model training: risk terms per epoch (mean over members and seeds)",
             "epoch (phase 1, then phase 2)",
-            "risk term (sum: MSE; variance: MSE²)",
+            "per-member risk term (Gaussian NLL, MOPO form)",
             &terms,
         )
         .map_err(plot_err("model_loss_terms"))?;
