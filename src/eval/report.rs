@@ -87,8 +87,8 @@ fn stem(p: &str) -> String {
         .unwrap_or_else(|| p.to_string())
 }
 
-/// Rows of a CSV as maps (header → value).
-fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
+/// Rows of a CSV as maps (header → value); none for a missing file.
+pub(crate) fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
     let Ok(mut r) = csv::Reader::from_path(path) else {
         return Vec::new();
     };

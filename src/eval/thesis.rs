@@ -98,24 +98,17 @@ pub fn load() -> BTreeMap<CellId, Published> {
             .and_then(|x| x.as_str())
             .unwrap_or("")
             .to_string();
-        let keys: Vec<String> = t
-            .get("keys")
-            .and_then(|k| k.as_array())
-            .map(|a| {
-                a.iter()
-                    .filter_map(|x| x.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default();
-        let cols: Vec<String> = t
-            .get("columns")
-            .and_then(|k| k.as_array())
-            .map(|a| {
-                a.iter()
-                    .filter_map(|x| x.as_str().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default();
+        let strings = |field: &str| -> Vec<String> {
+            t.get(field)
+                .and_then(|k| k.as_array())
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|x| x.as_str().map(String::from))
+                        .collect()
+                })
+                .unwrap_or_default()
+        };
+        let (keys, cols) = (strings("keys"), strings("columns"));
         for row in t
             .get("row")
             .and_then(|r| r.as_array())
@@ -199,25 +192,6 @@ pub fn beside(cells: &[RunCell]) -> TypedTable {
         ]);
     }
     t
-}
-
-/// Rows of a CSV file as column → text maps (missing file: none).
-fn csv_rows(path: &std::path::Path) -> Vec<BTreeMap<String, String>> {
-    let Ok(mut r) = csv::Reader::from_path(path) else {
-        return Vec::new();
-    };
-    let Ok(h) = r.headers().cloned() else {
-        return Vec::new();
-    };
-    r.records()
-        .filter_map(|x| x.ok())
-        .map(|rec| {
-            h.iter()
-                .zip(rec.iter())
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect()
-        })
-        .collect()
 }
 
 fn stem(p: &str) -> String {
@@ -309,22 +283,23 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
     for r in runs {
         match r.info.kind.as_str() {
             "eval-models" => {
-                let scores: Vec<super::model_eval::SetScore> = csv_rows(&r.dir.join("scores.csv"))
-                    .into_iter()
-                    .filter_map(|row| {
-                        let f = |k: &str| row.get(k).and_then(|v| v.parse::<f64>().ok());
-                        Some(super::model_eval::SetScore {
-                            model: row.get("model")?.clone(),
-                            set: row.get("set")?.clone(),
-                            in_distribution: row.get("split")? == "ID",
-                            rows: f("rows")? as usize,
-                            mse: f("mse")?,
-                            mse_of_mean: f("mse_of_elite_mean").unwrap_or(f64::NAN),
-                            log_likelihood: f("log_likelihood")?,
-                            mean_variance: f("mean_variance").unwrap_or(f64::NAN),
+                let scores: Vec<super::model_eval::SetScore> =
+                    super::report::read_csv_maps(&r.dir.join("scores.csv"))
+                        .into_iter()
+                        .filter_map(|row| {
+                            let f = |k: &str| row.get(k).and_then(|v| v.parse::<f64>().ok());
+                            Some(super::model_eval::SetScore {
+                                model: row.get("model")?.clone(),
+                                set: row.get("set")?.clone(),
+                                in_distribution: row.get("split")? == "ID",
+                                rows: f("rows")? as usize,
+                                mse: f("mse")?,
+                                mse_of_mean: f("mse_of_elite_mean").unwrap_or(f64::NAN),
+                                log_likelihood: f("log_likelihood")?,
+                                mean_variance: f("mean_variance").unwrap_or(f64::NAN),
+                            })
                         })
-                    })
-                    .collect();
+                        .collect();
                 for m in super::model_eval::summarize(&scores) {
                     let Some((data, beta)) = models.get(&m.model) else {
                         continue;
@@ -362,7 +337,7 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                 let start = stem(&inputs.start_data.to_string_lossy());
                 let ret = (r.info.status == RunStatus::Completed)
                     .then(|| {
-                        csv_rows(&r.dir.join(METRICS_CSV))
+                        super::report::read_csv_maps(&r.dir.join(METRICS_CSV))
                             .last()
                             .and_then(|m| m.get("eval_return_mean")?.parse::<f64>().ok())
                     })
