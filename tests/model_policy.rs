@@ -220,6 +220,14 @@ fn exploding_q_is_recorded_and_the_run_completes() {
     assert!(out.join("policy.h5").exists());
     let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
     assert!(metrics.lines().next().unwrap().contains("q_blowup"));
+    // The final policy carries the last epoch's evaluation.
+    let last = mopo_rex::policy::snapshot::last_eval(&out.join("metrics.csv")).unwrap();
+    let meta = mopo_rex::policy::snapshot::PolicySnapshot::load(&out)
+        .unwrap()
+        .meta;
+    assert_eq!((meta.eval_return_mean, meta.eval_return_std), last);
+    assert_ne!(last.0, 0.0);
+    assert!(out.join("policy.safetensors").exists());
 }
 
 #[test]

@@ -9,3 +9,4 @@ mod pipeline;
 mod report;
 mod train_demo;
 mod validate;
+mod weights;

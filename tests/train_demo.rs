@@ -91,6 +91,14 @@ fn resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     );
     assert_eq!(metrics(&a), metrics(&b));
     assert_eq!(metrics(&a).len(), 6);
+    // The final policy carries its last evaluation (step 1500), also after a resume.
+    let last = mopo_rex::policy::snapshot::last_eval(&a.join("metrics.csv")).unwrap();
+    for d in [&a, &b] {
+        let m = PolicySnapshot::load(d).unwrap().meta;
+        assert_eq!((m.eval_return_mean, m.eval_return_std), last);
+        assert!(d.join("policy.safetensors").exists());
+    }
+    assert_ne!(last.0, 0.0);
     let info = RunInfo::read(&b).unwrap();
     assert_eq!((info.status.as_str(), info.step), ("completed", 1500));
     // A second start into the same directory is refused rather than overwriting it.

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::normalizer::Normalizer;
 use crate::config::{self, ConfigError, Validate, at_least, check, finite, in_range, non_negative};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
+use crate::io::tensors::NamedTensors;
 use crate::nn::{Activation, Cache, EnsembleMlp, softplus};
 use crate::rng::Rng;
 
@@ -362,13 +363,87 @@ impl GaussianEnsemble {
         g.min_logvar.resize(self.out_dim(), 0.0);
     }
 
+    /// The ensemble by name and shape, with the architecture in the metadata:
+    /// `ensemble.layers.{l}.weight` `[members, in, out]` (h = x @ W[e] + b[e], as MOPO's TF
+    /// ensemble), `ensemble.layers.{l}.bias` `[members, out]`, `max_logvar`, `min_logvar`
+    /// `[obs + 1]`, `normalizer.mean`, `normalizer.std` `[obs + act]`, `elites` (int64).
+    pub fn named_tensors(&self, config_json: &serde_json::Value) -> NamedTensors {
+        let net = &self.net;
+        let mut t = NamedTensors::new();
+        for l in 0..net.n_layers() {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            t.f32(
+                &format!("ensemble.layers.{l}.weight"),
+                &[net.members, din, dout],
+                &net.params[net.weight_range(l)],
+            );
+            t.f32(
+                &format!("ensemble.layers.{l}.bias"),
+                &[net.members, dout],
+                &net.params[net.bias_range(l)],
+            );
+        }
+        let (d_in, d_out) = (self.in_dim(), self.out_dim());
+        let elites: Vec<i64> = self.elites.iter().map(|&e| e as i64).collect();
+        t.f32("max_logvar", &[d_out], &self.max_logvar)
+            .f32("min_logvar", &[d_out], &self.min_logvar)
+            .f32("normalizer.mean", &[d_in], &self.norm.mean)
+            .f32("normalizer.std", &[d_in], &self.norm.std)
+            .i64("elites", &[elites.len()], &elites);
+        t.meta("format", "mopo-rex ensemble 1")
+            .meta("network", "gaussian ensemble")
+            .meta_json("members", &net.members)
+            .meta_json("elites", &self.elites)
+            .meta_json("sizes", &net.sizes)
+            .meta_json("obs_dim", &self.obs_dim)
+            .meta_json("act_dim", &self.act_dim)
+            .meta(
+                "activation",
+                "swish: x * sigmoid(x), after every layer but the last",
+            )
+            .meta(
+                "weight_layout",
+                "ensemble.layers.{l}.weight is [members, in, out], .bias [members, out]: \
+                 h = x @ W[e] + b[e] for member e",
+            )
+            .meta(
+                "input",
+                "x = (concat(obs, act) - normalizer.mean) / normalizer.std, the same x for \
+                 every member",
+            )
+            .meta(
+                "target",
+                "delta_obs ++ reward (obs_dim + 1 values): next_obs = obs + t[..., :obs_dim], \
+                 reward = t[..., obs_dim]",
+            )
+            .meta(
+                "output",
+                "y = net(x), [members, B, 2 * d] with d = obs_dim + 1: mean = y[..., :d], \
+                 raw = y[..., d:]",
+            )
+            .meta(
+                "logvar",
+                "logvar = min_logvar + softplus((max_logvar - softplus(max_logvar - raw)) - \
+                 min_logvar)",
+            )
+            .meta_json("domain_names", &self.domain_names)
+            .meta_json("holdout_mse", &self.holdout_mse)
+            .meta_json("ensemble_config", &self.cfg)
+            .meta_json("config", config_json);
+        t
+    }
+
+    /// Writes the HDF5 file at `path` and the named tensors beside it (`model.safetensors`).
     pub fn save(
         &self,
         path: &std::path::Path,
         config_json: &serde_json::Value,
     ) -> Result<(), StoreError> {
-        StoreWriter::new()
-            .f32("net/params", &self.net.params)
+        let tensors = self.named_tensors(config_json);
+        tensors.write(&crate::io::tensors::beside(path))?;
+        let mut w = StoreWriter::new();
+        tensors.add_to_store(&mut w, "tensors");
+        w.f32("net/params", &self.net.params)
             .f32("max_logvar", &self.max_logvar)
             .f32("min_logvar", &self.min_logvar)
             .f32("normalizer/mean", &self.norm.mean)

@@ -5,6 +5,7 @@ pub mod csv_log;
 pub mod h5;
 pub mod store;
 pub mod table;
+pub mod tensors;
 
 pub use atomic::{write_bytes, write_text};
 pub use csv_log::CsvLog;

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use hdf5::types::{TypeDescriptor, VarLenUnicode};
-use ndarray::ArrayView1;
+use ndarray::{ArrayView1, ArrayViewD, IxDyn};
 
 use crate::io::atomic::write_atomically;
 
@@ -32,7 +32,9 @@ impl From<std::io::Error> for StoreError {
 /// Collects arrays in memory, then writes them in one atomic step.
 #[derive(Default)]
 pub struct StoreWriter {
-    f32s: Vec<(String, Vec<f32>)>,
+    /// Name, shape (empty: 1-D) and values.
+    f32s: Vec<(String, Vec<usize>, Vec<f32>)>,
+    u64s: Vec<(String, u64)>,
     u8s: Vec<(String, Vec<u8>)>,
     u32s: Vec<(String, Vec<u32>)>,
     strs: Vec<(String, String)>,
@@ -43,7 +45,24 @@ impl StoreWriter {
         StoreWriter::default()
     }
     pub fn f32(&mut self, key: &str, data: &[f32]) -> &mut Self {
-        self.f32s.push((key.to_string(), data.to_vec()));
+        self.f32s.push((key.to_string(), Vec::new(), data.to_vec()));
+        self
+    }
+    /// A float array with a shape (row-major); readers see its values flat.
+    pub fn f32_shaped(&mut self, key: &str, shape: &[usize], data: &[f32]) -> &mut Self {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            data.len(),
+            "{key}: shape {shape:?} does not hold {} values",
+            data.len()
+        );
+        self.f32s
+            .push((key.to_string(), shape.to_vec(), data.to_vec()));
+        self
+    }
+    /// A scalar count (an optimiser's step, …).
+    pub fn u64(&mut self, key: &str, value: u64) -> &mut Self {
+        self.u64s.push((key.to_string(), value));
         self
     }
     pub fn bools(&mut self, key: &str, data: &[bool]) -> &mut Self {
@@ -98,12 +117,22 @@ impl StoreWriter {
             Ok(g)
         };
         let leaf = |key: &str| key.rsplit('/').next().unwrap().to_string();
-        for (k, v) in &self.f32s {
-            group_of(k)?
-                .new_dataset_builder()
-                .with_data(ArrayView1::from(v))
+        for (k, shape, v) in &self.f32s {
+            let b = group_of(k)?.new_dataset_builder();
+            if shape.is_empty() {
+                b.with_data(ArrayView1::from(v)).create(leaf(k).as_str())
+            } else {
+                let a = ArrayViewD::from_shape(IxDyn(shape), v).expect("shape checked when added");
+                b.with_data(a).create(leaf(k).as_str())
+            }
+            .map_err(|e| err(k, e))?;
+        }
+        for (k, v) in &self.u64s {
+            let d = group_of(k)?
+                .new_dataset::<u64>()
                 .create(leaf(k).as_str())
                 .map_err(|e| err(k, e))?;
+            d.write_scalar(v).map_err(|e| err(k, e))?;
         }
         for (k, v) in &self.u32s {
             group_of(k)?
@@ -274,6 +303,19 @@ impl StoreReader {
         Ok(v)
     }
 
+    /// A scalar count written by [`StoreWriter::u64`].
+    pub fn u64(&self, key: &str) -> Result<u64, StoreError> {
+        let (d, n) = self.dataset(key, Class::Number)?;
+        if n != 1 {
+            return Err(self.err(key, format!("has {n} values, expected one")));
+        }
+        d.read_raw::<u64>()
+            .map_err(|e| self.err(key, e.to_string()))?
+            .first()
+            .copied()
+            .ok_or_else(|| self.err(key, "empty"))
+    }
+
     pub fn bools(&self, key: &str, len: usize) -> Result<Vec<bool>, StoreError> {
         let v = self
             .dataset(key, Class::Number)?
@@ -322,6 +364,8 @@ mod tests {
         StoreWriter::new()
             .f32("actor/params", &[1.0, 2.5, -3.0])
             .bools("replay/done", &[true, false])
+            .f32_shaped("tensors/w", &[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+            .u64("opt/step", 1 << 40)
             .json("rng", &crate::rng::Rng::new(3))
             .text("note", "hello")
             .write(&p)
@@ -332,6 +376,9 @@ mod tests {
             vec![1.0, 2.5, -3.0]
         );
         assert_eq!(r.bools("replay/done", 2).unwrap(), vec![true, false]);
+        assert_eq!(r.f32("tensors/w", Some(6)).unwrap()[4], 5.0);
+        assert_eq!(r.file.dataset("tensors/w").unwrap().shape(), vec![2, 3]);
+        assert_eq!(r.u64("opt/step").unwrap(), 1 << 40);
         assert_eq!(
             r.json::<crate::rng::Rng>("rng").unwrap(),
             crate::rng::Rng::new(3)

@@ -5,6 +5,9 @@
 //!
 //! All parameters live in one flat vector (layer by layer: W then b), so optimisers, Polyak
 //! averaging, checkpoints and weight decay all work on slices. Gradients use the same layout.
+//! Within a layer, W is `[E, in, out]` row-major (member e's `in × out` block, then e + 1's)
+//! and b is `[E, out]`; a member computes y = x·W + b, so PyTorch's `nn.Linear.weight` is the
+//! transpose of one block. The safetensors files beside each weight file hold them by name.
 use serde::{Deserialize, Serialize};
 
 use super::gemm::matmul;
@@ -103,6 +106,14 @@ impl EnsembleMlp {
     pub fn bias_range(&self, l: usize) -> std::ops::Range<usize> {
         let b = self.offsets[l].1;
         b..b + self.members * self.sizes[l + 1]
+    }
+    /// Member e's weights of layer l, `[in, out]` row-major (y = x·W + b).
+    pub fn member_weights(&self, l: usize, e: usize) -> &[f32] {
+        &self.params[self.w_member(l, e)]
+    }
+    /// Member e's biases of layer l, `[out]`.
+    pub fn member_biases(&self, l: usize, e: usize) -> &[f32] {
+        &self.params[self.b_member(l, e)]
     }
     /// Range of member e's weights of layer l.
     fn w_member(&self, l: usize, e: usize) -> std::ops::Range<usize> {

@@ -6,6 +6,7 @@
 //! bijector). The backward pass is written out by hand (reparameterised: ε is held fixed).
 use serde::{Deserialize, Serialize};
 
+use crate::io::tensors::{NamedTensors, transposed};
 use crate::nn::{Activation, Cache, EnsembleMlp};
 use crate::rng::Rng;
 
@@ -133,6 +134,53 @@ impl Actor {
             }
         }
         self.net.backward(cache, &d_out, Some(grads), None);
+    }
+
+    /// The actor as a PyTorch `nn.Sequential(Linear, ReLU, …, Linear)` named `actor`: layer l
+    /// is `actor.{2l}.weight` `[out, in]` (as `nn.Linear`) and `actor.{2l}.bias` `[out]`. The
+    /// last layer has 2·act_dim outputs: the mean, then the unclipped log-std. The architecture
+    /// goes into the metadata.
+    pub fn named_tensors(&self, t: &mut NamedTensors) {
+        let net = &self.net;
+        let mut layers = Vec::new();
+        for l in 0..net.n_layers() {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let w = transposed(net.member_weights(l, 0), din, dout);
+            t.f32(&format!("actor.{}.weight", 2 * l), &[dout, din], &w);
+            t.f32(
+                &format!("actor.{}.bias", 2 * l),
+                &[dout],
+                net.member_biases(l, 0),
+            );
+            layers.push(format!("Linear({din}, {dout})"));
+        }
+        let c = &self.cfg;
+        t.meta("network", "actor")
+            .meta(
+                "layers",
+                format!("Sequential({})", layers.join(", ReLU(), ")),
+            )
+            .meta_json("sizes", &net.sizes)
+            .meta("activation", "relu")
+            .meta_json("obs_dim", &c.obs_dim)
+            .meta_json("act_dim", &c.act_dim)
+            .meta_json("hidden", &c.hidden)
+            .meta_json("log_std_min", &c.log_std_min)
+            .meta_json("log_std_max", &c.log_std_max)
+            .meta(
+                "weight_layout",
+                "actor.{2l}.weight is [out, in] as torch.nn.Linear: y = x @ W.T + b",
+            )
+            .meta(
+                "output",
+                "y = actor(obs); mean = y[..., :act_dim]; \
+                 log_std = clamp(y[..., act_dim:], log_std_min, log_std_max)",
+            )
+            .meta(
+                "action",
+                "deterministic: tanh(mean); stochastic: tanh(mean + exp(log_std) * eps), \
+                 eps ~ N(0, I)",
+            );
     }
 
     /// Deterministic action tanh(mean) for one observation (evaluation).

@@ -1,5 +1,6 @@
 //! Twin Q-functions as one 2-member ensemble over the shared input [s, a]: each layer is one
 //! batched computation for both critics.
+use crate::io::tensors::{NamedTensors, transposed};
 use crate::nn::{Activation, Cache, EnsembleMlp};
 use crate::rng::Rng;
 
@@ -21,6 +22,27 @@ impl TwinCritic {
             obs_dim,
             act_dim,
             net,
+        }
+    }
+
+    /// The twin critics (or their targets) as two PyTorch `nn.Sequential(Linear, ReLU, …)`:
+    /// `{prefix}.q{1,2}.{2l}.weight` `[out, in]` and `.bias` `[out]`, input concat(obs, act).
+    pub fn named_tensors(net: &EnsembleMlp, prefix: &str, t: &mut NamedTensors) {
+        for e in 0..net.members {
+            for l in 0..net.n_layers() {
+                let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+                let w = transposed(net.member_weights(l, e), din, dout);
+                t.f32(
+                    &format!("{prefix}.q{}.{}.weight", e + 1, 2 * l),
+                    &[dout, din],
+                    &w,
+                );
+                t.f32(
+                    &format!("{prefix}.q{}.{}.bias", e + 1, 2 * l),
+                    &[dout],
+                    net.member_biases(l, e),
+                );
+            }
         }
     }
 

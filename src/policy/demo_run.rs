@@ -142,6 +142,9 @@ pub fn train_demo_run(start: DemoStart) -> anyhow::Result<()> {
 /// The final actor, as `DIR/policy.h5`.
 fn final_policy(dir: &Path, state: &OnlineState) -> anyhow::Result<()> {
     let t = &state.cfg.train;
+    // The run always evaluates at its last step; metrics.csv has it, also after a resume.
+    let (eval_mean, eval_std) =
+        super::snapshot::last_eval(&dir.join(METRICS_CSV)).unwrap_or((0.0, 0.0));
     let snap = PolicySnapshot {
         actor: state.sac.actor.clone(),
         meta: super::snapshot::PolicyMeta {
@@ -150,7 +153,8 @@ fn final_policy(dir: &Path, state: &OnlineState) -> anyhow::Result<()> {
             flavour: t.flavour.name().into(),
             training_steps: state.step,
             seed: t.seed,
-            ..Default::default()
+            eval_return_mean: eval_mean,
+            eval_return_std: eval_std,
         },
     };
     snap.save(dir)?;

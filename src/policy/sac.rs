@@ -432,12 +432,29 @@ impl Sac {
         w.f32(&format!("{prefix}/actor"), &self.actor.net.params)
             .f32(&format!("{prefix}/critic"), &self.critic.net.params)
             .f32(&format!("{prefix}/target"), &self.target.params)
-            .json(&format!("{prefix}/actor_opt"), &self.actor_opt)
-            .json(&format!("{prefix}/critic_opt"), &self.critic_opt)
-            .json(&format!("{prefix}/alpha_opt"), &self.alpha_opt)
             .json(&format!("{prefix}/log_alpha"), &self.log_alpha)
             .json(&format!("{prefix}/updates"), &self.updates)
             .json(&format!("{prefix}/config"), &self.cfg);
+        // The networks again by name and shape, for outside readers (h5py); not read back.
+        let mut t = crate::io::tensors::NamedTensors::new();
+        self.actor.named_tensors(&mut t);
+        TwinCritic::named_tensors(&self.critic.net, "critic", &mut t);
+        TwinCritic::named_tensors(&self.target, "target", &mut t);
+        t.add_to_store(w, &format!("{prefix}/tensors"));
+        // Adam's moments as arrays and its step as a scalar; lr and β come from the config.
+        for (name, opt) in self.optimisers() {
+            w.f32(&format!("{prefix}/optim/{name}/m"), &opt.m)
+                .f32(&format!("{prefix}/optim/{name}/v"), &opt.v)
+                .u64(&format!("{prefix}/optim/{name}/step"), opt.step);
+        }
+    }
+
+    fn optimisers(&self) -> [(&'static str, &Adam); 3] {
+        [
+            ("actor", &self.actor_opt),
+            ("critic", &self.critic_opt),
+            ("alpha", &self.alpha_opt),
+        ]
     }
 
     pub fn load_from(
@@ -465,9 +482,24 @@ impl Sac {
             Some(sac.critic.net.params.len()),
         )?;
         sac.target.params = r.f32(&format!("{prefix}/target"), Some(sac.target.params.len()))?;
-        sac.actor_opt = r.json(&format!("{prefix}/actor_opt"))?;
-        sac.critic_opt = r.json(&format!("{prefix}/critic_opt"))?;
-        sac.alpha_opt = r.json(&format!("{prefix}/alpha_opt"))?;
+        if r.has(&format!("{prefix}/optim")) {
+            for (name, opt) in [
+                ("actor", &mut sac.actor_opt),
+                ("critic", &mut sac.critic_opt),
+                ("alpha", &mut sac.alpha_opt),
+            ] {
+                let key = format!("{prefix}/optim/{name}");
+                // Lengths are checked below, with the old format's.
+                opt.m = r.f32(&format!("{key}/m"), None)?;
+                opt.v = r.f32(&format!("{key}/v"), None)?;
+                opt.step = r.u64(&format!("{key}/step"))?;
+            }
+        } else {
+            // Checkpoints before the arrays: each Adam as JSON text.
+            sac.actor_opt = r.json(&format!("{prefix}/actor_opt"))?;
+            sac.critic_opt = r.json(&format!("{prefix}/critic_opt"))?;
+            sac.alpha_opt = r.json(&format!("{prefix}/alpha_opt"))?;
+        }
         sac.log_alpha = r.json(&format!("{prefix}/log_alpha"))?;
         sac.updates = r.json(&format!("{prefix}/updates"))?;
         for (key, opt, n) in [
@@ -541,6 +573,57 @@ mod tests {
         );
         // α moves toward the entropy target.
         assert!(a.alpha() != 1.0);
+    }
+
+    #[test]
+    fn checkpoints_keep_adam_as_arrays_and_old_json_ones_still_load() {
+        let cfg = SacConfig {
+            hidden: vec![8],
+            ..SacConfig::default()
+        };
+        let mut rng = Rng::new(1);
+        let b = toy_batch(&mut rng, 16);
+        let mut sac = Sac::new(cfg, 3, 2, &mut Rng::new(3));
+        for _ in 0..3 {
+            sac.update(&b, &mut rng);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.h5");
+        let mut w = StoreWriter::new();
+        sac.save_into(&mut w, "sac");
+        w.write(&p).unwrap();
+        let r = StoreReader::open(&p).unwrap();
+        assert!(!r.has("sac/actor_opt"));
+        assert_eq!(
+            r.f32("sac/tensors/target.q2.2.bias", Some(1)).unwrap(),
+            sac.target.member_biases(1, 1)
+        );
+        assert_eq!(r.u64("sac/optim/critic/step").unwrap(), 3);
+        assert_eq!(r.f32("sac/optim/actor/v", None).unwrap(), sac.actor_opt.v);
+        let back = Sac::load_from(&r, "sac", 3, 2).unwrap();
+        for (a, b) in sac.optimisers().iter().zip(back.optimisers()) {
+            assert_eq!(a.1, b.1, "{}", a.0);
+        }
+        assert_eq!(back.actor.net.params, sac.actor.net.params);
+
+        // The format before: every Adam as JSON text.
+        let old = dir.path().join("old.h5");
+        let mut w = StoreWriter::new();
+        w.f32("sac/actor", &sac.actor.net.params)
+            .f32("sac/critic", &sac.critic.net.params)
+            .f32("sac/target", &sac.target.params)
+            .json("sac/actor_opt", &sac.actor_opt)
+            .json("sac/critic_opt", &sac.critic_opt)
+            .json("sac/alpha_opt", &sac.alpha_opt)
+            .json("sac/log_alpha", &sac.log_alpha)
+            .json("sac/updates", &sac.updates)
+            .json("sac/config", &sac.cfg);
+        w.write(&old).unwrap();
+        let back = Sac::load_from(&StoreReader::open(&old).unwrap(), "sac", 3, 2).unwrap();
+        for (a, b) in sac.optimisers().iter().zip(back.optimisers()) {
+            assert_eq!(a.1, b.1, "{}", a.0);
+        }
+        assert_eq!(back.updates, sac.updates);
     }
 
     #[test]

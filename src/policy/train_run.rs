@@ -154,6 +154,9 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
     }
     match outcome {
         Ok(MopoOutcome::Completed) => {
+            // Every epoch ends with an evaluation; metrics.csv has the last, also after a resume.
+            let (eval_mean, eval_std) =
+                super::snapshot::last_eval(&dir.join(METRICS_CSV)).unwrap_or((0.0, 0.0));
             let snap = PolicySnapshot {
                 actor: state.sac.actor.clone(),
                 meta: PolicyMeta {
@@ -168,6 +171,8 @@ pub fn train_policy_run(start: PolicyStart, threads: usize) -> anyhow::Result<()
                     },
                     training_steps: step,
                     seed: state.cfg.mopo.seed,
+                    eval_return_mean: eval_mean,
+                    eval_return_std: eval_std,
                     ..Default::default()
                 },
             };
