@@ -290,3 +290,27 @@ fn model_tensors_reproduce_the_ensembles_mean_and_bounded_logvar() {
         m.net.params
     );
 }
+
+/// For the PyTorch round trip of the README, by hand: writes fixed inputs and the native
+/// outputs for a real run's files as JSON.
+/// `ROUNDTRIP_POLICY=p ROUNDTRIP_MODEL=m ROUNDTRIP_OUT=native.json cargo test --release weights::native -- --ignored`
+#[test]
+#[ignore = "run by hand with ROUNDTRIP_POLICY, ROUNDTRIP_MODEL and ROUNDTRIP_OUT"]
+fn native_outputs_for_a_torch_comparison() {
+    let var = |k: &str| std::env::var(k).unwrap_or_else(|_| panic!("set {k}"));
+    let policy = PolicySnapshot::load(Path::new(&var("ROUNDTRIP_POLICY"))).unwrap();
+    let model = mopo_rex::dynamics::load_model(Path::new(&var("ROUNDTRIP_MODEL"))).unwrap();
+    let (o, a, batch) = (model.obs_dim, model.act_dim, 64);
+    let mut rng = Rng::new(11);
+    let obs: Vec<f32> = (0..batch * o).map(|_| rng.normal() as f32).collect();
+    let act: Vec<f32> = (0..batch * a)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let action = policy.actor.act_deterministic_batch(&obs, batch);
+    let (mean, logvar) = model.predict(&obs, &act, batch);
+    let out = serde_json::json!({
+        "batch": batch, "obs": obs, "act": act,
+        "action": action, "mean": mean, "logvar": logvar,
+    });
+    std::fs::write(var("ROUNDTRIP_OUT"), out.to_string()).unwrap();
+}
