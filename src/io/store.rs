@@ -357,6 +357,44 @@ impl StoreReader {
 mod tests {
     use super::*;
 
+    /// A corrupt global heap that HDF5 1.10 would walk forever (a free-space block that does
+    /// not advance, behind an object whose size grew by one) is refused before HDF5 reads it.
+    #[test]
+    fn strings_behind_a_heap_hdf5_would_loop_on_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("g.h5");
+        StoreWriter::new()
+            .text("a", "first string")
+            .text("b", &"x".repeat(112))
+            .write(&good)
+            .unwrap();
+        let bytes = std::fs::read(&good).unwrap();
+        let at = bytes.windows(4).position(|w| w == b"GCOL").unwrap();
+        let u64_at = |b: &[u8], i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap());
+        // The second object's size field.
+        let first = u64_at(&bytes, at + 16 + 8) as usize;
+        let second = at + 16 + first.div_ceil(8) * 8 + 16;
+        assert_eq!(u64_at(&bytes, second + 8), 112);
+        let bad = dir.path().join("b.h5");
+        let mut b = bytes.clone();
+        b[second + 8] = 113;
+        std::fs::write(&bad, &b).unwrap();
+        let r = StoreReader::open(&bad).unwrap();
+        let e = r.text("a").unwrap_err().to_string();
+        assert!(e.contains("`a`") && e.contains("free space"), "{e}");
+        // A free-space block of size 0 after the last object.
+        let free = second + 16 + 112;
+        let mut b = bytes;
+        assert_eq!(u16::from_le_bytes([b[free], b[free + 1]]), 0);
+        b[free + 8..free + 16].fill(0);
+        std::fs::write(&bad, &b).unwrap();
+        assert!(StoreReader::open(&bad).unwrap().text("a").is_err());
+        assert_eq!(
+            StoreReader::open(&good).unwrap().text("a").unwrap(),
+            "first string"
+        );
+    }
+
     #[test]
     fn round_trip_and_errors_name_keys() {
         let dir = tempfile::tempdir().unwrap();
