@@ -1,6 +1,6 @@
 //! File I/O shared by every stage: atomic writes, HDF5 without file locks, the tensor store
 //! behind checkpoints and weight files, streamed CSV logs, progress
-//! lines for batch logs and TensorBoard event files.
+//! lines for batch logs, TensorBoard event files and named weight tensors (safetensors).
 pub mod atomic;
 pub mod csv_log;
 pub mod h5;
@@ -8,6 +8,7 @@ pub mod progress;
 pub mod store;
 pub mod table;
 pub mod tensorboard;
+pub mod tensors;
 
 pub use atomic::{write_bytes, write_text};
 pub use csv_log::CsvLog;

@@ -218,6 +218,9 @@ pub fn train_policy_run(
     }
     match outcome {
         Ok(MopoOutcome::Completed) => {
+            // Every epoch ends with an evaluation; metrics.csv has the last, also after a resume.
+            let (eval_mean, eval_std) =
+                super::snapshot::last_eval(&dir.join(METRICS_CSV)).unwrap_or((0.0, 0.0));
             let snap = PolicySnapshot {
                 actor: state.sac.actor.clone(),
                 meta: PolicyMeta {
@@ -232,6 +235,8 @@ pub fn train_policy_run(
                     },
                     training_steps: step,
                     seed: state.cfg.mopo.seed,
+                    eval_return_mean: eval_mean,
+                    eval_return_std: eval_std,
                     ..Default::default()
                 },
             };
