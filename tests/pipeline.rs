@@ -42,7 +42,9 @@ fn study_grid_expands_to_the_studys_job_counts_in_dependency_order() {
     assert_eq!(seen.len(), jobs.len(), "job ids are unique");
     let quick: StudyConfig =
         config::parse(mopo_rex::pipeline::config::QUICKSTART, "quickstart").unwrap();
-    assert_eq!(expand(&quick).unwrap().len(), 17);
+    // One demonstrator run, five data sets (the 30k one only for evaluation), one mix, two
+    // models, four policies, two evaluations, the report.
+    assert_eq!(expand(&quick).unwrap().len(), 16);
 }
 
 #[test]
