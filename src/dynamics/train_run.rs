@@ -117,23 +117,7 @@ pub enum ModelStart {
 /// Keeps the metrics rows of epochs before `epoch` (the second column): a resumed run logs the
 /// rest again.
 fn truncate_metrics(path: &Path, epoch: usize) -> std::io::Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let mut out = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let keep = i == 0
-            || line
-                .split(',')
-                .nth(1)
-                .and_then(|s| s.parse::<usize>().ok())
-                .is_some_and(|e| e < epoch);
-        if keep {
-            out.push_str(line);
-            out.push('\n');
-        }
-    }
-    write_text(path, &out)
+    crate::io::CsvLog::new(path.to_path_buf()).keep_rows(1, |e| e < epoch as u64)
 }
 
 /// Trains a model on `data` with `cfg` into the run directory `out`.

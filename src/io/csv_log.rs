@@ -34,18 +34,24 @@ impl CsvLog {
     /// Keeps only rows whose first column (the step) is ≤ `step`: a resumed run drops what was
     /// logged after its checkpoint. Rewritten atomically.
     pub fn truncate_after(&self, step: u64) -> std::io::Result<()> {
+        self.keep_rows(0, |s| s <= step)
+    }
+
+    /// Keeps the header and the rows whose integer in column `column` passes `keep`; rewritten
+    /// atomically (a missing file stays missing).
+    pub fn keep_rows(&self, column: usize, keep: impl Fn(u64) -> bool) -> std::io::Result<()> {
         let Ok(text) = std::fs::read_to_string(&self.path) else {
             return Ok(());
         };
         let mut out = String::new();
         for (i, line) in text.lines().enumerate() {
-            let keep = i == 0
+            let kept = i == 0
                 || line
                     .split(',')
-                    .next()
+                    .nth(column)
                     .and_then(|s| s.parse::<u64>().ok())
-                    .is_some_and(|s| s <= step);
-            if keep {
+                    .is_some_and(&keep);
+            if kept {
                 out.push_str(line);
                 out.push('\n');
             }
