@@ -469,11 +469,12 @@ pub fn model_jobs(
                     p(&dir),
                 ]);
                 let args = with_sets(args, &m.set);
+                let resume = vec![s("train-model"), s("--resume"), p(&dir)];
                 jobs.push(Job {
                     id: id.clone(),
                     stage: Stage::Model,
                     args,
-                    resume_args: None,
+                    resume_args: Some(resume),
                     deps,
                     output: Output::RunDir(dir.clone()),
                 });
@@ -674,6 +675,18 @@ mod tests {
         let model = jobs.iter().find(|j| j.stage == Stage::Model).unwrap();
         assert_eq!(model.id, "model/mix-groupdro-b0-s0");
         assert_eq!(arg_after(model, "--objective"), "groupdro");
+    }
+
+    #[test]
+    fn every_training_job_resumes_from_its_checkpoint() {
+        // An interrupted study continues each half-trained run instead of failing on it.
+        let jobs = expand(&ci()).unwrap();
+        for stage in [Stage::Demo, Stage::Model, Stage::Policy] {
+            let j = jobs.iter().find(|j| j.stage == stage).unwrap();
+            let r = j.resume_args.as_ref().unwrap_or_else(|| panic!("{}", j.id));
+            assert_eq!(r[0], j.args[0], "{}", j.id);
+            assert_eq!(r[1], "--resume", "{}", j.id);
+        }
     }
 
     #[test]
