@@ -11,23 +11,36 @@ const CI: &str = include_str!("../configs/ci.toml");
 #[test]
 fn study_grid_expands_to_the_studys_job_counts_in_dependency_order() {
     let cfg: StudyConfig = config::parse(mopo_rex::pipeline::config::STUDY, "study.toml").unwrap();
+    let counts = |jobs: &[mopo_rex::pipeline::jobs::Job]| {
+        let count = |s: Stage| jobs.iter().filter(|j| j.stage == s).count();
+        [
+            Stage::Demo,
+            Stage::Data,
+            Stage::Mix,
+            Stage::Model,
+            Stage::Policy,
+            Stage::Eval,
+            Stage::Report,
+        ]
+        .map(count)
+    };
     let jobs = expand(&cfg).unwrap();
-    let count = |s: Stage| jobs.iter().filter(|j| j.stage == s).count();
-    // 2 flavours × 3 seeds; 12 demonstrator sets + 3 random + 1 short + 13 evaluation sets;
-    // Novice and Mixed; 4 model groups × 5 β × 3 seeds; 2 × (3 λ × 2 h × 5 β × 3 seeds) +
-    // OOD starts (2 sets × 2 λ × 5 β × 3 seeds).
-    assert_eq!(
-        (
-            count(Stage::Demo),
-            count(Stage::Data),
-            count(Stage::Mix),
-            count(Stage::Model),
-            count(Stage::Policy),
-            count(Stage::Eval),
-            count(Stage::Report)
-        ),
-        (6, 29, 2, 60, 240, 2, 1)
-    );
+    // 2 flavours × 3 seeds. Data: 12 demonstrator sets + 3 random + 1 short + 13 evaluation
+    // sets + 11 1M-row sets. Novice and Mixed. Models: 4 Novice/Mixed groups × 5 β × 3 seeds,
+    // 11 demonstrators × (0.1M, 1M) × 3 seeds, 5 D3RLPY 4×-epoch groups × 3, Fig 5.4's 2 × 3.
+    // Policies: Table 6.3's 2 × (3 λ × 2 h × 5 β × 3 seeds); Table 6.4's 2 start sets × 2 h ×
+    // 2 β × 3; Tables 6.1/B.1: 11 × (3 λ × 3 + 2 λ × 3); Table 6.2: 5 × 2 start sets × 3.
+    assert_eq!(counts(&jobs), [6, 40, 2, 147, 399, 2, 1]);
+    // With D4RL's files: 4 file checks, Table 3.1's 4 × 6 models and policies, and the
+    // medium-replay starts of Tables 6.4 (12) and 6.2 (15).
+    let mut with = cfg.clone();
+    with.d4rl.dir = "/data/d4rl".into();
+    let (all, skips) = mopo_rex::pipeline::jobs::expand_with_skips(&with).unwrap();
+    assert!(skips.is_empty(), "{skips:?}");
+    assert_eq!(counts(&all), [6, 44, 2, 171, 450, 2, 1]);
+    let (_, skips) = mopo_rex::pipeline::jobs::expand_with_skips(&cfg).unwrap();
+    assert_eq!(skips.len(), 18, "{skips:?}");
+    let jobs = all;
     let mut seen = std::collections::BTreeSet::new();
     for j in &jobs {
         for d in &j.deps {
@@ -224,4 +237,112 @@ fn slurm_scripts_chain_stages_and_their_commands_run_locally() {
         .assert()
         .success()
         .stdout(contains("13 already complete"));
+}
+
+/// Rewrites one of our dataset files the way D4RL ships HalfCheetah: float64 arrays, `(N, 1)`
+/// rewards, and neither `next_observations` nor `timeouts` (1000-step episodes implied).
+fn write_d4rl_layout(ours: &std::path::Path, out: &std::path::Path) {
+    use ndarray::{Array1, Array2};
+    let ds = mopo_rex::data::hdf5_io::read(ours).unwrap();
+    // Every row, successors included: D4RL stores observation i+1 as the next row.
+    let n = ds.len();
+    let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+    let f = mopo_rex::io::h5::create(out).unwrap();
+    let obs = Array2::from_shape_vec((n, 17), f64s(&ds.observations)).unwrap();
+    let act = Array2::from_shape_vec((n, 6), f64s(&ds.actions)).unwrap();
+    let rew = Array2::from_shape_vec((n, 1), f64s(&ds.rewards)).unwrap();
+    let terminals: Array1<bool> = (0..n).map(|_| false).collect();
+    f.new_dataset_builder()
+        .with_data(&obs)
+        .create("observations")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&act)
+        .create("actions")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&rew)
+        .create("rewards")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&terminals)
+        .create("terminals")
+        .unwrap();
+}
+
+const D4RL_STUDY: &str = r#"
+name = "d4rl"
+runs_dir = "runs/with"
+
+[[models]]
+name = "d4rl-medium-replay"
+feeds = "Table 3.1 (medium-replay)"
+data = ["d4rl-medium-replay"]
+objective = "erm"
+betas = [0.0]
+seeds = [0]
+set = ["train.max_epochs=2", "ensemble.hidden=[32, 32]", "ensemble.weight_decay=[0.0, 0.0, 0.0]"]
+
+[[policies]]
+name = "d4rl-medium-replay"
+feeds = "Table 3.1 (medium-replay)"
+model = "d4rl-medium-replay"
+data = "d4rl-medium-replay"
+lambdas = [1.0]
+horizons = [5]
+seeds = [0]
+steps = 400
+set = ["mopo.rollout_batch=200", "mopo.epoch_length=200", "sac.hidden=[32, 32]", "sac.batch_size=64", "mopo.eval_episodes=1", "mopo.error_samples=20"]
+
+[eval]
+model_sets = ["d4rl-medium-replay"]
+"#;
+
+#[test]
+fn d4rl_stages_run_on_a_d4rl_layout_file_and_are_marked_without_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Two 1000-step random episodes (real physics), rewritten in D4RL's own layout.
+    let ours = crate::util::random_dataset(d, "ours.h5", 2, 1000, 4);
+    std::fs::create_dir(d.join("d4rl")).unwrap();
+    write_d4rl_layout(&ours, &d.join("d4rl/halfcheetah-medium-replay-v2.hdf5"));
+    std::fs::write(d.join("study.toml"), D4RL_STUDY).unwrap();
+
+    bin()
+        .args(["pipeline", "--config", "study.toml", "--jobs", "1"])
+        .args(["--set", "d4rl.dir=d4rl"])
+        .current_dir(d)
+        .assert()
+        .success();
+    let report = std::fs::read_to_string(d.join("runs/with/report/report.md")).unwrap();
+    assert!(
+        report.contains("| 3.1 | dataset=medium_replay | repro_norm_score |"),
+        "{report}"
+    );
+    assert!(!report.contains("needs D4RL files"), "{report}");
+
+    // Without the folder: said once, nothing trains, the report marks Table 3.1's cells.
+    let out = bin()
+        .args(["pipeline", "--config", "study.toml", "--jobs", "1"])
+        .args(["--set", "runs_dir=runs/without"])
+        .current_dir(d)
+        .assert()
+        .success();
+    let err = String::from_utf8_lossy(&out.get_output().stderr).into_owned();
+    assert!(err.contains("3 part(s) of this study are skipped"), "{err}");
+    assert_eq!(err.matches("d4rl.dir=DIR").count(), 1, "{err}");
+    assert!(
+        !d.join("runs/without/model-d4rl-medium-replay-erm-b0-s0")
+            .exists()
+    );
+    let report = std::fs::read_to_string(d.join("runs/without/report/report.md")).unwrap();
+    assert!(report.contains("## Not run here"), "{report}");
+    for set in ["random", "medium", "medium_replay", "medium_expert"] {
+        assert!(
+            report.contains(&format!(
+                "| 3.1 | dataset={set} | repro_raw_return | — (needs D4RL files) |"
+            )),
+            "{set}: {report}"
+        );
+    }
 }

@@ -4,10 +4,10 @@ use anyhow::{Context, bail};
 use clap::Args;
 
 use crate::config::{self, Validate};
-use crate::pipeline::jobs::{Job, JobState};
+use crate::pipeline::jobs::{Job, JobState, SKIPPED_CSV, Skip};
 use crate::pipeline::lock::RunnerLock;
 use crate::pipeline::runner::run_jobs;
-use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, expand, slurm};
+use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, jobs::expand_with_skips, slurm};
 
 #[derive(Debug, Args)]
 pub struct PipelineArgs {
@@ -31,13 +31,54 @@ pub struct PipelineArgs {
     /// Write cluster scripts instead of running: `--emit slurm OUT_DIR`.
     #[arg(long, num_args = 2, value_names = ["FORMAT", "OUT_DIR"])]
     pub emit: Option<Vec<String>>,
+    /// Override a study key, e.g. `--set d4rl.dir=/data/d4rl` or `--set runs_dir=runs/x`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
-pub fn load(path: &Option<PathBuf>) -> anyhow::Result<StudyConfig> {
-    Ok(match path {
+pub fn load(path: &Option<PathBuf>, sets: &[String]) -> anyhow::Result<StudyConfig> {
+    let cfg = match path {
         Some(p) => config::load(p)?,
         None => config::parse(QUICKSTART, "embedded configs/quickstart.toml")?,
-    })
+    };
+    Ok(config::apply_overrides(&cfg, sets)?)
+}
+
+/// Says once, on stderr, which parts of the study do not run and why, and records them in
+/// `RUNS_DIR/skipped.csv` so the report can mark the cells they would have filled.
+fn note_skips(cfg: &StudyConfig, skips: &[Skip], write: bool) -> anyhow::Result<()> {
+    let file = PathBuf::from(&cfg.runs_dir).join(SKIPPED_CSV);
+    if skips.is_empty() {
+        if write && file.exists() {
+            std::fs::remove_file(&file).with_context(|| format!("removing {}", file.display()))?;
+        }
+        return Ok(());
+    }
+    eprintln!(
+        "note: {} part(s) of this study are skipped, their cells marked \"{}\" in the report:",
+        skips.len(),
+        crate::pipeline::jobs::NEEDS_D4RL
+    );
+    for s in skips {
+        let feeds = if s.feeds.is_empty() {
+            String::new()
+        } else {
+            format!(" [{}]", s.feeds)
+        };
+        eprintln!("  {:<7} {}{feeds}: {}", s.stage, s.what, s.why);
+    }
+    eprintln!("  {}", crate::pipeline::jobs::D4RL_HINT);
+    if write {
+        std::fs::create_dir_all(&cfg.runs_dir)
+            .with_context(|| format!("creating {}", cfg.runs_dir))?;
+        let mut w = csv::Writer::from_writer(Vec::new());
+        for s in skips {
+            w.serialize(s)?;
+        }
+        crate::io::atomic::write_bytes(&file, &w.into_inner()?)
+            .with_context(|| format!("writing {}", file.display()))?;
+    }
+    Ok(())
 }
 
 /// Checks every job's command line as its command would (flags, `--set` keys and values), so
@@ -60,8 +101,24 @@ fn check_jobs(jobs: &[Job]) -> anyhow::Result<()> {
 }
 
 /// The plan: jobs, what each stage feeds, and estimated CPU-hours (see `pipeline::plan`).
-fn print_plan(cfg: &StudyConfig) {
-    let lines = crate::pipeline::plan::plan(cfg);
+fn print_plan(cfg: &StudyConfig, skips: &[Skip]) {
+    let mut lines = crate::pipeline::plan::plan(cfg);
+    // A stage spec that does not run here still shows, so the plan lists every table.
+    let need = crate::pipeline::jobs::NEEDS_D4RL;
+    for l in &mut lines {
+        let of_spec = |s: &&Skip| s.stage == l.stage;
+        if skips.iter().filter(of_spec).any(|s| s.what == l.name) {
+            l.feeds = format!("{} — skipped here: {need}", l.feeds);
+            l.jobs = 0;
+            l.cpu_hours = 0.0;
+        } else if skips
+            .iter()
+            .filter(of_spec)
+            .any(|s| s.what.starts_with(&format!("{} (", l.name)))
+        {
+            l.feeds = format!("{} — in part skipped here: {need}", l.feeds);
+        }
+    }
     println!("\nplan (CPU-hours estimated from this project's benchmark rates, ± about 2×):");
     println!(
         "{:<7} {:<28} {:>5} {:>10}  feeds",
@@ -113,17 +170,22 @@ fn run_one(jobs: &[Job], id: &str, exe: &Path) -> anyhow::Result<()> {
 }
 
 pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
-    let cfg = load(&a.config)?;
+    let cfg = load(&a.config, &a.set)?;
     cfg.validate()?;
-    let jobs = expand(&cfg)?;
+    let (jobs, skips) = expand_with_skips(&cfg)?;
     check_jobs(&jobs)?;
+    note_skips(
+        &cfg,
+        &skips,
+        !a.dry_run && a.emit.is_none() && a.job.is_none(),
+    )?;
     if let Some(e) = &a.emit {
         if e[0] != "slurm" {
             bail!("--emit supports `slurm`, not `{}`", e[0]);
         }
         let out = PathBuf::from(&e[1]);
         let cwd = std::env::current_dir()?;
-        let stages = slurm::emit(&cfg, a.config.as_deref(), &jobs, &out, &cwd)
+        let stages = slurm::emit(&cfg, a.config.as_deref(), &a.set, &jobs, &out, &cwd)
             .with_context(|| format!("writing {}", out.display()))?;
         for (s, n) in stages {
             println!(
@@ -163,7 +225,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
                 println!("{:<7} {n} jobs", s.name());
             }
         }
-        print_plan(&cfg);
+        print_plan(&cfg, &skips);
         return Ok(());
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;

@@ -232,7 +232,9 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     model_accuracy(&runs, &models, out, &mut rep)?;
     policies(&runs, out, &mut rep)?;
     policy_evaluations(&runs, &mut rep);
-    beside_the_thesis(&runs, &mut rep);
+    let skips = skipped(root);
+    not_run_here(&skips, &mut rep);
+    beside_the_thesis(&runs, &skips, &mut rep);
     Ok(rep)
 }
 
@@ -814,9 +816,51 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
     Ok(())
 }
 
-/// The thesis's published values beside this run's (Tables 4.1, 5.2, 6.3, 6.4).
-fn beside_the_thesis(runs: &[RunEntry], rep: &mut Report) {
-    let t = super::thesis::beside(&super::thesis::cells_from_runs(runs));
+/// What `pipeline` recorded as not run (D4RL stages without the files).
+fn skipped(root: &Path) -> Vec<crate::pipeline::jobs::Skip> {
+    let path = root.join(crate::pipeline::jobs::SKIPPED_CSV);
+    let Ok(mut r) = csv::Reader::from_path(&path) else {
+        return Vec::new();
+    };
+    r.deserialize().filter_map(|x| x.ok()).collect()
+}
+
+fn not_run_here(skips: &[crate::pipeline::jobs::Skip], rep: &mut Report) {
+    if skips.is_empty() {
+        return;
+    }
+    let md = &mut rep.markdown;
+    md.push_str(
+        "
+## Not run here
+
+Parts of the study that `pipeline` skipped; the cells they feed are marked below.
+
+| stage | what | feeds | why |
+|---|---|---|---|
+",
+    );
+    for s in skips {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} |
+",
+            s.stage, s.what, s.feeds, s.why
+        ));
+    }
+}
+
+/// The thesis's published values beside this run's (Tables 3.1–6.4, B.1).
+fn beside_the_thesis(runs: &[RunEntry], skips: &[crate::pipeline::jobs::Skip], rep: &mut Report) {
+    let tables: std::collections::BTreeSet<String> = skips
+        .iter()
+        .flat_map(|s| super::thesis::table_ids(&s.feeds))
+        .collect();
+    let ood_without_d4rl = skips.iter().any(|s| s.stage == "eval");
+    let t = super::thesis::beside_with_skips(
+        &super::thesis::cells_from_runs(runs),
+        &tables,
+        ood_without_d4rl,
+    );
     if t.rows.is_empty() {
         return;
     }

@@ -2,7 +2,7 @@
 //! 3.1–6.4 and B.1) set beside a run's, so a reader sees at a glance what reproduces. A run's
 //! cell is matched to a published row by the table's keys (dataset, λ, h, β, …); the
 //! difference is given in units of the pooled standard deviation √((s_run² + s_thesis²)/2).
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use crate::io::table::{Cell, Col, TypedTable, mean_std};
 
@@ -133,6 +133,90 @@ pub fn load() -> BTreeMap<CellId, Published> {
 
 /// The comparison table: one row per run cell that the thesis published.
 pub fn beside(cells: &[RunCell]) -> TypedTable {
+    beside_with_skips(cells, &BTreeSet::new(), false)
+}
+
+/// Whether a published row needs D4RL's files: all of Table 3.1, and rows keyed on a D4RL set
+/// (Tables 6.2 and 6.4's medium-replay starts).
+fn is_d4rl_row(table: &str, keys: &[(String, String)]) -> bool {
+    table == "3.1" || keys.iter().any(|(_, v)| v.contains("d4rl"))
+}
+
+/// The table ids (`3.1`, `B.1`, …) a stage's `feeds` text names.
+pub fn table_ids(feeds: &str) -> BTreeSet<String> {
+    feeds
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '.'))
+        .map(|t| t.trim_end_matches('.'))
+        .filter(|t| {
+            t.split_once('.').is_some_and(|(a, b)| {
+                (a.chars().all(|c| c.is_ascii_digit()) || a == "B")
+                    && !a.is_empty()
+                    && !b.is_empty()
+                    && b.chars().all(|c| c.is_ascii_digit())
+            })
+        })
+        .map(str::to_string)
+        .collect()
+}
+
+/// [`beside`], plus a "needs D4RL files" row for each published D4RL row of `skipped` tables
+/// that this run could not fill, and a note when the OOD evaluation left D4RL's sets out.
+pub fn beside_with_skips(
+    cells: &[RunCell],
+    skipped: &BTreeSet<String>,
+    ood_without_d4rl: bool,
+) -> TypedTable {
+    let mut t = beside_cells(cells);
+    let pubs = load();
+    let filled: BTreeSet<CellId> = cells
+        .iter()
+        .map(|c| {
+            let mut k: Vec<(String, String)> = c
+                .keys
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_lowercase()))
+                .collect();
+            k.sort();
+            (c.table.to_string(), k, c.column.to_string())
+        })
+        .collect();
+    for ((table, keys, column), p) in &pubs {
+        if !skipped.contains(table)
+            || !is_d4rl_row(table, keys)
+            || filled.contains(&(table.clone(), keys.clone(), column.clone()))
+        {
+            continue;
+        }
+        let row = keys
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        let opt = |x: Option<u64>| x.map_or(Cell::missing(), |v| Cell::Int(v as i64));
+        t.push(vec![
+            Cell::Text(table.clone()),
+            Cell::Text(row),
+            Cell::Text(column.clone()),
+            Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()),
+            Cell::Num(p.mean),
+            p.std.map_or(Cell::missing(), Cell::Num),
+            Cell::missing(),
+            Cell::missing(),
+            opt(p.completed),
+            opt(p.attempted),
+        ]);
+    }
+    if ood_without_d4rl {
+        t.note(
+            "Tables 5.1/5.2's OOD columns here leave out D4RL's evaluation sets (needs D4RL \
+             files); the thesis's include them."
+                .to_string(),
+        );
+    }
+    t
+}
+
+fn beside_cells(cells: &[RunCell]) -> TypedTable {
     let pubs = load();
     let mut t = TypedTable::new(vec![
         Col::new("thesis table", "thesis_table"),
@@ -207,12 +291,44 @@ fn start_key(stem: &str) -> String {
         "random".into()
     } else if stem.contains("medium-replay") || stem.contains("mixed-replay") {
         "d4rl_mixed_replay".into()
+    } else if stem.starts_with("sac-") && (stem.contains("0.25m") || stem.contains("250k")) {
+        // The study's and repro-small's names for the Softlearning 0.25M-step set.
+        "softlearning_0.25m".into()
     } else {
         stem.into()
     }
 }
 
-/// Every cell of Tables 4.1, 5.2, 6.3 and 6.4 that the runs under a report's root fill.
+/// The online agent behind a single-demonstrator dataset.
+#[derive(Clone, Debug, PartialEq)]
+struct Demonstrator {
+    flavour: String,
+    steps: u64,
+    records: usize,
+}
+
+/// A demonstrator domain's name as train-demo snapshots write it: `sac-FLAVOUR-sSEED-STEP`.
+fn demonstrator(domain: &str) -> Option<Demonstrator> {
+    let rest = domain.strip_prefix("sac-")?;
+    let (head, step) = rest.rsplit_once('-')?;
+    let (flavour, seed) = head.rsplit_once('-')?;
+    seed.strip_prefix('s')?.parse::<u64>().ok()?;
+    Some(Demonstrator {
+        flavour: flavour.to_string(),
+        steps: step.parse().ok()?,
+        records: 0,
+    })
+}
+
+/// The Table 3.1 row of a model trained on a D4RL file (`halfcheetah-medium-replay-v2` →
+/// `medium_replay`).
+fn d4rl_set(data: &str) -> Option<String> {
+    let set = data.strip_prefix("halfcheetah-")?.strip_suffix("-v2")?;
+    Some(set.replace('-', "_"))
+}
+
+/// Every cell of Tables 3.1, 4.1, 5.1, 5.2, 6.1–6.4 and B.1 that the runs under a report's
+/// root fill.
 pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
     use crate::dynamics::ModelConfig;
     use crate::policy::mopo::PolicyConfig;
@@ -235,8 +351,10 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
             c.values.push(v);
         }
     };
-    // run directory name → (training data, β) of every model.
+    // run directory name → (training data, β) of every model, and the demonstrator of a
+    // model trained on one demonstrator's data.
     let mut models: BTreeMap<String, (String, f64)> = BTreeMap::new();
+    let mut single: BTreeMap<String, Demonstrator> = BTreeMap::new();
     for r in runs {
         let cfg_path = r.dir.join(CONFIG_TOML);
         match r.info.kind.as_str() {
@@ -274,8 +392,19 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                     .map(|d| stem(d))
                     .collect::<Vec<_>>()
                     .join("+");
-                let name = r.dir.file_name().map(|n| n.to_string_lossy().into_owned());
-                models.insert(name.unwrap_or_default(), (data, cfg.rex.beta));
+                let name = r
+                    .dir
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                if let (1, Some(d)) = (
+                    sum.domains.len(),
+                    sum.domains.values().next().and_then(|n| demonstrator(n)),
+                ) {
+                    let records = sum.summary.train_rows + sum.summary.holdout_rows;
+                    single.insert(name.clone(), Demonstrator { records, ..d });
+                }
+                models.insert(name, (data, cfg.rex.beta));
             }
             _ => {}
         }
@@ -304,7 +433,20 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                     let Some((data, beta)) = models.get(&m.model) else {
                         continue;
                     };
-                    let keys = vec![("dataset", data.clone()), ("beta", num_key(*beta))];
+                    let (table, keys) = match single.get(&m.model) {
+                        Some(d) => (
+                            "5.1",
+                            vec![
+                                ("flavour", d.flavour.clone()),
+                                ("row_type", "model".to_string()),
+                                ("steps", num_key(d.steps as f64)),
+                            ],
+                        ),
+                        None => (
+                            "5.2",
+                            vec![("dataset", data.clone()), ("beta", num_key(*beta))],
+                        ),
+                    };
                     for (col, v) in [
                         ("id_mse", m.id_mse),
                         ("ood_mse_avg", m.ood_mse_avg),
@@ -313,7 +455,7 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                         ("ood_loglik_avg", m.ood_ll_avg),
                         ("ood_loglik_worst", m.ood_ll_worst),
                     ] {
-                        push("5.2", keys.clone(), col, v.is_finite().then_some(v));
+                        push(table, keys.clone(), col, v.is_finite().then_some(v));
                     }
                 }
             }
@@ -342,10 +484,46 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                             .and_then(|m| m.get("eval_return_mean")?.parse::<f64>().ok())
                     })
                     .flatten();
+                let (lambda, h) = (cfg.mopo.lambda as f64, cfg.mopo.horizon);
+                if let Some(set) = d4rl_set(data) {
+                    // Table 3.1: MOPO on a D4RL file, scored the D4RL way.
+                    let keys = vec![("dataset", set)];
+                    push("3.1", keys.clone(), "repro_raw_return", ret);
+                    push(
+                        "3.1",
+                        keys,
+                        "repro_norm_score",
+                        ret.map(crate::env::half_cheetah::d4rl_score),
+                    );
+                    continue;
+                }
+                if let Some(d) = single.get(&model_name) {
+                    // Tables 6.1 / B.1 (own starts, h = 5, λ = 1 / 0) and 6.2 (OOD starts).
+                    if start == *data && h == 5 && (lambda == 1.0 || lambda == 0.0) {
+                        let keys = vec![
+                            ("flavour", d.flavour.clone()),
+                            ("steps", num_key(d.steps as f64)),
+                            ("records", num_key(d.records as f64)),
+                        ];
+                        push(
+                            if lambda == 1.0 { "6.1" } else { "B.1" },
+                            keys,
+                            "return",
+                            ret,
+                        );
+                    } else if start != *data {
+                        let keys = vec![
+                            ("start_data", start_key(&start)),
+                            ("steps", num_key(d.steps as f64)),
+                        ];
+                        push("6.2", keys, "return", ret);
+                    }
+                    continue;
+                }
                 let mut keys = vec![
                     ("dataset", data.clone()),
-                    ("lambda", num_key(cfg.mopo.lambda as f64)),
-                    ("h", num_key(cfg.mopo.horizon as f64)),
+                    ("lambda", num_key(lambda)),
+                    ("h", num_key(h as f64)),
                     ("beta", num_key(*beta)),
                 ];
                 let table = if start == *data {
@@ -397,5 +575,51 @@ mod tests {
             attempted: 1,
         };
         assert!(beside(&[none]).rows.is_empty());
+    }
+
+    #[test]
+    fn run_names_map_to_the_thesis_keys() {
+        let d = demonstrator("sac-d3rlpy-s0-100000").unwrap();
+        assert_eq!((d.flavour.as_str(), d.steps), ("d3rlpy", 100_000));
+        assert_eq!(
+            demonstrator("sac-softlearning-s2-3000000").unwrap().steps,
+            3_000_000
+        );
+        assert_eq!(demonstrator("random"), None);
+        assert_eq!(demonstrator("novice"), None);
+        assert_eq!(
+            d4rl_set("halfcheetah-medium-replay-v2").as_deref(),
+            Some("medium_replay")
+        );
+        assert_eq!(d4rl_set("novice"), None);
+        assert_eq!(start_key("random-2"), "random");
+        assert_eq!(start_key("sac-0.25m"), "softlearning_0.25m");
+        assert_eq!(
+            start_key("halfcheetah-medium-replay-v2"),
+            "d4rl_mixed_replay"
+        );
+        let ids = table_ids("Table 6.2, Tables 6.1/B.1 (1M), Figs 5.2/5.6");
+        assert_eq!(
+            ids.into_iter().collect::<Vec<_>>(),
+            ["5.2", "5.6", "6.1", "6.2", "B.1"]
+        );
+    }
+
+    #[test]
+    fn skipped_d4rl_rows_are_marked_and_others_are_not() {
+        let skipped: BTreeSet<String> = ["3.1".to_string(), "6.4".to_string()].into();
+        let t = beside_with_skips(&[], &skipped, true);
+        let marked: Vec<&Vec<Cell>> = t
+            .rows
+            .iter()
+            .filter(|r| r[3] == Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()))
+            .collect();
+        // Table 3.1: 4 sets × 3 columns; Table 6.4: the 4 medium-replay rows.
+        assert_eq!(marked.len(), 12 + 4);
+        assert!(
+            t.rows
+                .iter()
+                .all(|r| r[1] != Cell::Text("start_data=random".into()))
+        );
     }
 }

@@ -26,7 +26,21 @@ pub struct StudyConfig {
     #[serde(default)]
     pub eval: EvalSpec,
     #[serde(default)]
+    pub d4rl: D4rlSpec,
+    #[serde(default)]
     pub slurm: SlurmSpec,
+}
+
+/// D4RL's HalfCheetah files, which cannot be downloaded here. Any stage may name a D4RL set as
+/// `d4rl-random`, `d4rl-medium`, `d4rl-expert`, `d4rl-medium-replay` or `d4rl-medium-expert`;
+/// those stages run when `dir` holds the matching `halfcheetah-<set>-v2.hdf5` and are skipped,
+/// with a note, when `dir` is empty.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct D4rlSpec {
+    /// Folder holding the D4RL files (`--set d4rl.dir=…` on the command line).
+    #[serde(default)]
+    pub dir: String,
 }
 
 /// The study's own values; each job's command line is then checked as its command would check
@@ -187,6 +201,9 @@ pub struct PolicySpec {
     pub start_data: Vec<String>,
     pub lambdas: Vec<f32>,
     pub horizons: Vec<usize>,
+    /// The model group's β values to train on (default: all of them).
+    #[serde(default)]
+    pub betas: Vec<f64>,
     pub seeds: Vec<u64>,
     pub steps: u64,
     #[serde(default)]

@@ -1,6 +1,6 @@
 //! Expanding a study into jobs: each job is one `mopo-rex` command line with the jobs it
 //! depends on and the output that tells whether it is done.
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use super::config::{DatasetSpec, StudyConfig};
@@ -147,6 +147,132 @@ pub struct Made {
     pub path: PathBuf,
 }
 
+/// D4RL's HalfCheetah sets a study may name as `d4rl-<set>`.
+pub const D4RL_SETS: [&str; 5] = [
+    "random",
+    "medium",
+    "expert",
+    "medium-replay",
+    "medium-expert",
+];
+
+/// The study's skipped parts, written by `pipeline` beside the runs for `report`.
+pub const SKIPPED_CSV: &str = "skipped.csv";
+
+/// Why the D4RL stages of a study without `[d4rl] dir` do not run.
+pub const NEEDS_D4RL: &str = "needs D4RL files";
+
+/// What to do about [`NEEDS_D4RL`].
+pub const D4RL_HINT: &str = "set `[d4rl] dir` in the study config (or pass `--set d4rl.dir=DIR`) \
+     to a folder holding D4RL's halfcheetah-<set>-v2.hdf5 files to run them";
+
+/// The file D4RL names its HalfCheetah `set` with.
+pub fn d4rl_file_name(set: &str) -> String {
+    format!("halfcheetah-{set}-v2.hdf5")
+}
+
+/// A part of the study that does not run, and why: one line per stage spec (or per start set
+/// or evaluation set left out of a spec that runs).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Skip {
+    pub stage: String,
+    pub what: String,
+    pub feeds: String,
+    pub why: String,
+}
+
+/// Names that cannot be made (D4RL sets without files, and whatever is built from them), and
+/// the skips they caused.
+#[derive(Clone, Debug, Default)]
+struct Unavailable {
+    data: BTreeSet<String>,
+    model_groups: BTreeSet<String>,
+    skips: Vec<Skip>,
+}
+
+impl Unavailable {
+    fn skip(&mut self, stage: Stage, what: String, feeds: &str, missing: &str) {
+        self.skips.push(Skip {
+            stage: stage.name().into(),
+            what,
+            feeds: feeds.into(),
+            why: format!("{NEEDS_D4RL} (`{missing}`)"),
+        });
+    }
+
+    /// The first of `names` that cannot be made.
+    fn first_missing<'a>(&self, names: impl IntoIterator<Item = &'a String>) -> Option<String> {
+        names.into_iter().find(|n| self.data.contains(*n)).cloned()
+    }
+}
+
+/// Every dataset name the study refers to (mix parts, model data, policy data and starts,
+/// evaluation sets).
+fn referenced_names(cfg: &StudyConfig) -> BTreeSet<String> {
+    let mut names = BTreeSet::new();
+    for m in &cfg.mixes {
+        for part in &m.parts {
+            names.insert(
+                part.split_once(':')
+                    .map_or(part.as_str(), |p| p.0)
+                    .to_string(),
+            );
+        }
+    }
+    for m in &cfg.models {
+        names.extend(m.data.iter().cloned());
+    }
+    for p in &cfg.policies {
+        names.insert(p.data.clone());
+        names.extend(p.start_data.iter().cloned());
+    }
+    names.extend(cfg.eval.model_sets.iter().cloned());
+    names
+}
+
+/// The D4RL sets the study names: with `[d4rl] dir`, each is a file that must be there (its
+/// job checks it with `data info`, so a missing or malformed file fails with its name before
+/// any model trains on it); without, each is unavailable.
+fn d4rl_jobs(
+    cfg: &StudyConfig,
+    data: &mut DataFiles,
+    missing: &mut Unavailable,
+) -> Result<Vec<Job>, ExpandError> {
+    let mut jobs = Vec::new();
+    for name in referenced_names(cfg) {
+        let Some(set) = name.strip_prefix("d4rl-") else {
+            continue;
+        };
+        if !D4RL_SETS.contains(&set) {
+            return Err(ExpandError(format!(
+                "unknown D4RL set `{name}`; known: {}",
+                D4RL_SETS.map(|s| format!("d4rl-{s}")).join(", ")
+            )));
+        }
+        if data.contains_key(&name) {
+            return Err(ExpandError(format!(
+                "`{name}` is D4RL's set; give the dataset or mix another name"
+            )));
+        }
+        if cfg.d4rl.dir.is_empty() {
+            missing.data.insert(name);
+            continue;
+        }
+        let file = Path::new(&cfg.d4rl.dir).join(d4rl_file_name(set));
+        let id = format!("d4rl/{set}");
+        jobs.push(Job {
+            id: id.clone(),
+            stage: Stage::Data,
+            args: vec![s("data"), s("info"), p(&file)],
+            resume_args: None,
+            deps: vec![],
+            output: Output::File(file.clone()),
+        });
+        data.insert(name, Made { id, path: file });
+    }
+    Ok(jobs)
+}
+
 /// One trained dynamics model of a `models` group.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ModelRun {
@@ -194,16 +320,24 @@ fn lookup(data: &DataFiles, owner: &str, name: &str) -> Result<Made, ExpandError
 
 /// All jobs of a study, in dependency order.
 pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
+    Ok(expand_with_skips(cfg)?.0)
+}
+
+/// All jobs of a study, in dependency order, and the parts of it that cannot run here (D4RL
+/// stages without `[d4rl] dir`).
+pub fn expand_with_skips(cfg: &StudyConfig) -> Result<(Vec<Job>, Vec<Skip>), ExpandError> {
     let root = PathBuf::from(&cfg.runs_dir);
+    let mut missing = Unavailable::default();
     let (mut jobs, demos) = demo_jobs(cfg, &root);
     let (data_jobs, mut data) = dataset_jobs(cfg, &root, &demos)?;
     jobs.extend(data_jobs);
-    jobs.extend(mix_jobs(cfg, &root, &mut data)?);
-    let (model_jobs, models) = model_jobs(cfg, &root, &data)?;
+    jobs.extend(d4rl_jobs(cfg, &mut data, &mut missing)?);
+    jobs.extend(mix_jobs(cfg, &root, &mut data, &mut missing)?);
+    let (model_jobs, models) = model_jobs(cfg, &root, &data, &mut missing)?;
     jobs.extend(model_jobs);
-    let (policy_jobs, policies) = policy_jobs(cfg, &root, &data, &models)?;
+    let (policy_jobs, policies) = policy_jobs(cfg, &root, &data, &models, &mut missing)?;
     jobs.extend(policy_jobs);
-    let evals = eval_jobs(cfg, &root, &data, &models, &policies)?;
+    let evals = eval_jobs(cfg, &root, &data, &models, &policies, &mut missing)?;
     let report_deps: Vec<String> = if evals.is_empty() {
         jobs.iter().map(|j| j.id.clone()).collect()
     } else {
@@ -212,7 +346,7 @@ pub fn expand(cfg: &StudyConfig) -> Result<Vec<Job>, ExpandError> {
     jobs.extend(evals);
     jobs.push(report_job(&root, report_deps));
     unique_outputs(&jobs)?;
-    Ok(jobs)
+    Ok((jobs, missing.skips))
 }
 
 /// No two jobs may write the same file or run directory (e.g. a mix named like a dataset).
@@ -382,13 +516,24 @@ pub fn dataset_jobs(
 }
 
 /// One `data combine` per mix. Each mix joins `data`, so a later mix may use an earlier one.
-pub fn mix_jobs(
+fn mix_jobs(
     cfg: &StudyConfig,
     root: &Path,
     data: &mut DataFiles,
+    missing: &mut Unavailable,
 ) -> Result<Vec<Job>, ExpandError> {
     let mut jobs = Vec::new();
     for m in &cfg.mixes {
+        let parts: Vec<String> = m
+            .parts
+            .iter()
+            .map(|p| p.split_once(':').map_or(p.as_str(), |x| x.0).to_string())
+            .collect();
+        if let Some(name) = missing.first_missing(&parts) {
+            missing.skip(Stage::Mix, m.name.clone(), &m.feeds, &name);
+            missing.data.insert(m.name.clone());
+            continue;
+        }
         let file = root.join("data").join(format!("{}.h5", m.name));
         let id = format!("mix/{}", m.name);
         let mut args = vec![
@@ -435,14 +580,20 @@ pub fn mix_jobs(
 }
 
 /// One `train-model` per model group × β × seed.
-pub fn model_jobs(
+fn model_jobs(
     cfg: &StudyConfig,
     root: &Path,
     data: &DataFiles,
+    missing: &mut Unavailable,
 ) -> Result<(Vec<Job>, ModelRuns), ExpandError> {
     let mut jobs = Vec::new();
     let mut runs = ModelRuns::new();
     for m in &cfg.models {
+        if let Some(name) = missing.first_missing(&m.data) {
+            missing.skip(Stage::Model, m.name.clone(), &m.feeds, &name);
+            missing.model_groups.insert(m.name.clone());
+            continue;
+        }
         let objective = cli_value(&m.objective);
         for &beta in &m.betas {
             for &seed in &m.seeds {
@@ -492,15 +643,31 @@ pub fn model_jobs(
 /// One `train-policy` per policy entry × start set × λ × h × β × seed. Policy seed k is paired
 /// with model seed k of that β (cycling when there are fewer model seeds), so the grid does not
 /// multiply by the model seeds.
-pub fn policy_jobs(
+fn policy_jobs(
     cfg: &StudyConfig,
     root: &Path,
     data: &DataFiles,
     models: &ModelRuns,
+    missing: &mut Unavailable,
 ) -> Result<(Vec<Job>, Vec<Made>), ExpandError> {
     let mut jobs = Vec::new();
     let mut runs = Vec::new();
     for pol in &cfg.policies {
+        if missing.model_groups.contains(&pol.model) {
+            let m = cfg.models.iter().find(|m| m.name == pol.model);
+            let why = m.and_then(|m| missing.first_missing(&m.data));
+            missing.skip(
+                Stage::Policy,
+                pol.name.clone(),
+                &pol.feeds,
+                &why.unwrap_or_else(|| pol.model.clone()),
+            );
+            continue;
+        }
+        if let Some(name) = missing.first_missing([&pol.data]) {
+            missing.skip(Stage::Policy, pol.name.clone(), &pol.feeds, &name);
+            continue;
+        }
         let group = models.get(&pol.model).ok_or_else(|| {
             ExpandError(format!(
                 "policy {}: unknown model group `{}`",
@@ -516,7 +683,25 @@ pub fn policy_jobs(
         };
         let mut betas: Vec<f64> = group.iter().map(|m| m.beta).collect();
         betas.dedup();
+        if !pol.betas.is_empty() {
+            if let Some(b) = pol.betas.iter().find(|b| !betas.contains(b)) {
+                return Err(ExpandError(format!(
+                    "{owner}: model group `{}` has no β = {b} (it has {betas:?})",
+                    pol.model
+                )));
+            }
+            betas.retain(|b| pol.betas.contains(b));
+        }
         for start in &starts {
+            if missing.data.contains(start) {
+                missing.skip(
+                    Stage::Policy,
+                    format!("{} (starts from {start})", pol.name),
+                    &pol.feeds,
+                    start,
+                );
+                continue;
+            }
             let start_file = lookup(data, &owner, start)?;
             for &lambda in &pol.lambdas {
                 for &h in &pol.horizons {
@@ -581,27 +766,38 @@ pub fn policy_jobs(
 
 /// `eval models` (when there are evaluation sets and models) and `eval policies` (when
 /// `policy_episodes` > 0 and there are policies).
-pub fn eval_jobs(
+fn eval_jobs(
     cfg: &StudyConfig,
     root: &Path,
     data: &DataFiles,
     models: &ModelRuns,
     policies: &[Made],
+    missing: &mut Unavailable,
 ) -> Result<Vec<Job>, ExpandError> {
     let mut jobs = Vec::new();
     let all_models: Vec<&Made> = models.values().flatten().map(|m| &m.made).collect();
-    if !cfg.eval.model_sets.is_empty() && !all_models.is_empty() {
+    let mut sets = Vec::new();
+    for name in &cfg.eval.model_sets {
+        if missing.data.contains(name) {
+            missing.skip(
+                Stage::Eval,
+                format!("models on {name}"),
+                "Tables 5.1, 5.2 (OOD columns)",
+                name,
+            );
+        } else {
+            sets.push(lookup(data, "eval.model_sets", name)?);
+        }
+    }
+    if !sets.is_empty() && !all_models.is_empty() {
         let dir = root.join("eval-models");
         let mut args = vec![s("eval"), s("models"), s("--models")];
         args.extend(all_models.iter().map(|m| p(&m.path)));
         args.push(s("--datasets"));
-        let mut deps: Vec<String> = all_models.iter().map(|m| m.id.clone()).collect();
-        for name in &cfg.eval.model_sets {
-            let set = lookup(data, "eval.model_sets", name)?;
-            args.push(p(&set.path));
-            deps.push(set.id);
-        }
+        args.extend(sets.iter().map(|set| p(&set.path)));
         args.extend([s("--out"), p(&dir)]);
+        let mut deps: Vec<String> = all_models.iter().map(|m| m.id.clone()).collect();
+        deps.extend(sets.into_iter().map(|set| set.id));
         jobs.push(Job {
             id: "eval/models".into(),
             stage: Stage::Eval,
@@ -690,6 +886,41 @@ mod tests {
     }
 
     #[test]
+    fn a_policy_may_train_on_some_of_its_groups_betas() {
+        let mut cfg = ci();
+        cfg.policies[0].betas = vec![10.0];
+        let jobs = expand(&cfg).unwrap();
+        let pol: Vec<&Job> = jobs.iter().filter(|j| j.stage == Stage::Policy).collect();
+        assert!(!pol.is_empty() && pol.iter().all(|j| j.id.contains("-b10-")));
+        cfg.policies[0].betas = vec![5.0];
+        let e = expand(&cfg).unwrap_err().to_string();
+        assert!(e.contains("no β = 5") && e.contains("[0.0, 10.0]"), "{e}");
+    }
+
+    #[test]
+    fn d4rl_names_are_checked_and_need_the_folder() {
+        let mut cfg = ci();
+        cfg.eval.model_sets.push("d4rl-medium-replay".into());
+        let (jobs, skips) = expand_with_skips(&cfg).unwrap();
+        assert_eq!(skips.len(), 1);
+        assert!(skips[0].why.contains(NEEDS_D4RL), "{:?}", skips[0]);
+        assert!(jobs.iter().all(|j| !j.id.starts_with("d4rl/")));
+        cfg.d4rl.dir = "/d".into();
+        let (jobs, skips) = expand_with_skips(&cfg).unwrap();
+        assert!(skips.is_empty());
+        let check = jobs.iter().find(|j| j.id == "d4rl/medium-replay").unwrap();
+        assert_eq!(
+            check.args,
+            ["data", "info", "/d/halfcheetah-medium-replay-v2.hdf5"]
+        );
+        let eval = jobs.iter().find(|j| j.id == "eval/models").unwrap();
+        assert!(eval.deps.contains(&"d4rl/medium-replay".to_string()));
+        cfg.eval.model_sets.push("d4rl-mediu".into());
+        let e = expand(&cfg).unwrap_err().to_string();
+        assert!(e.contains("unknown D4RL set `d4rl-mediu`"), "{e}");
+    }
+
+    #[test]
     fn policy_seed_k_uses_model_seed_k_cycling() {
         let mut cfg = ci();
         cfg.models[0].betas = vec![0.0];
@@ -699,9 +930,10 @@ mod tests {
         let root = Path::new("r");
         let (_, demos) = demo_jobs(&cfg, root);
         let (_, mut data) = dataset_jobs(&cfg, root, &demos).unwrap();
-        mix_jobs(&cfg, root, &mut data).unwrap();
-        let (_, models) = model_jobs(&cfg, root, &data).unwrap();
-        let (jobs, runs) = policy_jobs(&cfg, root, &data, &models).unwrap();
+        let mut none = Unavailable::default();
+        mix_jobs(&cfg, root, &mut data, &mut none).unwrap();
+        let (_, models) = model_jobs(&cfg, root, &data, &mut none).unwrap();
+        let (jobs, runs) = policy_jobs(&cfg, root, &data, &models, &mut none).unwrap();
         let ids: Vec<&str> = jobs.iter().map(|j| j.id.as_str()).collect();
         assert_eq!(
             ids,

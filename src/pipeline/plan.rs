@@ -70,7 +70,18 @@ fn rows_by_name(cfg: &StudyConfig) -> BTreeMap<String, f64> {
         }
         rows.insert(m.name.clone(), (total, 1.0));
     }
-    rows.into_iter().map(|(k, (e, s))| (k, e * s)).collect()
+    let mut rows: BTreeMap<String, f64> = rows.into_iter().map(|(k, (e, s))| (k, e * s)).collect();
+    // D4RL's HalfCheetah v2 files, by their row counts.
+    for (set, n) in [
+        ("random", 1.0e6),
+        ("medium", 1.0e6),
+        ("expert", 1.0e6),
+        ("medium-replay", 2.02e5),
+        ("medium-expert", 2.0e6),
+    ] {
+        rows.insert(format!("d4rl-{set}"), n);
+    }
+    rows
 }
 
 /// The plan of a study, stage by stage.
@@ -128,11 +139,14 @@ pub fn plan(cfg: &StudyConfig) -> Vec<PlanLine> {
     for p in &cfg.policies {
         let pc: PolicyConfig =
             apply_overrides(&PolicyConfig::default(), &p.set).unwrap_or_default();
-        let betas = cfg
-            .models
-            .iter()
-            .find(|m| m.name == p.model)
-            .map_or(1, |m| m.betas.len());
+        let betas = if p.betas.is_empty() {
+            cfg.models
+                .iter()
+                .find(|m| m.name == p.model)
+                .map_or(1, |m| m.betas.len())
+        } else {
+            p.betas.len()
+        };
         let starts = p.start_data.len().max(1);
         let jobs = starts * p.lambdas.len() * p.horizons.len() * betas * p.seeds.len();
         let epochs = p.steps as f64 / pc.mopo.epoch_length.max(1) as f64;
@@ -164,7 +178,8 @@ mod tests {
         let p = plan(&cfg);
         let by = |s: &str| -> f64 { p.iter().filter(|l| l.stage == s).map(|l| l.cpu_hours).sum() };
         assert!(by("policy") > by("model") && by("model") > by("data"));
-        // 240 policies of 0.5M updates at ≈ 6 ms: hundreds of CPU-hours.
+        // 450 policies of 0.5M updates at ≈ 6 ms: hundreds of CPU-hours. The plan counts the
+        // whole grid, D4RL's stages included (the CLI zeroes what it skips).
         assert!(
             by("policy") > 100.0 && by("policy") < 5000.0,
             "{}",
@@ -175,7 +190,7 @@ mod tests {
                 .filter(|l| l.stage == "policy")
                 .map(|l| l.jobs)
                 .sum::<usize>(),
-            240
+            450
         );
     }
 

@@ -36,14 +36,19 @@ pub fn job_line(j: &Job) -> String {
 pub fn emit(
     cfg: &StudyConfig,
     config_path: Option<&Path>,
+    sets: &[String],
     jobs: &[Job],
     out: &Path,
     workdir: &Path,
 ) -> std::io::Result<Vec<(Stage, usize)>> {
-    let config_arg = match config_path {
+    let mut config_arg = match config_path {
         Some(p) => format!(" --config {}", quote(&p.display().to_string())),
         None => String::new(),
     };
+    // Each array task expands the study again: it must see the same overrides.
+    for x in sets {
+        config_arg.push_str(&format!(" --set {}", quote(x)));
+    }
     std::fs::create_dir_all(out)?;
     let mut stages = Vec::new();
     let mut submit = String::from(
