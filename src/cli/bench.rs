@@ -55,6 +55,15 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Memory of a loaded dataset file against its arrays' size (e.g. a 1M-row set).
+    Memory {
+        /// Dataset file (ours or D4RL's).
+        #[arg(long)]
+        data: std::path::PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// One SAC update (critic + actor + α + Polyak, batch 256, 256×256 nets), median ms.
     Sac {
         /// Timed updates.
@@ -135,6 +144,25 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                     r.updates_s,
                     r.epoch_s,
                     r.rollout_threads
+                );
+            }
+            Ok(())
+        }
+        BenchCommand::Memory { data, json } => {
+            // The error names the file.
+            let r = crate::data::bench::bench_memory(&data)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{}: {} rows, arrays {:.1} MiB; resident after load {:.1} MiB ({:.2}×), peak during load {:.1} MiB ({:.2}×)",
+                    r.file,
+                    r.rows,
+                    r.array_mib,
+                    r.resident_mib,
+                    r.resident_over_arrays,
+                    r.peak_mib,
+                    r.peak_over_arrays
                 );
             }
             Ok(())

@@ -117,6 +117,20 @@ impl Dataset {
         self.rewards.len()
     }
 
+    /// Bytes of the row arrays at their element sizes (what the columns need at the least).
+    pub fn array_bytes(&self) -> usize {
+        use std::mem::size_of_val;
+        size_of_val(&self.observations[..])
+            + size_of_val(&self.actions[..])
+            + size_of_val(&self.rewards[..])
+            + size_of_val(&self.next_observations[..])
+            + size_of_val(&self.terminals[..])
+            + size_of_val(&self.timeouts[..])
+            + size_of_val(&self.domains[..])
+            + self.qpos.as_ref().map_or(0, |v| size_of_val(&v[..]))
+            + self.qvel.as_ref().map_or(0, |v| size_of_val(&v[..]))
+    }
+
     pub fn is_empty(&self) -> bool {
         self.rewards.is_empty()
     }

@@ -1,9 +1,11 @@
 //! File I/O shared by every stage: atomic writes, HDF5 without file locks, the tensor store
 //! behind checkpoints and weight files, streamed CSV logs, progress
-//! lines for batch logs, TensorBoard event files and named weight tensors (safetensors).
+//! lines for batch logs, TensorBoard event files, named weight tensors (safetensors) and the
+//! process's memory use.
 pub mod atomic;
 pub mod csv_log;
 pub mod h5;
+pub mod memory;
 pub mod progress;
 pub mod store;
 pub mod table;

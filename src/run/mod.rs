@@ -117,6 +117,9 @@ pub struct RunInfo {
     /// Last time the run wrote run.json (every checkpoint).
     #[serde(default)]
     pub heartbeat_unix: u64,
+    /// Peak resident memory of the process (MiB), recorded when the run ends.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_rss_mib: Option<f64>,
 }
 
 /// This machine's name (for run.json and lock files).
@@ -226,6 +229,7 @@ impl RunInfo {
         self.finished_unix = Some(now_unix());
         self.wall_s = started.elapsed().as_secs_f64();
         self.step = step;
+        self.peak_rss_mib = crate::io::memory::peak_rss_bytes().map(crate::io::memory::mib);
         match ending {
             Ending::Completed => self.status = RunStatus::Completed,
             Ending::Diverged { step, reason } => {
