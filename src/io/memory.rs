@@ -38,7 +38,7 @@ mod tests {
     #[test]
     fn a_large_allocation_shows_in_the_resident_set() {
         let before = rss_bytes().unwrap();
-        let v = vec![1u8; 64 << 20];
+        let v = std::hint::black_box(vec![1u8; 64 << 20]);
         let after = rss_bytes().unwrap();
         assert!(after >= before + (60 << 20), "{before} → {after}");
         assert!(peak_rss_bytes().unwrap() >= after);
