@@ -30,7 +30,7 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
-        /// Inference threads (the train step is single-threaded).
+        /// Threads of the train step and of inference.
         #[arg(long, default_value_t = 1)]
         threads: usize,
         /// Print JSON.
@@ -48,7 +48,7 @@ pub enum BenchCommand {
         /// SAC updates per epoch.
         #[arg(long, default_value_t = 1000)]
         updates: usize,
-        /// Rollout (ensemble inference) threads.
+        /// Threads of the rollout (ensemble inference) and of the SAC updates.
         #[arg(long, default_value_t = 1)]
         threads: usize,
         /// Print JSON.
@@ -63,6 +63,9 @@ pub enum BenchCommand {
         /// Untimed warm-up updates.
         #[arg(long, default_value_t = 200)]
         warmup: usize,
+        /// Threads of an update (the twin critics run concurrently).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -105,12 +108,12 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms",
-                    r.train_step_median_ms
+                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms ({} thread(s))",
+                    r.train_step_median_ms, r.threads
                 );
                 println!(
                     "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s))",
-                    r.inference_rows, r.inference_50k_median_s, r.inference_threads
+                    r.inference_rows, r.inference_50k_median_s, r.threads
                 );
             }
             Ok(())
@@ -127,14 +130,14 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} rollout thread(s))",
+                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} thread(s))",
                     r.rollout_batch,
                     r.horizon,
                     r.rollout_s,
                     r.updates,
                     r.updates_s,
                     r.epoch_s,
-                    r.rollout_threads
+                    r.threads
                 );
             }
             Ok(())
@@ -142,15 +145,16 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Sac {
             updates,
             warmup,
+            threads,
             json,
         } => {
-            let r = bench_sac_update(updates, warmup);
+            let r = bench_sac_update(updates, warmup, threads);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, 1 thread)",
-                    r.median_ms, r.mean_ms, r.p10_ms, r.p90_ms, r.updates
+                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s))",
+                    r.median_ms, r.mean_ms, r.p10_ms, r.p90_ms, r.updates, r.threads
                 );
             }
             Ok(())

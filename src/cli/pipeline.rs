@@ -17,6 +17,10 @@ pub struct PipelineArgs {
     /// Parallel jobs (default: the machine's cores).
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub jobs: usize,
+    /// Worker threads of each training job (passed on as its `--threads`; results do not
+    /// depend on it).
+    #[arg(long, default_value_t = crate::config::default_threads())]
+    pub threads: usize,
     /// Run only this stage's jobs (their dependencies must already be complete).
     #[arg(long, value_enum)]
     pub only: Option<Stage>,
@@ -84,7 +88,7 @@ fn print_plan(cfg: &StudyConfig) {
 }
 
 /// `--job ID`: one job, skipped when done, resumed when it can be.
-fn run_one(jobs: &[Job], id: &str, exe: &Path) -> anyhow::Result<()> {
+fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize) -> anyhow::Result<()> {
     let Some(job) = jobs.iter().find(|j| j.id == id) else {
         bail!("no job `{id}` in this study (`--dry-run` lists them)");
     };
@@ -100,7 +104,7 @@ fn run_one(jobs: &[Job], id: &str, exe: &Path) -> anyhow::Result<()> {
         println!("job {id}: already complete");
         return Ok(());
     }
-    let cmd = job.command();
+    let cmd = job.command_with_threads(threads);
     println!("job {id}: {}", cmd.join(" "));
     let st = std::process::Command::new(exe)
         .args(&cmd)
@@ -168,7 +172,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
     if let Some(id) = &a.job {
-        return run_one(&jobs, id, &exe);
+        return run_one(&jobs, id, &exe, a.threads);
     }
     let _lock = RunnerLock::acquire(Path::new(&cfg.runs_dir))?;
     let logs = PathBuf::from(&cfg.runs_dir).join("logs");
@@ -180,7 +184,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         logs.display()
     );
     let t0 = std::time::Instant::now();
-    let sum = run_jobs(&jobs, a.jobs, &exe, &logs, a.only);
+    let sum = run_jobs(&jobs, a.jobs, a.threads, &exe, &logs, a.only);
     println!(
         "pipeline {}: {} ran, {} already complete, {} failed, {} blocked{}, in {:.0} s",
         cfg.name,

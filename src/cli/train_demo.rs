@@ -46,9 +46,8 @@ pub struct TrainDemoArgs {
     /// Seed (train.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Threads, for the same command line as the other training commands. Unused for now:
-    /// SAC updates, env steps and evaluation episodes all run on one thread (results never
-    /// depend on it).
+    /// Worker threads of the SAC updates (the twin critics run concurrently); env steps and
+    /// evaluation episodes run on one thread. Results never depend on it.
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub threads: usize,
     /// Also write TensorBoard scalars (episodic and eval return, losses, α, Q, SPS) to an event
@@ -125,5 +124,5 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
             overwrite: a.overwrite,
         },
     };
-    train_demo_run(start, a.tensorboard.as_deref())
+    train_demo_run(start, a.threads, a.tensorboard.as_deref())
 }

@@ -59,6 +59,10 @@ pub struct TrainModelArgs {
     /// holdout MSE) to an event file in DIR (`tensorboard --logdir DIR`).
     #[arg(long, value_name = "DIR")]
     pub tensorboard: Option<PathBuf>,
+    /// Worker threads of the train step (ensemble members are split across them; the model is
+    /// the same for any count).
+    #[arg(long, default_value_t = crate::config::default_threads())]
+    pub threads: usize,
     /// Print the resolved config as TOML and exit without training (rex.objective = "auto"
     /// is resolved from the data's domains when training starts).
     #[arg(long)]
@@ -123,5 +127,5 @@ pub fn run(a: TrainModelArgs) -> anyhow::Result<()> {
             overwrite: a.overwrite,
         },
     };
-    train_model(start, a.tensorboard.as_deref())
+    train_model(start, a.threads, a.tensorboard.as_deref())
 }

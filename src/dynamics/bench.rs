@@ -11,7 +11,8 @@ pub struct EnsembleBench {
     pub train_step_median_ms: f64,
     pub inference_50k_median_s: f64,
     pub inference_rows: usize,
-    pub inference_threads: usize,
+    /// Threads of the train step and of inference.
+    pub threads: usize,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -32,7 +33,7 @@ pub fn bench_ensemble(
     let (din, dout) = (od + ad, od + 1);
     let mut opt = Adam::new(model.net.params.len(), 1e-3);
     let mut grads = EnsembleGrads::default();
-    let mut cache = Cache::default();
+    let mut cache = Cache::with_threads(threads);
     let mut keep = RowCache::default();
     let x: Vec<f32> = (0..e_n * bs * din).map(|_| rng.normal() as f32).collect();
     let t: Vec<f32> = (0..e_n * bs * dout).map(|_| rng.normal() as f32).collect();
@@ -45,7 +46,7 @@ pub fn bench_ensemble(
         model.zero_grads(&mut grads);
         model.backward_rows(&mut cache, &keep, &w, &mut grads);
         model.decay(Some(&mut grads.net), 1.0);
-        opt.update(&mut model.net.params, &grads.net);
+        opt.update_threads(&mut model.net.params, &grads.net, threads);
         if i >= 10 {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
         }
@@ -66,6 +67,6 @@ pub fn bench_ensemble(
         train_step_median_ms: median(times),
         inference_50k_median_s: median(inf),
         inference_rows: rows,
-        inference_threads: threads,
+        threads,
     }
 }

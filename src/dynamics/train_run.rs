@@ -129,14 +129,20 @@ pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyho
             cfg: Box::new(cfg.clone()),
             overwrite: false,
         },
+        1,
         None,
     )
 }
 
 /// Trains (or continues) a model in its run directory; checkpoints every
-/// `train.checkpoint_every` epochs and at the phase switch. With `tensorboard`, scalars also go
-/// to an event file in that directory.
-pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Result<()> {
+/// `train.checkpoint_every` epochs and at the phase switch, on `threads` workers (the model is
+/// the same for any count). With `tensorboard`, scalars also go to an event file in that
+/// directory.
+pub fn train_model(
+    start: ModelStart,
+    threads: usize,
+    tensorboard: Option<&Path>,
+) -> anyhow::Result<()> {
     // Everything is read and checked before the run directory is created or touched.
     let (data, out, cfg, resume) = match start {
         ModelStart::Fresh {
@@ -170,7 +176,7 @@ pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Res
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let out = out.as_path();
     write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
-    let mut info = RunInfo::new("train-model", cfg.train.seed, 1);
+    let mut info = RunInfo::new("train-model", cfg.train.seed, threads);
     info.write(out)?;
 
     let metrics_path = out.join(METRICS_CSV);
@@ -247,6 +253,7 @@ pub fn train_model(start: ModelStart, tensorboard: Option<&Path>) -> anyhow::Res
         cfg,
         names.clone(),
         resume.as_ref(),
+        threads,
         &mut |m| {
             let (h, v) = csv_row(m, &names, cfg.ensemble.elites);
             if !wrote_header {

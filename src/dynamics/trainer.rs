@@ -227,7 +227,9 @@ pub fn holdout_errors(
 ) -> (Vec<BTreeMap<i32, f64>>, Vec<f64>) {
     let rows = domains.len();
     let d = model.out_dim();
-    let y = model.net.predict(x_norm, true, rows, 4096);
+    let y = model
+        .net
+        .predict_par(x_norm, true, rows, 4096, model.threads);
     let mut per = Vec::with_capacity(model.cfg.members);
     let mut pooled = Vec::with_capacity(model.cfg.members);
     for e in 0..model.cfg.members {
@@ -360,6 +362,9 @@ pub struct Trainer<'a> {
     grads: EnsembleGrads,
     cache: Cache,
     keep: RowCache,
+    /// Worker threads of the train step and holdout evaluation (members are split across
+    /// them; results do not depend on it).
+    threads: usize,
     /// Group DRO weights, per member.
     q_dro: Vec<BTreeMap<i32, f64>>,
     best_metric: Vec<f64>,
@@ -425,6 +430,7 @@ impl<'a> Trainer<'a> {
             grads: EnsembleGrads::default(),
             cache: Cache::default(),
             keep: RowCache::default(),
+            threads: 1,
             q_dro: vec![BTreeMap::new(); e_n],
             best_metric: vec![1e10; e_n],
             best: model.net.clone(),
@@ -442,6 +448,14 @@ impl<'a> Trainer<'a> {
             data,
             cfg: cfg.clone(),
         })
+    }
+
+    /// Runs the train step (forward, backward, Adam) and holdout inference on `threads`
+    /// workers; every result is the same for any count.
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
+        self.cache.threads = self.threads;
+        self.model.threads = self.threads;
     }
 
     fn two_phase(&self) -> bool {
@@ -603,7 +617,7 @@ impl<'a> Trainer<'a> {
     fn step_optimizers(&mut self) {
         let dout = self.data.out_dim();
         self.opt_net
-            .update(&mut self.model.net.params, &self.grads.net);
+            .update_threads(&mut self.model.net.params, &self.grads.net, self.threads);
         let mut bounds: Vec<f32> = self
             .model
             .max_logvar
@@ -862,20 +876,23 @@ pub fn train_ensemble(
     domain_names: BTreeMap<i32, String>,
     on_epoch: &mut dyn FnMut(&EpochMetrics),
 ) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
-    train_ensemble_resumable(data, cfg, domain_names, None, on_epoch, &mut |_| Ok(()))
+    train_ensemble_resumable(data, cfg, domain_names, None, 1, on_epoch, &mut |_| Ok(()))
 }
 
 /// As [`train_ensemble`], continuing from `resume` when given, and handing the trainer to
-/// `checkpoint` every `train.checkpoint_every` epochs and at the phase switch.
+/// `checkpoint` every `train.checkpoint_every` epochs and at the phase switch, on `threads`
+/// workers (see [`Trainer::set_threads`]).
 pub fn train_ensemble_resumable(
     data: &TrainData,
     cfg: &ModelConfig,
     domain_names: BTreeMap<i32, String>,
     resume: Option<&StoreReader>,
+    threads: usize,
     on_epoch: &mut dyn FnMut(&EpochMetrics),
     checkpoint: &mut dyn FnMut(&Trainer) -> Result<(), String>,
 ) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
     let mut t = Trainer::new(data, cfg, domain_names)?;
+    t.set_threads(threads);
     if let Some(r) = resume {
         t.restore_state(r)
             .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
@@ -1185,6 +1202,57 @@ mod tests {
         );
         // Elites are the best members on the final metric.
         assert_eq!(s0.elites, select_elites(&s0.holdout_metric, 2));
+    }
+
+    /// The train step is bit-identical for 1, 2 and 3 threads: a default-sized 7-member
+    /// ensemble (large enough that its members really are split across threads) trained for
+    /// two epochs — one ERM/phase-1, one V-REx with β = 10, whose penalty couples the members'
+    /// minibatch risks through scalars — gives the same weights, log-variance bounds,
+    /// optimiser state and epoch metrics.
+    #[test]
+    fn train_step_does_not_depend_on_the_thread_count() {
+        let mut rng = Rng::new(11);
+        let mut data = linear_gaussian(700, 0.1, &mut rng);
+        data.domains = (0..700).map(|i| i % 2).collect();
+        let cfg = ModelConfig {
+            ensemble: EnsembleConfig::default(),
+            train: DynTrainConfig {
+                batch_size: 256,
+                ..DynTrainConfig::default()
+            },
+            rex: RexConfig {
+                objective: Objective::Vrex,
+                beta: 10.0,
+                ..RexConfig::default()
+            },
+        };
+        let run = |threads: usize| {
+            let mut t = Trainer::new(&data, &cfg, BTreeMap::new()).unwrap();
+            t.set_threads(threads);
+            let p1 = t.plan();
+            let mut m1 = t.train_epoch(p1).unwrap();
+            t.evaluate(&mut m1).unwrap();
+            let p2 = EpochPlan {
+                phase: 2,
+                objective: Objective::Vrex,
+                strength: 10.0,
+                tau: 1.0,
+            };
+            let m2 = t.train_epoch(p2).unwrap();
+            (
+                t.model.net.params.clone(),
+                t.model.max_logvar.clone(),
+                t.model.min_logvar.clone(),
+                t.opt_net.clone(),
+                m1,
+                m2,
+            )
+        };
+        let one = run(1);
+        assert!(one.0.iter().all(|x| x.is_finite()));
+        assert!(one.5.var_risks > 0.0, "the V-REx penalty was exercised");
+        assert_eq!(run(2), one);
+        assert_eq!(run(3), one);
     }
 }
 

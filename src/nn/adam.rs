@@ -28,23 +28,34 @@ impl Adam {
 
     /// One update of `params` with `grads`.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.update_threads(params, grads, 1)
+    }
+
+    /// [`update`](Self::update) with the parameters split into blocks over `threads` workers
+    /// (element-wise, so the result does not depend on the split).
+    pub fn update_threads(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
         assert_eq!(params.len(), self.m.len());
         assert_eq!(grads.len(), self.m.len());
         self.step += 1;
-        let (b1, b2) = (self.beta1, self.beta2);
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
         let bc1 = 1.0 - b1.powi(self.step as i32);
         let bc2 = 1.0 - b2.powi(self.step as i32);
         let step_size = self.lr / bc1;
         let inv_sqrt_bc2 = 1.0 / bc2.sqrt();
-        for ((p, &g), (m, v)) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
-        {
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step_size * *m / ((*v).sqrt() * inv_sqrt_bc2 + self.eps);
+        let blocks = super::par::blocks(params.len(), threads, 1 << 16);
+        let mut jobs = Vec::with_capacity(blocks.len());
+        let (mut p, mut m, mut v, mut g) = (params, &mut self.m[..], &mut self.v[..], grads);
+        for r in blocks {
+            let (p0, p1) = p.split_at_mut(r.len());
+            let (m0, m1) = m.split_at_mut(r.len());
+            let (v0, v1) = v.split_at_mut(r.len());
+            let (g0, g1) = g.split_at(r.len());
+            jobs.push((p0, g0, m0, v0));
+            (p, m, v, g) = (p1, m1, v1, g1);
         }
+        super::par::run(jobs, |(p, g, m, v)| {
+            super::simd::adam_step(p, g, m, v, b1, b2, step_size, inv_sqrt_bc2, eps)
+        });
     }
 }
 

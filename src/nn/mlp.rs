@@ -33,7 +33,8 @@ pub struct EnsembleMlp {
     offsets: Vec<(usize, usize)>,
 }
 
-/// Activations kept by [`EnsembleMlp::forward`] for the backward pass. Reused across calls.
+/// Activations kept by [`EnsembleMlp::forward`] for the backward pass, and the number of
+/// worker threads the passes through it use. Reused across calls.
 #[derive(Clone, Debug, Default)]
 pub struct Cache {
     batch: usize,
@@ -43,11 +44,25 @@ pub struct Cache {
     acts: Vec<Vec<f32>>,
     /// Pre-activations of hidden layers (kept for swish only).
     pre: Vec<Vec<f32>>,
-    d_a: Vec<f32>,
-    d_b: Vec<f32>,
+    /// dLoss/dInput per member, `[E, B, in]`.
+    d_in: Vec<f32>,
+    /// Backward scratch of each member group (two layers' output gradients).
+    work: Vec<(Vec<f32>, Vec<f32>)>,
+    /// Worker threads (0 and 1 both mean one). Members are split into contiguous groups, one
+    /// per thread; a member's arithmetic is the same in any group, so results do not depend
+    /// on it.
+    pub threads: usize,
 }
 
 impl Cache {
+    /// An empty cache whose passes use `threads` workers.
+    pub fn with_threads(threads: usize) -> Cache {
+        Cache {
+            threads,
+            ..Cache::default()
+        }
+    }
+
     /// The output of the last forward pass, `[E, B, out]`.
     pub fn output(&self) -> &[f32] {
         self.acts.last().map(|v| &v[..]).unwrap_or(&[])
@@ -177,6 +192,23 @@ impl EnsembleMlp {
         self.forward_impl(input, shared, batch, cache, true)
     }
 
+    /// [`forward`](Self::forward) for inference: nothing is kept for a backward pass.
+    pub fn infer(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
+        self.forward_impl(input, shared, batch, cache, false)
+    }
+
+    /// Members per worker of a pass over `batch` rows with `threads` workers.
+    fn group_size(&self, batch: usize, threads: usize) -> usize {
+        let flops: usize = self.sizes.windows(2).map(|w| w[0] * w[1]).sum();
+        super::par::group_size(
+            self.members,
+            threads,
+            2usize
+                .saturating_mul(flops * self.members)
+                .saturating_mul(batch),
+        )
+    }
+
     /// `keep_pre`: keep swish pre-activations for a backward pass (inference skips the copy).
     fn forward_impl(
         &self,
@@ -205,19 +237,77 @@ impl EnsembleMlp {
         cache.pre.resize_with(nl, Vec::new);
         cache.acts[0].clear();
         cache.acts[0].extend_from_slice(input);
+        let keep_pre = keep_pre && self.activation == Activation::Swish;
+        for l in 0..nl {
+            let len = e_n * batch * self.sizes[l + 1];
+            cache.acts[l + 1].resize(len, 0.0);
+            if keep_pre && l + 1 < nl {
+                cache.pre[l].resize(len, 0.0);
+            }
+        }
+        if batch == 0 {
+            return;
+        }
+        // Member groups: every layer's buffer is cut at the same member boundaries.
+        let per = self.group_size(batch, cache.threads);
+        let (x0, outs) = cache.acts.split_at_mut(1);
+        let x0 = &x0[0][..];
+        let mut outs: Vec<_> = outs
+            .iter_mut()
+            .enumerate()
+            .map(|(l, v)| v.chunks_mut(per * batch * self.sizes[l + 1]))
+            .collect();
+        let mut pres: Vec<_> = cache
+            .pre
+            .iter_mut()
+            .enumerate()
+            .map(|(l, v)| v.chunks_mut((per * batch * self.sizes[l + 1]).max(1)))
+            .collect();
+        type Job<'a> = (usize, Vec<&'a mut [f32]>, Vec<Option<&'a mut [f32]>>);
+        let jobs: Vec<Job> = (0..e_n)
+            .step_by(per)
+            .map(|e0| {
+                let ys = outs.iter_mut().map(|it| it.next().unwrap()).collect();
+                let ps = (0..nl)
+                    .map(|l| (keep_pre && l + 1 < nl).then(|| pres[l].next().expect("pre buffer")))
+                    .collect();
+                (e0, ys, ps)
+            })
+            .collect();
+        super::par::run(jobs, |(e0, ys, ps)| {
+            self.forward_members(e0, x0, shared, batch, ys, ps)
+        });
+    }
+
+    /// Forward of the members `e0..` whose outputs are `ys[l]` (`[n, B, out_l]`, n members),
+    /// keeping swish pre-activations in `pres[l]` where given.
+    fn forward_members(
+        &self,
+        e0: usize,
+        input: &[f32],
+        shared: bool,
+        batch: usize,
+        mut ys: Vec<&mut [f32]>,
+        mut pres: Vec<Option<&mut [f32]>>,
+    ) {
+        let nl = self.n_layers();
         for l in 0..nl {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-            let (head, tail) = cache.acts.split_at_mut(l + 1);
-            let x = &head[l];
-            let y = &mut tail[0];
-            y.resize(e_n * batch * dout, 0.0);
-            for e in 0..e_n {
-                let xe = if l == 0 && shared {
-                    &x[..]
+            let (done, todo) = ys.split_at_mut(l);
+            let y = &mut *todo[0];
+            let n = y.len() / (batch * dout).max(1);
+            for i in 0..n {
+                let e = e0 + i;
+                let xe = if l == 0 {
+                    if shared {
+                        input
+                    } else {
+                        &input[e * batch * din..(e + 1) * batch * din]
+                    }
                 } else {
-                    &x[e * batch * din..(e + 1) * batch * din]
+                    &done[l - 1][i * batch * din..(i + 1) * batch * din]
                 };
-                let ye = &mut y[e * batch * dout..(e + 1) * batch * dout];
+                let ye = &mut y[i * batch * dout..(i + 1) * batch * dout];
                 let b = &self.params[self.b_member(l, e)];
                 for row in ye.chunks_exact_mut(dout) {
                     row.copy_from_slice(b);
@@ -237,14 +327,12 @@ impl EnsembleMlp {
             if l + 1 < nl {
                 match self.activation {
                     Activation::Relu => simd::relu_forward(y),
-                    Activation::Swish => simd::swish_forward(
-                        y,
-                        if keep_pre {
-                            Some(&mut cache.pre[l])
-                        } else {
-                            None
-                        },
-                    ),
+                    Activation::Swish => {
+                        if let Some(p) = pres[l].as_deref_mut() {
+                            p.copy_from_slice(y);
+                        }
+                        simd::swish_forward(y)
+                    }
                 }
             }
         }
@@ -253,12 +341,12 @@ impl EnsembleMlp {
     /// Backward pass through the last `forward`. `d_out` is dLoss/dOutput `[E, B, out]`.
     /// Parameter gradients are added into `grads` (same layout as `params`) when given;
     /// dLoss/dInput is added into `d_input` (`[B, in]` when the input was shared, summed over
-    /// members; else `[E, B, in]`) when given.
+    /// members in member order; else `[E, B, in]`) when given.
     pub fn backward(
         &self,
         cache: &mut Cache,
         d_out: &[f32],
-        mut grads: Option<&mut [f32]>,
+        grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
     ) {
         let (e_n, nl, batch) = (self.members, self.n_layers(), cache.batch);
@@ -267,69 +355,133 @@ impl EnsembleMlp {
             e_n * batch * self.out_dim(),
             "EnsembleMlp::backward: d_out has the wrong size"
         );
-        let mut d = std::mem::take(&mut cache.d_a);
-        let mut dx = std::mem::take(&mut cache.d_b);
-        d.clear();
-        d.extend_from_slice(d_out);
         let want_input = d_input.is_some();
-        for l in (0..nl).rev() {
-            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-            let x = &cache.acts[l];
-            if let Some(g) = grads.as_deref_mut() {
-                for e in 0..e_n {
-                    let de = &d[e * batch * dout..(e + 1) * batch * dout];
-                    let xe = if l == 0 && cache.shared {
-                        &x[..]
-                    } else {
-                        &x[e * batch * din..(e + 1) * batch * din]
-                    };
-                    matmul(
-                        &mut g[self.w_member(l, e)],
-                        xe,
-                        true,
-                        de,
-                        false,
-                        din,
-                        dout,
-                        batch,
-                        true,
-                    );
-                    let gb = &mut g[self.b_member(l, e)];
-                    for row in de.chunks_exact(dout) {
-                        simd::add_assign(gb, row);
-                    }
+        if batch == 0 {
+            return;
+        }
+        let per = self.group_size(batch, cache.threads);
+        let n_groups = e_n.div_ceil(per);
+        let din0 = self.in_dim();
+        if want_input {
+            cache.d_in.resize(e_n * batch * din0, 0.0);
+        }
+        cache.work.resize_with(n_groups, Default::default);
+        // Per-layer gradient blocks (W then b, layer by layer), each cut into member groups.
+        let mut g_w: Vec<Option<std::slice::ChunksMut<f32>>> = Vec::new();
+        let mut g_b: Vec<Option<std::slice::ChunksMut<f32>>> = Vec::new();
+        match grads {
+            Some(g) => {
+                assert_eq!(g.len(), self.params.len(), "grads has the wrong size");
+                let mut rest = g;
+                for l in 0..nl {
+                    let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                    let (w, r) = rest.split_at_mut(e_n * din * dout);
+                    let (b, r) = r.split_at_mut(e_n * dout);
+                    rest = r;
+                    g_w.push(Some(w.chunks_mut(per * din * dout)));
+                    g_b.push(Some(b.chunks_mut(per * dout)));
                 }
             }
-            if l == 0 && !want_input {
-                break;
-            }
-            dx.resize(e_n * batch * din, 0.0);
-            for e in 0..e_n {
-                let de = &d[e * batch * dout..(e + 1) * batch * dout];
-                let dxe = &mut dx[e * batch * din..(e + 1) * batch * din];
-                matmul(
-                    dxe,
-                    de,
-                    false,
-                    &self.params[self.w_member(l, e)],
-                    true,
-                    batch,
-                    din,
-                    dout,
-                    false,
-                );
-            }
-            if l > 0 {
-                // Through the activation of hidden layer l − 1, whose output is acts[l].
-                match self.activation {
-                    Activation::Relu => simd::relu_backward(&mut dx, &cache.acts[l]),
-                    Activation::Swish => simd::swish_backward(&mut dx, &cache.pre[l - 1]),
-                }
-                std::mem::swap(&mut d, &mut dx);
+            None => {
+                g_w.resize_with(nl, || None);
+                g_b.resize_with(nl, || None);
             }
         }
+        let mut d_in_chunks = cache.d_in.chunks_mut((per * batch * din0).max(1));
+        let (acts, pre, shared) = (&cache.acts, &cache.pre, cache.shared);
+        let jobs: Vec<_> = cache
+            .work
+            .iter_mut()
+            .enumerate()
+            .map(|(gi, work)| {
+                let e0 = gi * per;
+                let gw: Vec<Option<&mut [f32]>> = g_w
+                    .iter_mut()
+                    .map(|c| c.as_mut().map(|c| c.next().unwrap()))
+                    .collect();
+                let gb: Vec<Option<&mut [f32]>> = g_b
+                    .iter_mut()
+                    .map(|c| c.as_mut().map(|c| c.next().unwrap()))
+                    .collect();
+                let di = if want_input { d_in_chunks.next() } else { None };
+                (e0, work, gw, gb, di)
+            })
+            .collect();
+        super::par::run(jobs, |(e0, work, gw, gb, di)| {
+            let n = (e_n - e0).min(per);
+            let rows = n * batch;
+            let (d, dx) = (&mut work.0, &mut work.1);
+            d.clear();
+            d.extend_from_slice(&d_out[e0 * batch * self.out_dim()..][..rows * self.out_dim()]);
+            let mut gw = gw;
+            let mut gb = gb;
+            let mut di = di;
+            for l in (0..nl).rev() {
+                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                let x = &acts[l];
+                let xe = |i: usize| -> &[f32] {
+                    if l == 0 && shared {
+                        &x[..]
+                    } else {
+                        &x[(e0 + i) * batch * din..(e0 + i + 1) * batch * din]
+                    }
+                };
+                if let (Some(w), Some(b)) = (gw[l].as_deref_mut(), gb[l].as_deref_mut()) {
+                    for i in 0..n {
+                        let de = &d[i * batch * dout..(i + 1) * batch * dout];
+                        matmul(
+                            &mut w[i * din * dout..(i + 1) * din * dout],
+                            xe(i),
+                            true,
+                            de,
+                            false,
+                            din,
+                            dout,
+                            batch,
+                            true,
+                        );
+                        let bi = &mut b[i * dout..(i + 1) * dout];
+                        for row in de.chunks_exact(dout) {
+                            simd::add_assign(bi, row);
+                        }
+                    }
+                }
+                if l == 0 && !want_input {
+                    break;
+                }
+                let target: &mut [f32] = if l == 0 {
+                    di.as_deref_mut().expect("input gradient buffer")
+                } else {
+                    dx.resize(rows * din, 0.0);
+                    &mut dx[..]
+                };
+                for i in 0..n {
+                    matmul(
+                        &mut target[i * batch * din..(i + 1) * batch * din],
+                        &d[i * batch * dout..(i + 1) * batch * dout],
+                        false,
+                        &self.params[self.w_member(l, e0 + i)],
+                        true,
+                        batch,
+                        din,
+                        dout,
+                        false,
+                    );
+                }
+                if l > 0 {
+                    // Through the activation of hidden layer l − 1, whose output is acts[l].
+                    let span = e0 * batch * din..(e0 + n) * batch * din;
+                    match self.activation {
+                        Activation::Relu => simd::relu_backward(dx, &acts[l][span]),
+                        Activation::Swish => simd::swish_backward(dx, &pre[l - 1][span]),
+                    }
+                    std::mem::swap(d, dx);
+                }
+            }
+        });
         if let Some(di) = d_input {
-            let n = batch * self.in_dim();
+            let n = batch * din0;
+            let dx = &cache.d_in;
             if cache.shared {
                 assert_eq!(di.len(), n);
                 for e in 0..e_n {
@@ -344,8 +496,6 @@ impl EnsembleMlp {
                 }
             }
         }
-        cache.d_a = d;
-        cache.d_b = dx;
     }
 
     /// [`predict`](Self::predict) with the rows split into `threads` contiguous blocks run in
@@ -436,6 +586,7 @@ impl EnsembleMlp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::Adam;
 
     /// Central finite differences (in f64 around f32 parameters) against backward().
     fn grad_check(act: Activation, shared: bool) {
@@ -547,5 +698,39 @@ mod tests {
         // Truncation at ±2σ shrinks the spread to ≈ 0.88σ.
         assert!((std / sigma - 0.88).abs() < 0.02, "{}", std / sigma);
         assert!(w.iter().all(|x| (x.abs() as f64) <= 2.0 * sigma + 1e-7));
+    }
+
+    /// Forward, backward (weights and inputs) and Adam with 1, 2 and 3 worker threads give the
+    /// same bits: members are split across threads, each computed as one thread computes it.
+    #[test]
+    fn thread_count_does_not_change_a_bit() {
+        let mut rng = Rng::new(5);
+        let (e_n, batch) = (7, 64);
+        let mut net = EnsembleMlp::new(e_n, &[23, 200, 200, 36], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        for shared in [false, true] {
+            let n_in = if shared { batch * 23 } else { e_n * batch * 23 };
+            let x: Vec<f32> = (0..n_in).map(|_| rng.normal() as f32).collect();
+            let w: Vec<f32> = (0..e_n * batch * 36).map(|_| rng.normal() as f32).collect();
+            let run = |threads: usize| {
+                let mut net = net.clone();
+                let mut opt = Adam::new(net.params.len(), 1e-3);
+                let mut c = Cache::with_threads(threads);
+                let mut outs = Vec::new();
+                for _ in 0..3 {
+                    net.forward(&x, shared, batch, &mut c);
+                    outs.push(c.output().to_vec());
+                    let mut g = vec![0.0; net.params.len()];
+                    let mut d_in = vec![0.0; n_in];
+                    net.backward(&mut c, &w, Some(&mut g), Some(&mut d_in));
+                    outs.push(d_in);
+                    opt.update_threads(&mut net.params, &g, threads);
+                }
+                (net.params, outs)
+            };
+            let one = run(1);
+            assert_eq!(run(2), one, "shared = {shared}");
+            assert_eq!(run(3), one, "shared = {shared}");
+        }
     }
 }

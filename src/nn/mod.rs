@@ -4,6 +4,7 @@
 pub mod adam;
 pub mod gemm;
 pub mod mlp;
+pub mod par;
 pub mod simd;
 
 pub use adam::Adam;

@@ -94,12 +94,8 @@ pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x))
 }
 
-/// y ← swish(y) = y·σ(y); the pre-activation is copied into `pre` first when given.
-pub fn swish_forward(y: &mut [f32], pre: Option<&mut Vec<f32>>) {
-    if let Some(p) = pre {
-        p.clear();
-        p.extend_from_slice(y);
-    }
+/// y ← swish(y) = y·σ(y).
+pub fn swish_forward(y: &mut [f32]) {
     pulp::Arch::new().dispatch(
         #[inline(always)]
         || {

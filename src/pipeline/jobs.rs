@@ -134,6 +134,18 @@ impl Job {
             _ => self.args.clone(),
         }
     }
+
+    /// [`command`](Self::command) with `--threads threads` added to a training command
+    /// (train-demo, train-model, train-policy); their results do not depend on it.
+    pub fn command_with_threads(&self, threads: usize) -> Vec<String> {
+        let mut c = self.command();
+        if c.first()
+            .is_some_and(|s| ["train-demo", "train-model", "train-policy"].contains(&s.as_str()))
+        {
+            c.extend(["--threads".to_string(), threads.to_string()]);
+        }
+        c
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

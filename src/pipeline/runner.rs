@@ -36,11 +36,13 @@ pub struct RunSummary {
     pub blocked: Vec<String>,
 }
 
-/// Runs `jobs` (in dependency order) with `workers` parallel children of `exe`. With `only`,
+/// Runs `jobs` (in dependency order) with `workers` parallel children of `exe`, training jobs
+/// with `--threads threads`. With `only`,
 /// jobs of other stages are taken as done.
 pub fn run_jobs(
     jobs: &[Job],
     workers: usize,
+    threads: usize,
     exe: &Path,
     log_dir: &Path,
     only: Option<Stage>,
@@ -158,7 +160,7 @@ pub fn run_jobs(
                     let result = std::fs::File::create(&log).and_then(|f| {
                         let f2 = f.try_clone()?;
                         Command::new(exe)
-                            .args(job.command())
+                            .args(job.command_with_threads(threads))
                             .stdin(Stdio::null())
                             .stdout(f)
                             .stderr(f2)

@@ -13,9 +13,10 @@ pub struct SacBench {
     pub p10_ms: f64,
     pub p90_ms: f64,
     pub updates: usize,
+    pub threads: usize,
 }
 
-pub fn bench_sac_update(updates: usize, warmup: usize) -> SacBench {
+pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBench {
     let (od, ad, n) = (17, 6, 100_000);
     let mut rng = Rng::new(0);
     let mut replay = Replay::new(od, ad, n);
@@ -30,6 +31,7 @@ pub fn bench_sac_update(updates: usize, warmup: usize) -> SacBench {
     let cfg = SacConfig::default();
     let bs = cfg.batch_size;
     let mut sac = Sac::new(cfg, od, ad, &mut rng);
+    sac.threads = threads;
     let mut batch = Batch::default();
     let mut times = Vec::with_capacity(updates);
     for it in 0..updates + warmup {
@@ -50,6 +52,7 @@ pub fn bench_sac_update(updates: usize, warmup: usize) -> SacBench {
         p10_ms: sorted[sorted.len() / 10],
         p90_ms: sorted[9 * sorted.len() / 10],
         updates,
+        threads,
     }
 }
 
@@ -61,7 +64,8 @@ pub struct MopoEpochBench {
     pub rollout_batch: usize,
     pub horizon: usize,
     pub updates: usize,
-    pub rollout_threads: usize,
+    /// Threads of the rollout (ensemble inference) and of the SAC updates.
+    pub threads: usize,
 }
 
 /// One MOPO epoch at the paper's sizes: a `rollout_batch` × `horizon` rollout through a
@@ -79,6 +83,7 @@ pub fn bench_mopo_epoch(
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
     model.threads = threads;
     let mut sac = Sac::new(mopo_sac(), od, ad, &mut rng);
+    sac.threads = threads;
     let mut real = Replay::new(od, ad, 100_000);
     for _ in 0..100_000 {
         let o: Vec<f32> = (0..od).map(|_| rng.normal() as f32).collect();
@@ -117,6 +122,6 @@ pub fn bench_mopo_epoch(
         rollout_batch,
         horizon,
         updates,
-        rollout_threads: threads,
+        threads,
     }
 }

@@ -102,9 +102,14 @@ impl OnlineSink for FileSink {
     }
 }
 
-/// Trains a demonstrator into its run directory; with `tensorboard`, scalars also go to an
-/// event file in that directory.
-pub fn train_demo_run(start: DemoStart, tensorboard: Option<&Path>) -> anyhow::Result<()> {
+/// Trains a demonstrator into its run directory, its SAC updates on `threads` workers (results
+/// do not depend on it); with `tensorboard`, scalars also go to an event file in that
+/// directory.
+pub fn train_demo_run(
+    start: DemoStart,
+    threads: usize,
+    tensorboard: Option<&Path>,
+) -> anyhow::Result<()> {
     let (dir, mut state) = match start {
         DemoStart::Resume { dir, steps } => {
             refuse_if_live(&dir)?;
@@ -129,8 +134,9 @@ pub fn train_demo_run(start: DemoStart, tensorboard: Option<&Path>) -> anyhow::R
             (dir, OnlineState::new(cfg))
         }
     };
+    state.sac.threads = threads;
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
-    let mut info = RunInfo::new("train-demo", state.cfg.train.seed, 1);
+    let mut info = RunInfo::new("train-demo", state.cfg.train.seed, threads);
     info.step = state.step;
     info.write(&dir)?;
 

@@ -209,6 +209,7 @@ impl SacStats {
 struct Scratch {
     actor_cache: Cache,
     critic_cache: Cache,
+    target_cache: Cache,
     sample: ActorSample,
     input: Vec<f32>,
     grads_c: Vec<f32>,
@@ -225,6 +226,9 @@ pub struct Sac {
     pub critic_opt: Adam,
     pub alpha_opt: Adam,
     pub updates: u64,
+    /// Worker threads of an update: the twin critics (and their targets) run concurrently and
+    /// Adam splits its parameters; the results are the same for any count.
+    pub threads: usize,
     scratch: Scratch,
 }
 
@@ -250,6 +254,7 @@ impl Sac {
             target,
             cfg,
             updates: 0,
+            threads: 1,
             scratch: Scratch::default(),
         }
     }
@@ -278,14 +283,18 @@ impl Sac {
         };
         let alpha = self.alpha();
         let cfg = &self.cfg;
+        let threads = self.threads;
         let s = &mut self.scratch;
+        s.critic_cache.threads = threads;
+        s.target_cache.threads = threads;
 
         // 1. Targets from the target critics at (s', a' ~ π).
         self.actor
             .sample(&b.next_obs, n, rng, &mut s.actor_cache, &mut s.sample);
         self.critic
             .input(&b.next_obs, &s.sample.actions, n, &mut s.input);
-        let tq = self.target.predict(&s.input, true, n, n);
+        self.target.infer(&s.input, true, n, &mut s.target_cache);
+        let tq = s.target_cache.output();
         let y: Vec<f32> = (0..n)
             .map(|i| {
                 let min_q = tq[i].min(tq[n + i]);
@@ -316,7 +325,7 @@ impl Sac {
             .net
             .backward(&mut s.critic_cache, &d_q, Some(&mut s.grads_c), None);
         self.critic_opt
-            .update(&mut self.critic.net.params, &s.grads_c);
+            .update_threads(&mut self.critic.net.params, &s.grads_c, threads);
 
         // 3–4. Actor and temperature.
         let mut stats = SacStats {
@@ -412,7 +421,7 @@ impl Sac {
             &mut s.grads_a,
         );
         self.actor_opt
-            .update(&mut self.actor.net.params, &s.grads_a);
+            .update_threads(&mut self.actor.net.params, &s.grads_a, self.threads);
         (loss as f32, (lp_sum / n as f64) as f32)
     }
 
@@ -573,6 +582,49 @@ mod tests {
         );
         // α moves toward the entropy target.
         assert!(a.alpha() != 1.0);
+    }
+
+    /// N updates at the default sizes (256×256, batch 256: large enough that the twin critics
+    /// really run on two threads) give the same bits — weights of actor, critics and targets,
+    /// α, every optimiser moment and every update's losses — for 1, 2 and 3 threads, in all
+    /// three flavours.
+    #[test]
+    fn updates_do_not_depend_on_the_thread_count() {
+        let mut rng = Rng::new(4);
+        let mut r = Replay::new(17, 6, 2000);
+        for _ in 0..2000 {
+            let o: Vec<f32> = (0..17).map(|_| rng.normal() as f32).collect();
+            let a: Vec<f32> = (0..6)
+                .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+                .collect();
+            let no: Vec<f32> = o.iter().map(|x| x * 0.9 + 0.1).collect();
+            r.push(&o, &a, o[0] - a[0] * a[0], &no, rng.uniform() < 0.05);
+        }
+        for flavour in [Flavour::Softlearning, Flavour::Delayed, Flavour::D3rlpy] {
+            let run = |threads: usize| {
+                let mut sac = Sac::new(SacConfig::for_flavour(flavour), 17, 6, &mut Rng::new(9));
+                sac.threads = threads;
+                let mut rng = Rng::new(10);
+                let mut b = Batch::default();
+                let mut stats = Vec::new();
+                for _ in 0..6 {
+                    b.clear();
+                    r.sample_into(256, &mut rng, &mut b);
+                    stats.push(format!("{:?}", sac.update(&b, &mut rng)));
+                }
+                (
+                    sac.actor.net.params,
+                    sac.critic.net.params,
+                    sac.target.params,
+                    sac.log_alpha,
+                    [sac.actor_opt, sac.critic_opt, sac.alpha_opt],
+                    stats,
+                )
+            };
+            let one = run(1);
+            assert_eq!(run(2), one, "{flavour:?}");
+            assert_eq!(run(3), one, "{flavour:?}");
+        }
     }
 
     #[test]

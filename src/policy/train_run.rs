@@ -99,8 +99,8 @@ impl MopoSink for FileSink {
     }
 }
 
-/// Trains a policy into its run directory; model rollouts use `threads` (results do not
-/// depend on it). With `tensorboard`, scalars also go to an event file in that directory.
+/// Trains a policy into its run directory; model rollouts and SAC updates use `threads`
+/// (results do not depend on it). With `tensorboard`, scalars also go to an event file in that directory.
 pub fn train_policy_run(
     start: PolicyStart,
     threads: usize,
@@ -139,6 +139,7 @@ pub fn train_policy_run(
     };
     let mut model = load_model(&inputs.model)?;
     model.threads = threads;
+    state.sac.threads = threads;
     let real = hdf5_io::read_nonempty(&inputs.data)
         .with_context(|| format!("reading {}", inputs.data.display()))?;
     let starts = hdf5_io::read_nonempty(&inputs.start_data)
