@@ -4,6 +4,93 @@ use crate::dynamics::bench::bench_ensemble;
 use crate::env::bench::bench_env;
 use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
 
+/// What a benchmark ran on: the CPU, the kernel levels dispatched to, and the core's practical
+/// peak (a large single-thread SGEMM, measured in the same run).
+#[derive(Debug, serde::Serialize)]
+struct Machine {
+    cpu: String,
+    cores: usize,
+    /// Level of the element-wise kernels (capped by MOPO_REX_ISA).
+    elementwise_isa: &'static str,
+    /// Level of gemm's kernels (its own choice; see `nn::gemm::isa`).
+    gemm_isa: &'static str,
+    isa_cap: Option<String>,
+    sgemm_n: usize,
+    sgemm_peak_gflops: f64,
+}
+
+/// The CPU's model name from /proc/cpuinfo.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+impl Machine {
+    fn measure() -> Machine {
+        let n = 1024;
+        Machine {
+            cpu: cpu_model(),
+            cores: crate::config::default_threads(),
+            elementwise_isa: crate::nn::simd::isa().name(),
+            gemm_isa: crate::nn::gemm::isa().name(),
+            isa_cap: std::env::var(crate::nn::simd::ISA_ENV).ok(),
+            sgemm_n: n,
+            sgemm_peak_gflops: crate::nn::gemm::sgemm_peak_gflops(n, 5),
+        }
+    }
+
+    fn print(&self) {
+        println!(
+            "machine: {} ({} cores); kernels: element-wise {}, GEMM {}{}",
+            self.cpu,
+            self.cores,
+            self.elementwise_isa,
+            self.gemm_isa,
+            self.isa_cap
+                .as_ref()
+                .map(|c| format!(" ({}={c})", crate::nn::simd::ISA_ENV))
+                .unwrap_or_default()
+        );
+        println!(
+            "peak:    SGEMM {n}×{n}×{n}, 1 thread: {:.1} GFLOP/s",
+            self.sgemm_peak_gflops,
+            n = self.sgemm_n
+        );
+    }
+
+    /// "x GFLOP/s = y % of peak" for `flop` in `secs`.
+    fn rate(&self, flop: f64, secs: f64) -> String {
+        let g = flop / secs / 1e9;
+        format!(
+            "{g:.1} GFLOP/s = {:.0} % of the 1-thread peak",
+            100.0 * g / self.sgemm_peak_gflops
+        )
+    }
+
+    /// `r` as JSON with the machine and the achieved rates (`(key, flop, secs)`) added.
+    fn json<T: serde::Serialize>(
+        &self,
+        r: &T,
+        rates: &[(&str, f64, f64)],
+    ) -> anyhow::Result<String> {
+        let mut v = serde_json::to_value(r)?;
+        if let Some(o) = v.as_object_mut() {
+            o.insert("machine".into(), serde_json::to_value(self)?);
+            for (k, flop, secs) in rates {
+                o.insert(format!("{k}_gflops"), (flop / secs / 1e9).into());
+            }
+        }
+        Ok(serde_json::to_string_pretty(&v)?)
+    }
+}
+
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// HalfCheetah env steps/s against the raw `mj_step` rate, in one process on one thread.
@@ -103,17 +190,34 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             threads,
             json,
         } => {
+            let m = Machine::measure();
             let r = bench_ensemble(steps, reps, rows, threads);
+            let rates = [
+                (
+                    "train_step",
+                    r.train_step_flop,
+                    r.train_step_median_ms / 1e3,
+                ),
+                ("inference", r.inference_flop, r.inference_50k_median_s),
+            ];
             if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
+                println!("{}", m.json(&r, &rates)?);
             } else {
+                m.print();
                 println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms ({} thread(s))",
-                    r.train_step_median_ms, r.threads
+                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms ({} thread(s)); {:.2} GFLOP, {}",
+                    r.train_step_median_ms,
+                    r.threads,
+                    r.train_step_flop / 1e9,
+                    m.rate(rates[0].1, rates[0].2)
                 );
                 println!(
-                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s))",
-                    r.inference_rows, r.inference_50k_median_s, r.threads
+                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s)); {:.1} GFLOP, {}",
+                    r.inference_rows,
+                    r.inference_50k_median_s,
+                    r.threads,
+                    r.inference_flop / 1e9,
+                    m.rate(rates[1].1, rates[1].2)
                 );
             }
             Ok(())
@@ -125,10 +229,16 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             threads,
             json,
         } => {
+            let m = Machine::measure();
             let r = bench_mopo_epoch(rollout_batch, horizon, updates, threads);
+            let rates = [
+                ("rollout", r.rollout_flop, r.rollout_s),
+                ("updates", r.updates_flop, r.updates_s),
+            ];
             if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
+                println!("{}", m.json(&r, &rates)?);
             } else {
+                m.print();
                 println!(
                     "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} thread(s))",
                     r.rollout_batch,
@@ -139,6 +249,11 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                     r.epoch_s,
                     r.threads
                 );
+                println!(
+                    "  rollout {}; updates {}",
+                    m.rate(rates[0].1, rates[0].2),
+                    m.rate(rates[1].1, rates[1].2)
+                );
             }
             Ok(())
         }
@@ -148,13 +263,23 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             threads,
             json,
         } => {
+            let m = Machine::measure();
             let r = bench_sac_update(updates, warmup, threads);
+            let rates = [("update", r.update_flop, r.median_ms / 1e3)];
             if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
+                println!("{}", m.json(&r, &rates)?);
             } else {
+                m.print();
                 println!(
-                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s))",
-                    r.median_ms, r.mean_ms, r.p10_ms, r.p90_ms, r.updates, r.threads
+                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s)); {:.2} GFLOP, {}",
+                    r.median_ms,
+                    r.mean_ms,
+                    r.p10_ms,
+                    r.p90_ms,
+                    r.updates,
+                    r.threads,
+                    r.update_flop / 1e9,
+                    m.rate(rates[0].1, rates[0].2)
                 );
             }
             Ok(())

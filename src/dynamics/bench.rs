@@ -3,6 +3,7 @@
 use std::time::Instant;
 
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use crate::nn::gemm::mlp_flops;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
 
@@ -13,6 +14,9 @@ pub struct EnsembleBench {
     pub inference_rows: usize,
     /// Threads of the train step and of inference.
     pub threads: usize,
+    /// Matrix-product FLOPs of one train step (forward + backward) and of one inference pass.
+    pub train_step_flop: f64,
+    pub inference_flop: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -68,5 +72,7 @@ pub fn bench_ensemble(
         inference_50k_median_s: median(inf),
         inference_rows: rows,
         threads,
+        train_step_flop: mlp_flops(&model.net.sizes, e_n, bs, true, Some((true, false))),
+        inference_flop: mlp_flops(&model.net.sizes, e_n, rows, true, None),
     }
 }

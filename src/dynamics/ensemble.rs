@@ -269,11 +269,9 @@ impl GaussianEnsemble {
             let c = self.cfg.weight_decay[l];
             let r = self.net.weight_range(l);
             let w = &self.net.params[r.clone()];
-            total += c as f64 * 0.5 * w.iter().map(|x| (*x as f64).powi(2)).sum::<f64>();
+            total += c as f64 * 0.5 * crate::nn::simd::sum_squares_f64(w);
             if let Some(g) = grads.as_deref_mut() {
-                for (gi, &wi) in g[r].iter_mut().zip(w) {
-                    *gi += scale * c * wi;
-                }
+                crate::nn::simd::add_scaled(&mut g[r], w, scale * c);
             }
         }
         total

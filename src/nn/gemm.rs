@@ -3,6 +3,71 @@
 //! bit-for-bit reproducible.
 #![allow(unsafe_code)]
 
+use super::simd::Isa;
+
+/// The kernel level gemm 0.19 dispatches to: its own run-time choice (AVX-512 when built with
+/// the `avx512` feature and the CPU has AVX-512F, else AVX2/FMA when the CPU has FMA, else
+/// scalar), which `MOPO_REX_ISA` cannot change — gemm exposes no switch, only its Cargo
+/// feature.
+pub fn isa() -> Isa {
+    if cfg!(feature = "avx512") && std::arch::is_x86_feature_detected!("avx512f") {
+        Isa::Avx512
+    } else if std::arch::is_x86_feature_detected!("fma") {
+        Isa::Avx2
+    } else {
+        Isa::Scalar
+    }
+}
+
+/// The core's practical single-thread FMA rate: the best of `reps` n×n×n SGEMMs through
+/// [`matmul`], in GFLOP/s (2·n³ FLOP each).
+pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
+    let a: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 97) as f32 - 48.0) / 97.0)
+        .collect();
+    let b: Vec<f32> = (0..n * n)
+        .map(|i| ((i % 89) as f32 - 44.0) / 89.0)
+        .collect();
+    let mut c = vec![0.0f32; n * n];
+    let mut best = f64::INFINITY;
+    for _ in 0..reps.max(1) + 1 {
+        let t = std::time::Instant::now();
+        matmul(&mut c, &a, false, &b, false, n, n, n, false);
+        std::hint::black_box(&c);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (n as f64).powi(3) / best / 1e9
+}
+
+/// FLOPs of the matrix products of one pass through an `EnsembleMlp` of widths `sizes`: the
+/// forward (2·B·in·out per layer and member), plus in the backward the weight gradients when
+/// `weight_grads` and the input gradients of every layer but the first, and of the first too
+/// when `input_grad`.
+pub fn mlp_flops(
+    sizes: &[usize],
+    members: usize,
+    batch: usize,
+    forward: bool,
+    backward: Option<(bool, bool)>,
+) -> f64 {
+    let per = |w: &[usize]| 2.0 * (batch * members * w[0] * w[1]) as f64;
+    let mut f = 0.0;
+    for (l, w) in sizes.windows(2).enumerate() {
+        if forward {
+            f += per(w);
+        }
+        if let Some((weight_grads, input_grad)) = backward {
+            if weight_grads {
+                f += per(w);
+            }
+            if l > 0 || input_grad {
+                f += per(w);
+            }
+        }
+    }
+    f
+}
+
 /// `dst (m×n) = [dst +] op(a) · op(b)`, all row-major. `op(a)` is m×k: `a` is stored m×k, or
 /// k×m when `a_t`. `op(b)` is k×n: `b` is stored k×n, or n×k when `b_t`.
 #[allow(clippy::too_many_arguments)]

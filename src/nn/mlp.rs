@@ -42,8 +42,9 @@ pub struct Cache {
     /// `acts[l]` is the input of layer l (`[B, in]` when shared at l = 0, else `[E, B, in]`);
     /// `acts[L]` is the output `[E, B, out]`.
     acts: Vec<Vec<f32>>,
-    /// Pre-activations of hidden layers (kept for swish only).
+    /// Pre-activations z of hidden layers, and σ(z) (kept for swish only).
     pre: Vec<Vec<f32>>,
+    sig: Vec<Vec<f32>>,
     /// dLoss/dInput per member, `[E, B, in]`.
     d_in: Vec<f32>,
     /// Backward scratch of each member group (two layers' output gradients).
@@ -235,6 +236,7 @@ impl EnsembleMlp {
         cache.shared = shared;
         cache.acts.resize_with(nl + 1, Vec::new);
         cache.pre.resize_with(nl, Vec::new);
+        cache.sig.resize_with(nl, Vec::new);
         cache.acts[0].clear();
         cache.acts[0].extend_from_slice(input);
         let keep_pre = keep_pre && self.activation == Activation::Swish;
@@ -243,6 +245,7 @@ impl EnsembleMlp {
             cache.acts[l + 1].resize(len, 0.0);
             if keep_pre && l + 1 < nl {
                 cache.pre[l].resize(len, 0.0);
+                cache.sig[l].resize(len, 0.0);
             }
         }
         if batch == 0 {
@@ -260,10 +263,15 @@ impl EnsembleMlp {
         let mut pres: Vec<_> = cache
             .pre
             .iter_mut()
+            .zip(cache.sig.iter_mut())
             .enumerate()
-            .map(|(l, v)| v.chunks_mut((per * batch * self.sizes[l + 1]).max(1)))
+            .map(|(l, (p, s))| {
+                let n = (per * batch * self.sizes[l + 1]).max(1);
+                p.chunks_mut(n).zip(s.chunks_mut(n))
+            })
             .collect();
-        type Job<'a> = (usize, Vec<&'a mut [f32]>, Vec<Option<&'a mut [f32]>>);
+        type Kept<'a> = Option<(&'a mut [f32], &'a mut [f32])>;
+        type Job<'a> = (usize, Vec<&'a mut [f32]>, Vec<Kept<'a>>);
         let jobs: Vec<Job> = (0..e_n)
             .step_by(per)
             .map(|e0| {
@@ -280,7 +288,7 @@ impl EnsembleMlp {
     }
 
     /// Forward of the members `e0..` whose outputs are `ys[l]` (`[n, B, out_l]`, n members),
-    /// keeping swish pre-activations in `pres[l]` where given.
+    /// keeping swish pre-activations and their σ in `pres[l]` where given.
     fn forward_members(
         &self,
         e0: usize,
@@ -288,7 +296,7 @@ impl EnsembleMlp {
         shared: bool,
         batch: usize,
         mut ys: Vec<&mut [f32]>,
-        mut pres: Vec<Option<&mut [f32]>>,
+        mut pres: Vec<Option<(&mut [f32], &mut [f32])>>,
     ) {
         let nl = self.n_layers();
         for l in 0..nl {
@@ -327,12 +335,10 @@ impl EnsembleMlp {
             if l + 1 < nl {
                 match self.activation {
                     Activation::Relu => simd::relu_forward(y),
-                    Activation::Swish => {
-                        if let Some(p) = pres[l].as_deref_mut() {
-                            p.copy_from_slice(y);
-                        }
-                        simd::swish_forward(y)
-                    }
+                    Activation::Swish => match pres[l].as_mut() {
+                        Some((p, sg)) => simd::swish_forward_keep(y, p, sg),
+                        None => simd::swish_forward(y),
+                    },
                 }
             }
         }
@@ -388,7 +394,7 @@ impl EnsembleMlp {
             }
         }
         let mut d_in_chunks = cache.d_in.chunks_mut((per * batch * din0).max(1));
-        let (acts, pre, shared) = (&cache.acts, &cache.pre, cache.shared);
+        let (acts, pre, sig, shared) = (&cache.acts, &cache.pre, &cache.sig, cache.shared);
         let jobs: Vec<_> = cache
             .work
             .iter_mut()
@@ -473,7 +479,11 @@ impl EnsembleMlp {
                     let span = e0 * batch * din..(e0 + n) * batch * din;
                     match self.activation {
                         Activation::Relu => simd::relu_backward(dx, &acts[l][span]),
-                        Activation::Swish => simd::swish_backward(dx, &pre[l - 1][span]),
+                        Activation::Swish => simd::swish_backward_kept(
+                            dx,
+                            &pre[l - 1][span.clone()],
+                            &sig[l - 1][span],
+                        ),
                     }
                     std::mem::swap(d, dx);
                 }

@@ -2,6 +2,79 @@
 //! AVX2 through `pulp`'s safe dispatch), so that activations are not left far behind the GEMM.
 //! `exp` is a Cephes-style range reduction with a degree-6 polynomial (relative error ≈ 2e-7),
 //! branch-free so the compiler vectorises it.
+//!
+//! The environment variable `MOPO_REX_ISA` (`avx512`, `avx2` or `scalar`) caps the instruction
+//! set, so that the AVX2 path can be measured on an AVX-512 machine. The GEMM's own dispatch
+//! (gemm 0.19) cannot be steered at run time: building without the crate's default `avx512`
+//! feature leaves it only its AVX2/FMA and scalar kernels; see [`super::gemm::isa`].
+use std::sync::OnceLock;
+
+/// An instruction-set level of the x86 kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    Scalar,
+    /// AVX2 + FMA (x86-64-v3).
+    Avx2,
+    /// AVX-512 F/BW/CD/DQ/VL (x86-64-v4).
+    Avx512,
+}
+
+impl Isa {
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Scalar => "scalar",
+            Isa::Avx2 => "AVX2",
+            Isa::Avx512 => "AVX-512",
+        }
+    }
+}
+
+/// The variable that caps the instruction set.
+pub const ISA_ENV: &str = "MOPO_REX_ISA";
+
+/// The cap `MOPO_REX_ISA` asks for (`None`: unset, use the best); an error names a bad value.
+pub fn requested_isa() -> Result<Option<Isa>, String> {
+    match std::env::var(ISA_ENV) {
+        Err(_) => Ok(None),
+        Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
+            "" => Ok(None),
+            "avx512" | "avx-512" => Ok(Some(Isa::Avx512)),
+            "avx2" => Ok(Some(Isa::Avx2)),
+            "scalar" => Ok(Some(Isa::Scalar)),
+            _ => Err(format!("{ISA_ENV}={v}: expected avx512, avx2 or scalar")),
+        },
+    }
+}
+
+/// The dispatcher of every kernel here: the best level the CPU has, capped by `MOPO_REX_ISA`
+/// (a bad value is reported by the CLI at start-up and ignored here).
+fn arch() -> pulp::Arch {
+    static ARCH: OnceLock<pulp::Arch> = OnceLock::new();
+    *ARCH.get_or_init(|| {
+        let cap = requested_isa().ok().flatten().unwrap_or(Isa::Avx512);
+        #[cfg(feature = "avx512")]
+        if cap >= Isa::Avx512
+            && let Some(v4) = pulp::x86::V4::try_new()
+        {
+            return pulp::Arch::V4(v4);
+        }
+        if cap >= Isa::Avx2
+            && let Some(v3) = pulp::x86::V3::try_new()
+        {
+            return pulp::Arch::V3(v3);
+        }
+        pulp::Arch::Scalar
+    })
+}
+
+/// The level the element-wise kernels run at.
+pub fn isa() -> Isa {
+    match arch() {
+        pulp::Arch::Scalar => Isa::Scalar,
+        pulp::Arch::V3(_) => Isa::Avx2,
+        _ => Isa::Avx512,
+    }
+}
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_359_4;
@@ -64,7 +137,7 @@ pub fn softplus(x: f32) -> f32 {
 /// lv = min + softplus(max − softplus(max − raw) − min).
 pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
     let d = max.len();
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for row in raw.chunks_exact_mut(d) {
@@ -79,7 +152,7 @@ pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
 
 /// out ← e^{x}.
 pub fn exp_into(x: &[f32], out: &mut [f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for (o, &v) in out.iter_mut().zip(x) {
@@ -96,7 +169,7 @@ pub fn sigmoid(x: f32) -> f32 {
 
 /// y ← swish(y) = y·σ(y).
 pub fn swish_forward(y: &mut [f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for v in y.iter_mut() {
@@ -106,9 +179,36 @@ pub fn swish_forward(y: &mut [f32]) {
     );
 }
 
+/// y ← swish(y) = y·σ(y), keeping the pre-activation in `pre` and σ(y) in `sig` for
+/// [`swish_backward_kept`] (one pass; the same bits as [`swish_forward`]).
+pub fn swish_forward_keep(y: &mut [f32], pre: &mut [f32], sig: &mut [f32]) {
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            for ((v, p), s) in y.iter_mut().zip(pre.iter_mut()).zip(sig.iter_mut()) {
+                *p = *v;
+                *s = sigmoid(*v);
+                *v *= *s;
+            }
+        },
+    );
+}
+
+/// [`swish_backward`] from the σ(z) kept by [`swish_forward_keep`] (no exp; the same bits).
+pub fn swish_backward_kept(g: &mut [f32], pre: &[f32], sig: &[f32]) {
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            for ((g, &z), &s) in g.iter_mut().zip(pre).zip(sig) {
+                *g *= s * (1.0 + z * (1.0 - s));
+            }
+        },
+    );
+}
+
 /// g ← g·swish′(z) = g·σ(z)(1 + z(1 − σ(z))).
 pub fn swish_backward(g: &mut [f32], pre: &[f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for (g, &z) in g.iter_mut().zip(pre) {
@@ -120,7 +220,7 @@ pub fn swish_backward(g: &mut [f32], pre: &[f32]) {
 }
 
 pub fn relu_forward(y: &mut [f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             // Written so that NaN passes through (f32::max would turn it into 0 and hide a
@@ -134,7 +234,7 @@ pub fn relu_forward(y: &mut [f32]) {
 
 /// g ← g where the ReLU output y > 0 (or NaN), else 0.
 pub fn relu_backward(g: &mut [f32], y: &[f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for (g, &y) in g.iter_mut().zip(y) {
@@ -144,9 +244,42 @@ pub fn relu_backward(g: &mut [f32], y: &[f32]) {
     );
 }
 
+/// g ← g + c·w.
+pub fn add_scaled(g: &mut [f32], w: &[f32], c: f32) {
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            for (g, &w) in g.iter_mut().zip(w) {
+                *g += c * w;
+            }
+        },
+    );
+}
+
+/// Σ x² in f64, in 8 interleaved partial sums (so that it vectorises) added pairwise at the
+/// end.
+pub fn sum_squares_f64(x: &[f32]) -> f64 {
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            let mut acc = [0.0f64; 8];
+            let mut it = x.chunks_exact(8);
+            for c in &mut it {
+                for (a, &v) in acc.iter_mut().zip(c) {
+                    *a += v as f64 * v as f64;
+                }
+            }
+            for (a, &v) in acc.iter_mut().zip(it.remainder()) {
+                *a += v as f64 * v as f64;
+            }
+            ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+        },
+    )
+}
+
 /// a ← a + b.
 pub fn add_assign(a: &mut [f32], b: &[f32]) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for (a, &b) in a.iter_mut().zip(b) {
@@ -169,7 +302,7 @@ pub fn adam_step(
     inv_sqrt_bc2: f32,
     eps: f32,
 ) {
-    pulp::Arch::new().dispatch(
+    arch().dispatch(
         #[inline(always)]
         || {
             for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
@@ -219,5 +352,30 @@ mod tests {
         assert!(worst < 5e-7, "relative error {worst}");
         assert_eq!(exp(-200.0), exp(-87.3));
         assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0);
+    }
+
+    /// The one-pass forward that keeps z and σ(z), and the backward from the kept σ, give the
+    /// bits of the plain kernels; the fused decay kernels match their scalar forms.
+    #[test]
+    fn fused_kernels_match_the_plain_ones() {
+        let z: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin() * 9.0).collect();
+        let g0: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.277).cos()).collect();
+        let mut y1 = z.clone();
+        swish_forward(&mut y1);
+        let (mut y2, mut p, mut s) = (z.clone(), vec![0.0; 1003], vec![0.0; 1003]);
+        swish_forward_keep(&mut y2, &mut p, &mut s);
+        assert_eq!(y1, y2);
+        assert_eq!(p, z);
+        let mut g1 = g0.clone();
+        swish_backward(&mut g1, &z);
+        let mut g2 = g0.clone();
+        swish_backward_kept(&mut g2, &p, &s);
+        assert_eq!(g1, g2);
+        let mut g3 = g0.clone();
+        add_scaled(&mut g3, &z, 0.37);
+        let want: Vec<f32> = g0.iter().zip(&z).map(|(g, w)| g + 0.37 * w).collect();
+        assert_eq!(g3, want);
+        let seq: f64 = z.iter().map(|x| (*x as f64).powi(2)).sum();
+        assert!((sum_squares_f64(&z) - seq).abs() < 1e-12 * seq);
     }
 }

@@ -14,6 +14,8 @@ pub struct SacBench {
     pub p90_ms: f64,
     pub updates: usize,
     pub threads: usize,
+    /// Matrix-product FLOPs of one update.
+    pub update_flop: f64,
 }
 
 pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBench {
@@ -53,6 +55,7 @@ pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBen
         p90_ms: sorted[9 * sorted.len() / 10],
         updates,
         threads,
+        update_flop: sac.update_flops(bs),
     }
 }
 
@@ -66,6 +69,9 @@ pub struct MopoEpochBench {
     pub updates: usize,
     /// Threads of the rollout (ensemble inference) and of the SAC updates.
     pub threads: usize,
+    /// Matrix-product FLOPs of the rollout (ensemble and actor forward passes) and updates.
+    pub rollout_flop: f64,
+    pub updates_flop: f64,
 }
 
 /// One MOPO epoch at the paper's sizes: a `rollout_batch` × `horizon` rollout through a
@@ -119,6 +125,15 @@ pub fn bench_mopo_epoch(
         rollout_s,
         updates_s,
         epoch_s: rollout_s + updates_s,
+        rollout_flop: horizon as f64
+            * (crate::nn::gemm::mlp_flops(
+                &model.net.sizes,
+                model.net.members,
+                rollout_batch,
+                true,
+                None,
+            ) + crate::nn::gemm::mlp_flops(&sac.actor.net.sizes, 1, rollout_batch, true, None)),
+        updates_flop: updates as f64 * sac.update_flops(256),
         rollout_batch,
         horizon,
         updates,

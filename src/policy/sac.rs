@@ -263,6 +263,26 @@ impl Sac {
         self.log_alpha.exp()
     }
 
+    /// FLOPs of the matrix products of one update on `batch` rows, averaged over
+    /// `policy_delay` updates (forward and backward; see [`crate::nn::gemm::mlp_flops`]).
+    pub fn update_flops(&self, batch: usize) -> f64 {
+        let f = |n: &EnsembleMlp, fw: bool, bw: Option<(bool, bool)>| {
+            crate::nn::gemm::mlp_flops(&n.sizes, n.members, batch, fw, bw)
+        };
+        let (a, c) = (&self.actor.net, &self.critic.net);
+        // 1–2: a' ~ π(s'), target critics, critics forward + weight gradients.
+        let critics = f(a, true, None) + f(c, true, None) + f(c, true, Some((true, false)));
+        // 3: ã ~ π(s), critics forward + ∂/∂a, actor weight gradients.
+        let actor =
+            f(a, true, None) + f(c, true, Some((false, true))) + f(a, false, Some((true, false)));
+        let first = if self.cfg.temperature == TemperatureRule::FirstScaled {
+            f(a, true, None)
+        } else {
+            0.0
+        };
+        critics + actor + first
+    }
+
     /// Samples stochastic actions for a batch of observations (rollouts, exploration).
     pub fn sample_actions(&mut self, obs: &[f32], batch: usize, rng: &mut Rng) -> Vec<f32> {
         let s = &mut self.scratch;
