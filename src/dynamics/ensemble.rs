@@ -302,25 +302,41 @@ impl GaussianEnsemble {
         keep.d_lv.resize(rows * d, 0.0);
         keep.dlv.resize(rows * d * 3, 0.0);
         let mut ell = vec![0.0f32; rows];
-        for r in 0..rows {
-            let yr = &y[r * 2 * d..(r + 1) * 2 * d];
-            let tr = &t[r * d..(r + 1) * d];
-            let mut acc = 0.0f32;
-            for j in 0..d {
-                let (lv, g_raw, g_max, g_min) =
-                    soft_bound(yr[d + j], self.max_logvar[j], self.min_logvar[j]);
-                let inv = (-lv).exp();
-                let diff = yr[j] - tr[j];
-                acc += diff * diff * inv + lv;
-                // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of this row (÷ d for the mean over dims).
-                keep.d_mu[r * d + j] = 2.0 * diff * inv / d as f32;
-                keep.d_lv[r * d + j] = (1.0 - diff * diff * inv) / d as f32;
-                keep.dlv[(r * d + j) * 3] = g_raw;
-                keep.dlv[(r * d + j) * 3 + 1] = g_max;
-                keep.dlv[(r * d + j) * 3 + 2] = g_min;
+        // Rows are independent: blocks of them go to `cache.threads` workers.
+        let block = crate::nn::par::blocks(rows, cache.threads, 512)
+            .first()
+            .map_or(rows, |r| r.len())
+            .max(1);
+        let jobs: Vec<_> = ell
+            .chunks_mut(block)
+            .zip(keep.d_mu.chunks_mut(block * d))
+            .zip(keep.d_lv.chunks_mut(block * d))
+            .zip(keep.dlv.chunks_mut(block * d * 3))
+            .enumerate()
+            .map(|(i, (((e, m), l), g))| (i * block, e, m, l, g))
+            .collect();
+        crate::nn::par::run(jobs, |(r0, ell, d_mu, d_lv, dlv)| {
+            for (k, e) in ell.iter_mut().enumerate() {
+                let r = r0 + k;
+                let yr = &y[r * 2 * d..(r + 1) * 2 * d];
+                let tr = &t[r * d..(r + 1) * d];
+                let mut acc = 0.0f32;
+                for j in 0..d {
+                    let (lv, g_raw, g_max, g_min) =
+                        soft_bound(yr[d + j], self.max_logvar[j], self.min_logvar[j]);
+                    let inv = (-lv).exp();
+                    let diff = yr[j] - tr[j];
+                    acc += diff * diff * inv + lv;
+                    // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of this row (÷ d for the mean over dims).
+                    d_mu[k * d + j] = 2.0 * diff * inv / d as f32;
+                    d_lv[k * d + j] = (1.0 - diff * diff * inv) / d as f32;
+                    dlv[(k * d + j) * 3] = g_raw;
+                    dlv[(k * d + j) * 3 + 1] = g_max;
+                    dlv[(k * d + j) * 3 + 2] = g_min;
+                }
+                *e = acc / d as f32;
             }
-            ell[r] = acc / d as f32;
-        }
+        });
         ell
     }
 
