@@ -3,6 +3,7 @@
 use std::time::Instant;
 
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use crate::nn::gemm::mlp_flops;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
 
@@ -11,7 +12,11 @@ pub struct EnsembleBench {
     pub train_step_median_ms: f64,
     pub inference_50k_median_s: f64,
     pub inference_rows: usize,
-    pub inference_threads: usize,
+    /// Threads of the train step and of inference.
+    pub threads: usize,
+    /// Matrix-product FLOPs of one train step (forward + backward) and of one inference pass.
+    pub train_step_flop: f64,
+    pub inference_flop: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -32,7 +37,7 @@ pub fn bench_ensemble(
     let (din, dout) = (od + ad, od + 1);
     let mut opt = Adam::new(model.net.params.len(), 1e-3);
     let mut grads = EnsembleGrads::default();
-    let mut cache = Cache::default();
+    let mut cache = Cache::with_threads(threads);
     let mut keep = RowCache::default();
     let x: Vec<f32> = (0..e_n * bs * din).map(|_| rng.normal() as f32).collect();
     let t: Vec<f32> = (0..e_n * bs * dout).map(|_| rng.normal() as f32).collect();
@@ -45,7 +50,7 @@ pub fn bench_ensemble(
         model.zero_grads(&mut grads);
         model.backward_rows(&mut cache, &keep, &w, &mut grads);
         model.decay(Some(&mut grads.net), 1.0);
-        opt.update(&mut model.net.params, &grads.net);
+        opt.update_threads(&mut model.net.params, &grads.net, threads);
         if i >= 10 {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
         }
@@ -66,6 +71,8 @@ pub fn bench_ensemble(
         train_step_median_ms: median(times),
         inference_50k_median_s: median(inf),
         inference_rows: rows,
-        inference_threads: threads,
+        threads,
+        train_step_flop: mlp_flops(&model.net.sizes, e_n, bs, true, Some((true, false))),
+        inference_flop: mlp_flops(&model.net.sizes, e_n, rows, true, None),
     }
 }
