@@ -1,107 +1,83 @@
-//! The project's random number generator: xoshiro256++ seeded through SplitMix64.
+//! The project's random number generator: `rand`'s xoshiro256++ (from `rand_xoshiro`) with
+//! `rand_distr`'s samplers behind a small, stable API.
 //!
-//! Own code rather than `rand` so that the whole state is four `u64`s (plus a cached normal)
-//! that checkpoints save and restore exactly, and so that streams never change under us with a
-//! dependency upgrade. Streams for parallel work are derived with [`Rng::derive`], so a result
-//! depends on the seed and the item index, never on the thread that ran it.
+//! Why the versions of `rand`, `rand_xoshiro` and `rand_distr` are pinned exactly in Cargo.toml:
+//! a seed must give the same stream forever, or a resumed run, a regenerated dataset or a
+//! test's expected value silently stop matching. `rand` documents that value-stability of its
+//! samplers is only promised within a patch series, so an upgrade is a deliberate change that
+//! moves every number; make it in its own commit and update the tests that notice.
+//!
+//! The whole state is xoshiro256++'s four `u64`s, serialised through `rand_xoshiro`'s `serde`
+//! feature, so checkpoints restore a stream exactly. Normals come from `rand_distr`'s ziggurat,
+//! which keeps no cached value between calls, so there is no hidden state to save. Streams for
+//! parallel work are derived with [`Rng::derive`], so a result depends on the seed and the
+//! item index, never on the thread that ran it.
+use rand::seq::SliceRandom;
+use rand::{Rng as _, RngExt as _, SeedableRng as _};
+use rand_distr::{Distribution as _, StandardNormal};
+use rand_xoshiro::{SplitMix64, Xoshiro256PlusPlus};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Rng {
-    s: [u64; 4],
-    spare_normal: Option<f64>,
-}
-
-fn splitmix64(x: &mut u64) -> u64 {
-    *x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *x;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+    core: Xoshiro256PlusPlus,
 }
 
 impl Rng {
+    /// A stream seeded through SplitMix64 (`rand_xoshiro`'s `seed_from_u64`), so nearby seeds
+    /// give unrelated streams.
     pub fn new(seed: u64) -> Rng {
-        let mut x = seed;
-        let s = [
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-            splitmix64(&mut x),
-        ];
         Rng {
-            s,
-            spare_normal: None,
+            core: Xoshiro256PlusPlus::seed_from_u64(seed),
         }
     }
 
     /// An independent stream for item `index` of the work seeded by `seed` (e.g. episode i).
+    /// The three numbers are hashed through SplitMix64 rather than jumped to, so deriving item
+    /// 10⁶ costs the same as item 0.
     pub fn derive(seed: u64, stream: u64, index: u64) -> Rng {
-        let mut x = seed;
-        let mut y = splitmix64(&mut x) ^ stream.wrapping_mul(0xD134_2543_DE82_EF95);
-        let mut z = splitmix64(&mut y) ^ index.wrapping_mul(0xA24B_AED4_963E_E407);
-        Rng::new(splitmix64(&mut z))
+        let mix = |x: u64| SplitMix64::seed_from_u64(x).next_u64();
+        let s = mix(seed) ^ stream.wrapping_mul(0xD134_2543_DE82_EF95);
+        let s = mix(s) ^ index.wrapping_mul(0xA24B_AED4_963E_E407);
+        Rng::new(mix(s))
     }
 
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
-        let s = &mut self.s;
-        let result = s[0].wrapping_add(s[3]).rotate_left(23).wrapping_add(s[0]);
-        let t = s[1] << 17;
-        s[2] ^= s[0];
-        s[3] ^= s[1];
-        s[1] ^= s[2];
-        s[0] ^= s[3];
-        s[2] ^= t;
-        s[3] = s[3].rotate_left(45);
-        result
+        self.core.next_u64()
     }
 
     /// Uniform in [0, 1) with 53 random bits.
     #[inline]
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+        self.core.random::<f64>()
     }
 
-    /// Uniform in [lo, hi).
+    /// Uniform in [lo, hi); `lo` when the range is empty (rand would panic on it).
     #[inline]
     pub fn uniform_range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.uniform()
+        if hi > lo {
+            self.core.random_range(lo..hi)
+        } else {
+            lo
+        }
     }
 
-    /// Uniform integer in [0, n), without modulo bias (Lemire's method).
+    /// Uniform integer in [0, n), without modulo bias.
     #[inline]
     pub fn below(&mut self, n: usize) -> usize {
         assert!(n > 0, "Rng::below(0)");
-        let n = n as u64;
-        loop {
-            let m = (self.next_u64() as u128) * (n as u128);
-            let lo = m as u64;
-            if lo >= n || lo >= n.wrapping_neg() % n {
-                return (m >> 64) as usize;
-            }
-        }
+        self.core.random_range(0..n)
     }
 
-    /// Standard normal (Box–Muller; the second value of each pair is kept for the next call).
+    /// Standard normal.
     pub fn normal(&mut self) -> f64 {
-        if let Some(z) = self.spare_normal.take() {
-            return z;
-        }
-        let u1 = 1.0 - self.uniform(); // (0, 1]: ln is finite
-        let u2 = self.uniform();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (2.0 * std::f64::consts::PI * u2).sin_cos();
-        self.spare_normal = Some(r * s);
-        r * c
+        StandardNormal.sample(&mut self.core)
     }
 
-    /// Fisher–Yates shuffle.
+    /// Uniform random permutation (Fisher–Yates).
     pub fn shuffle<T>(&mut self, xs: &mut [T]) {
-        for i in (1..xs.len()).rev() {
-            let j = self.below(i + 1);
-            xs.swap(i, j);
-        }
+        xs.shuffle(&mut self.core);
     }
 }
 
@@ -122,6 +98,16 @@ mod tests {
         assert_eq!(a.normal(), c.normal());
         assert_eq!(a.next_u64(), c.next_u64());
     }
+
+    /// The pinned versions give this exact stream; if it moves, a dependency changed under the
+    /// project (see the module doc).
+    #[test]
+    fn the_stream_is_pinned() {
+        let mut r = Rng::new(42);
+        let got = [r.next_u64(), r.below(1000) as u64, r.uniform().to_bits()];
+        assert_eq!(got, PINNED_42, "{got:?}");
+    }
+    const PINNED_42: [u64; 3] = [15021278609987233951, 318, 4607037350363628701];
 
     #[test]
     fn moments_are_right() {

@@ -162,10 +162,12 @@ fn policy_tensors_rebuild_the_actor_as_a_torch_sequential() {
         &want,
         "tanh(mean)",
     );
-    // The log-std half is the second half of the same output.
+    // The log-std half is the second half of the same output, clamped as the metadata says
+    // (some raw values of this draw lie above log_std_max).
     let y = actor.net.predict(&obs, true, batch, 64);
     let native_ls: Vec<f32> = (0..batch)
         .flat_map(|b| y[b * 2 * act_dim + act_dim..(b + 1) * 2 * act_dim].to_vec())
+        .map(|v| v.clamp(-20.0, 2.0))
         .collect();
     close(&native_ls, &want_log_std, "log_std");
 
