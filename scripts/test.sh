@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command: installs missing system packages, then runs every test
-# (unit + end-to-end through the real binary, on real MuJoCo and HDF5).
+# (unit + end-to-end through the real binary, on real MuJoCo and HDF5), once on the default
+# build and once with the burn backend, whose equivalence tests check the native gradients.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --deps-only
 cargo test --release --locked "$@"
+cargo test --release --locked --features burn "$@"

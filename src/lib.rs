@@ -4,6 +4,7 @@
 //! collection, combination, verification) → dynamics → policy → eval. The `mopo-rex` binary is a
 //! thin CLI ([`cli`]) over this library. Beside the stages: [`io`] (atomic writes, HDF5, the
 //! tensor store, CSV logs) and [`run`] (the layout of run directories and their typed files).
+pub mod backend;
 pub mod cli;
 pub mod config;
 pub mod data;

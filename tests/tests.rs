@@ -1,6 +1,7 @@
 //! End-to-end tests: the real binary on real MuJoCo and real HDF5 files, at tiny sizes.
 mod util;
 
+mod backend;
 mod data_cli;
 mod dataset_files;
 mod fuzz;

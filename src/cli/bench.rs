@@ -1,5 +1,6 @@
 use clap::Subcommand;
 
+use crate::backend::Backend;
 use crate::dynamics::bench::bench_ensemble;
 use crate::env::bench::bench_env;
 use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
@@ -30,9 +31,12 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
-        /// Inference threads (the train step is single-threaded).
+        /// Inference threads (the train step is single-threaded; burn always uses one).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
+        #[arg(long, value_enum, default_value_t = Backend::Native)]
+        backend: Backend,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -98,15 +102,16 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             reps,
             rows,
             threads,
+            backend,
             json,
         } => {
-            let r = bench_ensemble(steps, reps, rows, threads);
+            let r = bench_ensemble(steps, reps, rows, threads, backend)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms",
-                    r.train_step_median_ms
+                    "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms",
+                    r.backend, r.train_step_median_ms
                 );
                 println!(
                     "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s))",

@@ -203,6 +203,7 @@ mod tests {
             ("train-model", "eta", m.rex.eta.to_string()),
             ("train-model", "max_epochs", m.train.max_epochs.to_string()),
             ("train-model", "seed", m.train.seed.to_string()),
+            ("train-model", "backend", m.train.backend.name().into()),
             ("train-policy", "lambda", p.mopo.lambda.to_string()),
             ("train-policy", "horizon", p.mopo.horizon.to_string()),
             ("train-policy", "updates", p.mopo.steps.to_string()),

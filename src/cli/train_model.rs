@@ -3,6 +3,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
+use crate::backend::Backend;
 use crate::config::{self, Validate};
 use crate::dynamics::train_run::{ModelStart, train_model};
 use crate::dynamics::{ModelConfig, Objective};
@@ -18,7 +19,7 @@ pub struct TrainModelArgs {
     #[arg(long, required_unless_present_any = ["resume", "print_config"])]
     pub out: Option<PathBuf>,
     /// Continue an interrupted run from DIR/checkpoint.h5, bit-identically.
-    #[arg(long, conflicts_with_all = ["data", "out", "config", "objective", "beta", "tau", "rex_epochs_multiplier", "lambda_min", "eta", "stratified", "max_epochs", "seed", "set", "overwrite", "print_config"])]
+    #[arg(long, conflicts_with_all = ["data", "out", "config", "objective", "beta", "tau", "rex_epochs_multiplier", "lambda_min", "eta", "stratified", "max_epochs", "seed", "backend", "set", "overwrite", "print_config"])]
     pub resume: Option<PathBuf>,
     /// Replace a finished or foreign run in --out: the old folder is moved aside to
     /// OUT.replaced-<unix time>, never deleted.
@@ -55,6 +56,11 @@ pub struct TrainModelArgs {
     /// Seed (train.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Who computes the gradients (train.backend): native (src/nn, the fastest on CPU) or burn
+    /// (autodiff; needs a build with `--features burn`). Both write the same model.h5
+    /// [default: native].
+    #[arg(long, value_enum)]
+    pub backend: Option<Backend>,
     /// Also write TensorBoard scalars (loss, Σ and Var of the domain risks, per-domain risks,
     /// holdout MSE) to an event file in DIR (`tensorboard --logdir DIR`).
     #[arg(long, value_name = "DIR")]
@@ -100,6 +106,10 @@ pub(super) fn resolve(a: &TrainModelArgs) -> anyhow::Result<ModelConfig> {
     }
     if let Some(v) = a.seed {
         c.train.seed = v;
+    }
+    if let Some(v) = a.backend {
+        v.require()?;
+        c.train.backend = v;
     }
     let c = config::apply_overrides(&c, &a.set)?;
     c.validate()?;

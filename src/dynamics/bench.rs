@@ -3,11 +3,13 @@
 use std::time::Instant;
 
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use crate::backend::{Backend, Unavailable};
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EnsembleBench {
+    pub backend: Backend,
     pub train_step_median_ms: f64,
     pub inference_50k_median_s: f64,
     pub inference_rows: usize,
@@ -19,12 +21,17 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// On `Backend::Burn` the training step is burn's forward and autodiff plus the native Adam
+/// (as `train-model --backend burn` trains), and inference is burn's forward followed by the
+/// native sampling; burn runs on one thread whatever `threads` says.
 pub fn bench_ensemble(
     steps: usize,
     inference_reps: usize,
     rows: usize,
     threads: usize,
-) -> EnsembleBench {
+    backend: Backend,
+) -> Result<EnsembleBench, Unavailable> {
+    backend.require()?;
     let (od, ad, bs) = (17, 6, 256);
     let mut rng = Rng::new(0);
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
@@ -40,11 +47,21 @@ pub fn bench_ensemble(
     let mut times = Vec::new();
     for i in 0..steps + 10 {
         let t0 = Instant::now();
-        let ell = model.forward_rows(&x, &t, bs, &mut cache, &mut keep);
-        std::hint::black_box(&ell);
-        model.zero_grads(&mut grads);
-        model.backward_rows(&mut cache, &keep, &w, &mut grads);
-        model.decay(Some(&mut grads.net), 1.0);
+        match backend {
+            Backend::Native => {
+                let ell = model.forward_rows(&x, &t, bs, &mut cache, &mut keep);
+                std::hint::black_box(&ell);
+                model.zero_grads(&mut grads);
+                model.backward_rows(&mut cache, &keep, &w, &mut grads);
+                model.decay(Some(&mut grads.net), 1.0);
+            }
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                grads = burn_train_step(&model, &x, &t, bs);
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("required above"),
+        }
         opt.update(&mut model.net.params, &grads.net);
         if i >= 10 {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -58,14 +75,53 @@ pub fn bench_ensemble(
     let mut inf = Vec::new();
     for _ in 0..inference_reps.max(1) {
         let t0 = Instant::now();
-        let s = model.step(&obs, &act, rows, &mut rng);
+        let s = match backend {
+            Backend::Native => model.step(&obs, &act, rows, &mut rng),
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                use super::burn_ensemble::{BurnEnsemble, infer_device};
+                let be = BurnEnsemble::from_native(&model, &infer_device());
+                let (mean, logvar) = be.predict(&model, &obs, &act, rows, BURN_CHUNK);
+                model.step_from(&obs, &mean, &logvar, rows, &mut rng)
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("required above"),
+        };
         std::hint::black_box(&s);
         inf.push(t0.elapsed().as_secs_f64());
     }
-    EnsembleBench {
+    Ok(EnsembleBench {
+        backend,
         train_step_median_ms: median(times),
         inference_50k_median_s: median(inf),
         inference_rows: rows,
-        inference_threads: threads,
-    }
+        inference_threads: match backend {
+            Backend::Native => threads,
+            Backend::Burn => 1,
+        },
+    })
+}
+
+/// Rows per burn inference call: large, because each burn op has a fixed cost that small
+/// chunks would pay many times.
+#[cfg(feature = "burn")]
+const BURN_CHUNK: usize = 8192;
+
+/// One ERM step's gradients on burn (row weights 1/B, as the native arm).
+#[cfg(feature = "burn")]
+fn burn_train_step(model: &GaussianEnsemble, x: &[f32], t: &[f32], bs: usize) -> EnsembleGrads {
+    use super::burn_ensemble::{BurnEnsemble, train_device};
+    use super::objective::{Objective, RexConfig};
+    use super::trainer::EpochPlan;
+    let plan = EpochPlan {
+        phase: 1,
+        objective: Objective::Erm,
+        strength: 0.0,
+        tau: 1.0,
+    };
+    let doms = vec![vec![0; bs]; model.cfg.members];
+    let mut q = vec![Default::default(); model.cfg.members];
+    let be = BurnEnsemble::from_native(model, &train_device());
+    be.minibatch(model, x, t, bs, &doms, plan, &RexConfig::default(), &mut q)
+        .1
 }

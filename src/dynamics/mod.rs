@@ -3,6 +3,8 @@
 //! cross-validation. Uses `data`, `nn`; knows nothing of policies.
 pub mod accuracy;
 pub mod bench;
+#[cfg(feature = "burn")]
+pub mod burn_ensemble;
 pub mod ensemble;
 pub mod model_env;
 pub mod normalizer;

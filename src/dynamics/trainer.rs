@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache, select_elites};
 use super::normalizer::Normalizer;
 use super::objective::{Objective, RexConfig, Selection, group_dro, mean_var, mmrex, vrex};
+use crate::backend::Backend;
 use crate::config::{ConfigError, Validate, at_least, check, non_negative, positive};
 use crate::data::Dataset;
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
@@ -45,6 +46,8 @@ pub struct DynTrainConfig {
     /// Write the full training state to checkpoint.h5 every this many epochs (and at the
     /// phase switch); 0 = never.
     pub checkpoint_every: usize,
+    /// Who computes the gradients (`--backend`); the optimiser and everything else is shared.
+    pub backend: Backend,
 }
 
 impl Default for DynTrainConfig {
@@ -59,6 +62,7 @@ impl Default for DynTrainConfig {
             max_epochs: 0,
             seed: 0,
             checkpoint_every: 10,
+            backend: Backend::Native,
         }
     }
 }
@@ -88,6 +92,12 @@ impl Validate for DynTrainConfig {
             "in (0, 1)",
         )?;
         at_least("train.max_holdout", self.max_holdout, 1)?;
+        check(
+            self.backend.available(),
+            "train.backend",
+            self.backend,
+            Backend::MISSING_BURN,
+        )?;
         non_negative("train.improvement", self.improvement)
     }
 }
@@ -331,6 +341,58 @@ pub fn batch_objective(
     (obj_loss, row_w, risks)
 }
 
+/// The loss terms of one minibatch (before τ), either backend.
+#[derive(Clone, Debug, Default)]
+pub struct MinibatchTerms {
+    /// Σ_m L_m.
+    pub objective: f64,
+    pub decay: f64,
+    pub bound: f64,
+    /// Each member's risks R_e^m.
+    pub risks: Vec<BTreeMap<i32, f64>>,
+}
+
+/// Activations the native backward pass keeps, reused across minibatches.
+#[derive(Default)]
+pub struct NativeScratch {
+    cache: Cache,
+    keep: RowCache,
+}
+
+/// One minibatch on the native backend: ∂(τ·loss)/∂parameters into `grads` (overwritten),
+/// and the loss terms. `x` is `[E, B, in]`
+/// standardised, `t` `[E, B, d]`, `row_domains` `[E][B]`.
+#[allow(clippy::too_many_arguments)]
+pub fn native_minibatch(
+    model: &GaussianEnsemble,
+    x: &[f32],
+    t: &[f32],
+    b: usize,
+    row_domains: &[Vec<i32>],
+    plan: EpochPlan,
+    rex: &RexConfig,
+    q_dro: &mut [BTreeMap<i32, f64>],
+    scratch: &mut NativeScratch,
+    grads: &mut EnsembleGrads,
+) -> MinibatchTerms {
+    let tau = plan.tau;
+    let ell = model.forward_rows(x, t, b, &mut scratch.cache, &mut scratch.keep);
+    let (obj_loss, row_w, risks) = batch_objective(&ell, row_domains, plan, rex, q_dro);
+    model.zero_grads(grads);
+    model.backward_rows(&mut scratch.cache, &scratch.keep, &row_w, grads);
+    let decay = model.decay(Some(&mut grads.net), tau as f32);
+    let bound = model.bound_term();
+    let c = model.cfg.logvar_bound_coef * tau as f32;
+    grads.max_logvar.iter_mut().for_each(|g| *g += c);
+    grads.min_logvar.iter_mut().for_each(|g| *g -= c);
+    MinibatchTerms {
+        objective: obj_loss,
+        decay,
+        bound,
+        risks,
+    }
+}
+
 /// What one epoch trains with.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EpochPlan {
@@ -358,8 +420,7 @@ pub struct Trainer<'a> {
     opt_net: Adam,
     opt_bounds: Adam,
     grads: EnsembleGrads,
-    cache: Cache,
-    keep: RowCache,
+    scratch: NativeScratch,
     /// Group DRO weights, per member.
     q_dro: Vec<BTreeMap<i32, f64>>,
     best_metric: Vec<f64>,
@@ -423,8 +484,7 @@ impl<'a> Trainer<'a> {
             opt_net: Adam::new(model.net.params.len(), tc.lr),
             opt_bounds: Adam::new(2 * dout, tc.lr),
             grads: EnsembleGrads::default(),
-            cache: Cache::default(),
-            keep: RowCache::default(),
+            scratch: NativeScratch::default(),
             q_dro: vec![BTreeMap::new(); e_n],
             best_metric: vec![1e10; e_n],
             best: model.net.clone(),
@@ -550,24 +610,16 @@ impl<'a> Trainer<'a> {
                     t.extend_from_slice(&data.targets[i * dout..(i + 1) * dout]);
                 }
             }
-            let ell = self
-                .model
-                .forward_rows(&x, &t, b, &mut self.cache, &mut self.keep);
-
             let row_domains: Vec<Vec<i32>> = rows
                 .iter()
                 .map(|r| r.iter().map(|&i| data.domains[i]).collect())
                 .collect();
-            let (obj_loss, row_w, risks) =
-                batch_objective(&ell, &row_domains, plan, &self.cfg.rex, &mut self.q_dro);
-            self.model.zero_grads(&mut self.grads);
-            self.model
-                .backward_rows(&mut self.cache, &self.keep, &row_w, &mut self.grads);
-            let decay = self.model.decay(Some(&mut self.grads.net), tau as f32);
-            let bound = self.model.bound_term();
-            let c = self.model.cfg.logvar_bound_coef * tau as f32;
-            self.grads.max_logvar.iter_mut().for_each(|g| *g += c);
-            self.grads.min_logvar.iter_mut().for_each(|g| *g -= c);
+            let MinibatchTerms {
+                objective: obj_loss,
+                decay,
+                bound,
+                risks,
+            } = self.minibatch_gradients(&x, &t, b, &row_domains, plan)?;
             let loss = tau * (obj_loss + decay + bound);
             if !loss.is_finite() {
                 return Err(TrainError::Diverged {
@@ -598,6 +650,60 @@ impl<'a> Trainer<'a> {
             .map(|(d, (s, c))| (d, s / c as f64))
             .collect();
         Ok(m)
+    }
+
+    /// ∂(τ·loss)/∂parameters of one minibatch into `self.grads`, by the configured backend,
+    /// and the loss terms.
+    fn minibatch_gradients(
+        &mut self,
+        x: &[f32],
+        t: &[f32],
+        b: usize,
+        row_domains: &[Vec<i32>],
+        plan: EpochPlan,
+    ) -> Result<MinibatchTerms, TrainError> {
+        match self.cfg.train.backend {
+            Backend::Native => Ok(native_minibatch(
+                &self.model,
+                x,
+                t,
+                b,
+                row_domains,
+                plan,
+                &self.cfg.rex,
+                &mut self.q_dro,
+                &mut self.scratch,
+                &mut self.grads,
+            )),
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                use super::burn_ensemble::{BurnEnsemble, train_device};
+                // The weights move in every step because the optimiser is the native Adam.
+                let be = BurnEnsemble::from_native(&self.model, &train_device());
+                let (l, g) = be.minibatch(
+                    &self.model,
+                    x,
+                    t,
+                    b,
+                    row_domains,
+                    plan,
+                    &self.cfg.rex,
+                    &mut self.q_dro,
+                );
+                self.grads = g;
+                Ok(MinibatchTerms {
+                    objective: l.objective,
+                    decay: l.decay,
+                    bound: l.bound,
+                    risks: l.risks,
+                })
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => Err(TrainError::Invalid(format!(
+                "train.backend = burn: must be {}",
+                Backend::MISSING_BURN
+            ))),
+        }
     }
 
     fn step_optimizers(&mut self) {
