@@ -1,5 +1,6 @@
 use clap::Subcommand;
 
+use crate::backend::Backend;
 use crate::dynamics::bench::bench_ensemble;
 use crate::env::bench::bench_env;
 use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
@@ -117,9 +118,12 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
-        /// Threads of the train step and of inference.
+        /// Threads of the train step and of inference (the burn backend uses one).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
+        #[arg(long, value_enum, default_value_t = Backend::Native)]
+        backend: Backend,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -197,10 +201,11 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             reps,
             rows,
             threads,
+            backend,
             json,
         } => {
             let m = Machine::measure();
-            let r = bench_ensemble(steps, reps, rows, threads);
+            let r = bench_ensemble(steps, reps, rows, threads, backend)?;
             let rates = [
                 (
                     "train_step",
@@ -214,7 +219,8 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             } else {
                 m.print();
                 println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256): median {:.2} ms ({} thread(s)); {:.2} GFLOP, {}",
+                    "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms ({} thread(s)); {:.2} GFLOP, {}",
+                    r.backend,
                     r.train_step_median_ms,
                     r.threads,
                     r.train_step_flop / 1e9,
