@@ -3,7 +3,7 @@
 # ../shared/peers (PyTorch, Stable-Baselines3, Gymnasium) when their virtual environment exists
 # (python3 -m venv /tmp/peers && /tmp/peers/bin/pip install "gymnasium[mujoco]" torch
 # stable-baselines3). Run it on an otherwise idle machine; results go to $OUT (default
-# bench-out/). Ratios are printed at the end.
+# bench-out/). Ratios are printed at the end. MEMORY=1 adds the memory figures (a 1M-row set).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-bench-out}
@@ -38,6 +38,26 @@ for t in (1, 2):
     json.dump({"env_steps_per_s_after_warmup": sps}, open(f"{sys.argv[1]}/train_demo_e2e_t{t}.json", "w"))
     print(f"train-demo end to end: {sps:.1f} env steps/s after warm-up ({t} thread(s))")
 PY
+
+# Memory (MEMORY=1): a 1M-row dataset in memory against its arrays, and the peak resident set
+# of train-model on it (one epoch) and of a train-policy run (5 epochs: the model pool full).
+if [ "${MEMORY:-0}" = 1 ]; then
+  [ -f "$OUT/random-1M.h5" ] || $B collect --policy random --episodes 1000 --seed 5 --out "$OUT/random-1M.h5" > /dev/null
+  $B bench memory --data "$OUT/random-1M.h5" --json | tee "$OUT/memory.json"
+  rm -rf "$OUT/model-1M" "$OUT/policy-mem"
+  $B train-model --data "$OUT/random-1M.h5" --out "$OUT/model-1M" --threads 1 --set train.max_epochs=1 > /dev/null
+  $B train-policy --model "$OUT/model-1M" --data "$OUT/random-1M.h5" --out "$OUT/policy-mem" --threads 1 \
+    --updates 5000 --set mopo.eval_episodes=1 > /dev/null
+  python3 - "$OUT" <<'PY'
+import json, sys
+o = sys.argv[1]
+m = json.load(open(f"{o}/memory.json"))
+print(f"1M-row dataset: arrays {m['array_mib']:.0f} MiB, resident {m['resident_mib']:.0f} MiB ({m['resident_over_arrays']:.2f}x, target <= 1.2)")
+for d in ("model-1M", "policy-mem"):
+    r = json.load(open(f"{o}/{d}/run.json"))
+    print(f"peak RSS {r['kind']:<12} {r['peak_rss_mib']:.0f} MiB ({d})")
+PY
+fi
 
 if [ -x "$PY" ] && [ -d "$PEERS" ]; then
   for t in 1 2; do

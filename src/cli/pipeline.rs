@@ -18,9 +18,10 @@ pub struct PipelineArgs {
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub jobs: usize,
     /// Worker threads of each training job (passed on as its `--threads`; results do not
-    /// depend on it).
-    #[arg(long, default_value_t = crate::config::default_threads())]
-    pub threads: usize,
+    /// depend on it). Default: the cores shared among the `--jobs` workers (at least 1), so
+    /// the machine is not oversubscribed; with `--job`, `$SLURM_CPUS_PER_TASK` when set.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Run only this stage's jobs (their dependencies must already be complete).
     #[arg(long, value_enum)]
     pub only: Option<Stage>,
@@ -234,19 +235,28 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
     if let Some(id) = &a.job {
-        return run_one(&jobs, id, &exe, a.threads);
+        let threads = a.threads.unwrap_or_else(|| {
+            std::env::var("SLURM_CPUS_PER_TASK")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(crate::config::default_threads)
+        });
+        return run_one(&jobs, id, &exe, threads);
     }
     let _lock = RunnerLock::acquire(Path::new(&cfg.runs_dir))?;
     let logs = PathBuf::from(&cfg.runs_dir).join("logs");
+    let threads = a
+        .threads
+        .unwrap_or_else(|| (crate::config::default_threads() / a.jobs.max(1)).max(1));
     println!(
-        "pipeline {}: {} jobs, {} workers, logs in {}",
+        "pipeline {}: {} jobs, {} workers × {threads} thread(s), logs in {}",
         cfg.name,
         jobs.len(),
         a.jobs,
         logs.display()
     );
     let t0 = std::time::Instant::now();
-    let sum = run_jobs(&jobs, a.jobs, a.threads, &exe, &logs, a.only);
+    let sum = run_jobs(&jobs, a.jobs, threads, &exe, &logs, a.only);
     println!(
         "pipeline {}: {} ran, {} already complete, {} failed, {} blocked{}, in {:.0} s",
         cfg.name,
