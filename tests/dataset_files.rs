@@ -51,30 +51,18 @@ fn write_d4rl_style(p: &Path, n_eps: usize, len: usize) {
             })
             .collect()
     };
-    let obs = Array2::from_shape_vec((n, 17), pick(&ds.observations, 17)).unwrap();
-    let act = Array2::from_shape_vec((n, 6), pick(&ds.actions, 6)).unwrap();
-    let rew = Array2::from_shape_vec((n, 1), pick(&ds.rewards, 1)).unwrap();
+    let terminals = vec![false; n];
+    crate::util::write_d4rl_arrays(
+        &f,
+        &pick(&ds.observations, 17),
+        &pick(&ds.actions, 6),
+        &pick(&ds.rewards, 1),
+        &terminals,
+    );
     let timeouts: Array1<bool> = (0..n).map(|i| i % len == len - 1).collect();
-    let terminals: Array1<bool> = (0..n).map(|_| false).collect();
-    f.new_dataset_builder()
-        .with_data(&obs)
-        .create("observations")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&act)
-        .create("actions")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&rew)
-        .create("rewards")
-        .unwrap();
     f.new_dataset_builder()
         .with_data(&timeouts)
         .create("timeouts")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&terminals)
-        .create("terminals")
         .unwrap();
     let g = f.create_group("metadata").unwrap();
     g.new_dataset::<i32>()

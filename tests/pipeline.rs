@@ -12,17 +12,7 @@ const CI: &str = include_str!("../configs/ci.toml");
 fn study_grid_expands_to_the_studys_job_counts_in_dependency_order() {
     let cfg: StudyConfig = config::parse(mopo_rex::pipeline::config::STUDY, "study.toml").unwrap();
     let counts = |jobs: &[mopo_rex::pipeline::jobs::Job]| {
-        let count = |s: Stage| jobs.iter().filter(|j| j.stage == s).count();
-        [
-            Stage::Demo,
-            Stage::Data,
-            Stage::Mix,
-            Stage::Model,
-            Stage::Policy,
-            Stage::Eval,
-            Stage::Report,
-        ]
-        .map(count)
+        Stage::ALL.map(|s| jobs.iter().filter(|j| j.stage == s).count())
     };
     let jobs = expand(&cfg).unwrap();
     // 2 flavours × 3 seeds. Data: 12 demonstrator sets + 3 random + 1 short + 13 evaluation
@@ -242,32 +232,16 @@ fn slurm_scripts_chain_stages_and_their_commands_run_locally() {
 /// Rewrites one of our dataset files the way D4RL ships HalfCheetah: float64 arrays, `(N, 1)`
 /// rewards, and neither `next_observations` nor `timeouts` (1000-step episodes implied).
 fn write_d4rl_layout(ours: &std::path::Path, out: &std::path::Path) {
-    use ndarray::{Array1, Array2};
     let ds = mopo_rex::data::hdf5_io::read(ours).unwrap();
-    // Every row, successors included: D4RL stores observation i+1 as the next row.
-    let n = ds.len();
     let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
     let f = mopo_rex::io::h5::create(out).unwrap();
-    let obs = Array2::from_shape_vec((n, 17), f64s(&ds.observations)).unwrap();
-    let act = Array2::from_shape_vec((n, 6), f64s(&ds.actions)).unwrap();
-    let rew = Array2::from_shape_vec((n, 1), f64s(&ds.rewards)).unwrap();
-    let terminals: Array1<bool> = (0..n).map(|_| false).collect();
-    f.new_dataset_builder()
-        .with_data(&obs)
-        .create("observations")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&act)
-        .create("actions")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&rew)
-        .create("rewards")
-        .unwrap();
-    f.new_dataset_builder()
-        .with_data(&terminals)
-        .create("terminals")
-        .unwrap();
+    crate::util::write_d4rl_arrays(
+        &f,
+        &f64s(&ds.observations),
+        &f64s(&ds.actions),
+        &f64s(&ds.rewards),
+        &vec![false; ds.len()],
+    );
 }
 
 const D4RL_STUDY: &str = r#"

@@ -29,3 +29,36 @@ pub fn random_dataset(dir: &Path, name: &str, episodes: usize, steps: usize, see
         .success();
     out
 }
+
+/// Writes D4RL's HalfCheetah arrays into `f` as D4RL's scripts do: float64, `(N, 17)`
+/// observations, `(N, 6)` actions, `(N, 1)` rewards, and `terminals`; nothing else.
+pub fn write_d4rl_arrays(
+    f: &hdf5::File,
+    obs: &[f64],
+    act: &[f64],
+    rew: &[f64],
+    terminals: &[bool],
+) {
+    use ndarray::{Array1, Array2};
+    let n = rew.len();
+    let obs = Array2::from_shape_vec((n, 17), obs.to_vec()).unwrap();
+    let act = Array2::from_shape_vec((n, 6), act.to_vec()).unwrap();
+    let rew = Array2::from_shape_vec((n, 1), rew.to_vec()).unwrap();
+    let term = Array1::from_vec(terminals.to_vec());
+    f.new_dataset_builder()
+        .with_data(&obs)
+        .create("observations")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&act)
+        .create("actions")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&rew)
+        .create("rewards")
+        .unwrap();
+    f.new_dataset_builder()
+        .with_data(&term)
+        .create("terminals")
+        .unwrap();
+}

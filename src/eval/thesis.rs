@@ -29,6 +29,20 @@ pub struct RunCell {
     pub attempted: usize,
 }
 
+impl RunCell {
+    /// The published cell this one would match: keys lowercased and sorted, as [`load`] keys
+    /// the transcription.
+    pub fn id(&self) -> CellId {
+        let mut keys: Vec<(String, String)> = self
+            .keys
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_lowercase()))
+            .collect();
+        keys.sort();
+        (self.table.to_string(), keys, self.column.to_string())
+    }
+}
+
 /// A key value as the comparison sees it: numbers by value, text lowercased.
 pub fn key_text(v: &toml::Value) -> String {
     match v {
@@ -168,18 +182,7 @@ pub fn beside_with_skips(
 ) -> TypedTable {
     let mut t = beside_cells(cells);
     let pubs = load();
-    let filled: BTreeSet<CellId> = cells
-        .iter()
-        .map(|c| {
-            let mut k: Vec<(String, String)> = c
-                .keys
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.to_lowercase()))
-                .collect();
-            k.sort();
-            (c.table.to_string(), k, c.column.to_string())
-        })
-        .collect();
+    let filled: BTreeSet<CellId> = cells.iter().map(RunCell::id).collect();
     for ((table, keys, column), p) in &pubs {
         if !skipped.contains(table)
             || !is_d4rl_row(table, keys)
@@ -231,13 +234,7 @@ fn beside_cells(cells: &[RunCell]) -> TypedTable {
         Col::new("thesis attempted", "thesis_attempted"),
     ]);
     for c in cells {
-        let mut keys: Vec<(String, String)> = c
-            .keys
-            .iter()
-            .map(|(k, v)| (k.to_string(), v.to_lowercase()))
-            .collect();
-        keys.sort();
-        let Some(p) = pubs.get(&(c.table.to_string(), keys, c.column.to_string())) else {
+        let Some(p) = pubs.get(&c.id()) else {
             continue;
         };
         let finite: Vec<f64> = c.values.iter().copied().filter(|v| v.is_finite()).collect();
