@@ -150,6 +150,19 @@ pub fn beside(cells: &[RunCell]) -> TypedTable {
     beside_with_skips(cells, &BTreeSet::new(), false)
 }
 
+/// A row's keys as the comparison table prints them: `k=v k=v`.
+fn row_text<K: std::fmt::Display, V: std::fmt::Display>(keys: &[(K, V)]) -> String {
+    keys.iter()
+        .map(|(k, v)| format!("{k}={v}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A published count, or an empty cell.
+fn opt(x: Option<u64>) -> Cell {
+    x.map_or(Cell::missing(), |v| Cell::Int(v as i64))
+}
+
 /// Whether a published row needs D4RL's files: all of Table 3.1, and rows keyed on a D4RL set
 /// (Tables 6.2 and 6.4's medium-replay starts).
 fn is_d4rl_row(table: &str, keys: &[(String, String)]) -> bool {
@@ -190,15 +203,9 @@ pub fn beside_with_skips(
         {
             continue;
         }
-        let row = keys
-            .iter()
-            .map(|(k, v)| format!("{k}={v}"))
-            .collect::<Vec<_>>()
-            .join(" ");
-        let opt = |x: Option<u64>| x.map_or(Cell::missing(), |v| Cell::Int(v as i64));
         t.push(vec![
             Cell::Text(table.clone()),
-            Cell::Text(row),
+            Cell::Text(row_text(keys)),
             Cell::Text(column.clone()),
             Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()),
             Cell::Num(p.mean),
@@ -245,16 +252,9 @@ fn beside_cells(cells: &[RunCell]) -> TypedTable {
         } else {
             Cell::missing()
         };
-        let row = c
-            .keys
-            .iter()
-            .map(|(k, v)| format!("{k}={v}"))
-            .collect::<Vec<_>>()
-            .join(" ");
-        let opt = |x: Option<u64>| x.map_or(Cell::missing(), |v| Cell::Int(v as i64));
         t.push(vec![
             Cell::Text(c.table.to_string()),
-            Cell::Text(row),
+            Cell::Text(row_text(&c.keys)),
             Cell::Text(c.column.to_string()),
             if finite.is_empty() {
                 Cell::Missing("no completed run".into())
