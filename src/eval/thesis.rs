@@ -77,13 +77,20 @@ fn published(v: &toml::Value) -> Option<Published> {
                 t.get(k)
                     .and_then(|x| x.as_float().or(x.as_integer().map(|i| i as f64)))
             };
+            let completed = t
+                .get("completed")
+                .and_then(|x| x.as_integer())
+                .map(|i| i as u64);
+            // "- (0)": no run completed, so no mean, but the count is the finding.
+            let mean = match (f("mean"), completed) {
+                (Some(m), _) => m,
+                (None, Some(0)) => f64::NAN,
+                (None, _) => return None,
+            };
             Some(Published {
-                mean: f("mean")?,
+                mean,
                 std: f("std"),
-                completed: t
-                    .get("completed")
-                    .and_then(|x| x.as_integer())
-                    .map(|i| i as u64),
+                completed,
                 attempted: t
                     .get("attempted")
                     .and_then(|x| x.as_integer())
@@ -158,6 +165,15 @@ fn row_text<K: std::fmt::Display, V: std::fmt::Display>(keys: &[(K, V)]) -> Stri
         .join(" ")
 }
 
+/// A published mean, or why there is none.
+fn published_mean(p: &Published) -> Cell {
+    if p.mean.is_finite() {
+        Cell::Num(p.mean)
+    } else {
+        Cell::Missing("no run completed".into())
+    }
+}
+
 /// A published count, or an empty cell.
 fn opt(x: Option<u64>) -> Cell {
     x.map_or(Cell::missing(), |v| Cell::Int(v as i64))
@@ -208,7 +224,7 @@ pub fn beside_with_skips(
             Cell::Text(row_text(keys)),
             Cell::Text(column.clone()),
             Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()),
-            Cell::Num(p.mean),
+            published_mean(p),
             p.std.map_or(Cell::missing(), Cell::Num),
             Cell::missing(),
             Cell::missing(),
@@ -247,7 +263,7 @@ fn beside_cells(cells: &[RunCell]) -> TypedTable {
         let finite: Vec<f64> = c.values.iter().copied().filter(|v| v.is_finite()).collect();
         let (m, s) = mean_std(&finite);
         let pooled = ((s * s + p.std.unwrap_or(0.0).powi(2)) / 2.0).sqrt();
-        let z = if !finite.is_empty() && pooled > 0.0 {
+        let z = if !finite.is_empty() && pooled > 0.0 && p.mean.is_finite() {
             Cell::Fixed((m - p.mean) / pooled, 2)
         } else {
             Cell::missing()
@@ -261,7 +277,7 @@ fn beside_cells(cells: &[RunCell]) -> TypedTable {
             } else {
                 Cell::mean_std(&finite, None)
             },
-            Cell::Num(p.mean),
+            published_mean(p),
             p.std.map_or(Cell::missing(), Cell::Num),
             z,
             Cell::Count {
