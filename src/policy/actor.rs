@@ -77,7 +77,29 @@ impl Actor {
         cache: &mut Cache,
         out: &mut ActorSample,
     ) {
+        let eps = self.noise(batch, rng);
+        self.sample_with(obs, batch, &eps, cache, out);
+    }
+
+    /// The ε ~ N(0, I) of one [`sample`](Self::sample) of `batch` rows, `[B, A]` row-major:
+    /// drawn once here so that either network backend can be handed the same draws.
+    pub fn noise(&self, batch: usize, rng: &mut Rng) -> Vec<f32> {
+        (0..batch * self.cfg.act_dim)
+            .map(|_| rng.normal() as f32)
+            .collect()
+    }
+
+    /// [`sample`](Self::sample) with given noise `eps` `[B, A]`: u = m + σε, a = tanh(u).
+    pub fn sample_with(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        eps: &[f32],
+        cache: &mut Cache,
+        out: &mut ActorSample,
+    ) {
         let a_n = self.cfg.act_dim;
+        assert_eq!(eps.len(), batch * a_n, "noise shape");
         self.net.forward(obs, true, batch, cache);
         let y = cache.output();
         out.batch = batch;
@@ -93,9 +115,9 @@ impl Actor {
                 let raw = row[a_n + j];
                 let ls = raw.clamp(self.cfg.log_std_min, self.cfg.log_std_max);
                 let std = ls.exp();
-                let eps = rng.normal() as f32;
-                let u = row[j] + std * eps;
                 let i = b * a_n + j;
+                let eps = eps[i];
+                let u = row[j] + std * eps;
                 out.actions[i] = u.tanh();
                 out.eps[i] = eps;
                 out.std[i] = std;

@@ -3,6 +3,8 @@
 //! `nn`, `env`, `data`.
 pub mod actor;
 pub mod bench;
+#[cfg(feature = "burn")]
+pub mod burn_sac;
 pub mod critic;
 pub mod demo_run;
 pub mod evaluate;

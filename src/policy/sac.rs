@@ -16,8 +16,13 @@
 use serde::{Deserialize, Serialize};
 
 use super::actor::{Actor, ActorConfig, ActorSample};
+#[cfg(feature = "burn")]
+use super::burn_sac::BurnSac;
 use super::critic::TwinCritic;
 use super::replay::Batch;
+use crate::backend::Backend;
+#[cfg(not(feature = "burn"))]
+use crate::backend::Unavailable;
 use crate::config::{self, ConfigError, Validate, at_least, check, finite, positive};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::nn::{Adam, Cache, EnsembleMlp, polyak};
@@ -69,6 +74,9 @@ pub struct SacConfig {
     pub policy_delay: usize,
     /// When and how the temperature is learned.
     pub temperature: TemperatureRule,
+    /// Who computes the gradients (`--backend`): native (src/nn) or burn (autodiff, needs a
+    /// build with `--features burn`). The noise, Adam and the targets are native either way.
+    pub backend: Backend,
 }
 
 /// The temperature update.
@@ -100,6 +108,7 @@ impl Default for SacConfig {
             reward_scale: 1.0,
             policy_delay: 1,
             temperature: TemperatureRule::AfterActor,
+            backend: Backend::Native,
         }
     }
 }
@@ -161,6 +170,12 @@ impl Validate for SacConfig {
         )?;
         positive("sac.q_loss_scale", self.q_loss_scale)?;
         finite("sac.reward_scale", self.reward_scale)?;
+        check(
+            self.backend.available(),
+            "sac.backend",
+            self.backend,
+            Backend::MISSING_BURN,
+        )?;
         at_least("sac.policy_delay", self.policy_delay, 1)
     }
 }
@@ -232,6 +247,22 @@ pub struct Sac {
     scratch: Scratch,
 }
 
+/// Every loss of one update with its gradient in the native flat layout ([`Sac::gradients`]).
+#[derive(Clone, Debug, Default)]
+pub struct UpdateGrads {
+    pub critic_loss: f32,
+    pub q_mean: f32,
+    /// ∂critic loss/∂critic parameters.
+    pub critic: Vec<f32>,
+    pub actor_loss: f32,
+    pub log_prob_mean: f32,
+    /// ∂actor loss/∂actor parameters.
+    pub actor: Vec<f32>,
+    pub alpha_loss: f32,
+    /// ∂α loss/∂log α.
+    pub log_alpha: f32,
+}
+
 impl Sac {
     pub fn new(cfg: SacConfig, obs_dim: usize, act_dim: usize, rng: &mut Rng) -> Sac {
         let acfg = ActorConfig {
@@ -292,16 +323,179 @@ impl Sac {
     }
 
     /// One SAC update on `b`; returns what it measured. Non-finite values are reported, not
-    /// hidden: the caller decides to stop.
+    /// hidden: the caller decides to stop. The noise comes from `rng` and the optimisers and
+    /// targets are native whatever backend (`cfg.backend`) computes the gradients.
     pub fn update(&mut self, b: &Batch, rng: &mut Rng) -> SacStats {
         let n = b.len;
-        let (od, ad) = (self.critic.obs_dim, self.critic.act_dim);
+        let backend = self.cfg.backend;
         let first_alpha_loss = if self.cfg.temperature == TemperatureRule::FirstScaled {
-            Some(self.temperature_first(b, rng))
+            let eps = self.actor.noise(n, rng);
+            let (loss, g) = self.first_temperature_grad(backend, b, &eps);
+            let mut la = [self.log_alpha];
+            self.alpha_opt.update(&mut la, &[g]);
+            self.log_alpha = la[0];
+            Some(loss)
         } else {
             None
         };
         let alpha = self.alpha();
+        let threads = self.threads;
+
+        // 1–2. Targets and critics.
+        let eps = self.actor.noise(n, rng);
+        let (critic_loss, q_mean) = self.critic_grads(backend, b, &eps);
+        self.critic_opt
+            .update_threads(&mut self.critic.net.params, &self.scratch.grads_c, threads);
+
+        // 3–4. Actor and temperature.
+        let mut stats = SacStats {
+            critic_loss,
+            actor_loss: f32::NAN,
+            alpha_loss: first_alpha_loss.unwrap_or(f32::NAN),
+            alpha,
+            q_mean,
+            log_prob_mean: f32::NAN,
+        };
+        let delay = self.cfg.policy_delay.max(1) as u64;
+        if self.updates.is_multiple_of(delay) {
+            for _ in 0..delay {
+                let eps = self.actor.noise(n, rng);
+                let (al, lp) = self.actor_grads(backend, b, &eps);
+                self.actor_opt.update_threads(
+                    &mut self.actor.net.params,
+                    &self.scratch.grads_a,
+                    threads,
+                );
+                stats.actor_loss = al;
+                stats.log_prob_mean = lp;
+                if first_alpha_loss.is_some() {
+                    continue;
+                }
+                let (loss, g) = self.temperature_grad(backend, lp);
+                stats.alpha_loss = loss;
+                let mut la = [self.log_alpha];
+                self.alpha_opt.update(&mut la, &[g]);
+                self.log_alpha = la[0];
+            }
+        }
+
+        // 5. Targets.
+        polyak(
+            &mut self.target.params,
+            &self.critic.net.params,
+            self.cfg.tau,
+        );
+        self.updates += 1;
+        stats
+    }
+
+    /// Every loss of one update and its gradient from the current state, none applied: the
+    /// critics' with next-state noise `eps_next`, the actor's with `eps`, the temperature's
+    /// after-actor loss on the actor's log π — or, under [`TemperatureRule::FirstScaled`], on a
+    /// sample with `eps_first`. What the backends' equivalence tests compare.
+    pub fn gradients(
+        &mut self,
+        backend: Backend,
+        b: &Batch,
+        eps_first: &[f32],
+        eps_next: &[f32],
+        eps: &[f32],
+    ) -> UpdateGrads {
+        let (critic_loss, q_mean) = self.critic_grads(backend, b, eps_next);
+        let (actor_loss, log_prob_mean) = self.actor_grads(backend, b, eps);
+        let (alpha_loss, log_alpha) = match self.cfg.temperature {
+            TemperatureRule::FirstScaled => self.first_temperature_grad(backend, b, eps_first),
+            TemperatureRule::AfterActor => self.temperature_grad(backend, log_prob_mean),
+        };
+        UpdateGrads {
+            critic_loss,
+            q_mean,
+            critic: self.scratch.grads_c.clone(),
+            actor_loss,
+            log_prob_mean,
+            actor: self.scratch.grads_a.clone(),
+            alpha_loss,
+            log_alpha,
+        }
+    }
+
+    /// Steps 1–2 on `b` with a' = tanh(m + σ·`eps`) at s': critic loss and mean Q; the critics'
+    /// gradient goes to `scratch.grads_c`.
+    fn critic_grads(&mut self, backend: Backend, b: &Batch, eps: &[f32]) -> (f32, f32) {
+        let alpha = self.alpha();
+        match backend {
+            Backend::Native => self.critic_grads_native(b, eps, alpha),
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                let (loss, q_mean, g) = BurnSac::from_native(self).critic_step(self, b, eps);
+                self.scratch.grads_c = g;
+                (loss, q_mean)
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("{}", Unavailable(Backend::Burn)),
+        }
+    }
+
+    /// Step 3 with ã = tanh(m + σ·`eps`) at s: actor loss and mean log π; the actor's
+    /// gradient goes to `scratch.grads_a`.
+    fn actor_grads(&mut self, backend: Backend, b: &Batch, eps: &[f32]) -> (f32, f32) {
+        match backend {
+            Backend::Native => self.actor_grads_native(b, eps),
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                let (loss, lp, g) = BurnSac::from_native(self).actor_step(self, b, eps);
+                self.scratch.grads_a = g;
+                (loss, lp)
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("{}", Unavailable(Backend::Burn)),
+        }
+    }
+
+    /// Step 4 (softlearning) from the actor step's mean log π: (loss, ∂/∂log α) of
+    /// −log α·(log π + H̄).
+    fn temperature_grad(&self, backend: Backend, lp: f32) -> (f32, f32) {
+        match backend {
+            // ∂/∂log α of −log α (log π + H̄) is −(log π + H̄).
+            Backend::Native => (
+                -self.log_alpha * (lp + self.cfg.target_entropy),
+                -(lp + self.cfg.target_entropy),
+            ),
+            #[cfg(feature = "burn")]
+            Backend::Burn => BurnSac::from_native(self).temperature(self, lp, false),
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("{}", Unavailable(Backend::Burn)),
+        }
+    }
+
+    /// d3rlpy's temperature step, before the critics: (loss, ∂/∂log α) of
+    /// −mean(α·(log π(ã|s) + H̄)) on a fresh sample ã = tanh(m + σ·`eps`) of the batch states.
+    fn first_temperature_grad(&mut self, backend: Backend, b: &Batch, eps: &[f32]) -> (f32, f32) {
+        match backend {
+            Backend::Native => {
+                let n = b.len;
+                let s = &mut self.scratch;
+                self.actor
+                    .sample_with(&b.obs, n, eps, &mut s.actor_cache, &mut s.sample);
+                let lp =
+                    (s.sample.log_probs.iter().map(|&x| x as f64).sum::<f64>() / n as f64) as f32;
+                let h = lp + self.cfg.target_entropy;
+                // ∂/∂log α of −α·h is −α·h.
+                (-self.alpha() * h, -self.alpha() * h)
+            }
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                let burn = BurnSac::from_native(self);
+                let lp = burn.mean_log_prob(self, b, eps);
+                burn.temperature(self, lp, true)
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("{}", Unavailable(Backend::Burn)),
+        }
+    }
+
+    fn critic_grads_native(&mut self, b: &Batch, eps: &[f32], alpha: f32) -> (f32, f32) {
+        let n = b.len;
         let cfg = &self.cfg;
         let threads = self.threads;
         let s = &mut self.scratch;
@@ -310,7 +504,7 @@ impl Sac {
 
         // 1. Targets from the target critics at (s', a' ~ π).
         self.actor
-            .sample(&b.next_obs, n, rng, &mut s.actor_cache, &mut s.sample);
+            .sample_with(&b.next_obs, n, eps, &mut s.actor_cache, &mut s.sample);
         self.critic
             .input(&b.next_obs, &s.sample.actions, n, &mut s.input);
         self.target.infer(&s.input, true, n, &mut s.target_cache);
@@ -344,70 +538,17 @@ impl Sac {
         self.critic
             .net
             .backward(&mut s.critic_cache, &d_q, Some(&mut s.grads_c), None);
-        self.critic_opt
-            .update_threads(&mut self.critic.net.params, &s.grads_c, threads);
-
-        // 3–4. Actor and temperature.
-        let mut stats = SacStats {
-            critic_loss: critic_loss as f32,
-            actor_loss: f32::NAN,
-            alpha_loss: first_alpha_loss.unwrap_or(f32::NAN),
-            alpha,
-            q_mean: (q_sum / (2 * n) as f64) as f32,
-            log_prob_mean: f32::NAN,
-        };
-        let delay = cfg.policy_delay.max(1) as u64;
-        if self.updates.is_multiple_of(delay) {
-            for _ in 0..delay {
-                let (al, lp) = self.actor_step(b, rng, od, ad);
-                stats.actor_loss = al;
-                stats.log_prob_mean = lp;
-                if first_alpha_loss.is_some() {
-                    continue;
-                }
-                // Temperature: ∂/∂log α of −mean(log α (log π + H̄)) = −mean(log π + H̄).
-                let g = -(lp + self.cfg.target_entropy);
-                stats.alpha_loss = -self.log_alpha * (lp + self.cfg.target_entropy);
-                let mut la = [self.log_alpha];
-                self.alpha_opt.update(&mut la, &[g]);
-                self.log_alpha = la[0];
-            }
-        }
-
-        // 5. Targets.
-        polyak(
-            &mut self.target.params,
-            &self.critic.net.params,
-            self.cfg.tau,
-        );
-        self.updates += 1;
-        stats
+        (critic_loss as f32, (q_sum / (2 * n) as f64) as f32)
     }
 
-    /// d3rlpy's temperature step, before the critics: loss −mean(α·(log π(ã|s) + H̄)) on a fresh
-    /// sample ã ~ π(·|s) of the batch states; returns the loss.
-    fn temperature_first(&mut self, b: &Batch, rng: &mut Rng) -> f32 {
+    /// One actor step's loss and mean log π; the gradient into `scratch.grads_a`.
+    fn actor_grads_native(&mut self, b: &Batch, eps: &[f32]) -> (f32, f32) {
         let n = b.len;
-        let s = &mut self.scratch;
-        self.actor
-            .sample(&b.obs, n, rng, &mut s.actor_cache, &mut s.sample);
-        let lp = (s.sample.log_probs.iter().map(|&x| x as f64).sum::<f64>() / n as f64) as f32;
-        let alpha = self.alpha();
-        let h = lp + self.cfg.target_entropy;
-        // ∂/∂log α of −α·h is −α·h.
-        let mut la = [self.log_alpha];
-        self.alpha_opt.update(&mut la, &[-alpha * h]);
-        self.log_alpha = la[0];
-        -alpha * h
-    }
-
-    /// One actor step; returns (actor loss, mean log π).
-    fn actor_step(&mut self, b: &Batch, rng: &mut Rng, od: usize, ad: usize) -> (f32, f32) {
-        let n = b.len;
+        let (od, ad) = (self.critic.obs_dim, self.critic.act_dim);
         let alpha = self.alpha();
         let s = &mut self.scratch;
         self.actor
-            .sample(&b.obs, n, rng, &mut s.actor_cache, &mut s.sample);
+            .sample_with(&b.obs, n, eps, &mut s.actor_cache, &mut s.sample);
         self.critic
             .input(&b.obs, &s.sample.actions, n, &mut s.input);
         self.critic.forward(&s.input, n, &mut s.critic_cache);
@@ -440,8 +581,6 @@ impl Sac {
             &d_logp,
             &mut s.grads_a,
         );
-        self.actor_opt
-            .update_threads(&mut self.actor.net.params, &s.grads_a, self.threads);
         (loss as f32, (lp_sum / n as f64) as f32)
     }
 
