@@ -27,6 +27,54 @@ fn backend_burn_asks_for_a_rebuild_with_the_feature() {
         .assert()
         .failure()
         .stderr(contains("--features burn"));
+    bin()
+        .args(["train-policy", "--print-config", "--backend", "burn"])
+        .assert()
+        .failure()
+        .stderr(contains("--backend burn").and(contains("--features burn")));
+    bin()
+        .args([
+            "train-policy",
+            "--print-config",
+            "--set",
+            "sac.backend=\"burn\"",
+        ])
+        .assert()
+        .failure()
+        .stderr(contains("sac.backend").and(contains("--features burn")));
+    bin()
+        .args(["bench", "sac", "--backend", "burn", "--updates", "1"])
+        .assert()
+        .failure()
+        .stderr(contains("--features burn"));
+}
+
+/// `--backend burn` reaches SAC's config and its bench (the gradients' agreement with the
+/// native ones is tested in src/policy/burn_sac.rs).
+#[cfg(feature = "burn")]
+#[test]
+fn train_policy_and_bench_sac_take_the_burn_backend() {
+    use predicates::str::contains;
+
+    bin()
+        .args(["train-policy", "--print-config", "--backend", "burn"])
+        .assert()
+        .success()
+        .stdout(contains("backend = \"burn\""));
+    bin()
+        .args([
+            "bench",
+            "sac",
+            "--backend",
+            "burn",
+            "--updates",
+            "3",
+            "--warmup",
+            "1",
+        ])
+        .assert()
+        .success()
+        .stdout(contains("SAC update (batch 256, burn)"));
 }
 
 #[cfg(feature = "burn")]

@@ -163,9 +163,12 @@ pub enum BenchCommand {
         /// Untimed warm-up updates.
         #[arg(long, default_value_t = 200)]
         warmup: usize,
-        /// Threads of an update (the twin critics run concurrently).
+        /// Threads of an update (the twin critics run concurrently; the burn backend uses one).
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
+        #[arg(long, value_enum, default_value_t = Backend::Native)]
+        backend: Backend,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -295,17 +298,19 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             updates,
             warmup,
             threads,
+            backend,
             json,
         } => {
             let m = Machine::measure();
-            let r = bench_sac_update(updates, warmup, threads);
+            let r = bench_sac_update(updates, warmup, threads, backend)?;
             let rates = [("update", r.update_flop, r.median_ms / 1e3)];
             if json {
                 println!("{}", m.json(&r, &rates)?);
             } else {
                 m.print();
                 println!(
-                    "SAC update (batch 256): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s)); {:.2} GFLOP, {}",
+                    "SAC update (batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s)); {:.2} GFLOP, {}",
+                    r.backend,
                     r.median_ms,
                     r.mean_ms,
                     r.p10_ms,

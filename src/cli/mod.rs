@@ -209,6 +209,7 @@ mod tests {
             ("train-policy", "horizon", p.mopo.horizon.to_string()),
             ("train-policy", "updates", p.mopo.steps.to_string()),
             ("train-policy", "seed", p.mopo.seed.to_string()),
+            ("train-policy", "backend", p.sac.backend.name().into()),
         ];
         let mut cli = Cli::command();
         cli.build();

@@ -30,7 +30,7 @@ pub struct TrainPolicyArgs {
     #[arg(long, conflicts_with = "resume")]
     pub overwrite: bool,
     /// Continue an interrupted run from DIR/checkpoint.h5 (--updates may extend it).
-    #[arg(long, conflicts_with_all = ["out", "config", "lambda", "horizon", "seed", "set", "print_config"])]
+    #[arg(long, conflicts_with_all = ["out", "config", "lambda", "horizon", "seed", "backend", "set", "print_config"])]
     pub resume: Option<PathBuf>,
     /// TOML config with [mopo] and [sac] sections.
     #[arg(long)]
@@ -51,6 +51,11 @@ pub struct TrainPolicyArgs {
     /// Seed (mopo.seed) [default: 0].
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Who computes the SAC gradients (sac.backend): native (src/nn, the fastest on CPU) or
+    /// burn (autodiff; needs a build with `--features burn`). Both write the same policy.h5
+    /// [default: native].
+    #[arg(long, value_enum)]
+    pub backend: Option<crate::backend::Backend>,
     /// Threads for the model rollouts (results do not depend on it; SAC updates use one).
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub threads: usize,
@@ -98,6 +103,10 @@ pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Opti
     }
     if let Some(v) = a.seed {
         cfg.mopo.seed = v;
+    }
+    if let Some(v) = a.backend {
+        v.require()?;
+        cfg.sac.backend = v;
     }
     let cfg = config::apply_overrides(&cfg, &a.set)?;
     Ok(cfg.resolved()?)

@@ -4,6 +4,7 @@ use std::time::Instant;
 
 use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
+use crate::backend::{Backend, Unavailable};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -14,11 +15,20 @@ pub struct SacBench {
     pub p90_ms: f64,
     pub updates: usize,
     pub threads: usize,
+    pub backend: Backend,
     /// Matrix-product FLOPs of one update.
     pub update_flop: f64,
 }
 
-pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBench {
+/// On `Backend::Burn` the gradients are burn's forward and autodiff, with the native noise,
+/// Adam and Polyak (as `train-policy --backend burn` trains).
+pub fn bench_sac_update(
+    updates: usize,
+    warmup: usize,
+    threads: usize,
+    backend: Backend,
+) -> Result<SacBench, Unavailable> {
+    backend.require()?;
     let (od, ad, n) = (17, 6, 100_000);
     let mut rng = Rng::new(0);
     let mut replay = Replay::new(od, ad, n);
@@ -30,7 +40,10 @@ pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBen
         let no: Vec<f32> = (0..od).map(|_| rng.normal() as f32).collect();
         replay.push(&o, &a, rng.normal() as f32, &no, rng.uniform() < 0.01);
     }
-    let cfg = SacConfig::default();
+    let cfg = SacConfig {
+        backend,
+        ..SacConfig::default()
+    };
     let bs = cfg.batch_size;
     let mut sac = Sac::new(cfg, od, ad, &mut rng);
     sac.threads = threads;
@@ -48,15 +61,16 @@ pub fn bench_sac_update(updates: usize, warmup: usize, threads: usize) -> SacBen
     }
     let mut sorted = times.clone();
     sorted.sort_by(f64::total_cmp);
-    SacBench {
+    Ok(SacBench {
         median_ms: sorted[sorted.len() / 2],
         mean_ms: times.iter().sum::<f64>() / times.len() as f64,
         p10_ms: sorted[sorted.len() / 10],
         p90_ms: sorted[9 * sorted.len() / 10],
         updates,
         threads,
+        backend,
         update_flop: sac.update_flops(bs),
-    }
+    })
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
