@@ -129,11 +129,19 @@ impl BurnSac {
 
     /// a = tanh(m + σε) `[B, A]` and log π(a|s) `[B, 1]` for states `obs` `[B, obs]` and noise
     /// `eps` `[B, A]`.
-    pub fn sample(&self, sac: &Sac, obs: Tensor<2>, eps: &[f32]) -> (Tensor<2>, Tensor<2>) {
+    /// `actor` is [`Self::actor`] or, where no gradient is wanted, its `valid()` copy (an
+    /// autodiff graph that is never consumed would be kept alive).
+    pub fn sample(
+        &self,
+        actor: &BurnMlp,
+        sac: &Sac,
+        obs: Tensor<2>,
+        eps: &[f32],
+    ) -> (Tensor<2>, Tensor<2>) {
         let c = &sac.actor.cfg;
         let [b, _] = obs.dims();
         let a_n = c.act_dim;
-        let y = self.actor.forward(obs).reshape([b, 2 * a_n]);
+        let y = actor.forward(obs).reshape([b, 2 * a_n]);
         let mean = y.clone().narrow(1, 0, a_n);
         let log_std = y.narrow(1, a_n, a_n).clamp(c.log_std_min, c.log_std_max);
         let eps = tensor(eps, [b, a_n], &self.device());
@@ -166,8 +174,9 @@ impl BurnSac {
         let (n, cfg) = (b.len, &sac.cfg);
         let device = self.device();
         let next = self.states(&b.next_obs, n);
-        let (a_next, lp_next) = self.sample(sac, next.clone(), eps);
-        let (tq, _) = Self::min_q(&self.target, next, a_next);
+        // The targets y are constants: no graph through the actor or the target critics.
+        let (a_next, lp_next) = self.sample(&self.actor.valid(), sac, next.clone(), eps);
+        let (tq, _) = Self::min_q(&self.target.valid(), next, a_next);
         let rew = tensor(&b.rew, [n, 1], &device);
         let not_done: Vec<f32> = b.done.iter().map(|&d| if d { 0.0 } else { 1.0 }).collect();
         let not_done = tensor(&not_done, [n, 1], &device);
@@ -194,7 +203,7 @@ impl BurnSac {
     pub fn actor_step(&self, sac: &Sac, b: &Batch, eps: &[f32]) -> (f32, f32, Vec<f32>) {
         let n = b.len;
         let obs = self.states(&b.obs, n);
-        let (act, log_prob) = self.sample(sac, obs.clone(), eps);
+        let (act, log_prob) = self.sample(&self.actor, sac, obs.clone(), eps);
         let (q, _) = Self::min_q(&self.critic.valid(), obs, act);
         let lp_mean = values(log_prob.clone().mean())[0];
         let loss = (log_prob.mul_scalar(sac.alpha()) - q).mean();
@@ -204,7 +213,7 @@ impl BurnSac {
 
     /// Mean log π(ã|s) of the batch states with noise `eps` (d3rlpy's temperature sample).
     pub fn mean_log_prob(&self, sac: &Sac, b: &Batch, eps: &[f32]) -> f32 {
-        let (_, log_prob) = self.sample(sac, self.states(&b.obs, b.len), eps);
+        let (_, log_prob) = self.sample(&self.actor.valid(), sac, self.states(&b.obs, b.len), eps);
         values(log_prob.mean())[0]
     }
 
