@@ -8,3 +8,5 @@ bash scripts/setup.sh --deps-only
 cargo test --release --locked "$@"
 # The burn build runs the tests that use burn (the rest is the same code as above).
 cargo test --release --locked --features burn -- burn backend::
+# The GPU path (burn on wgpu) must compile; no CI machine has a GPU to run it.
+cargo check --release --locked --features burn-wgpu

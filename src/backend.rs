@@ -55,3 +55,90 @@ impl std::fmt::Display for Backend {
         f.write_str(self.name())
     }
 }
+
+/// The device burn runs on (`MOPO_REX_BURN_DEVICE`, read once per call; default `flex`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BurnDevice {
+    /// burn's Flex CPU backend.
+    Flex,
+    /// wgpu (Vulkan, Metal, DirectX, OpenGL): `--features burn-wgpu`.
+    Wgpu,
+    /// CUDA: no build of this project has it (see Cargo.toml's `burn-wgpu` note).
+    Cuda,
+}
+
+impl BurnDevice {
+    pub fn name(self) -> &'static str {
+        match self {
+            BurnDevice::Flex => "flex",
+            BurnDevice::Wgpu => "wgpu",
+            BurnDevice::Cuda => "cuda",
+        }
+    }
+
+    /// Whether this binary was built with the device.
+    pub fn available(self) -> bool {
+        match self {
+            BurnDevice::Flex => cfg!(feature = "burn"),
+            BurnDevice::Wgpu => cfg!(feature = "burn-wgpu"),
+            BurnDevice::Cuda => false,
+        }
+    }
+}
+
+/// A burn device asked for that this binary was built without.
+#[derive(Debug)]
+pub struct DeviceUnavailable(pub BurnDevice);
+
+impl std::fmt::Display for DeviceUnavailable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            BurnDevice::Cuda => write!(
+                f,
+                "MOPO_REX_BURN_DEVICE=cuda: no build of mopo-rex has it (burn's cuda build \
+                 downloads LLVM from outside crates.io); use `wgpu` (`--features burn-wgpu`), \
+                 which reaches NVIDIA GPUs through Vulkan"
+            ),
+            d => write!(
+                f,
+                "MOPO_REX_BURN_DEVICE={0}: this binary was built without it; rebuild with \
+                 `cargo build --release --features burn-{0}`",
+                d.name()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for DeviceUnavailable {}
+
+/// The device `MOPO_REX_BURN_DEVICE` names (`flex`, `wgpu`, `cuda`; unset: `flex`).
+pub fn burn_device() -> BurnDevice {
+    match std::env::var("MOPO_REX_BURN_DEVICE").as_deref() {
+        Ok("wgpu") => BurnDevice::Wgpu,
+        Ok("cuda") => BurnDevice::Cuda,
+        _ => BurnDevice::Flex,
+    }
+}
+
+/// Checks `MOPO_REX_BURN_DEVICE` before any work starts: an unknown name or a device this binary
+/// lacks is an error that says what to do.
+pub fn check_burn_device() -> Result<(), String> {
+    match std::env::var("MOPO_REX_BURN_DEVICE").as_deref() {
+        Err(_) | Ok("") | Ok("flex") => Ok(()),
+        Ok(v @ ("wgpu" | "cuda")) => {
+            let d = if v == "wgpu" {
+                BurnDevice::Wgpu
+            } else {
+                BurnDevice::Cuda
+            };
+            if d.available() {
+                Ok(())
+            } else {
+                Err(DeviceUnavailable(d).to_string())
+            }
+        }
+        Ok(other) => Err(format!(
+            "MOPO_REX_BURN_DEVICE={other}: expected flex, wgpu or cuda"
+        )),
+    }
+}

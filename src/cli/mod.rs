@@ -54,6 +54,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::nn::simd::requested_isa().map_err(anyhow::Error::msg)?;
+    crate::backend::check_burn_device().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Collect(a) => collect::run(a),
         Command::TrainDemo(a) => train_demo::run(a),

@@ -26,12 +26,24 @@ use super::trainer::{EpochPlan, batch_objective};
 /// The CPU device training uses: Flex with autodiff (shared/BURN_NOTES.md: the recommended CPU
 /// backend of 0.22, single-threaded without rayon).
 pub fn train_device() -> Device {
-    Device::flex().autodiff()
+    base_device().autodiff()
 }
 
-/// The CPU device inference uses: Flex without autodiff.
+/// The device inference uses: the same, without autodiff.
 pub fn infer_device() -> Device {
-    Device::flex()
+    base_device()
+}
+
+/// burn's device: Flex on the CPU by default; `MOPO_REX_BURN_DEVICE=wgpu` picks a GPU in a
+/// binary built with `--features burn-wgpu`.
+fn base_device() -> Device {
+    match crate::backend::burn_device() {
+        crate::backend::BurnDevice::Flex => Device::flex(),
+        #[cfg(feature = "burn-wgpu")]
+        crate::backend::BurnDevice::Wgpu => Device::wgpu(Default::default()),
+        #[allow(unreachable_patterns)]
+        other => panic!("{}", crate::backend::DeviceUnavailable(other)),
+    }
 }
 
 /// Layer l is h ↦ h·W_l + b_l for every member at once, swish after all but the last.
