@@ -111,34 +111,30 @@ impl std::fmt::Display for DeviceUnavailable {
 
 impl std::error::Error for DeviceUnavailable {}
 
-/// The device `MOPO_REX_BURN_DEVICE` names (`flex`, `wgpu`, `cuda`; unset: `flex`).
-pub fn burn_device() -> BurnDevice {
+/// The device `MOPO_REX_BURN_DEVICE` names (`flex`, `wgpu`, `cuda`; unset or empty: `flex`).
+fn requested_burn_device() -> Result<BurnDevice, String> {
     match std::env::var("MOPO_REX_BURN_DEVICE").as_deref() {
-        Ok("wgpu") => BurnDevice::Wgpu,
-        Ok("cuda") => BurnDevice::Cuda,
-        _ => BurnDevice::Flex,
+        Err(_) | Ok("") | Ok("flex") => Ok(BurnDevice::Flex),
+        Ok("wgpu") => Ok(BurnDevice::Wgpu),
+        Ok("cuda") => Ok(BurnDevice::Cuda),
+        Ok(other) => Err(format!(
+            "MOPO_REX_BURN_DEVICE={other}: expected flex, wgpu or cuda"
+        )),
     }
+}
+
+/// The device burn runs on; a bad name was refused at start-up by [`check_burn_device`].
+pub fn burn_device() -> BurnDevice {
+    requested_burn_device().unwrap_or(BurnDevice::Flex)
 }
 
 /// Checks `MOPO_REX_BURN_DEVICE` before any work starts: an unknown name or a device this binary
 /// lacks is an error that says what to do.
 pub fn check_burn_device() -> Result<(), String> {
-    match std::env::var("MOPO_REX_BURN_DEVICE").as_deref() {
-        Err(_) | Ok("") | Ok("flex") => Ok(()),
-        Ok(v @ ("wgpu" | "cuda")) => {
-            let d = if v == "wgpu" {
-                BurnDevice::Wgpu
-            } else {
-                BurnDevice::Cuda
-            };
-            if d.available() {
-                Ok(())
-            } else {
-                Err(DeviceUnavailable(d).to_string())
-            }
-        }
-        Ok(other) => Err(format!(
-            "MOPO_REX_BURN_DEVICE={other}: expected flex, wgpu or cuda"
-        )),
+    let d = requested_burn_device()?;
+    if d.available() || d == BurnDevice::Flex {
+        Ok(())
+    } else {
+        Err(DeviceUnavailable(d).to_string())
     }
 }
