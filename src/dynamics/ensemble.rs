@@ -298,43 +298,69 @@ impl GaussianEnsemble {
         self.net.forward(x, false, batch, cache);
         let y = cache.output();
         let rows = self.cfg.members * batch;
-        keep.d_mu.resize(rows * d, 0.0);
-        keep.d_lv.resize(rows * d, 0.0);
-        keep.dlv.resize(rows * d * 3, 0.0);
+        for v in [
+            &mut keep.d_mu,
+            &mut keep.d_lv,
+            &mut keep.g_raw,
+            &mut keep.g_max,
+            &mut keep.g_min,
+        ] {
+            v.resize(rows * d, 0.0);
+        }
         let mut ell = vec![0.0f32; rows];
-        // Rows are independent: blocks of them go to `cache.threads` workers.
+        // Rows are independent: blocks of them go to `cache.threads` workers, each a multiple
+        // of the kernel's row block so that the split does not change a bit.
         let block = crate::nn::par::blocks(rows, cache.threads, 512)
             .first()
             .map_or(rows, |r| r.len())
-            .max(1);
+            .max(1)
+            .next_multiple_of(NLL_ROWS);
         let jobs: Vec<_> = ell
             .chunks_mut(block)
             .zip(keep.d_mu.chunks_mut(block * d))
             .zip(keep.d_lv.chunks_mut(block * d))
-            .zip(keep.dlv.chunks_mut(block * d * 3))
+            .zip(keep.g_raw.chunks_mut(block * d))
+            .zip(keep.g_max.chunks_mut(block * d))
+            .zip(keep.g_min.chunks_mut(block * d))
             .enumerate()
-            .map(|(i, (((e, m), l), g))| (i * block, e, m, l, g))
+            .map(|(i, (((((e, m), l), gr), gx), gn))| (i * block, e, m, l, gr, gx, gn))
             .collect();
-        crate::nn::par::run(jobs, |(r0, ell, d_mu, d_lv, dlv)| {
-            for (k, e) in ell.iter_mut().enumerate() {
-                let r = r0 + k;
-                let yr = &y[r * 2 * d..(r + 1) * 2 * d];
-                let tr = &t[r * d..(r + 1) * d];
-                let mut acc = 0.0f32;
-                for j in 0..d {
-                    let (lv, g_raw, g_max, g_min) =
-                        soft_bound(yr[d + j], self.max_logvar[j], self.min_logvar[j]);
-                    let inv = (-lv).exp();
-                    let diff = yr[j] - tr[j];
-                    acc += diff * diff * inv + lv;
-                    // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of this row (÷ d for the mean over dims).
-                    d_mu[k * d + j] = 2.0 * diff * inv / d as f32;
-                    d_lv[k * d + j] = (1.0 - diff * diff * inv) / d as f32;
-                    dlv[(k * d + j) * 3] = g_raw;
-                    dlv[(k * d + j) * 3 + 1] = g_max;
-                    dlv[(k * d + j) * 3 + 2] = g_min;
+        // The bounds repeated for NLL_ROWS rows, so that a block is one flat element-wise pass.
+        let tile =
+            |v: &[f32]| -> Vec<f32> { v.iter().copied().cycle().take(NLL_ROWS * d).collect() };
+        let (max_t, min_t) = (tile(&self.max_logvar), tile(&self.min_logvar));
+        crate::nn::par::run(jobs, |(r0, ell, d_mu, d_lv, g_raw, g_max, g_min)| {
+            let (mut mu, mut raw) = (Vec::new(), Vec::new());
+            let mut term = vec![0.0f32; NLL_ROWS * d];
+            for (b, ell) in ell.chunks_mut(NLL_ROWS).enumerate() {
+                let (n, first) = (ell.len(), r0 + b * NLL_ROWS);
+                mu.clear();
+                raw.clear();
+                for yr in y[first * 2 * d..(first + n) * 2 * d].chunks_exact(2 * d) {
+                    mu.extend_from_slice(&yr[..d]);
+                    raw.extend_from_slice(&yr[d..]);
                 }
-                *e = acc / d as f32;
+                let span = b * NLL_ROWS * d..(b * NLL_ROWS + n) * d;
+                crate::nn::simd::gaussian_nll(
+                    crate::nn::simd::NllBlock {
+                        mu: &mu,
+                        raw: &raw,
+                        target: &t[first * d..(first + n) * d],
+                        max: &max_t[..n * d],
+                        min: &min_t[..n * d],
+                        term: &mut term[..n * d],
+                        // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of the row (÷ d: the mean over dims).
+                        d_mu: &mut d_mu[span.clone()],
+                        d_lv: &mut d_lv[span.clone()],
+                        g_raw: &mut g_raw[span.clone()],
+                        g_max: &mut g_max[span.clone()],
+                        g_min: &mut g_min[span],
+                    },
+                    1.0 / d as f32,
+                );
+                for (e, tr) in ell.iter_mut().zip(term.chunks_exact(d)) {
+                    *e = tr.iter().sum::<f32>() / d as f32;
+                }
             }
         });
         ell
@@ -360,9 +386,9 @@ impl GaussianEnsemble {
                 let k = r * d + j;
                 d_out[r * 2 * d + j] = w * keep.d_mu[k];
                 let dlv = w * keep.d_lv[k];
-                d_out[r * 2 * d + d + j] = dlv * keep.dlv[k * 3];
-                g.max_logvar[j] += dlv * keep.dlv[k * 3 + 1];
-                g.min_logvar[j] += dlv * keep.dlv[k * 3 + 2];
+                d_out[r * 2 * d + d + j] = dlv * keep.g_raw[k];
+                g.max_logvar[j] += dlv * keep.g_max[k];
+                g.min_logvar[j] += dlv * keep.g_min[k];
             }
         }
         self.net.backward(cache, &d_out, Some(&mut g.net), None);
@@ -582,8 +608,14 @@ pub fn select_elites(metric: &[f64], k: usize) -> Vec<usize> {
 pub struct RowCache {
     d_mu: Vec<f32>,
     d_lv: Vec<f32>,
-    dlv: Vec<f32>,
+    /// ∂lv/∂raw, ∂lv/∂max, ∂lv/∂min per element.
+    g_raw: Vec<f32>,
+    g_max: Vec<f32>,
+    g_min: Vec<f32>,
 }
+
+/// Rows per element-wise pass of the NLL kernel.
+const NLL_ROWS: usize = 16;
 
 #[cfg(test)]
 mod tests {

@@ -1,26 +1,54 @@
-//! The one matrix product everything else is built on: a checked, row-major wrapper over the
-//! `gemm` crate (AVX-512/AVX2/FMA kernels picked at run time). Single-threaded, so results are
-//! bit-for-bit reproducible.
+//! The one matrix product everything else is built on: a register-tiled GEMM written for the
+//! shapes of these networks (a few hundred rows, widths of 6 to 256), with AVX-512 and AVX2/FMA
+//! kernels picked at run time and a scalar path. Bias and activation are fused: the
+//! accumulators start from the bias, and each finished block of rows goes through a caller's
+//! epilogue while it is still in L1.
+//!
+//! Every output element is one fused multiply-add chain over the inner index in order, starting
+//! from its initial value, on every path; so results are the same bits on AVX-512, AVX2 and
+//! the scalar code, and do not depend on how work is split over threads. The `gemm` crate
+//! takes the shapes where its packed panels measured faster (see [`gemm_into`]), and the large
+//! SGEMM that measures the core's practical peak.
 #![allow(unsafe_code)]
+
+use std::cell::RefCell;
+use std::sync::OnceLock;
 
 use super::simd::Isa;
 
-/// The kernel level gemm 0.19 dispatches to: its own run-time choice (AVX-512 when built with
-/// the `avx512` feature and the CPU has AVX-512F, else AVX2/FMA when the CPU has FMA, else
-/// scalar), which `MOPO_REX_ISA` cannot change — gemm exposes no switch, only its Cargo
-/// feature.
+/// The kernel level of [`gemm_into`]: AVX-512 when built with the `avx512` feature and the CPU
+/// has AVX-512F, else AVX2 + FMA where present, else scalar — capped by `MOPO_REX_ISA` like the
+/// element-wise kernels.
 pub fn isa() -> Isa {
-    if cfg!(feature = "avx512") && std::arch::is_x86_feature_detected!("avx512f") {
-        Isa::Avx512
-    } else if std::arch::is_x86_feature_detected!("fma") {
-        Isa::Avx2
-    } else {
+    static ISA: OnceLock<Isa> = OnceLock::new();
+    *ISA.get_or_init(|| {
+        let cap = super::simd::requested_isa()
+            .ok()
+            .flatten()
+            .unwrap_or(Isa::Avx512);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if cfg!(feature = "avx512")
+                && cap >= Isa::Avx512
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx512;
+            }
+            if cap >= Isa::Avx2
+                && std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2;
+            }
+        }
+        let _ = cap;
         Isa::Scalar
-    }
+    })
 }
 
-/// The core's practical single-thread FMA rate: the best of `reps` n×n×n SGEMMs through
-/// [`matmul`], in GFLOP/s (2·n³ FLOP each).
+/// The core's practical single-thread FMA rate: the best of `reps` n×n×n SGEMMs through the
+/// `gemm` crate (packed panels, its widest kernels), in GFLOP/s (2·n³ FLOP each).
 pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
     let a: Vec<f32> = (0..n * n)
         .map(|i| ((i % 97) as f32 - 48.0) / 97.0)
@@ -32,7 +60,7 @@ pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
     let mut best = f64::INFINITY;
     for _ in 0..reps.max(1) + 1 {
         let t = std::time::Instant::now();
-        matmul(&mut c, &a, false, &b, false, n, n, n, false);
+        crate_sgemm(&mut c, &a, &b, n);
         std::hint::black_box(&c);
         best = best.min(t.elapsed().as_secs_f64());
     }
@@ -68,8 +96,560 @@ pub fn mlp_flops(
     f
 }
 
+/// How the accumulators of a product start.
+#[derive(Clone, Copy, Debug)]
+pub enum Init<'a> {
+    /// dst = A·B.
+    Zero,
+    /// dst += A·B.
+    Dst,
+    /// dst = bias + A·B, `bias` of length n added to every row.
+    Bias(&'a [f32]),
+}
+
+/// `dst (m×n, row-major) = init + A·B`, where A's element (i, p) is `a[i·a_rs + p·a_cs]` (any
+/// strides: A may be a transposed view) and `b` is row-major k×n. `epi(i0, rows)` is called on
+/// each finished block of rows, first row i0, in order.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_into(
+    dst: &mut [f32],
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    init: Init,
+    epi: &mut dyn FnMut(usize, &mut [f32]),
+) {
+    if crate_is_faster(n, k) && isa() != Isa::Scalar {
+        return crate_gemm(dst, a, a_rs, a_cs, b, m, n, k, init, epi);
+    }
+    gemm_with(isa(), dst, a, a_rs, a_cs, b, m, n, k, init, epi)
+}
+
+/// Shapes where the `gemm` crate's packed panels measured faster than [`gemm_with`]'s kernels
+/// (SAC's 256 × 256 layers, whose right operand no longer fits L1 in a column tile, and
+/// outputs narrower than a vector, such as a critic's Q). Its results are deterministic too,
+/// though not the bits of the scalar chain.
+fn crate_is_faster(n: usize, k: usize) -> bool {
+    n < 8 || (n >= 256 && k >= 256)
+}
+
+/// [`gemm_into`] through the `gemm` crate, the epilogue on all rows at the end.
+#[allow(clippy::too_many_arguments)]
+fn crate_gemm(
+    dst: &mut [f32],
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    init: Init,
+    epi: &mut dyn FnMut(usize, &mut [f32]),
+) {
+    assert_eq!(dst.len(), m * n, "gemm: dst is not {m}×{n}");
+    assert_eq!(b.len(), k * n, "gemm: b is not {k}×{n}");
+    if m == 0 || n == 0 {
+        return;
+    }
+    let accumulate = match init {
+        Init::Zero => false,
+        Init::Dst => true,
+        Init::Bias(bias) => {
+            assert_eq!(bias.len(), n, "gemm: bias is not of length {n}");
+            for row in dst.chunks_exact_mut(n) {
+                row.copy_from_slice(bias);
+            }
+            true
+        }
+    };
+    if k == 0 {
+        if !accumulate {
+            dst.fill(0.0);
+        }
+    } else {
+        let last = (m - 1) * a_rs + (k - 1) * a_cs;
+        assert!(
+            last < a.len(),
+            "gemm: a ({}) is too short for {m}×{k}",
+            a.len()
+        );
+        // SAFETY: the asserts bound every index the strides describe inside the three
+        // slices; dst does not alias a or b (it is a distinct &mut).
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                accumulate,
+                a.as_ptr(),
+                a_cs as isize,
+                a_rs as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                if accumulate { 1.0 } else { 0.0 },
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+    epi(0, dst);
+}
+
+/// [`gemm_into`] on a given kernel level (which the caller knows the CPU has).
+#[allow(clippy::too_many_arguments)]
+fn gemm_with(
+    isa: Isa,
+    dst: &mut [f32],
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    init: Init,
+    epi: &mut dyn FnMut(usize, &mut [f32]),
+) {
+    assert_eq!(dst.len(), m * n, "gemm: dst is not {m}×{n}");
+    assert_eq!(b.len(), k * n, "gemm: b is not {k}×{n}");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k > 0 {
+        let last = (m - 1) * a_rs + (k - 1) * a_cs;
+        assert!(
+            last < a.len(),
+            "gemm: a ({}) is too short for {m}×{k}",
+            a.len()
+        );
+    }
+    if let Init::Bias(bias) = init {
+        assert_eq!(bias.len(), n, "gemm: bias is not of length {n}");
+    }
+    let mr = match isa {
+        Isa::Avx512 => 14,
+        Isa::Avx2 => 6,
+        Isa::Scalar => 4,
+    };
+    // Blocks of as even a size as mr allows (256 rows: 9 of 14 and 10 of 13, not 18 of 14 and
+    // one of 4, which would stream all of B for little work).
+    let blocks = m.div_ceil(mr);
+    let mut i0 = 0;
+    for blk in 0..blocks {
+        let rows = m * (blk + 1) / blocks - i0;
+        let block = &mut dst[i0 * n..(i0 + rows) * n];
+        let a0 = if k == 0 { &a[..0] } else { &a[i0 * a_rs..] };
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                // SAFETY: isa() found AVX-512F and FMA on this CPU; the asserts above bound
+                // every index the kernel reads (A rows i0..i0+rows, all of B and bias) and
+                // writes (this block of dst).
+                unsafe { x86::rows512(block, rows, n, k, a0, a_rs, a_cs, b, init) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                // SAFETY: as above, with AVX2 and FMA found.
+                unsafe { x86::rows256(block, rows, n, k, a0, a_rs, a_cs, b, init) }
+            }
+            _ => rows_scalar(block, rows, n, k, a0, a_rs, a_cs, b, init),
+        }
+        epi(i0, block);
+        i0 += rows;
+    }
+}
+
+/// The reference every kernel reproduces bit for bit: one `mul_add` chain per element.
+#[allow(clippy::too_many_arguments)]
+fn rows_scalar(
+    c: &mut [f32],
+    rows: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    init: Init,
+) {
+    for r in 0..rows {
+        let row = &mut c[r * n..(r + 1) * n];
+        match init {
+            Init::Zero => row.fill(0.0),
+            Init::Dst => {}
+            Init::Bias(bias) => row.copy_from_slice(bias),
+        }
+        for p in 0..k {
+            let x = a[r * a_rs + p * a_cs];
+            for (y, &w) in row.iter_mut().zip(&b[p * n..(p + 1) * n]) {
+                *y = x.mul_add(w, *y);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Init;
+    use std::arch::x86_64::*;
+
+    /// Picks the const-generic tile for a runtime row count (1..=MAX rows).
+    macro_rules! by_rows {
+        ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
+            match $rows {
+                14 => $f::<14, $nv>($($arg),*),
+                13 => $f::<13, $nv>($($arg),*),
+                12 => $f::<12, $nv>($($arg),*),
+                11 => $f::<11, $nv>($($arg),*),
+                10 => $f::<10, $nv>($($arg),*),
+                9 => $f::<9, $nv>($($arg),*),
+                8 => $f::<8, $nv>($($arg),*),
+                7 => $f::<7, $nv>($($arg),*),
+                6 => $f::<6, $nv>($($arg),*),
+                5 => $f::<5, $nv>($($arg),*),
+                4 => $f::<4, $nv>($($arg),*),
+                3 => $f::<3, $nv>($($arg),*),
+                2 => $f::<2, $nv>($($arg),*),
+                _ => $f::<1, $nv>($($arg),*),
+            }
+        };
+    }
+
+    /// One block of `rows` ≤ 14 rows, all n columns, in tiles of 32 columns (2 zmm) and a last
+    /// one of 16 where at most 16 columns are left.
+    #[target_feature(enable = "avx512f,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn rows512(
+        c: &mut [f32],
+        rows: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        a_rs: usize,
+        a_cs: usize,
+        b: &[f32],
+        init: Init,
+    ) {
+        let (cp, ap, bp) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+        let mut j0 = 0;
+        while j0 < n {
+            let nc = (n - j0).min(32);
+            let bias = match init {
+                Init::Bias(v) => v.as_ptr().wrapping_add(j0),
+                _ => std::ptr::null(),
+            };
+            // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
+            unsafe {
+                if nc > 16 {
+                    by_rows!(
+                        rows,
+                        tile512,
+                        2,
+                        cp.add(j0),
+                        n,
+                        ap,
+                        a_rs,
+                        a_cs,
+                        bp.add(j0),
+                        k,
+                        nc,
+                        init,
+                        bias
+                    )
+                } else {
+                    by_rows!(
+                        rows,
+                        tile512,
+                        1,
+                        cp.add(j0),
+                        n,
+                        ap,
+                        a_rs,
+                        a_cs,
+                        bp.add(j0),
+                        k,
+                        nc,
+                        init,
+                        bias
+                    )
+                }
+            }
+            j0 += nc;
+        }
+    }
+
+    #[inline(always)]
+    fn mask16(cols: usize) -> __mmask16 {
+        if cols >= 16 {
+            0xffff
+        } else {
+            ((1u32 << cols) - 1) as __mmask16
+        }
+    }
+
+    /// MR rows × NV·16 columns (the first `nc` valid), accumulated over all k in registers.
+    #[target_feature(enable = "avx512f,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile512<const MR: usize, const NV: usize>(
+        c: *mut f32,
+        ldc: usize,
+        a: *const f32,
+        a_rs: usize,
+        a_cs: usize,
+        b: *const f32,
+        k: usize,
+        nc: usize,
+        init: Init,
+        bias: *const f32,
+    ) {
+        let ldb = ldc;
+        let masks = [mask16(nc), mask16(nc.saturating_sub(16))];
+        let mut acc = [[_mm512_setzero_ps(); NV]; MR];
+        // SAFETY: every pointer below stays inside the rows and columns the caller checked;
+        // masked-off lanes are neither read nor written.
+        unsafe {
+            match init {
+                Init::Zero => {}
+                Init::Dst => {
+                    for (r, acc) in acc.iter_mut().enumerate() {
+                        for (v, acc) in acc.iter_mut().enumerate() {
+                            *acc = _mm512_maskz_loadu_ps(masks[v], c.add(r * ldc + 16 * v));
+                        }
+                    }
+                }
+                Init::Bias(_) => {
+                    for v in 0..NV {
+                        let bv = _mm512_maskz_loadu_ps(masks[v], bias.add(16 * v));
+                        for acc in acc.iter_mut() {
+                            acc[v] = bv;
+                        }
+                    }
+                }
+            }
+            for p in 0..k {
+                let brow = b.add(p * ldb);
+                let mut bv = [_mm512_setzero_ps(); NV];
+                for (v, bv) in bv.iter_mut().enumerate() {
+                    *bv = _mm512_maskz_loadu_ps(masks[v], brow.add(16 * v));
+                }
+                let acol = a.add(p * a_cs);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = _mm512_set1_ps(*acol.add(r * a_rs));
+                    for v in 0..NV {
+                        acc[v] = _mm512_fmadd_ps(x, bv[v], acc[v]);
+                    }
+                }
+            }
+            for (r, acc) in acc.iter().enumerate() {
+                for (v, acc) in acc.iter().enumerate() {
+                    _mm512_mask_storeu_ps(c.add(r * ldc + 16 * v), masks[v], *acc);
+                }
+            }
+        }
+    }
+
+    macro_rules! by_rows6 {
+        ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
+            match $rows {
+                6 => $f::<6, $nv>($($arg),*),
+                5 => $f::<5, $nv>($($arg),*),
+                4 => $f::<4, $nv>($($arg),*),
+                3 => $f::<3, $nv>($($arg),*),
+                2 => $f::<2, $nv>($($arg),*),
+                _ => $f::<1, $nv>($($arg),*),
+            }
+        };
+    }
+
+    /// One block of `rows` ≤ 6 rows in tiles of 16 columns (2 ymm) and a last one of 8.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn rows256(
+        c: &mut [f32],
+        rows: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        a_rs: usize,
+        a_cs: usize,
+        b: &[f32],
+        init: Init,
+    ) {
+        let (cp, ap, bp) = (c.as_mut_ptr(), a.as_ptr(), b.as_ptr());
+        let mut j0 = 0;
+        while j0 < n {
+            let nc = (n - j0).min(16);
+            let bias = match init {
+                Init::Bias(v) => v.as_ptr().wrapping_add(j0),
+                _ => std::ptr::null(),
+            };
+            // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
+            unsafe {
+                if nc > 8 {
+                    by_rows6!(
+                        rows,
+                        tile256,
+                        2,
+                        cp.add(j0),
+                        n,
+                        ap,
+                        a_rs,
+                        a_cs,
+                        bp.add(j0),
+                        k,
+                        nc,
+                        init,
+                        bias
+                    )
+                } else {
+                    by_rows6!(
+                        rows,
+                        tile256,
+                        1,
+                        cp.add(j0),
+                        n,
+                        ap,
+                        a_rs,
+                        a_cs,
+                        bp.add(j0),
+                        k,
+                        nc,
+                        init,
+                        bias
+                    )
+                }
+            }
+            j0 += nc;
+        }
+    }
+
+    /// Lane masks for `_mm256_maskload_ps`: the first `cols` lanes of a vector.
+    static MASK_SRC: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
+
+    #[target_feature(enable = "avx2,fma")]
+    fn mask8(cols: usize) -> __m256i {
+        let cols = cols.min(8);
+        // SAFETY: 8 − cols + 8 ≤ 16 elements of a 16-element array.
+        unsafe { _mm256_loadu_si256(MASK_SRC.as_ptr().add(8 - cols) as *const __m256i) }
+    }
+
+    /// MR rows × NV·8 columns (the first `nc` valid). Full tiles use plain loads.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile256<const MR: usize, const NV: usize>(
+        c: *mut f32,
+        ldc: usize,
+        a: *const f32,
+        a_rs: usize,
+        a_cs: usize,
+        b: *const f32,
+        k: usize,
+        nc: usize,
+        init: Init,
+        bias: *const f32,
+    ) {
+        let ldb = ldc;
+        let full = nc == 8 * NV;
+        let masks = [mask8(nc), mask8(nc.saturating_sub(8))];
+        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
+        // SAFETY: as in tile512; masked loads and stores touch only the first nc columns.
+        unsafe {
+            let load = |p: *const f32, v: usize| {
+                if full {
+                    _mm256_loadu_ps(p)
+                } else {
+                    _mm256_maskload_ps(p, masks[v])
+                }
+            };
+            match init {
+                Init::Zero => {}
+                Init::Dst => {
+                    for (r, acc) in acc.iter_mut().enumerate() {
+                        for (v, acc) in acc.iter_mut().enumerate() {
+                            *acc = load(c.add(r * ldc + 8 * v), v);
+                        }
+                    }
+                }
+                Init::Bias(_) => {
+                    for v in 0..NV {
+                        let bv = load(bias.add(8 * v), v);
+                        for acc in acc.iter_mut() {
+                            acc[v] = bv;
+                        }
+                    }
+                }
+            }
+            for p in 0..k {
+                let brow = b.add(p * ldb);
+                let mut bv = [_mm256_setzero_ps(); NV];
+                for (v, bv) in bv.iter_mut().enumerate() {
+                    *bv = load(brow.add(8 * v), v);
+                }
+                let acol = a.add(p * a_cs);
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*acol.add(r * a_rs));
+                    for v in 0..NV {
+                        acc[v] = _mm256_fmadd_ps(x, bv[v], acc[v]);
+                    }
+                }
+            }
+            for (r, acc) in acc.iter().enumerate() {
+                for (v, acc) in acc.iter().enumerate() {
+                    let p = c.add(r * ldc + 8 * v);
+                    if full {
+                        _mm256_storeu_ps(p, *acc);
+                    } else {
+                        _mm256_maskstore_ps(p, masks[v], *acc);
+                    }
+                }
+            }
+        }
+    }
+}
+
+thread_local! {
+    /// Scratch for the transposed right operand of [`matmul`] (one per thread).
+    static TRANSPOSED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// `dst = src^T` for `src` rows × cols, in 16 × 16 blocks read row by row into a local tile
+/// (so that both sides of the copy stay within a few cache lines).
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+    const T: usize = 16;
+    assert!(src.len() == rows * cols && dst.len() == rows * cols);
+    for r0 in (0..rows).step_by(T) {
+        let rn = T.min(rows - r0);
+        for c0 in (0..cols).step_by(T) {
+            let cn = T.min(cols - c0);
+            let mut tile = [[0.0f32; T]; T];
+            for (r, t) in tile.iter_mut().enumerate().take(rn) {
+                t[..cn].copy_from_slice(&src[(r0 + r) * cols + c0..][..cn]);
+            }
+            for c in 0..cn {
+                let d = &mut dst[(c0 + c) * rows + r0..][..rn];
+                for (r, d) in d.iter_mut().enumerate() {
+                    *d = tile[r][c];
+                }
+            }
+        }
+    }
+}
+
 /// `dst (m×n) = [dst +] op(a) · op(b)`, all row-major. `op(a)` is m×k: `a` is stored m×k, or
-/// k×m when `a_t`. `op(b)` is k×n: `b` is stored k×n, or n×k when `b_t`.
+/// k×m when `a_t`. `op(b)` is k×n: `b` is stored k×n, or n×k when `b_t` (then it is transposed
+/// into a scratch buffer first, as the kernels want B's rows contiguous).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     dst: &mut [f32],
@@ -82,46 +662,59 @@ pub fn matmul(
     k: usize,
     accumulate: bool,
 ) {
-    assert_eq!(dst.len(), m * n, "matmul: dst is not {m}×{n}");
+    matmul_epi(dst, a, a_t, b, b_t, m, n, k, accumulate, &mut |_, _| {})
+}
+
+/// [`matmul`] with an epilogue on each finished block of rows (see [`gemm_into`]).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_epi(
+    dst: &mut [f32],
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    epi: &mut dyn FnMut(usize, &mut [f32]),
+) {
     assert_eq!(a.len(), m * k, "matmul: a is not {m}×{k}");
     assert_eq!(b.len(), k * n, "matmul: b is not {k}×{n}");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            dst.fill(0.0);
-        }
-        return;
-    }
-    let (a_rs, a_cs) = if a_t {
-        (1, m as isize)
+    let (a_rs, a_cs) = if a_t { (1, m) } else { (k, 1) };
+    let init = if accumulate { Init::Dst } else { Init::Zero };
+    if b_t {
+        TRANSPOSED.with(|t| {
+            let mut t = t.borrow_mut();
+            t.resize(k * n, 0.0);
+            transpose(b, n, k, &mut t);
+            gemm_into(dst, a, a_rs, a_cs, &t, m, n, k, init, epi);
+        });
     } else {
-        (k as isize, 1)
-    };
-    let (b_rs, b_cs) = if b_t {
-        (1, k as isize)
-    } else {
-        (n as isize, 1)
-    };
-    // SAFETY: the asserts above guarantee that every index the strides describe lies inside
-    // the three slices; dst does not alias a or b (it is a distinct &mut).
+        gemm_into(dst, a, a_rs, a_cs, b, m, n, k, init, epi);
+    }
+}
+
+/// C = A·B through the `gemm` crate, all n×n row-major (the peak measurement only).
+fn crate_sgemm(c: &mut [f32], a: &[f32], b: &[f32], n: usize) {
+    assert!(a.len() == n * n && b.len() == n * n && c.len() == n * n);
+    // SAFETY: all three are n×n with the strides given; c does not alias a or b.
     unsafe {
         gemm::gemm(
-            m,
             n,
-            k,
-            dst.as_mut_ptr(),
+            n,
+            n,
+            c.as_mut_ptr(),
             1,
             n as isize,
-            accumulate,
+            false,
             a.as_ptr(),
-            a_cs,
-            a_rs,
+            1,
+            n as isize,
             b.as_ptr(),
-            b_cs,
-            b_rs,
-            if accumulate { 1.0 } else { 0.0 },
+            1,
+            n as isize,
+            0.0,
             1.0,
             false,
             false,
@@ -147,6 +740,83 @@ mod tests {
             }
         }
         out
+    }
+
+    /// Every kernel level the CPU has gives the bits of the scalar `mul_add` chain, for every
+    /// start (zero, dst, bias), odd shapes and a transposed A.
+    #[test]
+    fn kernels_match_the_scalar_chain_bit_for_bit() {
+        let mut levels = vec![Isa::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                levels.push(Isa::Avx2);
+            }
+            if cfg!(feature = "avx512") && std::arch::is_x86_feature_detected!("avx512f") {
+                levels.push(Isa::Avx512);
+            }
+        }
+        for (m, n, k) in [
+            (1, 1, 1),
+            (9, 33, 7),
+            (23, 200, 256),
+            (17, 36, 200),
+            (6, 8, 3),
+            (13, 47, 0),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.01 - 0.2).collect();
+            let start: Vec<f32> = (0..m * n).map(|i| (i as f32 * 0.05).sin()).collect();
+            for a_t in [false, true] {
+                let (rs, cs) = if a_t { (1, m) } else { (k, 1) };
+                for init in [Init::Zero, Init::Dst, Init::Bias(&bias)] {
+                    let mut want = start.clone();
+                    gemm_with(
+                        Isa::Scalar,
+                        &mut want,
+                        &a,
+                        rs,
+                        cs,
+                        &b,
+                        m,
+                        n,
+                        k,
+                        init,
+                        &mut |_, _| {},
+                    );
+                    for &isa in &levels {
+                        let mut got = start.clone();
+                        let mut seen = 0;
+                        gemm_with(
+                            isa,
+                            &mut got,
+                            &a,
+                            rs,
+                            cs,
+                            &b,
+                            m,
+                            n,
+                            k,
+                            init,
+                            &mut |i0, rows| {
+                                assert_eq!(i0 * n, seen);
+                                seen += rows.len();
+                            },
+                        );
+                        assert_eq!(seen, m * n);
+                        assert!(
+                            got.iter()
+                                .zip(&want)
+                                .all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "{isa:?} {m}x{n}x{k} a_t={a_t} {init:?}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -10,7 +10,7 @@
 //! transpose of one block. The safetensors files beside each weight file hold them by name.
 use serde::{Deserialize, Serialize};
 
-use super::gemm::matmul;
+use super::gemm::{Init, gemm_into, matmul_epi};
 use super::simd;
 use crate::rng::Rng;
 
@@ -42,16 +42,16 @@ pub struct Cache {
     /// `acts[l]` is the input of layer l (`[B, in]` when shared at l = 0, else `[E, B, in]`);
     /// `acts[L]` is the output `[E, B, out]`.
     acts: Vec<Vec<f32>>,
-    /// Pre-activations z of hidden layers, and σ(z) (kept for swish only).
-    pre: Vec<Vec<f32>>,
+    /// σ(z) of the hidden layers' pre-activations z (kept for swish only; with the outputs
+    /// y = z·σ(z) it is all the backward pass needs).
     sig: Vec<Vec<f32>>,
     /// dLoss/dInput per member, `[E, B, in]`.
     d_in: Vec<f32>,
-    /// Backward scratch of each member group (two layers' output gradients).
-    work: Vec<(Vec<f32>, Vec<f32>)>,
-    /// Worker threads (0 and 1 both mean one). Members are split into contiguous groups, one
-    /// per thread; a member's arithmetic is the same in any group, so results do not depend
-    /// on it.
+    /// dLoss/dOutput of the layer the backward pass is in and of the one below, `[E, B, ·]`.
+    grad: [Vec<f32>; 2],
+    /// Worker threads (0 and 1 both mean one). The work of a pass is cut into units (a
+    /// member's block of rows, or of weight rows), each computed the same way whichever
+    /// thread takes it, so results do not depend on the count.
     pub threads: usize,
 }
 
@@ -198,19 +198,19 @@ impl EnsembleMlp {
         self.forward_impl(input, shared, batch, cache, false)
     }
 
-    /// Members per worker of a pass over `batch` rows with `threads` workers.
-    fn group_size(&self, batch: usize, threads: usize) -> usize {
+    /// Threads a pass over `batch` rows uses: one for small work (a wake-up would cost more
+    /// than it saves).
+    fn threads_for(&self, batch: usize, threads: usize) -> usize {
         let flops: usize = self.sizes.windows(2).map(|w| w[0] * w[1]).sum();
-        super::par::group_size(
-            self.members,
-            threads,
-            2usize
-                .saturating_mul(flops * self.members)
-                .saturating_mul(batch),
-        )
+        let work = flops.saturating_mul(2 * self.members).saturating_mul(batch);
+        if work < super::par::MIN_FLOPS {
+            1
+        } else {
+            threads.max(1)
+        }
     }
 
-    /// `keep_pre`: keep swish pre-activations for a backward pass (inference skips the copy).
+    /// `keep_pre`: keep swish's σ(z) for a backward pass (inference skips it).
     fn forward_impl(
         &self,
         input: &[f32],
@@ -235,7 +235,6 @@ impl EnsembleMlp {
         cache.batch = batch;
         cache.shared = shared;
         cache.acts.resize_with(nl + 1, Vec::new);
-        cache.pre.resize_with(nl, Vec::new);
         cache.sig.resize_with(nl, Vec::new);
         cache.acts[0].clear();
         cache.acts[0].extend_from_slice(input);
@@ -244,103 +243,125 @@ impl EnsembleMlp {
             let len = e_n * batch * self.sizes[l + 1];
             cache.acts[l + 1].resize(len, 0.0);
             if keep_pre && l + 1 < nl {
-                cache.pre[l].resize(len, 0.0);
                 cache.sig[l].resize(len, 0.0);
             }
         }
         if batch == 0 {
             return;
         }
-        // Member groups: every layer's buffer is cut at the same member boundaries.
-        let per = self.group_size(batch, cache.threads);
+        // Units: whole members, and the members left over from an even share (E mod threads)
+        // cut into one block of rows per thread (rows are independent through every layer).
+        // Cutting every member was measured slower: both cores then stream every member's
+        // weights.
+        let threads = self.threads_for(batch, cache.threads);
+        let split_from = e_n - e_n % threads;
+        let rows_per = batch.div_ceil(threads);
+        fn cut(
+            v: &mut [f32],
+            width: usize,
+            batch: usize,
+            split_from: usize,
+            rows_per: usize,
+        ) -> std::vec::IntoIter<&mut [f32]> {
+            let mut out: Vec<&mut [f32]> = Vec::new();
+            for (e, m) in v.chunks_mut(batch * width).enumerate() {
+                if e < split_from {
+                    out.push(m);
+                } else {
+                    out.extend(m.chunks_mut(rows_per * width));
+                }
+            }
+            out.into_iter()
+        }
         let (x0, outs) = cache.acts.split_at_mut(1);
         let x0 = &x0[0][..];
-        let mut outs: Vec<_> = outs
+        let mut ys: Vec<_> = outs
             .iter_mut()
             .enumerate()
-            .map(|(l, v)| v.chunks_mut(per * batch * self.sizes[l + 1]))
+            .map(|(l, v)| cut(v, self.sizes[l + 1], batch, split_from, rows_per))
             .collect();
-        let mut pres: Vec<_> = cache
-            .pre
+        let mut sigs: Vec<_> = cache
+            .sig
             .iter_mut()
-            .zip(cache.sig.iter_mut())
             .enumerate()
-            .map(|(l, (p, s))| {
-                let n = (per * batch * self.sizes[l + 1]).max(1);
-                p.chunks_mut(n).zip(s.chunks_mut(n))
+            .map(|(l, v)| {
+                (keep_pre && l + 1 < nl)
+                    .then(|| cut(v, self.sizes[l + 1], batch, split_from, rows_per))
             })
             .collect();
-        type Kept<'a> = Option<(&'a mut [f32], &'a mut [f32])>;
-        type Job<'a> = (usize, Vec<&'a mut [f32]>, Vec<Kept<'a>>);
-        let jobs: Vec<Job> = (0..e_n)
-            .step_by(per)
-            .map(|e0| {
-                let ys = outs.iter_mut().map(|it| it.next().unwrap()).collect();
-                let ps = (0..nl)
-                    .map(|l| (keep_pre && l + 1 < nl).then(|| pres[l].next().expect("pre buffer")))
+        type Job<'a> = (usize, usize, Vec<&'a mut [f32]>, Vec<Option<&'a mut [f32]>>);
+        let mut jobs: Vec<Job> = Vec::new();
+        for e in 0..e_n {
+            let step = if e < split_from { batch } else { rows_per };
+            for r0 in (0..batch).step_by(step) {
+                let y = ys
+                    .iter_mut()
+                    .map(|it| it.next().expect("row block"))
                     .collect();
-                (e0, ys, ps)
-            })
-            .collect();
-        super::par::run(jobs, |(e0, ys, ps)| {
-            self.forward_members(e0, x0, shared, batch, ys, ps)
+                let s = sigs
+                    .iter_mut()
+                    .map(|it| it.as_mut().map(|it| it.next().expect("σ block")))
+                    .collect();
+                jobs.push((e, r0, y, s));
+            }
+        }
+        super::par::run_on(jobs, threads, |(e, r0, ys, sigs)| {
+            self.forward_unit(e, r0, x0, shared, batch, ys, sigs)
         });
     }
 
-    /// Forward of the members `e0..` whose outputs are `ys[l]` (`[n, B, out_l]`, n members),
-    /// keeping swish pre-activations and their σ in `pres[l]` where given.
-    fn forward_members(
+    /// Forward of member e's rows r0.. whose outputs are `ys[l]` (`[rows, out_l]`), keeping
+    /// swish's σ(z) in `sigs[l]` where given. The bias starts each product; the activation runs
+    /// on each block of rows as the product finishes it.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_unit(
         &self,
-        e0: usize,
+        e: usize,
+        r0: usize,
         input: &[f32],
         shared: bool,
         batch: usize,
         mut ys: Vec<&mut [f32]>,
-        mut pres: Vec<Option<(&mut [f32], &mut [f32])>>,
+        mut sigs: Vec<Option<&mut [f32]>>,
     ) {
         let nl = self.n_layers();
         for l in 0..nl {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
             let (done, todo) = ys.split_at_mut(l);
             let y = &mut *todo[0];
-            let n = y.len() / (batch * dout).max(1);
-            for i in 0..n {
-                let e = e0 + i;
-                let xe = if l == 0 {
-                    if shared {
-                        input
-                    } else {
-                        &input[e * batch * din..(e + 1) * batch * din]
+            let rows = y.len() / dout;
+            let x = if l == 0 {
+                let first = if shared { r0 } else { e * batch + r0 };
+                &input[first * din..(first + rows) * din]
+            } else {
+                &done[l - 1][..]
+            };
+            let hidden = l + 1 < nl;
+            let act = self.activation;
+            let mut kept = sigs[l].as_deref_mut();
+            gemm_into(
+                y,
+                x,
+                din,
+                1,
+                &self.params[self.w_member(l, e)],
+                rows,
+                dout,
+                din,
+                Init::Bias(&self.params[self.b_member(l, e)]),
+                &mut |i0, blk| {
+                    if !hidden {
+                        return;
                     }
-                } else {
-                    &done[l - 1][i * batch * din..(i + 1) * batch * din]
-                };
-                let ye = &mut y[i * batch * dout..(i + 1) * batch * dout];
-                let b = &self.params[self.b_member(l, e)];
-                for row in ye.chunks_exact_mut(dout) {
-                    row.copy_from_slice(b);
-                }
-                matmul(
-                    ye,
-                    xe,
-                    false,
-                    &self.params[self.w_member(l, e)],
-                    false,
-                    batch,
-                    dout,
-                    din,
-                    true,
-                );
-            }
-            if l + 1 < nl {
-                match self.activation {
-                    Activation::Relu => simd::relu_forward(y),
-                    Activation::Swish => match pres[l].as_mut() {
-                        Some((p, sg)) => simd::swish_forward_keep(y, p, sg),
-                        None => simd::swish_forward(y),
-                    },
-                }
-            }
+                    match (act, kept.as_deref_mut()) {
+                        (Activation::Relu, _) => simd::relu_forward(blk),
+                        (Activation::Swish, Some(s)) => {
+                            simd::swish_forward_keep(blk, &mut s[i0 * dout..i0 * dout + blk.len()])
+                        }
+                        (Activation::Swish, None) => simd::swish_forward(blk),
+                    }
+                },
+            );
         }
     }
 
@@ -348,6 +369,8 @@ impl EnsembleMlp {
     /// Parameter gradients are added into `grads` (same layout as `params`) when given;
     /// dLoss/dInput is added into `d_input` (`[B, in]` when the input was shared, summed over
     /// members in member order; else `[E, B, in]`) when given.
+    ///
+    /// Layer by layer from the top, each layer one parallel phase (see below).
     pub fn backward(
         &self,
         cache: &mut Cache,
@@ -365,16 +388,13 @@ impl EnsembleMlp {
         if batch == 0 {
             return;
         }
-        let per = self.group_size(batch, cache.threads);
-        let n_groups = e_n.div_ceil(per);
+        let threads = self.threads_for(batch, cache.threads);
         let din0 = self.in_dim();
         if want_input {
             cache.d_in.resize(e_n * batch * din0, 0.0);
         }
-        cache.work.resize_with(n_groups, Default::default);
-        // Per-layer gradient blocks (W then b, layer by layer), each cut into member groups.
-        let mut g_w: Vec<Option<std::slice::ChunksMut<f32>>> = Vec::new();
-        let mut g_b: Vec<Option<std::slice::ChunksMut<f32>>> = Vec::new();
+        // Per-layer gradient blocks (W then b, layer by layer).
+        let mut layer_grads: Vec<Option<(&mut [f32], &mut [f32])>> = Vec::new();
         match grads {
             Some(g) => {
                 assert_eq!(g.len(), self.params.len(), "grads has the wrong size");
@@ -384,111 +404,114 @@ impl EnsembleMlp {
                     let (w, r) = rest.split_at_mut(e_n * din * dout);
                     let (b, r) = r.split_at_mut(e_n * dout);
                     rest = r;
-                    g_w.push(Some(w.chunks_mut(per * din * dout)));
-                    g_b.push(Some(b.chunks_mut(per * dout)));
+                    layer_grads.push(Some((w, b)));
                 }
             }
-            None => {
-                g_w.resize_with(nl, || None);
-                g_b.resize_with(nl, || None);
-            }
+            None => layer_grads.resize_with(nl, || None),
         }
-        let mut d_in_chunks = cache.d_in.chunks_mut((per * batch * din0).max(1));
-        let (acts, pre, sig, shared) = (&cache.acts, &cache.pre, &cache.sig, cache.shared);
-        let jobs: Vec<_> = cache
-            .work
-            .iter_mut()
-            .enumerate()
-            .map(|(gi, work)| {
-                let e0 = gi * per;
-                let gw: Vec<Option<&mut [f32]>> = g_w
-                    .iter_mut()
-                    .map(|c| c.as_mut().map(|c| c.next().unwrap()))
-                    .collect();
-                let gb: Vec<Option<&mut [f32]>> = g_b
-                    .iter_mut()
-                    .map(|c| c.as_mut().map(|c| c.next().unwrap()))
-                    .collect();
-                let di = if want_input { d_in_chunks.next() } else { None };
-                (e0, work, gw, gb, di)
-            })
-            .collect();
-        super::par::run(jobs, |(e0, work, gw, gb, di)| {
-            let n = (e_n - e0).min(per);
-            let rows = n * batch;
-            let (d, dx) = (&mut work.0, &mut work.1);
-            d.clear();
-            d.extend_from_slice(&d_out[e0 * batch * self.out_dim()..][..rows * self.out_dim()]);
-            let mut gw = gw;
-            let mut gb = gb;
-            let mut di = di;
-            for l in (0..nl).rev() {
-                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-                let x = &acts[l];
-                let xe = |i: usize| -> &[f32] {
-                    if l == 0 && shared {
+        let max_w = self.sizes.iter().copied().max().unwrap_or(0);
+        let [mut cur, mut below] = std::mem::take(&mut cache.grad);
+        cur.clear();
+        cur.extend_from_slice(d_out);
+        cur.resize(e_n * batch * max_w, 0.0);
+        below.resize(e_n * batch * max_w, 0.0);
+        let (acts, sig, shared) = (&cache.acts, &cache.sig, cache.shared);
+        // Each layer is one phase of units: a member's weight gradients (each element one
+        // chain over the batch), and its input gradients through the activation below.
+        enum Unit<'a> {
+            Weights(usize, &'a mut [f32], &'a mut [f32]),
+            Input(usize, usize, &'a mut [f32]),
+        }
+        for (l, lg) in layer_grads.into_iter().enumerate().rev() {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let lg_some = lg.is_some();
+            let mut jobs = Vec::new();
+            if let Some((w, b)) = lg {
+                for (e, (we, be)) in w.chunks_mut(din * dout).zip(b.chunks_mut(dout)).enumerate() {
+                    jobs.push(Unit::Weights(e, we, be));
+                }
+            }
+            if l > 0 || want_input {
+                let target: &mut [f32] = if l == 0 {
+                    &mut cache.d_in[..]
+                } else {
+                    &mut below[..e_n * batch * din]
+                };
+                // Where the weight gradients are one unit (the first layer), the input
+                // gradients of a member are cut in two to match it.
+                let cuts = if lg_some { 1 } else { threads.min(2) };
+                let rows_per = batch.div_ceil(cuts);
+                for (e, te) in target.chunks_mut(batch * din).enumerate() {
+                    for (p, blk) in te.chunks_mut(rows_per * din).enumerate() {
+                        jobs.push(Unit::Input(e, p * rows_per, blk));
+                    }
+                }
+            }
+            let d = &cur[..e_n * batch * dout];
+            let x = &acts[l];
+            let act = self.activation;
+            super::par::run_on(jobs, threads, |unit| match unit {
+                Unit::Weights(e, dw, db) => {
+                    let de = &d[e * batch * dout..(e + 1) * batch * dout];
+                    let xe = if l == 0 && shared {
                         &x[..]
                     } else {
-                        &x[(e0 + i) * batch * din..(e0 + i + 1) * batch * din]
-                    }
-                };
-                if let (Some(w), Some(b)) = (gw[l].as_deref_mut(), gb[l].as_deref_mut()) {
-                    for i in 0..n {
-                        let de = &d[i * batch * dout..(i + 1) * batch * dout];
-                        matmul(
-                            &mut w[i * din * dout..(i + 1) * din * dout],
-                            xe(i),
-                            true,
-                            de,
-                            false,
-                            din,
-                            dout,
-                            batch,
-                            true,
-                        );
-                        let bi = &mut b[i * dout..(i + 1) * dout];
-                        for row in de.chunks_exact(dout) {
-                            simd::add_assign(bi, row);
-                        }
-                    }
-                }
-                if l == 0 && !want_input {
-                    break;
-                }
-                let target: &mut [f32] = if l == 0 {
-                    di.as_deref_mut().expect("input gradient buffer")
-                } else {
-                    dx.resize(rows * din, 0.0);
-                    &mut dx[..]
-                };
-                for i in 0..n {
-                    matmul(
-                        &mut target[i * batch * din..(i + 1) * batch * din],
-                        &d[i * batch * dout..(i + 1) * batch * dout],
-                        false,
-                        &self.params[self.w_member(l, e0 + i)],
-                        true,
+                        &x[e * batch * din..(e + 1) * batch * din]
+                    };
+                    gemm_into(
+                        dw,
+                        xe,
+                        1,
+                        din,
+                        de,
+                        din,
+                        dout,
                         batch,
+                        Init::Dst,
+                        &mut |_, _| {},
+                    );
+                    for row in de.chunks_exact(dout) {
+                        simd::add_assign(db, row);
+                    }
+                }
+                Unit::Input(e, r0, dx) => {
+                    let nr = dx.len() / din;
+                    let de = &d[(e * batch + r0) * dout..(e * batch + r0 + nr) * dout];
+                    let base = (e * batch + r0) * din;
+                    // W is transposed into a scratch of this thread's (L2-resident; a
+                    // buffer of every member's W^T was measured slower).
+                    matmul_epi(
+                        dx,
+                        de,
+                        false,
+                        &self.params[self.w_member(l, e)],
+                        true,
+                        nr,
                         din,
                         dout,
                         false,
+                        &mut |i0, rows| {
+                            if l == 0 {
+                                return;
+                            }
+                            // Through the activation of hidden layer l − 1, whose output is
+                            // acts[l].
+                            let r = base + i0 * din..base + i0 * din + rows.len();
+                            match act {
+                                Activation::Relu => simd::relu_backward(rows, &x[r]),
+                                Activation::Swish => {
+                                    simd::swish_backward_kept(rows, &x[r.clone()], &sig[l - 1][r])
+                                }
+                            }
+                        },
                     );
                 }
-                if l > 0 {
-                    // Through the activation of hidden layer l − 1, whose output is acts[l].
-                    let span = e0 * batch * din..(e0 + n) * batch * din;
-                    match self.activation {
-                        Activation::Relu => simd::relu_backward(dx, &acts[l][span]),
-                        Activation::Swish => simd::swish_backward_kept(
-                            dx,
-                            &pre[l - 1][span.clone()],
-                            &sig[l - 1][span],
-                        ),
-                    }
-                    std::mem::swap(d, dx);
-                }
+            });
+            if l > 0 {
+                std::mem::swap(&mut cur, &mut below);
             }
-        });
+        }
+        cache.grad = [cur, below];
         if let Some(di) = d_input {
             let n = batch * din0;
             let dx = &cache.d_in;

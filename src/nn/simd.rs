@@ -134,17 +134,86 @@ pub fn softplus(x: f32) -> f32 {
 }
 
 /// MOPO's soft bounds on rows of raw log-variances (`raw`, rows × d) in place:
-/// lv = min + softplus(max − softplus(max − raw) − min).
+/// lv = min + softplus(max − softplus(max − raw) − min). The bounds are repeated for 16 rows so
+/// that the loop runs over whole vectors however small d is.
 pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
+    const ROWS: usize = 16;
     let d = max.len();
+    assert_eq!(min.len(), d);
+    if d == 0 {
+        return;
+    }
+    let hi: Vec<f32> = max.iter().copied().cycle().take(ROWS * d).collect();
+    let lo: Vec<f32> = min.iter().copied().cycle().take(ROWS * d).collect();
     arch().dispatch(
         #[inline(always)]
         || {
-            for row in raw.chunks_exact_mut(d) {
-                for ((v, &hi), &lo) in row.iter_mut().zip(max).zip(min) {
+            for block in raw.chunks_mut(ROWS * d) {
+                for ((v, &hi), &lo) in block.iter_mut().zip(&hi).zip(&lo) {
                     let lv1 = hi - softplus(hi - *v);
                     *v = lo + softplus(lv1 - lo);
                 }
+            }
+        },
+    );
+}
+
+/// softplus(x) and σ(x) from one exponential: e = e^{−|x|}, softplus = max(x, 0) + ln(1 + e),
+/// σ = 1/(1 + e) for x ≥ 0 and e/(1 + e) below.
+#[inline(always)]
+fn softplus_sigmoid(x: f32) -> (f32, f32) {
+    let e = exp(-x.abs());
+    let s = 1.0 / (1.0 + e);
+    (x.max(0.0) + ln(1.0 + e), if x >= 0.0 { s } else { e * s })
+}
+
+/// Slices of one block of Gaussian NLL terms (all the same length; see [`gaussian_nll`]).
+pub struct NllBlock<'a> {
+    /// Predicted mean, raw (unbounded) log-variance, target, and the bounds at each element.
+    pub mu: &'a [f32],
+    pub raw: &'a [f32],
+    pub target: &'a [f32],
+    pub max: &'a [f32],
+    pub min: &'a [f32],
+    /// (μ − t)²·e^{−lv} + lv per element.
+    pub term: &'a mut [f32],
+    /// ∂term/∂μ and ∂term/∂lv, each times `scale`.
+    pub d_mu: &'a mut [f32],
+    pub d_lv: &'a mut [f32],
+    /// ∂lv/∂raw, ∂lv/∂max, ∂lv/∂min.
+    pub g_raw: &'a mut [f32],
+    pub g_max: &'a mut [f32],
+    pub g_min: &'a mut [f32],
+}
+
+/// MOPO's Gaussian NLL per element with its derivatives, the log-variance soft-bounded as
+/// lv = min + softplus(max − softplus(max − raw) − min).
+pub fn gaussian_nll(b: NllBlock, scale: f32) {
+    let n = b.mu.len();
+    for s in [b.raw.len(), b.target.len(), b.max.len(), b.min.len()] {
+        assert_eq!(s, n, "gaussian_nll: inputs of different lengths");
+    }
+    for s in [&b.term, &b.d_mu, &b.d_lv, &b.g_raw, &b.g_max, &b.g_min] {
+        assert_eq!(s.len(), n, "gaussian_nll: outputs of different lengths");
+    }
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            for i in 0..n {
+                let (hi, lo) = (b.max[i], b.min[i]);
+                let (sp1, a) = softplus_sigmoid(hi - b.raw[i]);
+                let lv1 = hi - sp1;
+                let (sp2, s) = softplus_sigmoid(lv1 - lo);
+                let lv = lo + sp2;
+                let inv = exp(-lv);
+                let diff = b.mu[i] - b.target[i];
+                let q = diff * diff * inv;
+                b.term[i] = q + lv;
+                b.d_mu[i] = 2.0 * diff * inv * scale;
+                b.d_lv[i] = (1.0 - q) * scale;
+                b.g_raw[i] = s * a;
+                b.g_max[i] = s * (1.0 - a);
+                b.g_min[i] = 1.0 - s;
             }
         },
     );
@@ -169,38 +238,187 @@ pub fn sigmoid(x: f32) -> f32 {
 
 /// y ← swish(y) = y·σ(y).
 pub fn swish_forward(y: &mut [f32]) {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for v in y.iter_mut() {
-                *v *= sigmoid(*v);
-            }
-        },
-    );
+    swish(y, None)
 }
 
-/// y ← swish(y) = y·σ(y), keeping the pre-activation in `pre` and σ(y) in `sig` for
-/// [`swish_backward_kept`] (one pass; the same bits as [`swish_forward`]).
-pub fn swish_forward_keep(y: &mut [f32], pre: &mut [f32], sig: &mut [f32]) {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for ((v, p), s) in y.iter_mut().zip(pre.iter_mut()).zip(sig.iter_mut()) {
-                *p = *v;
-                *s = sigmoid(*v);
-                *v *= *s;
-            }
-        },
-    );
+/// y ← swish(y) = y·σ(y), keeping σ(y) in `sig` for [`swish_backward_kept`] (one pass; the
+/// same bits as [`swish_forward`]).
+pub fn swish_forward_keep(y: &mut [f32], sig: &mut [f32]) {
+    assert_eq!(y.len(), sig.len(), "swish_forward_keep: lengths differ");
+    swish(y, Some(sig))
 }
 
-/// [`swish_backward`] from the σ(z) kept by [`swish_forward_keep`] (no exp; the same bits).
-pub fn swish_backward_kept(g: &mut [f32], pre: &[f32], sig: &[f32]) {
+/// The swish of the hot paths. On AVX-512 and AVX2 it runs hand-written kernels whose σ takes
+/// the reciprocal estimate and one Newton step instead of a division (the division's
+/// throughput, not the exponential, bounds the plain loop); elsewhere the plain formula.
+#[allow(unsafe_code)]
+fn swish(y: &mut [f32], sig: Option<&mut [f32]>) {
+    match isa() {
+        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+        // SAFETY: isa() is AVX-512 only where the CPU has AVX-512F (and FMA, checked there).
+        Isa::Avx512 => unsafe { x86::swish512(y, sig) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: isa() is AVX2 only where the CPU has AVX2 and FMA.
+        Isa::Avx2 => unsafe { x86::swish256(y, sig) },
+        _ => arch().dispatch(
+            #[inline(always)]
+            || match sig {
+                Some(sig) => {
+                    for (v, s) in y.iter_mut().zip(sig.iter_mut()) {
+                        *s = sigmoid(*v);
+                        *v *= *s;
+                    }
+                }
+                None => {
+                    for v in y.iter_mut() {
+                        *v *= sigmoid(*v);
+                    }
+                }
+            },
+        ),
+    }
+}
+
+/// The swish kernels: [`exp`]'s range reduction and polynomial with fused multiply-adds, and
+/// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (relative error
+/// ≈ 1e-7 either way).
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    const P: [f32; 6] = [
+        1.987_569_1e-4,
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        0.5,
+    ];
+
+    #[cfg(feature = "avx512")]
+    #[target_feature(enable = "avx512f,fma")]
+    fn sigmoid512(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-88.3)),
+            _mm512_set1_ps(87.3),
+        );
+        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
+        // e^{−x} = 2^k·e^r, k = round(−x·log2 e), |r| ≤ ln2/2.
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(nx, _mm512_set1_ps(super::LOG2E)),
+        );
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN2_HI), nx);
+        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN2_LO), r);
+        let mut p = _mm512_set1_ps(P[0]);
+        for &c in &P[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let r2 = _mm512_mul_ps(r, r);
+        let p = _mm512_fmadd_ps(p, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+        let e = _mm512_scalef_ps(p, k);
+        let d = _mm512_add_ps(e, _mm512_set1_ps(1.0));
+        let s = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(s, _mm512_fnmadd_ps(d, s, _mm512_set1_ps(2.0)))
+    }
+
+    #[cfg(feature = "avx512")]
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn swish512(y: &mut [f32], mut sig: Option<&mut [f32]>) {
+        let n = y.len();
+        let mut i = 0;
+        while i < n {
+            let m: __mmask16 = if n - i >= 16 {
+                0xffff
+            } else {
+                ((1u32 << (n - i)) - 1) as u16
+            };
+            // SAFETY: lanes i..i+16 masked to the slice's length; `sig` has y's length
+            // (asserted by the caller).
+            unsafe {
+                let v = _mm512_maskz_loadu_ps(m, y.as_ptr().add(i));
+                let s = sigmoid512(v);
+                _mm512_mask_storeu_ps(y.as_mut_ptr().add(i), m, _mm512_mul_ps(v, s));
+                if let Some(sig) = sig.as_deref_mut() {
+                    _mm512_mask_storeu_ps(sig.as_mut_ptr().add(i), m, s);
+                }
+            }
+            i += 16;
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn sigmoid256(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(
+            _mm256_max_ps(x, _mm256_set1_ps(-88.3)),
+            _mm256_set1_ps(87.3),
+        );
+        let nx = _mm256_sub_ps(_mm256_setzero_ps(), x);
+        let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm256_mul_ps(nx, _mm256_set1_ps(super::LOG2E)),
+        );
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN2_HI), nx);
+        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN2_LO), r);
+        let mut p = _mm256_set1_ps(P[0]);
+        for &c in &P[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let r2 = _mm256_mul_ps(r, r);
+        let p = _mm256_fmadd_ps(p, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
+        // 2^k by building the exponent bits (k ∈ [−128, 128) after the clamp).
+        let ki = _mm256_cvtps_epi32(k);
+        let two_k = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+            ki,
+            _mm256_set1_epi32(127),
+        )));
+        let e = _mm256_mul_ps(p, two_k);
+        let d = _mm256_add_ps(e, _mm256_set1_ps(1.0));
+        let s = _mm256_rcp_ps(d);
+        _mm256_mul_ps(s, _mm256_fnmadd_ps(d, s, _mm256_set1_ps(2.0)))
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn swish256(y: &mut [f32], mut sig: Option<&mut [f32]>) {
+        let n = y.len();
+        let mut i = 0;
+        while i + 8 <= n {
+            // SAFETY: lanes i..i+8 lie inside y (and sig, of y's length).
+            unsafe {
+                let v = _mm256_loadu_ps(y.as_ptr().add(i));
+                let s = sigmoid256(v);
+                _mm256_storeu_ps(y.as_mut_ptr().add(i), _mm256_mul_ps(v, s));
+                if let Some(sig) = sig.as_deref_mut() {
+                    _mm256_storeu_ps(sig.as_mut_ptr().add(i), s);
+                }
+            }
+            i += 8;
+        }
+        if i < n {
+            let (mut tv, mut ts) = ([0.0f32; 8], [0.0f32; 8]);
+            tv[..n - i].copy_from_slice(&y[i..]);
+            // SAFETY: local 8-lane arrays.
+            unsafe {
+                let v = _mm256_loadu_ps(tv.as_ptr());
+                let s = sigmoid256(v);
+                _mm256_storeu_ps(tv.as_mut_ptr(), _mm256_mul_ps(v, s));
+                _mm256_storeu_ps(ts.as_mut_ptr(), s);
+            }
+            y[i..].copy_from_slice(&tv[..n - i]);
+            if let Some(sig) = sig {
+                sig[i..].copy_from_slice(&ts[..n - i]);
+            }
+        }
+    }
+}
+
+/// g ← g·swish′(z) from the output y = z·σ(z) and the σ(z) kept by [`swish_forward_keep`]:
+/// swish′(z) = σ + zσ(1 − σ) = σ + y(1 − σ), so z itself need not be kept.
+pub fn swish_backward_kept(g: &mut [f32], y: &[f32], sig: &[f32]) {
     arch().dispatch(
         #[inline(always)]
         || {
-            for ((g, &z), &s) in g.iter_mut().zip(pre).zip(sig) {
-                *g *= s * (1.0 + z * (1.0 - s));
+            for ((g, &y), &s) in g.iter_mut().zip(y).zip(sig) {
+                *g *= s + y * (1.0 - s);
             }
         },
     );
@@ -339,6 +557,49 @@ mod tests {
         }
     }
 
+    /// The hand-written swish kernels agree with the plain formula (odd lengths for the tails,
+    /// saturated inputs), and keep the σ they used.
+    #[test]
+    #[allow(unsafe_code)]
+    fn swish_kernels_agree_with_the_formula() {
+        let z: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin() * 40.0).collect();
+        let want: Vec<f32> = z.iter().map(|&v| v * sigmoid(v)).collect();
+        let check = |name: &str, run: &dyn Fn(&mut [f32], &mut [f32])| {
+            for len in [1003, 16, 7, 0] {
+                let (mut y, mut s) = (z[..len].to_vec(), vec![0.0; len]);
+                run(&mut y, &mut s);
+                for i in 0..len {
+                    let tol = 2e-7 * (1.0 + want[i].abs());
+                    assert!(
+                        (y[i] - want[i]).abs() <= tol,
+                        "{name} {}: {} vs {}",
+                        z[i],
+                        y[i],
+                        want[i]
+                    );
+                    assert!((s[i] - sigmoid(z[i])).abs() <= 2e-7, "{name} σ({})", z[i]);
+                }
+            }
+        };
+        check("dispatched", &|y, s| swish_forward_keep(y, s));
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: AVX2 and FMA were just detected.
+                check("avx2", &|y, s| unsafe { x86::swish256(y, Some(s)) });
+            }
+            #[cfg(feature = "avx512")]
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: AVX-512F and FMA were just detected.
+                check("avx512", &|y, s| unsafe { x86::swish512(y, Some(s)) });
+            }
+        }
+    }
+
     #[test]
     fn exp_is_accurate() {
         let mut worst = 0.0f64;
@@ -354,23 +615,25 @@ mod tests {
         assert!(sigmoid(-200.0) >= 0.0 && sigmoid(200.0) == 1.0);
     }
 
-    /// The one-pass forward that keeps z and σ(z), and the backward from the kept σ, give the
-    /// bits of the plain kernels; the fused decay kernels match their scalar forms.
+    /// The one-pass forward that keeps σ(z) gives the bits of the plain one, and the backward
+    /// from the kept σ and output agrees with the one from z; the fused decay kernels match
+    /// their scalar forms.
     #[test]
     fn fused_kernels_match_the_plain_ones() {
         let z: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin() * 9.0).collect();
         let g0: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.277).cos()).collect();
         let mut y1 = z.clone();
         swish_forward(&mut y1);
-        let (mut y2, mut p, mut s) = (z.clone(), vec![0.0; 1003], vec![0.0; 1003]);
-        swish_forward_keep(&mut y2, &mut p, &mut s);
+        let (mut y2, mut s) = (z.clone(), vec![0.0; 1003]);
+        swish_forward_keep(&mut y2, &mut s);
         assert_eq!(y1, y2);
-        assert_eq!(p, z);
         let mut g1 = g0.clone();
         swish_backward(&mut g1, &z);
         let mut g2 = g0.clone();
-        swish_backward_kept(&mut g2, &p, &s);
-        assert_eq!(g1, g2);
+        swish_backward_kept(&mut g2, &y2, &s);
+        for (a, b) in g1.iter().zip(&g2) {
+            assert!((a - b).abs() <= 1e-6 * (1.0 + a.abs()), "{a} vs {b}");
+        }
         let mut g3 = g0.clone();
         add_scaled(&mut g3, &z, 0.37);
         let want: Vec<f32> = g0.iter().zip(&z).map(|(g, w)| g + 0.37 * w).collect();
