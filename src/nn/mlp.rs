@@ -738,32 +738,41 @@ mod tests {
     #[test]
     fn thread_count_does_not_change_a_bit() {
         let mut rng = Rng::new(5);
-        let (e_n, batch) = (7, 64);
-        let mut net = EnsembleMlp::new(e_n, &[23, 200, 200, 36], Activation::Swish);
-        net.init_truncated_normal(&mut rng);
-        for shared in [false, true] {
-            let n_in = if shared { batch * 23 } else { e_n * batch * 23 };
-            let x: Vec<f32> = (0..n_in).map(|_| rng.normal() as f32).collect();
-            let w: Vec<f32> = (0..e_n * batch * 36).map(|_| rng.normal() as f32).collect();
-            let run = |threads: usize| {
-                let mut net = net.clone();
-                let mut opt = Adam::new(net.params.len(), 1e-3);
-                let mut c = Cache::with_threads(threads);
-                let mut outs = Vec::new();
-                for _ in 0..3 {
-                    net.forward(&x, shared, batch, &mut c);
-                    outs.push(c.output().to_vec());
-                    let mut g = vec![0.0; net.params.len()];
-                    let mut d_in = vec![0.0; n_in];
-                    net.backward(&mut c, &w, Some(&mut g), Some(&mut d_in));
-                    outs.push(d_in);
-                    opt.update_threads(&mut net.params, &g, threads);
-                }
-                (net.params, outs)
-            };
-            let one = run(1);
-            assert_eq!(run(2), one, "shared = {shared}");
-            assert_eq!(run(3), one, "shared = {shared}");
+        let batch = 64;
+        // The dynamics ensemble (its odd member's rows split), the actor (one member, split)
+        // and the twin critics, each large enough that the passes do use the threads.
+        for (e_n, act) in [
+            (7, Activation::Swish),
+            (1, Activation::Relu),
+            (2, Activation::Relu),
+        ] {
+            let width = if e_n == 7 { 200 } else { 256 };
+            let mut net = EnsembleMlp::new(e_n, &[23, width, width, 36], act);
+            net.init_truncated_normal(&mut rng);
+            for shared in [false, true] {
+                let n_in = if shared { batch * 23 } else { e_n * batch * 23 };
+                let x: Vec<f32> = (0..n_in).map(|_| rng.normal() as f32).collect();
+                let w: Vec<f32> = (0..e_n * batch * 36).map(|_| rng.normal() as f32).collect();
+                let run = |threads: usize| {
+                    let mut net = net.clone();
+                    let mut opt = Adam::new(net.params.len(), 1e-3);
+                    let mut c = Cache::with_threads(threads);
+                    let mut outs = Vec::new();
+                    for _ in 0..3 {
+                        net.forward(&x, shared, batch, &mut c);
+                        outs.push(c.output().to_vec());
+                        let mut g = vec![0.0; net.params.len()];
+                        let mut d_in = vec![0.0; n_in];
+                        net.backward(&mut c, &w, Some(&mut g), Some(&mut d_in));
+                        outs.push(d_in);
+                        opt.update_threads(&mut net.params, &g, threads);
+                    }
+                    (net.params, outs)
+                };
+                let one = run(1);
+                assert_eq!(run(2), one, "E = {e_n}, shared = {shared}");
+                assert_eq!(run(3), one, "E = {e_n}, shared = {shared}");
+            }
         }
     }
 }
