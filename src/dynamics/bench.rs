@@ -58,7 +58,8 @@ pub fn bench_ensemble(
                 std::hint::black_box(&ell);
                 model.zero_grads(&mut grads);
                 model.backward_rows(&mut cache, &keep, &w, &mut grads);
-                model.decay(Some(&mut grads.net), 1.0);
+                // The decay's value; its gradient goes into the Adam pass, as in training.
+                std::hint::black_box(model.decay(None, 1.0));
             }
             #[cfg(feature = "burn")]
             Backend::Burn => {
@@ -67,7 +68,11 @@ pub fn bench_ensemble(
             #[cfg(not(feature = "burn"))]
             Backend::Burn => unreachable!("required above"),
         }
-        opt.update_threads(&mut model.net.params, &grads.net, threads);
+        let decay = match backend {
+            Backend::Native => model.decay_ranges(1.0),
+            Backend::Burn => Vec::new(),
+        };
+        opt.update_decayed(&mut model.net.params, &grads.net, threads, &decay);
         if i >= 10 {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
         }

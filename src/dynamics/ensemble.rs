@@ -277,6 +277,15 @@ impl GaussianEnsemble {
         total
     }
 
+    /// The weight ranges of the decay term with their coefficients times `scale`, for
+    /// [`Adam::update_decayed`](crate::nn::Adam::update_decayed) (the gradient of
+    /// [`decay`](Self::decay) applied inside the optimiser step).
+    pub fn decay_ranges(&self, scale: f32) -> Vec<(std::ops::Range<usize>, f32)> {
+        (0..self.net.n_layers())
+            .map(|l| (self.net.weight_range(l), scale * self.cfg.weight_decay[l]))
+            .collect()
+    }
+
     /// The bound penalty coef·(Σ max_logvar − Σ min_logvar).
     pub fn bound_term(&self) -> f64 {
         let c = self.cfg.logvar_bound_coef as f64;
@@ -366,7 +375,8 @@ impl GaussianEnsemble {
         ell
     }
 
-    /// Backward given ∂L/∂ℓ per (member, row) `[E, B]` from the objective. Adds into `g`.
+    /// Backward given ∂L/∂ℓ per (member, row) `[E, B]` from the objective: sets `g.net`, adds
+    /// into the bounds' gradients.
     pub fn backward_rows(
         &self,
         cache: &mut Cache,
@@ -391,11 +401,12 @@ impl GaussianEnsemble {
                 g.min_logvar[j] += dlv * keep.g_min[k];
             }
         }
-        self.net.backward(cache, &d_out, Some(&mut g.net), None);
+        self.net.backward_set(cache, &d_out, &mut g.net, None);
     }
 
+    /// Readies `g` for [`backward_rows`](Self::backward_rows): the bounds' gradients zeroed;
+    /// the network's are overwritten there, so they are only sized.
     pub fn zero_grads(&self, g: &mut EnsembleGrads) {
-        g.net.clear();
         g.net.resize(self.net.params.len(), 0.0);
         g.max_logvar.clear();
         g.max_logvar.resize(self.out_dim(), 0.0);

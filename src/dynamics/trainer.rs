@@ -377,12 +377,52 @@ pub fn native_minibatch(
     scratch: &mut NativeScratch,
     grads: &mut EnsembleGrads,
 ) -> MinibatchTerms {
+    let (x, t) = (
+        Batch {
+            x,
+            t,
+            b,
+            row_domains,
+        },
+        (rex, q_dro, scratch, grads),
+    );
+    native_minibatch_with(model, x, plan, t, true)
+}
+
+/// One minibatch's inputs: `x` `[E, B, in]`, `t` `[E, B, d]`, `row_domains` `[E][B]`.
+struct Batch<'a> {
+    x: &'a [f32],
+    t: &'a [f32],
+    b: usize,
+    row_domains: &'a [Vec<i32>],
+}
+
+/// [`native_minibatch`]; without `decay_grad` the weight-decay gradient is left out of
+/// `grads` (the trainer's optimiser step adds it, see `Trainer::step_optimizers`).
+fn native_minibatch_with(
+    model: &GaussianEnsemble,
+    batch: Batch,
+    plan: EpochPlan,
+    (rex, q_dro, scratch, grads): (
+        &RexConfig,
+        &mut [BTreeMap<i32, f64>],
+        &mut NativeScratch,
+        &mut EnsembleGrads,
+    ),
+    decay_grad: bool,
+) -> MinibatchTerms {
+    let Batch {
+        x,
+        t,
+        b,
+        row_domains,
+    } = batch;
     let tau = plan.tau;
     let ell = model.forward_rows(x, t, b, &mut scratch.cache, &mut scratch.keep);
     let (obj_loss, row_w, risks) = batch_objective(&ell, row_domains, plan, rex, q_dro);
     model.zero_grads(grads);
     model.backward_rows(&mut scratch.cache, &scratch.keep, &row_w, grads);
-    let decay = model.decay(Some(&mut grads.net), tau as f32);
+    let decay = model.decay(decay_grad.then_some(&mut grads.net[..]), tau as f32);
     let bound = model.bound_term();
     let c = model.cfg.logvar_bound_coef * tau as f32;
     grads.max_logvar.iter_mut().for_each(|g| *g += c);
@@ -642,7 +682,7 @@ impl<'a> Trainer<'a> {
                     reason: format!("non-finite loss {loss} at minibatch {bi}"),
                 });
             }
-            self.step_optimizers();
+            self.step_optimizers(tau as f32);
 
             let nb = n_batches as f64;
             m.loss += loss / nb;
@@ -677,17 +717,22 @@ impl<'a> Trainer<'a> {
         plan: EpochPlan,
     ) -> Result<MinibatchTerms, TrainError> {
         match self.cfg.train.backend {
-            Backend::Native => Ok(native_minibatch(
+            Backend::Native => Ok(native_minibatch_with(
                 &self.model,
-                x,
-                t,
-                b,
-                row_domains,
+                Batch {
+                    x,
+                    t,
+                    b,
+                    row_domains,
+                },
                 plan,
-                &self.cfg.rex,
-                &mut self.q_dro,
-                &mut self.scratch,
-                &mut self.grads,
+                (
+                    &self.cfg.rex,
+                    &mut self.q_dro,
+                    &mut self.scratch,
+                    &mut self.grads,
+                ),
+                false,
             )),
             #[cfg(feature = "burn")]
             Backend::Burn => {
@@ -720,10 +765,20 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    fn step_optimizers(&mut self) {
+    /// One optimiser step. On the native backend the weight-decay gradient (scaled by `tau`)
+    /// is added inside the Adam pass; burn's gradients already hold it.
+    fn step_optimizers(&mut self, tau: f32) {
         let dout = self.data.out_dim();
-        self.opt_net
-            .update_threads(&mut self.model.net.params, &self.grads.net, self.threads);
+        let decay = match self.cfg.train.backend {
+            Backend::Native => self.model.decay_ranges(tau),
+            Backend::Burn => Vec::new(),
+        };
+        self.opt_net.update_decayed(
+            &mut self.model.net.params,
+            &self.grads.net,
+            self.threads,
+            &decay,
+        );
         let mut bounds: Vec<f32> = self
             .model
             .max_logvar

@@ -378,6 +378,29 @@ impl EnsembleMlp {
         grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
     ) {
+        self.backward_impl(cache, d_out, grads, d_input, false)
+    }
+
+    /// [`backward`](Self::backward) that overwrites `grads` instead of adding into it (no
+    /// zeroing pass, and the products need not read the old values).
+    pub fn backward_set(
+        &self,
+        cache: &mut Cache,
+        d_out: &[f32],
+        grads: &mut [f32],
+        d_input: Option<&mut [f32]>,
+    ) {
+        self.backward_impl(cache, d_out, Some(grads), d_input, true)
+    }
+
+    fn backward_impl(
+        &self,
+        cache: &mut Cache,
+        d_out: &[f32],
+        grads: Option<&mut [f32]>,
+        d_input: Option<&mut [f32]>,
+        overwrite: bool,
+    ) {
         let (e_n, nl, batch) = (self.members, self.n_layers(), cache.batch);
         assert_eq!(
             d_out.len(),
@@ -467,9 +490,12 @@ impl EnsembleMlp {
                         din,
                         dout,
                         batch,
-                        Init::Dst,
+                        if overwrite { Init::Zero } else { Init::Dst },
                         &mut |_, _| {},
                     );
+                    if overwrite {
+                        db.fill(0.0);
+                    }
                     for row in de.chunks_exact(dout) {
                         simd::add_assign(db, row);
                     }

@@ -507,7 +507,8 @@ pub fn add_assign(a: &mut [f32], b: &[f32]) {
     );
 }
 
-/// One Adam step over slices (PyTorch semantics).
+/// One Adam step over slices (PyTorch semantics), on the gradient g + decay·p (L2 weight
+/// decay added here rather than in a pass of its own; decay = 0 leaves g as it is).
 #[allow(clippy::too_many_arguments)]
 pub fn adam_step(
     p: &mut [f32],
@@ -519,11 +520,13 @@ pub fn adam_step(
     step_size: f32,
     inv_sqrt_bc2: f32,
     eps: f32,
+    decay: f32,
 ) {
     arch().dispatch(
         #[inline(always)]
         || {
             for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
+                let g = if decay == 0.0 { g } else { g + decay * *p };
                 *m = b1 * *m + (1.0 - b1) * g;
                 *v = b2 * *v + (1.0 - b2) * g * g;
                 *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
