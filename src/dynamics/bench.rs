@@ -40,6 +40,7 @@ pub fn bench_ensemble(
     let (od, ad, bs) = (17, 6, 256);
     let mut rng = Rng::new(0);
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
+    model.threads = threads;
     let e_n = model.cfg.members;
     let (din, dout) = (od + ad, od + 1);
     let mut opt = Adam::new(model.net.params.len(), 1e-3);
@@ -81,7 +82,6 @@ pub fn bench_ensemble(
     let act: Vec<f32> = (0..rows * ad)
         .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
         .collect();
-    model.threads = threads;
     let mut inf = Vec::new();
     for _ in 0..inference_reps.max(1) {
         let t0 = Instant::now();

@@ -262,14 +262,22 @@ impl GaussianEnsemble {
     }
 
     /// Weight-decay term Σ_l c_l·½‖W_l‖² (all members); adds c_l·W into `grads` when given.
+    /// The sums of squares run over fixed blocks of weights on `self.threads` threads and are
+    /// added in block order, so the value does not depend on the thread count.
     pub fn decay(&self, grads: Option<&mut [f32]>, scale: f32) -> f64 {
+        const BLOCK: usize = 1 << 16;
         let mut total = 0.0f64;
         let mut grads = grads;
         for l in 0..self.net.n_layers() {
             let c = self.cfg.weight_decay[l];
             let r = self.net.weight_range(l);
             let w = &self.net.params[r.clone()];
-            total += c as f64 * 0.5 * crate::nn::simd::sum_squares_f64(w);
+            let mut partial = vec![0.0f64; w.len().div_ceil(BLOCK)];
+            let jobs: Vec<_> = partial.iter_mut().zip(w.chunks(BLOCK)).collect();
+            crate::nn::par::run_on(jobs, self.threads, |(s, x)| {
+                *s = crate::nn::simd::sum_squares_f64(x)
+            });
+            total += c as f64 * 0.5 * partial.iter().sum::<f64>();
             if let Some(g) = grads.as_deref_mut() {
                 crate::nn::simd::add_scaled(&mut g[r], w, scale * c);
             }
