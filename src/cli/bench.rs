@@ -13,7 +13,7 @@ struct Machine {
     cores: usize,
     /// Level of the element-wise kernels (capped by MOPO_REX_ISA).
     elementwise_isa: &'static str,
-    /// Level of gemm's kernels (its own choice; see `nn::gemm::isa`).
+    /// Level of the GEMM kernels (capped by MOPO_REX_ISA; see `nn::gemm::isa`).
     gemm_isa: &'static str,
     isa_cap: Option<String>,
     sgemm_n: usize,

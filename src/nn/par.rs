@@ -48,7 +48,8 @@ pub fn units(n: usize, threads: usize, f: &(dyn Fn(usize) + Sync)) {
 }
 
 /// Worker threads that live as long as the process and wait between calls: spinning for a
-/// moment (the phases of a training step follow each other within microseconds), then parked.
+/// few milliseconds (the phases of a training step follow each other within microseconds, and
+/// a parked worker takes tens of microseconds to wake), then parked.
 mod pool {
     use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
     use std::sync::{Arc, Condvar, Mutex, OnceLock};
@@ -131,7 +132,7 @@ mod pool {
             let mut spins = 0u32;
             while s.epoch.load(Ordering::Acquire) == seen {
                 spins += 1;
-                if spins < 5_000 {
+                if spins < 50_000 {
                     std::hint::spin_loop();
                 } else {
                     let g = s.park.lock().expect("pool lock");

@@ -4,9 +4,10 @@
 //! branch-free so the compiler vectorises it.
 //!
 //! The environment variable `MOPO_REX_ISA` (`avx512`, `avx2` or `scalar`) caps the instruction
-//! set, so that the AVX2 path can be measured on an AVX-512 machine. The GEMM's own dispatch
-//! (gemm 0.19) cannot be steered at run time: building without the crate's default `avx512`
-//! feature leaves it only its AVX2/FMA and scalar kernels; see [`super::gemm::isa`].
+//! set, here and in the GEMM's own kernels, so that the AVX2 path can be measured on an
+//! AVX-512 machine. The few shapes the GEMM hands to the `gemm` crate follow that crate's own
+//! choice, which only a build without the default `avx512` feature narrows to AVX2; see
+//! [`super::gemm::isa`].
 use std::sync::OnceLock;
 
 /// An instruction-set level of the x86 kernels.
