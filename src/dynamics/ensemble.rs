@@ -187,28 +187,61 @@ impl GaussianEnsemble {
         x
     }
 
-    /// Splits raw network output `[E, B, 2·out]` into mean and bounded log-variance, each
-    /// `[E, B, out]`.
-    fn split(&self, y: &[f32], rows: usize) -> (Vec<f32>, Vec<f32>) {
-        let d = self.out_dim();
-        let mut mean = Vec::with_capacity(rows * d);
-        let mut logvar = Vec::with_capacity(rows * d);
-        for r in y.chunks_exact(2 * d) {
-            mean.extend_from_slice(&r[..d]);
-            logvar.extend_from_slice(&r[d..]);
-        }
-        crate::nn::simd::soft_bound_rows(&mut logvar, &self.max_logvar, &self.min_logvar);
-        (mean, logvar)
-    }
-
     /// Per-member mean and log-variance of (Δobs, reward) for raw `obs`, `act` (`[B, ·]`);
-    /// returns `[E, B, out]` each.
+    /// returns `[E, B, out]` each. Rows go to `self.threads` threads in contiguous blocks and
+    /// through the network in chunks that stay in cache, each chunk's outputs written straight
+    /// into the two results (no full-size intermediate); every row's numbers are the same for
+    /// any thread count.
     pub fn predict(&self, obs: &[f32], act: &[f32], batch: usize) -> (Vec<f32>, Vec<f32>) {
         let x = self.inputs(obs, act, batch);
-        let y = self
-            .net
-            .predict_par(&x, true, batch, PREDICT_CHUNK, self.threads);
-        self.split(&y, self.cfg.members * batch)
+        let (e_n, d, din) = (self.cfg.members, self.out_dim(), self.in_dim());
+        let mut mean = vec![0.0f32; e_n * batch * d];
+        let mut logvar = vec![0.0f32; e_n * batch * d];
+        if batch == 0 {
+            return (mean, logvar);
+        }
+        let threads = self.threads.clamp(1, batch.div_ceil(PREDICT_CHUNK));
+        let block = batch.div_ceil(threads);
+        type Part<'a> = (usize, Vec<&'a mut [f32]>, Vec<&'a mut [f32]>);
+        let mut parts: Vec<Part> = (0..batch)
+            .step_by(block)
+            .map(|r0| (r0, Vec::new(), Vec::new()))
+            .collect();
+        for (mm, lm) in mean.chunks_mut(batch * d).zip(logvar.chunks_mut(batch * d)) {
+            for ((p, m), l) in parts
+                .iter_mut()
+                .zip(mm.chunks_mut(block * d))
+                .zip(lm.chunks_mut(block * d))
+            {
+                p.1.push(m);
+                p.2.push(l);
+            }
+        }
+        crate::nn::par::run_on(parts, threads, |(r0, mut ms, mut ls)| {
+            let mut cache = crate::nn::Cache::default();
+            let rows = ms[0].len() / d;
+            for c0 in (0..rows).step_by(PREDICT_CHUNK) {
+                let c1 = (c0 + PREDICT_CHUNK).min(rows);
+                let n = c1 - c0;
+                let xs = &x[(r0 + c0) * din..(r0 + c1) * din];
+                self.net.infer(xs, true, n, &mut cache);
+                let y = cache.output();
+                for (e, (m, l)) in ms.iter_mut().zip(ls.iter_mut()).enumerate() {
+                    let (m, l) = (&mut m[c0 * d..c1 * d], &mut l[c0 * d..c1 * d]);
+                    let ye = &y[e * n * 2 * d..(e + 1) * n * 2 * d];
+                    for ((yr, mr), lr) in ye
+                        .chunks_exact(2 * d)
+                        .zip(m.chunks_exact_mut(d))
+                        .zip(l.chunks_exact_mut(d))
+                    {
+                        mr.copy_from_slice(&yr[..d]);
+                        lr.copy_from_slice(&yr[d..]);
+                    }
+                    crate::nn::simd::soft_bound_rows(l, &self.max_logvar, &self.min_logvar);
+                }
+            }
+        });
+        (mean, logvar)
     }
 
     /// MOPO's model step: every member samples μ + σ·N(0, 1); each row takes the sample of an
