@@ -305,6 +305,9 @@ mod x86 {
     use super::Init;
     use std::arch::x86_64::*;
 
+    /// How many k-rows ahead the kernels prefetch B (and a transposed A).
+    const PF: usize = 16;
+
     /// Picks the const-generic tile for a runtime row count (1..=MAX rows).
     macro_rules! by_rows {
         ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
@@ -440,6 +443,16 @@ mod x86 {
             }
             for p in 0..k {
                 let brow = b.add(p * ldb);
+                // B's rows (and a transposed A's) are a stride apart, which the hardware
+                // prefetchers follow poorly when they come from L3 (a member's weights, the
+                // activations kept since the forward): fetch PF rows ahead.
+                _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb) as *const i8);
+                if NV == 2 {
+                    _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb + 16) as *const i8);
+                }
+                if a_cs != 1 {
+                    _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PF) * a_cs) as *const i8);
+                }
                 let mut bv = [_mm512_setzero_ps(); NV];
                 for (v, bv) in bv.iter_mut().enumerate() {
                     *bv = _mm512_maskz_loadu_ps(masks[v], brow.add(16 * v));
@@ -593,6 +606,11 @@ mod x86 {
             }
             for p in 0..k {
                 let brow = b.add(p * ldb);
+                // As in tile512.
+                _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb) as *const i8);
+                if a_cs != 1 {
+                    _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PF) * a_cs) as *const i8);
+                }
                 let mut bv = [_mm256_setzero_ps(); NV];
                 for (v, bv) in bv.iter_mut().enumerate() {
                     *bv = load(brow.add(8 * v), v);

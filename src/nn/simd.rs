@@ -189,6 +189,7 @@ pub struct NllBlock<'a> {
 
 /// MOPO's Gaussian NLL per element with its derivatives, the log-variance soft-bounded as
 /// lv = min + softplus(max − softplus(max − raw) − min).
+#[allow(unsafe_code)]
 pub fn gaussian_nll(b: NllBlock, scale: f32) {
     let n = b.mu.len();
     for s in [b.raw.len(), b.target.len(), b.max.len(), b.min.len()] {
@@ -197,27 +198,50 @@ pub fn gaussian_nll(b: NllBlock, scale: f32) {
     for s in [&b.term, &b.d_mu, &b.d_lv, &b.g_raw, &b.g_max, &b.g_min] {
         assert_eq!(s.len(), n, "gaussian_nll: outputs of different lengths");
     }
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for i in 0..n {
-                let (hi, lo) = (b.max[i], b.min[i]);
-                let (sp1, a) = softplus_sigmoid(hi - b.raw[i]);
-                let lv1 = hi - sp1;
-                let (sp2, s) = softplus_sigmoid(lv1 - lo);
-                let lv = lo + sp2;
-                let inv = exp(-lv);
-                let diff = b.mu[i] - b.target[i];
-                let q = diff * diff * inv;
-                b.term[i] = q + lv;
-                b.d_mu[i] = 2.0 * diff * inv * scale;
-                b.d_lv[i] = (1.0 - q) * scale;
-                b.g_raw[i] = s * a;
-                b.g_max[i] = s * (1.0 - a);
-                b.g_min[i] = 1.0 - s;
-            }
-        },
+    // Called through explicit target-feature functions rather than pulp's dispatch: pulp
+    // calls a closure through its `FnOnce` shim, which LLVM left out of line (compiled for
+    // baseline SSE2) for a body this large; the profile showed it scalar.
+    match isa() {
+        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+        // SAFETY: isa() is AVX-512 only where pulp found F/BW/CD/DQ/VL (and FMA).
+        Isa::Avx512 => unsafe { x86::nll512(b, scale) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: isa() is AVX2 only where the CPU has AVX2 and FMA.
+        Isa::Avx2 => unsafe { x86::nll256(b, scale) },
+        _ => nll_body(b, scale),
+    }
+}
+
+/// The loop of [`gaussian_nll`] (lengths checked there); plain IEEE operations without fused
+/// multiply-adds, so every instruction set gives the same bits.
+#[inline(always)]
+fn nll_body(b: NllBlock, scale: f32) {
+    let n = b.mu.len();
+    let (mu, raw, target, max, min) = (
+        &b.mu[..n],
+        &b.raw[..n],
+        &b.target[..n],
+        &b.max[..n],
+        &b.min[..n],
     );
+    let (term, d_mu, d_lv) = (&mut b.term[..n], &mut b.d_mu[..n], &mut b.d_lv[..n]);
+    let (g_raw, g_max, g_min) = (&mut b.g_raw[..n], &mut b.g_max[..n], &mut b.g_min[..n]);
+    for i in 0..n {
+        let (hi, lo) = (max[i], min[i]);
+        let (sp1, a) = softplus_sigmoid(hi - raw[i]);
+        let lv1 = hi - sp1;
+        let (sp2, s) = softplus_sigmoid(lv1 - lo);
+        let lv = lo + sp2;
+        let inv = exp(-lv);
+        let diff = mu[i] - target[i];
+        let q = diff * diff * inv;
+        term[i] = q + lv;
+        d_mu[i] = 2.0 * diff * inv * scale;
+        d_lv[i] = (1.0 - q) * scale;
+        g_raw[i] = s * a;
+        g_max[i] = s * (1.0 - a);
+        g_min[i] = 1.0 - s;
+    }
 }
 
 /// out ← e^{x}.
@@ -280,13 +304,36 @@ fn swish(y: &mut [f32], sig: Option<&mut [f32]>) {
     }
 }
 
-/// The swish kernels: [`exp`]'s range reduction and polynomial with fused multiply-adds, and
+/// The swish kernels (and the entry points that compile [`nll_body`] and the sum of squares for
+/// AVX-512 and AVX2): [`exp`]'s range reduction and polynomial with fused multiply-adds, and
 /// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (relative error
 /// ≈ 1e-7 either way).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86 {
     use std::arch::x86_64::*;
+
+    #[cfg(feature = "avx512")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+    pub unsafe fn nll512(b: super::NllBlock, scale: f32) {
+        super::nll_body(b, scale)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn nll256(b: super::NllBlock, scale: f32) {
+        super::nll_body(b, scale)
+    }
+
+    #[cfg(feature = "avx512")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+    pub unsafe fn sum_squares512(x: &[f32]) -> f64 {
+        super::sum_squares_body(x)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn sum_squares256(x: &[f32]) -> f64 {
+        super::sum_squares_body(x)
+    }
 
     const P: [f32; 6] = [
         1.987_569_1e-4,
@@ -476,24 +523,35 @@ pub fn add_scaled(g: &mut [f32], w: &[f32], c: f32) {
 }
 
 /// Σ x² in f64, in 8 interleaved partial sums (so that it vectorises) added pairwise at the
-/// end.
+/// end; the same bits on every instruction set.
+#[allow(unsafe_code)]
 pub fn sum_squares_f64(x: &[f32]) -> f64 {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            let mut acc = [0.0f64; 8];
-            let mut it = x.chunks_exact(8);
-            for c in &mut it {
-                for (a, &v) in acc.iter_mut().zip(c) {
-                    *a += v as f64 * v as f64;
-                }
-            }
-            for (a, &v) in acc.iter_mut().zip(it.remainder()) {
-                *a += v as f64 * v as f64;
-            }
-            ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
-        },
-    )
+    // Explicit target-feature functions, as in [`gaussian_nll`] (pulp's dispatch left this
+    // loop scalar too).
+    match isa() {
+        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+        // SAFETY: as in gaussian_nll.
+        Isa::Avx512 => unsafe { x86::sum_squares512(x) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as in gaussian_nll.
+        Isa::Avx2 => unsafe { x86::sum_squares256(x) },
+        _ => sum_squares_body(x),
+    }
+}
+
+#[inline(always)]
+fn sum_squares_body(x: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let mut it = x.chunks_exact(8);
+    for c in &mut it {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v as f64 * v as f64;
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(it.remainder()) {
+        *a += v as f64 * v as f64;
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
 }
 
 /// a ← a + b.
