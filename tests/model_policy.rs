@@ -411,3 +411,77 @@ fn a_killed_train_model_resumes_to_the_uninterrupted_result() {
     assert_eq!(aside.len(), 1);
     assert!(aside[0].path().join("model.h5").exists());
 }
+
+/// metrics.csv without its timing columns.
+fn untimed_metrics(path: &Path) -> Vec<Vec<String>> {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let h = r.headers().unwrap().clone();
+    let timed = |name: &str| name.ends_with("_s") || name.ends_with("_per_s");
+    r.records()
+        .map(|rec| {
+            let rec = rec.unwrap();
+            (0..h.len())
+                .filter(|&i| !timed(&h[i]))
+                .map(|i| rec[i].to_string())
+                .collect()
+        })
+        .collect()
+}
+
+/// train-model and train-policy through the binary on 1, 2 and 3 threads write the same model,
+/// metrics and policy, bit for bit. The sizes are large enough that the work is split (7
+/// members over 2 or 3 threads, the twin critics concurrently, rows of the rollouts).
+#[test]
+fn train_model_and_train_policy_do_not_depend_on_the_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 400, 8);
+    type Outputs = (
+        Vec<f32>,
+        Vec<usize>,
+        Vec<Vec<String>>,
+        Vec<f32>,
+        Vec<Vec<String>>,
+    );
+    let mut first: Option<Outputs> = None;
+    for t in ["1", "2", "3"] {
+        let m = dir.path().join(format!("m{t}"));
+        train_model(
+            &[&data],
+            &m,
+            &["--threads", t, "--set", "ensemble.hidden=[64, 64]"],
+        );
+        let p = dir.path().join(format!("p{t}"));
+        bin()
+            .args(["train-policy", "--model"])
+            .arg(&m)
+            .arg("--data")
+            .arg(&data)
+            .arg("--out")
+            .arg(&p)
+            .args(["--steps", "400", "--threads", t])
+            .args(tiny_policy(&[
+                "--set",
+                "sac.hidden=[64, 64]",
+                "--set",
+                "sac.batch_size=256",
+            ]))
+            .assert()
+            .success();
+        let (params, elites, metrics) = model_and_metrics(&m);
+        let actor = StoreReader::open(&p.join("policy.h5"))
+            .unwrap()
+            .f32("actor/params", None)
+            .unwrap();
+        let policy_metrics = untimed_metrics(&p.join("metrics.csv"));
+        match &first {
+            None => first = Some((params, elites, metrics, actor, policy_metrics)),
+            Some(f) => {
+                assert!(f.0 == params, "model params differ on {t} threads");
+                assert_eq!(f.1, elites, "elites differ on {t} threads");
+                assert_eq!(f.2, metrics, "model metrics differ on {t} threads");
+                assert!(f.3 == actor, "actor differs on {t} threads");
+                assert_eq!(f.4, policy_metrics, "policy metrics differ on {t} threads");
+            }
+        }
+    }
+}

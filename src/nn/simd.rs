@@ -77,6 +77,39 @@ pub fn isa() -> Isa {
     }
 }
 
+/// Defines `fn $name(args) -> ret` running `$body(args)` compiled for the level [`isa`] found
+/// (AVX-512, AVX2 + FMA, or baseline). Used instead of pulp's dispatch for bodies with `exp` or
+/// `ln`: pulp calls a closure through its `FnOnce` shim, which LLVM left out of line, compiled
+/// for baseline SSE2, once the body grew (the profile showed the NLL, the soft bounds and the
+/// sum of squares scalar that way).
+macro_rules! by_isa {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $body:ident) => {
+        $(#[$m])*
+        #[allow(unsafe_code)]
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+            #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
+            unsafe fn v4($($arg: $ty),*) $(-> $ret)? {
+                $body($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn v3($($arg: $ty),*) $(-> $ret)? {
+                $body($($arg),*)
+            }
+            match isa() {
+                #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+                // SAFETY: isa() is AVX-512 only where pulp found F/BW/CD/DQ/VL (and FMA).
+                Isa::Avx512 => unsafe { v4($($arg),*) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: isa() is AVX2 only where pulp found AVX2 and FMA.
+                Isa::Avx2 => unsafe { v3($($arg),*) },
+                _ => $body($($arg),*),
+            }
+        }
+    };
+}
+
 const LOG2E: f32 = std::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
@@ -134,10 +167,16 @@ pub fn softplus(x: f32) -> f32 {
     x.max(0.0) + ln(1.0 + exp(-x.abs()))
 }
 
-/// MOPO's soft bounds on rows of raw log-variances (`raw`, rows × d) in place:
-/// lv = min + softplus(max − softplus(max − raw) − min). The bounds are repeated for 16 rows so
-/// that the loop runs over whole vectors however small d is.
-pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
+by_isa!(
+    /// MOPO's soft bounds on rows of raw log-variances (`raw`, rows × d) in place:
+    /// lv = min + softplus(max − softplus(max − raw) − min).
+    pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) => soft_bound_body
+);
+
+/// The bounds are repeated for 16 rows so that the loop runs over whole vectors however small
+/// d is.
+#[inline(always)]
+fn soft_bound_body(raw: &mut [f32], max: &[f32], min: &[f32]) {
     const ROWS: usize = 16;
     let d = max.len();
     assert_eq!(min.len(), d);
@@ -146,17 +185,12 @@ pub fn soft_bound_rows(raw: &mut [f32], max: &[f32], min: &[f32]) {
     }
     let hi: Vec<f32> = max.iter().copied().cycle().take(ROWS * d).collect();
     let lo: Vec<f32> = min.iter().copied().cycle().take(ROWS * d).collect();
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for block in raw.chunks_mut(ROWS * d) {
-                for ((v, &hi), &lo) in block.iter_mut().zip(&hi).zip(&lo) {
-                    let lv1 = hi - softplus(hi - *v);
-                    *v = lo + softplus(lv1 - lo);
-                }
-            }
-        },
-    );
+    for block in raw.chunks_mut(ROWS * d) {
+        for ((v, &hi), &lo) in block.iter_mut().zip(&hi).zip(&lo) {
+            let lv1 = hi - softplus(hi - *v);
+            *v = lo + softplus(lv1 - lo);
+        }
+    }
 }
 
 /// softplus(x) and σ(x) from one exponential: e = e^{−|x|}, softplus = max(x, 0) + ln(1 + e),
@@ -189,7 +223,6 @@ pub struct NllBlock<'a> {
 
 /// MOPO's Gaussian NLL per element with its derivatives, the log-variance soft-bounded as
 /// lv = min + softplus(max − softplus(max − raw) − min).
-#[allow(unsafe_code)]
 pub fn gaussian_nll(b: NllBlock, scale: f32) {
     let n = b.mu.len();
     for s in [b.raw.len(), b.target.len(), b.max.len(), b.min.len()] {
@@ -198,19 +231,10 @@ pub fn gaussian_nll(b: NllBlock, scale: f32) {
     for s in [&b.term, &b.d_mu, &b.d_lv, &b.g_raw, &b.g_max, &b.g_min] {
         assert_eq!(s.len(), n, "gaussian_nll: outputs of different lengths");
     }
-    // Called through explicit target-feature functions rather than pulp's dispatch: pulp
-    // calls a closure through its `FnOnce` shim, which LLVM left out of line (compiled for
-    // baseline SSE2) for a body this large; the profile showed it scalar.
-    match isa() {
-        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
-        // SAFETY: isa() is AVX-512 only where pulp found F/BW/CD/DQ/VL (and FMA).
-        Isa::Avx512 => unsafe { x86::nll512(b, scale) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: isa() is AVX2 only where the CPU has AVX2 and FMA.
-        Isa::Avx2 => unsafe { x86::nll256(b, scale) },
-        _ => nll_body(b, scale),
-    }
+    nll_isa(b, scale)
 }
+
+by_isa!(fn nll_isa(b: NllBlock, scale: f32) => nll_body);
 
 /// The loop of [`gaussian_nll`] (lengths checked there); plain IEEE operations without fused
 /// multiply-adds, so every instruction set gives the same bits.
@@ -244,16 +268,16 @@ fn nll_body(b: NllBlock, scale: f32) {
     }
 }
 
-/// out ← e^{x}.
-pub fn exp_into(x: &[f32], out: &mut [f32]) {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for (o, &v) in out.iter_mut().zip(x) {
-                *o = exp(v);
-            }
-        },
-    );
+by_isa!(
+    /// out ← e^{x}.
+    pub fn exp_into(x: &[f32], out: &mut [f32]) => exp_body
+);
+
+#[inline(always)]
+fn exp_body(x: &[f32], out: &mut [f32]) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = exp(v);
+    }
 }
 
 #[inline(always)]
@@ -304,36 +328,13 @@ fn swish(y: &mut [f32], sig: Option<&mut [f32]>) {
     }
 }
 
-/// The swish kernels (and the entry points that compile [`nll_body`] and the sum of squares for
-/// AVX-512 and AVX2): [`exp`]'s range reduction and polynomial with fused multiply-adds, and
+/// The swish kernels: [`exp`]'s range reduction and polynomial with fused multiply-adds, and
 /// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (relative error
 /// ≈ 1e-7 either way).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86 {
     use std::arch::x86_64::*;
-
-    #[cfg(feature = "avx512")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-    pub unsafe fn nll512(b: super::NllBlock, scale: f32) {
-        super::nll_body(b, scale)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn nll256(b: super::NllBlock, scale: f32) {
-        super::nll_body(b, scale)
-    }
-
-    #[cfg(feature = "avx512")]
-    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-    pub unsafe fn sum_squares512(x: &[f32]) -> f64 {
-        super::sum_squares_body(x)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn sum_squares256(x: &[f32]) -> f64 {
-        super::sum_squares_body(x)
-    }
 
     const P: [f32; 6] = [
         1.987_569_1e-4,
@@ -522,22 +523,11 @@ pub fn add_scaled(g: &mut [f32], w: &[f32], c: f32) {
     );
 }
 
-/// Σ x² in f64, in 8 interleaved partial sums (so that it vectorises) added pairwise at the
-/// end; the same bits on every instruction set.
-#[allow(unsafe_code)]
-pub fn sum_squares_f64(x: &[f32]) -> f64 {
-    // Explicit target-feature functions, as in [`gaussian_nll`] (pulp's dispatch left this
-    // loop scalar too).
-    match isa() {
-        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
-        // SAFETY: as in gaussian_nll.
-        Isa::Avx512 => unsafe { x86::sum_squares512(x) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as in gaussian_nll.
-        Isa::Avx2 => unsafe { x86::sum_squares256(x) },
-        _ => sum_squares_body(x),
-    }
-}
+by_isa!(
+    /// Σ x² in f64, in 8 interleaved partial sums (so that it vectorises) added pairwise at
+    /// the end; the same bits on every instruction set.
+    pub fn sum_squares_f64(x: &[f32]) -> f64 => sum_squares_body
+);
 
 #[inline(always)]
 fn sum_squares_body(x: &[f32]) -> f64 {
