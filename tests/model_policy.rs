@@ -275,6 +275,8 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
         "ensemble.hidden=[16]",
         "--set",
         "ensemble.weight_decay=[0.0, 0.0]",
+        "--threads",
+        "2",
         "--out",
     ])
     .arg(&out)
@@ -285,6 +287,7 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
     assert_eq!(csv.lines().count(), 3);
     assert!(csv.lines().next().unwrap().contains("held-out demo2"));
     assert!(out.join("final/model.h5").exists());
+    assert_eq!(RunInfo::read(&out.join("final")).unwrap().threads, 2);
     bin()
         .args(["select-beta", "--data"])
         .arg(&parts[0])

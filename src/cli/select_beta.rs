@@ -23,13 +23,17 @@ pub struct SelectBetaArgs {
     /// Output directory: selection.csv/.md, and final/ (the model retrained on all domains).
     #[arg(long)]
     pub out: PathBuf,
+    /// Worker threads of every model's train step, as train-model's (the models are the same
+    /// for any count).
+    #[arg(long, default_value_t = crate::config::default_threads())]
+    pub threads: usize,
 }
 
 /// Leave-one-domain-out cross-validation over β, then a retrained model (see
 /// [`crate::dynamics::select_beta`]).
 pub fn run(a: SelectBetaArgs) -> anyhow::Result<()> {
     let cfg = resolve(&a)?;
-    select_beta(&a.data, &a.betas, &cfg, &a.out)
+    select_beta(&a.data, &a.betas, &cfg, &a.out, a.threads)
 }
 
 /// The validated model config, every candidate β checked as `rex.beta` would be.

@@ -56,7 +56,8 @@ pub struct TrainPolicyArgs {
     /// [default: native].
     #[arg(long, value_enum)]
     pub backend: Option<crate::backend::Backend>,
-    /// Threads for the model rollouts (results do not depend on it; SAC updates use one).
+    /// Worker threads of the model rollouts and the SAC updates (ensemble members, rows and the
+    /// twin critics are split across them; results do not depend on it).
     #[arg(long, default_value_t = crate::config::default_threads())]
     pub threads: usize,
     /// Also write TensorBoard scalars (eval return, losses, α, Q, penalty, model reward, SPS)

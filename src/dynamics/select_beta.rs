@@ -6,18 +6,21 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 
 use super::accuracy::score;
-use super::{ModelConfig, Objective, TrainData, train_ensemble};
+use super::trainer::train_ensemble_resumable;
+use super::{ModelConfig, Objective, TrainData};
 use crate::data::{Dataset, load_training_sets};
 use crate::io::table::{Table, num};
 use crate::io::write_text;
 
 /// Writes `out/selection.csv` and `.md`, and the retrained model as the run directory
-/// `out/final`. A config without a REx objective is run as V-REx.
+/// `out/final`. A config without a REx objective is run as V-REx. Every model trains on
+/// `threads` workers (the results do not depend on it).
 pub fn select_beta(
     data: &[PathBuf],
     betas: &[f64],
     cfg: &ModelConfig,
     out: &Path,
+    threads: usize,
 ) -> anyhow::Result<()> {
     let mut cfg = cfg.clone();
     if matches!(cfg.rex.objective, Objective::Erm | Objective::Auto) {
@@ -60,9 +63,16 @@ pub fn select_beta(
             let train = all.filter_domains(|d| d != held);
             let test = all.filter_domains(|d| d == held);
             let td = TrainData::from_datasets(&[&train]);
-            let (model, _) =
-                train_ensemble(&td, &c, train.metadata.domain_names.clone(), &mut |_| {})
-                    .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
+            let (model, _) = train_ensemble_resumable(
+                &td,
+                &c,
+                train.metadata.domain_names.clone(),
+                None,
+                threads,
+                &mut |_| {},
+                &mut |_| Ok(()),
+            )
+            .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
             let acc = score(&model, &test);
             let (mse, ll) = (acc.mse, acc.log_likelihood);
             println!(
@@ -90,5 +100,5 @@ pub fn select_beta(
     println!("{md}");
     let mut final_cfg = cfg;
     final_cfg.rex.beta = best.1;
-    super::train_run::train_model_run(data, &out.join("final"), &final_cfg)
+    super::train_run::train_model_run(data, &out.join("final"), &final_cfg, threads)
 }

@@ -120,8 +120,13 @@ fn truncate_metrics(path: &Path, epoch: usize) -> std::io::Result<()> {
     crate::io::CsvLog::new(path.to_path_buf()).keep_rows(1, |e| e < epoch as u64)
 }
 
-/// Trains a model on `data` with `cfg` into the run directory `out`.
-pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyhow::Result<()> {
+/// Trains a model on `data` with `cfg` into the run directory `out` on `threads` workers.
+pub fn train_model_run(
+    data: &[PathBuf],
+    out: &Path,
+    cfg: &ModelConfig,
+    threads: usize,
+) -> anyhow::Result<()> {
     train_model(
         ModelStart::Fresh {
             data: data.to_vec(),
@@ -129,7 +134,7 @@ pub fn train_model_run(data: &[PathBuf], out: &Path, cfg: &ModelConfig) -> anyho
             cfg: Box::new(cfg.clone()),
             overwrite: false,
         },
-        1,
+        threads,
         None,
     )
 }
