@@ -144,18 +144,16 @@ fn a_burn_trained_model_matches_the_native_one_and_each_evaluates_with_the_other
 
 #[test]
 fn an_unavailable_burn_device_is_named_with_what_to_do() {
-    let out = bin()
-        .args(["bench", "env", "--steps", "10", "--repeats", "1"])
-        .env("MOPO_REX_BURN_DEVICE", "tpu")
-        .assert()
-        .failure();
-    let err = String::from_utf8_lossy(&out.get_output().stderr).into_owned();
-    assert!(err.contains("expected flex, wgpu or cuda"), "{err}");
-    let out = bin()
-        .args(["bench", "env", "--steps", "10", "--repeats", "1"])
-        .env("MOPO_REX_BURN_DEVICE", "cuda")
-        .assert()
-        .failure();
-    let err = String::from_utf8_lossy(&out.get_output().stderr).into_owned();
-    assert!(err.contains("burn-wgpu"), "{err}");
+    for (device, wanted) in [
+        ("tpu", "expected flex, wgpu or cuda"),
+        ("cuda", "burn-wgpu"),
+    ] {
+        let out = bin()
+            .args(["bench", "env", "--steps", "10", "--repeats", "1"])
+            .env("MOPO_REX_BURN_DEVICE", device)
+            .assert()
+            .failure();
+        let err = String::from_utf8_lossy(&out.get_output().stderr).into_owned();
+        assert!(err.contains(wanted), "{err}");
+    }
 }

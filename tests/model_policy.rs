@@ -61,6 +61,50 @@ fn train_model(data: &[&Path], out: &Path, extra: &[&str]) {
         .success();
 }
 
+/// A tiny train-policy run of `steps` updates on `model` into `out`, with `extra` flags.
+fn train_policy(
+    model: &Path,
+    data: &Path,
+    out: &Path,
+    steps: &str,
+    extra: &[&str],
+) -> assert_cmd::assert::Assert {
+    bin()
+        .args(["train-policy", "--model"])
+        .arg(model)
+        .arg("--data")
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .args(["--steps", steps])
+        .args(tiny_policy(extra))
+        .assert()
+        .success()
+}
+
+/// The actor's parameters in a policy run directory.
+fn actor_params(run: &Path) -> Vec<f32> {
+    StoreReader::open(&run.join("policy.h5"))
+        .unwrap()
+        .f32("actor/params", None)
+        .unwrap()
+}
+
+/// A CSV file's rows without the columns `drop` names.
+fn csv_without(path: &Path, drop: impl Fn(&str) -> bool) -> Vec<Vec<String>> {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let h = r.headers().unwrap().clone();
+    r.records()
+        .map(|rec| {
+            let rec = rec.unwrap();
+            (0..h.len())
+                .filter(|&i| !drop(&h[i]))
+                .map(|i| rec[i].to_string())
+                .collect()
+        })
+        .collect()
+}
+
 #[test]
 fn train_model_writes_a_loadable_model_and_per_domain_metrics() {
     let dir = tempfile::tempdir().unwrap();
@@ -134,17 +178,7 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
     let m = dir.path().join("m");
     train_model(&[&data], &m, &["--objective", "erm"]);
     let run = |out: &Path, steps: &str| {
-        bin()
-            .args(["train-policy", "--model"])
-            .arg(&m)
-            .arg("--data")
-            .arg(&data)
-            .arg("--out")
-            .arg(out)
-            .args(["--steps", steps])
-            .args(tiny_policy(&[]))
-            .assert()
-            .success();
+        train_policy(&m, &data, out, steps, &[]);
     };
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     run(&a, "600");
@@ -154,15 +188,7 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
         .arg(&b)
         .assert()
         .success();
-    let pa = StoreReader::open(&a.join("policy.h5"))
-        .unwrap()
-        .f32("actor/params", None)
-        .unwrap();
-    let pb = StoreReader::open(&b.join("policy.h5"))
-        .unwrap()
-        .f32("actor/params", None)
-        .unwrap();
-    assert_eq!(pa, pb);
+    assert_eq!(actor_params(&a), actor_params(&b));
     let metrics = std::fs::read_to_string(a.join("metrics.csv")).unwrap();
     assert_eq!(metrics.lines().count(), 4);
     let errors = std::fs::read_to_string(a.join("penalty_error.csv")).unwrap();
@@ -185,17 +211,7 @@ fn tiny_policy_run(extra: &[&str]) -> (tempfile::TempDir, PathBuf, assert_cmd::a
     let m = dir.path().join("m");
     train_model(&[&data], &m, &["--objective", "erm"]);
     let out = dir.path().join("p");
-    let assert = bin()
-        .args(["train-policy", "--model"])
-        .arg(&m)
-        .arg("--data")
-        .arg(&data)
-        .arg("--out")
-        .arg(&out)
-        .args(["--steps", "400"])
-        .args(tiny_policy(extra))
-        .assert()
-        .success();
+    let assert = train_policy(&m, &data, &out, "400", extra);
     (dir, out, assert)
 }
 
@@ -301,18 +317,7 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
 /// model.h5's arrays and metrics.csv without its timing column.
 fn model_and_metrics(dir: &Path) -> (Vec<f32>, Vec<usize>, Vec<Vec<String>>) {
     let m = GaussianEnsemble::load(&dir.join("model.h5")).unwrap();
-    let mut r = csv::Reader::from_path(dir.join("metrics.csv")).unwrap();
-    let h = r.headers().unwrap().clone();
-    let rows = r
-        .records()
-        .map(|rec| {
-            let rec = rec.unwrap();
-            (0..h.len())
-                .filter(|&i| &h[i] != "epoch_s")
-                .map(|i| rec[i].to_string())
-                .collect()
-        })
-        .collect();
+    let rows = csv_without(&dir.join("metrics.csv"), |h| h == "epoch_s");
     (m.net.params, m.elites, rows)
 }
 
@@ -415,22 +420,6 @@ fn a_killed_train_model_resumes_to_the_uninterrupted_result() {
     assert!(aside[0].path().join("model.h5").exists());
 }
 
-/// metrics.csv without its timing columns.
-fn untimed_metrics(path: &Path) -> Vec<Vec<String>> {
-    let mut r = csv::Reader::from_path(path).unwrap();
-    let h = r.headers().unwrap().clone();
-    let timed = |name: &str| name.ends_with("_s") || name.ends_with("_per_s");
-    r.records()
-        .map(|rec| {
-            let rec = rec.unwrap();
-            (0..h.len())
-                .filter(|&i| !timed(&h[i]))
-                .map(|i| rec[i].to_string())
-                .collect()
-        })
-        .collect()
-}
-
 /// train-model and train-policy through the binary on 1, 2 and 3 threads write the same model,
 /// metrics and policy, bit for bit. The sizes are large enough that the work is split (7
 /// members over 2 or 3 threads, the twin critics concurrently, rows of the rollouts).
@@ -454,28 +443,24 @@ fn train_model_and_train_policy_do_not_depend_on_the_thread_count() {
             &["--threads", t, "--set", "ensemble.hidden=[64, 64]"],
         );
         let p = dir.path().join(format!("p{t}"));
-        bin()
-            .args(["train-policy", "--model"])
-            .arg(&m)
-            .arg("--data")
-            .arg(&data)
-            .arg("--out")
-            .arg(&p)
-            .args(["--steps", "400", "--threads", t])
-            .args(tiny_policy(&[
+        train_policy(
+            &m,
+            &data,
+            &p,
+            "400",
+            &[
+                "--threads",
+                t,
                 "--set",
                 "sac.hidden=[64, 64]",
                 "--set",
                 "sac.batch_size=256",
-            ]))
-            .assert()
-            .success();
+            ],
+        );
         let (params, elites, metrics) = model_and_metrics(&m);
-        let actor = StoreReader::open(&p.join("policy.h5"))
-            .unwrap()
-            .f32("actor/params", None)
-            .unwrap();
-        let policy_metrics = untimed_metrics(&p.join("metrics.csv"));
+        let actor = actor_params(&p);
+        // Without the timing columns (rollout_s, updates_per_s, wall_s).
+        let policy_metrics = csv_without(&p.join("metrics.csv"), |h| h.ends_with("_s"));
         match &first {
             None => first = Some((params, elites, metrics, actor, policy_metrics)),
             Some(f) => {

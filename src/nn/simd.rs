@@ -1,5 +1,6 @@
 //! Element-wise kernels compiled for the best instruction set found at run time (AVX-512 /
-//! AVX2 through `pulp`'s safe dispatch), so that activations are not left far behind the GEMM.
+//! AVX2, through `pulp`'s safe dispatch, hand-written intrinsics for swish, or `by_isa!`'s
+//! target-feature entry points), so that activations are not left far behind the GEMM.
 //! `exp` is a Cephes-style range reduction with a degree-6 polynomial (relative error ≈ 2e-7),
 //! branch-free so the compiler vectorises it.
 //!
