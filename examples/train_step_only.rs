@@ -1,0 +1,26 @@
+//! The ensemble's train step alone (7 × 23→200×4→36, batch 256), for profiling it without the
+//! inference pass `bench ensemble` also runs:
+//!
+//!     cargo build --release --example train_step_only
+//!     perf record -g target/release/examples/train_step_only 600 1
+//!
+//! Arguments: steps (default 600), threads (default 1).
+use mopo_rex::backend::Backend;
+use mopo_rex::dynamics::bench::bench_ensemble;
+
+fn arg(i: usize, default: usize) -> usize {
+    std::env::args()
+        .nth(i)
+        .map(|s| s.parse().expect("a whole number"))
+        .unwrap_or(default)
+}
+
+fn main() {
+    let (steps, threads) = (arg(1, 600), arg(2, 1));
+    // One inference pass of 100 rows: bench_ensemble always runs one.
+    let b = bench_ensemble(steps, 1, 100, threads, Backend::Native).expect("native backend");
+    println!(
+        "train step: median {:.2} ms over {steps} steps, {threads} thread(s)",
+        b.train_step_median_ms
+    );
+}
