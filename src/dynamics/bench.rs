@@ -21,9 +21,10 @@ pub struct EnsembleBench {
     pub inference_flop: f64,
 }
 
+/// NaN when nothing was timed (zero steps asked for).
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 /// On `Backend::Burn` the training step is burn's forward and autodiff plus the native Adam

@@ -81,6 +81,30 @@ impl Actor {
         self.sample_with(obs, batch, &eps, cache, out);
     }
 
+    /// Actions tanh(m + σ·`eps`) for many rows (a model rollout's start states), without what
+    /// a backward pass needs: the network runs over chunks of rows that stay in cache, split
+    /// over `threads` threads. Each action is the one [`sample_with`](Self::sample_with) gives.
+    pub fn sample_actions(&self, obs: &[f32], batch: usize, eps: &[f32], threads: usize) -> Vec<f32> {
+        /// Rows per chunk: its two hidden activations (2 × 512 × 256 floats) and the weights
+        /// fit a 2 MiB L2.
+        const CHUNK: usize = 512;
+        let a_n = self.cfg.act_dim;
+        assert_eq!(eps.len(), batch * a_n, "noise shape");
+        let y = self.net.predict_par(obs, true, batch, CHUNK, threads);
+        let mut actions = vec![0.0f32; batch * a_n];
+        for ((row, a), e) in y
+            .chunks_exact(2 * a_n)
+            .zip(actions.chunks_exact_mut(a_n))
+            .zip(eps.chunks_exact(a_n))
+        {
+            for j in 0..a_n {
+                let ls = row[a_n + j].clamp(self.cfg.log_std_min, self.cfg.log_std_max);
+                a[j] = (row[j] + ls.exp() * e[j]).tanh();
+            }
+        }
+        actions
+    }
+
     /// The ε ~ N(0, I) of one [`sample`](Self::sample) of `batch` rows, `[B, A]` row-major:
     /// drawn once here so that either network backend can be handed the same draws.
     pub fn noise(&self, batch: usize, rng: &mut Rng) -> Vec<f32> {
@@ -317,6 +341,31 @@ mod tests {
             checked += 1;
         }
         assert!(checked > 20);
+    }
+
+    /// The rollout's actions: chunked and split over threads, they are the bits of one
+    /// whole-batch `sample_with`, on the SAC architecture (256-wide layers, which take the
+    /// `gemm` crate's kernels) and a batch that is no multiple of the chunk.
+    #[test]
+    fn rollout_actions_are_sample_with_actions_on_any_thread_count() {
+        let c = ActorConfig {
+            obs_dim: 17,
+            act_dim: 6,
+            hidden: vec![256, 256],
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        };
+        let mut rng = Rng::new(6);
+        let actor = Actor::new(c, &mut rng);
+        let batch = 2_345;
+        let obs: Vec<f32> = (0..batch * 17).map(|_| rng.normal() as f32).collect();
+        let eps = actor.noise(batch, &mut rng);
+        let (mut cache, mut s) = (Cache::default(), ActorSample::default());
+        actor.sample_with(&obs, batch, &eps, &mut cache, &mut s);
+        for threads in [1, 2, 3] {
+            let a = actor.sample_actions(&obs, batch, &eps, threads);
+            assert!(a == s.actions, "{threads} thread(s)");
+        }
     }
 
     #[test]

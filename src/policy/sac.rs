@@ -231,6 +231,20 @@ struct Scratch {
     grads_a: Vec<f32>,
 }
 
+impl Scratch {
+    /// Every pass of an update on `threads` workers: the twin critics and their targets split
+    /// by member, the actor's forward by rows and its backward into weight and input units.
+    fn use_threads(&mut self, threads: usize) {
+        for c in [
+            &mut self.actor_cache,
+            &mut self.critic_cache,
+            &mut self.target_cache,
+        ] {
+            c.threads = threads;
+        }
+    }
+}
+
 pub struct Sac {
     pub cfg: SacConfig,
     pub actor: Actor,
@@ -314,12 +328,11 @@ impl Sac {
         critics + actor + first
     }
 
-    /// Samples stochastic actions for a batch of observations (rollouts, exploration).
-    pub fn sample_actions(&mut self, obs: &[f32], batch: usize, rng: &mut Rng) -> Vec<f32> {
-        let s = &mut self.scratch;
-        self.actor
-            .sample(obs, batch, rng, &mut s.actor_cache, &mut s.sample);
-        s.sample.actions.clone()
+    /// Samples stochastic actions for a batch of observations (rollouts, exploration), on
+    /// `self.threads` threads; the same actions for any count.
+    pub fn sample_actions(&self, obs: &[f32], batch: usize, rng: &mut Rng) -> Vec<f32> {
+        let eps = self.actor.noise(batch, rng);
+        self.actor.sample_actions(obs, batch, &eps, self.threads)
     }
 
     /// One SAC update on `b`; returns what it measured. Non-finite values are reported, not
@@ -328,6 +341,7 @@ impl Sac {
     pub fn update(&mut self, b: &Batch, rng: &mut Rng) -> SacStats {
         let n = b.len;
         let backend = self.cfg.backend;
+        self.scratch.use_threads(self.threads);
         let first_alpha_loss = if self.cfg.temperature == TemperatureRule::FirstScaled {
             let eps = self.actor.noise(n, rng);
             let (loss, g) = self.first_temperature_grad(backend, b, &eps);
@@ -401,6 +415,7 @@ impl Sac {
         eps_next: &[f32],
         eps: &[f32],
     ) -> UpdateGrads {
+        self.scratch.use_threads(self.threads);
         let (critic_loss, q_mean) = self.critic_grads(backend, b, eps_next);
         let (actor_loss, log_prob_mean) = self.actor_grads(backend, b, eps);
         let (alpha_loss, log_alpha) = match self.cfg.temperature {
@@ -497,10 +512,7 @@ impl Sac {
     fn critic_grads_native(&mut self, b: &Batch, eps: &[f32], alpha: f32) -> (f32, f32) {
         let n = b.len;
         let cfg = &self.cfg;
-        let threads = self.threads;
         let s = &mut self.scratch;
-        s.critic_cache.threads = threads;
-        s.target_cache.threads = threads;
 
         // 1. Targets from the target critics at (s', a' ~ π).
         self.actor

@@ -1,0 +1,26 @@
+//! The ensemble's inference pass alone (50,000 rows × 7 members, with MOPO's sampling and
+//! penalty), for profiling it without the train steps `bench ensemble` also runs:
+//!
+//!     cargo build --release --example inference_only
+//!     perf record -g target/release/examples/inference_only 10 1
+//!
+//! Arguments: passes (default 10), threads (default 1).
+use mopo_rex::backend::Backend;
+use mopo_rex::dynamics::bench::bench_ensemble;
+
+fn arg(i: usize, default: usize) -> usize {
+    std::env::args()
+        .nth(i)
+        .map(|s| s.parse().expect("a whole number"))
+        .unwrap_or(default)
+}
+
+fn main() {
+    let (passes, threads) = (arg(1, 10), arg(2, 1));
+    // bench_ensemble always runs ten warm-up train steps first; no timed ones here.
+    let b = bench_ensemble(0, passes, 50_000, threads, Backend::Native).expect("native backend");
+    println!(
+        "inference of 50000 rows: median {:.3} s over {passes} passes, {threads} thread(s)",
+        b.inference_50k_median_s
+    );
+}
