@@ -60,6 +60,43 @@ fn train_commands_reject_bad_values_before_creating_their_run_directory() {
     }
 }
 
+/// `--threads 0` used to run on one thread without a word; every command that takes the flag
+/// now refuses it (a usage error, exit 2) before it writes anything.
+#[test]
+fn every_threads_flag_refuses_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cases: [&[&str]; 11] = [
+        &["train-demo"],
+        &["collect", "--policy", "random", "--episodes", "1"],
+        &["train-model", "--data", "missing.h5"],
+        &["select-beta", "--data", "missing.h5"],
+        &["train-policy", "--model", "m", "--data", "missing.h5"],
+        &["pipeline", "--dry-run"],
+        &["data", "verify", "missing.h5"],
+        &["bench", "sac"],
+        &["bench", "ensemble"],
+        &["bench", "mopo-epoch"],
+        &["train-model", "--data", "missing.h5", "--threads", "two"],
+    ];
+    for (i, args) in cases.iter().enumerate() {
+        let out = d.join(format!("run{i}"));
+        let mut c = bin();
+        c.current_dir(d).args(*args);
+        if !args.contains(&"two") {
+            c.args(["--threads", "0"]);
+        }
+        if !matches!(args[0], "bench" | "data" | "pipeline") {
+            c.arg("--out").arg(&out);
+        }
+        c.assert()
+            .code(2)
+            .stderr(contains("'--threads <THREADS>'"))
+            .stderr(contains("at least 1"));
+        assert!(!out.exists(), "{args:?} created {}", out.display());
+    }
+}
+
 #[test]
 fn pipeline_dry_run_checks_the_study_and_every_jobs_config() {
     let dir = tempfile::tempdir().unwrap();

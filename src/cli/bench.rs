@@ -119,7 +119,7 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
         /// Threads of the train step and of inference (the burn backend uses one).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
         threads: usize,
         /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
         #[arg(long, value_enum, default_value_t = Backend::Native)]
@@ -140,7 +140,7 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 1000)]
         updates: usize,
         /// Threads of the rollout (ensemble inference) and of the SAC updates.
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
         threads: usize,
         /// Print JSON.
         #[arg(long)]
@@ -164,7 +164,7 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 200)]
         warmup: usize,
         /// Threads of an update (the twin critics run concurrently; the burn backend uses one).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
         threads: usize,
         /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
         #[arg(long, value_enum, default_value_t = Backend::Native)]

@@ -60,7 +60,7 @@ pub struct CollectArgs {
     #[arg(long)]
     pub name: Option<String>,
     /// Worker threads (the file is the same for any count).
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
     pub threads: usize,
 }
 

@@ -26,7 +26,7 @@ pub enum DataCommand {
         #[arg(long, default_value_t = 1e-6)]
         tol: f64,
         /// Worker threads.
-        #[arg(long, default_value_t = crate::config::default_threads())]
+        #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
         threads: usize,
     },
     /// Combine parts of datasets into one multi-domain file.

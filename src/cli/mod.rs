@@ -101,6 +101,17 @@ pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
 }
 
 /// The notice for a flag given by its old name, which goes in the next release.
+/// `--threads N`: a whole number of at least one (0 would silently mean one thread).
+fn thread_count(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1 (it is the number of worker threads)".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!(
+            "{e} (a whole number of worker threads, at least 1)"
+        )),
+    }
+}
+
 fn renamed_notice(used_old: bool, old: &str, new: &str) -> Option<String> {
     used_old.then(|| format!("{old} is now {new}; the old name goes in the next release"))
 }

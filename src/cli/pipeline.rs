@@ -20,7 +20,7 @@ pub struct PipelineArgs {
     /// Worker threads of each training job (passed on as its `--threads`; results do not
     /// depend on it). Default: the cores shared among the `--jobs` workers (at least 1), so
     /// the machine is not oversubscribed; with `--job`, `$SLURM_CPUS_PER_TASK` when set.
-    #[arg(long)]
+    #[arg(long, value_parser = super::thread_count)]
     pub threads: Option<usize>,
     /// Run only this stage's jobs (their dependencies must already be complete).
     #[arg(long, value_enum)]

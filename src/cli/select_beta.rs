@@ -25,7 +25,7 @@ pub struct SelectBetaArgs {
     pub out: PathBuf,
     /// Worker threads of every model's train step, as train-model's (the models are the same
     /// for any count).
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
     pub threads: usize,
 }
 

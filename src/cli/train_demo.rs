@@ -48,7 +48,7 @@ pub struct TrainDemoArgs {
     pub seed: Option<u64>,
     /// Worker threads of the SAC updates (the twin critics run concurrently); env steps and
     /// evaluation episodes run on one thread. Results never depend on it.
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
     pub threads: usize,
     /// Also write TensorBoard scalars (episodic and eval return, losses, α, Q, SPS) to an event
     /// file in DIR (`tensorboard --logdir DIR`).

@@ -67,7 +67,7 @@ pub struct TrainModelArgs {
     pub tensorboard: Option<PathBuf>,
     /// Worker threads of the train step (ensemble members are split across them; the model is
     /// the same for any count).
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
     pub threads: usize,
     /// Print the resolved config as TOML and exit without training (rex.objective = "auto"
     /// is resolved from the data's domains when training starts).

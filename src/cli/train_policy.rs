@@ -58,7 +58,7 @@ pub struct TrainPolicyArgs {
     pub backend: Option<crate::backend::Backend>,
     /// Worker threads of the model rollouts and the SAC updates (ensemble members, rows and the
     /// twin critics are split across them; results do not depend on it).
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
     pub threads: usize,
     /// Also write TensorBoard scalars (eval return, losses, α, Q, penalty, model reward, SPS)
     /// to an event file in DIR (`tensorboard --logdir DIR`).

@@ -473,6 +473,53 @@ mod x86 {
         }
     }
 
+    /// The 8 × 8 blocks of `dst = src^T` (src rows × cols) that lie wholly inside it, each
+    /// through eight AVX registers (unpack, shuffle, lane permute); the strips left over are
+    /// the caller's.
+    #[target_feature(enable = "avx")]
+    pub unsafe fn transpose_blocks8(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        for r0 in (0..rows - rows % 8).step_by(8) {
+            for c0 in (0..cols - cols % 8).step_by(8) {
+                // SAFETY: rows r0..r0+8 and columns c0..c0+8 lie inside src (rows × cols),
+                // and their images inside dst (cols × rows), whose lengths the caller checked.
+                unsafe {
+                    let r: [__m256; 8] =
+                        std::array::from_fn(|i| _mm256_loadu_ps(sp.add((r0 + i) * cols + c0)));
+                    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+                    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+                    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+                    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+                    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+                    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+                    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+                    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+                    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                    let c = [
+                        _mm256_permute2f128_ps::<0x20>(u0, u4),
+                        _mm256_permute2f128_ps::<0x20>(u1, u5),
+                        _mm256_permute2f128_ps::<0x20>(u2, u6),
+                        _mm256_permute2f128_ps::<0x20>(u3, u7),
+                        _mm256_permute2f128_ps::<0x31>(u0, u4),
+                        _mm256_permute2f128_ps::<0x31>(u1, u5),
+                        _mm256_permute2f128_ps::<0x31>(u2, u6),
+                        _mm256_permute2f128_ps::<0x31>(u3, u7),
+                    ];
+                    for (i, c) in c.iter().enumerate() {
+                        _mm256_storeu_ps(dp.add((c0 + i) * rows + r0), *c);
+                    }
+                }
+            }
+        }
+    }
+
     macro_rules! by_rows6 {
         ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
             match $rows {
@@ -642,27 +689,28 @@ thread_local! {
     static TRANSPOSED: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
 
-/// `dst = src^T` for `src` rows × cols, in 16 × 16 blocks read row by row into a local tile
-/// (so that both sides of the copy stay within a few cache lines).
+/// `dst = src^T` for `src` rows × cols: 8 × 8 blocks through AVX registers where the CPU has
+/// them, the strips left over (and everything on the scalar path) element by element.
 fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
-    const T: usize = 16;
     assert!(src.len() == rows * cols && dst.len() == rows * cols);
-    for r0 in (0..rows).step_by(T) {
-        let rn = T.min(rows - r0);
-        for c0 in (0..cols).step_by(T) {
-            let cn = T.min(cols - c0);
-            let mut tile = [[0.0f32; T]; T];
-            for (r, t) in tile.iter_mut().enumerate().take(rn) {
-                t[..cn].copy_from_slice(&src[(r0 + r) * cols + c0..][..cn]);
-            }
-            for c in 0..cn {
-                let d = &mut dst[(c0 + c) * rows + r0..][..rn];
-                for (r, d) in d.iter_mut().enumerate() {
-                    *d = tile[r][c];
-                }
+    let (full_r, full_c) = match isa() {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 | Isa::Avx2 => {
+            // SAFETY: isa() found AVX2 (so AVX) on this CPU; the lengths are checked above.
+            unsafe { x86::transpose_blocks8(src, rows, cols, dst) };
+            (rows - rows % 8, cols - cols % 8)
+        }
+        _ => (0, 0),
+    };
+    let mut scalar = |r0: usize, r1: usize, c0: usize, c1: usize| {
+        for r in r0..r1 {
+            for c in c0..c1 {
+                dst[c * rows + r] = src[r * cols + c];
             }
         }
-    }
+    };
+    scalar(0, full_r, full_c, cols);
+    scalar(full_r, rows, 0, cols);
 }
 
 /// `dst (m×n) = [dst +] op(a) · op(b)`, all row-major. `op(a)` is m×k: `a` is stored m×k, or
@@ -832,6 +880,34 @@ mod tests {
                             "{isa:?} {m}x{n}x{k} a_t={a_t} {init:?}"
                         );
                     }
+                }
+            }
+        }
+    }
+
+    /// The blocked transpose and its left-over strips, on shapes with and without whole
+    /// 8 × 8 blocks.
+    #[test]
+    fn transpose_is_exact_on_every_shape() {
+        for (rows, cols) in [
+            (1, 1),
+            (3, 9),
+            (8, 8),
+            (16, 24),
+            (23, 200),
+            (200, 36),
+            (17, 33),
+        ] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let mut dst = vec![-1.0; rows * cols];
+            transpose(&src, rows, cols, &mut dst);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(
+                        dst[c * rows + r],
+                        src[r * cols + c],
+                        "{rows}×{cols} at {r},{c}"
+                    );
                 }
             }
         }

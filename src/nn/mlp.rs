@@ -496,9 +496,7 @@ impl EnsembleMlp {
                     if overwrite {
                         db.fill(0.0);
                     }
-                    for row in de.chunks_exact(dout) {
-                        simd::add_assign(db, row);
-                    }
+                    simd::add_rows(db, de);
                 }
                 Unit::Input(e, r0, dx) => {
                     let nr = dx.len() / din;

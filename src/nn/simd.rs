@@ -187,7 +187,24 @@ fn soft_bound_body(raw: &mut [f32], max: &[f32], min: &[f32]) {
     let hi: Vec<f32> = max.iter().copied().cycle().take(ROWS * d).collect();
     let lo: Vec<f32> = min.iter().copied().cycle().take(ROWS * d).collect();
     for block in raw.chunks_mut(ROWS * d) {
-        for ((v, &hi), &lo) in block.iter_mut().zip(&hi).zip(&lo) {
+        // Fixed groups of W lanes, so that several vectors are in flight at once: each element
+        // is a chain of four transcendental functions, too long for one vector to fill the
+        // pipelines.
+        const W: usize = 64;
+        let mut it = block.chunks_exact_mut(W);
+        let mut at = 0;
+        for g in &mut it {
+            let (h, l) = (&hi[at..at + W], &lo[at..at + W]);
+            let mut t = [0.0f32; W];
+            for i in 0..W {
+                t[i] = h[i] - softplus(h[i] - g[i]);
+            }
+            for i in 0..W {
+                g[i] = l[i] + softplus(t[i] - l[i]);
+            }
+            at += W;
+        }
+        for ((v, &hi), &lo) in it.into_remainder().iter_mut().zip(&hi[at..]).zip(&lo[at..]) {
             let lv1 = hi - softplus(hi - *v);
             *v = lo + softplus(lv1 - lo);
         }
@@ -545,13 +562,21 @@ fn sum_squares_body(x: &[f32]) -> f64 {
     ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
 }
 
-/// a ← a + b.
-pub fn add_assign(a: &mut [f32], b: &[f32]) {
+/// a ← a + each row of `rows` (row-major, rows of a's length), row by row in order: a bias
+/// gradient's column sums in one dispatch rather than one per row.
+pub fn add_rows(a: &mut [f32], rows: &[f32]) {
+    let n = a.len();
+    if n == 0 {
+        return;
+    }
+    assert_eq!(rows.len() % n, 0, "add_rows: rows are not of a's length");
     arch().dispatch(
         #[inline(always)]
         || {
-            for (a, &b) in a.iter_mut().zip(b) {
-                *a += b;
+            for row in rows.chunks_exact(n) {
+                for (a, &b) in a.iter_mut().zip(row) {
+                    *a += b;
+                }
             }
         },
     );

@@ -84,7 +84,13 @@ impl Actor {
     /// Actions tanh(m + σ·`eps`) for many rows (a model rollout's start states), without what
     /// a backward pass needs: the network runs over chunks of rows that stay in cache, split
     /// over `threads` threads. Each action is the one [`sample_with`](Self::sample_with) gives.
-    pub fn sample_actions(&self, obs: &[f32], batch: usize, eps: &[f32], threads: usize) -> Vec<f32> {
+    pub fn sample_actions(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        eps: &[f32],
+        threads: usize,
+    ) -> Vec<f32> {
         /// Rows per chunk: its two hidden activations (2 × 512 × 256 floats) and the weights
         /// fit a 2 MiB L2.
         const CHUNK: usize = 512;
