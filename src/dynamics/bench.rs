@@ -60,8 +60,6 @@ pub fn bench_ensemble(
                 std::hint::black_box(&ell);
                 model.zero_grads(&mut grads);
                 model.backward_rows(&mut cache, &keep, &w, &mut grads);
-                // The decay's value; its gradient goes into the Adam pass, as in training.
-                std::hint::black_box(model.decay(None, 1.0));
             }
             #[cfg(feature = "burn")]
             Backend::Burn => {
@@ -74,7 +72,11 @@ pub fn bench_ensemble(
             Backend::Native => model.decay_ranges(1.0),
             Backend::Burn => Vec::new(),
         };
-        opt.update_decayed(&mut model.net.params, &grads.net, threads, &decay);
+        // The decay term's gradient and value come from the Adam pass, as in training.
+        let sums = opt.update_decayed(&mut model.net.params, &grads.net, threads, &decay);
+        if backend == Backend::Native {
+            std::hint::black_box(model.decay_value(&sums));
+        }
         if i >= 10 {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
         }

@@ -298,24 +298,31 @@ impl GaussianEnsemble {
     /// The sums of squares run over fixed blocks of weights on `self.threads` threads and are
     /// added in block order, so the value does not depend on the thread count.
     pub fn decay(&self, grads: Option<&mut [f32]>, scale: f32) -> f64 {
-        const BLOCK: usize = 1 << 16;
-        let mut total = 0.0f64;
         let mut grads = grads;
+        let mut sums = Vec::with_capacity(self.net.n_layers());
         for l in 0..self.net.n_layers() {
-            let c = self.cfg.weight_decay[l];
             let r = self.net.weight_range(l);
             let w = &self.net.params[r.clone()];
-            let mut partial = vec![0.0f64; w.len().div_ceil(BLOCK)];
-            let jobs: Vec<_> = partial.iter_mut().zip(w.chunks(BLOCK)).collect();
-            crate::nn::par::run_on(jobs, self.threads, |(s, x)| {
-                *s = crate::nn::simd::sum_squares_f64(x)
-            });
-            total += c as f64 * 0.5 * partial.iter().sum::<f64>();
+            sums.push(crate::nn::adam::sum_squares_blocked(w, self.threads));
             if let Some(g) = grads.as_deref_mut() {
-                crate::nn::simd::add_scaled(&mut g[r], w, scale * c);
+                crate::nn::simd::add_scaled(&mut g[r], w, scale * self.cfg.weight_decay[l]);
             }
         }
-        total
+        self.decay_value(&sums)
+    }
+
+    /// The decay term from each layer's Σ W² (in layer order): what
+    /// [`Adam::update_decayed`](crate::nn::Adam::update_decayed) returns for
+    /// [`decay_ranges`](Self::decay_ranges), the same bits as [`decay`](Self::decay).
+    pub fn decay_value(&self, sums: &[f64]) -> f64 {
+        assert_eq!(
+            sums.len(),
+            self.net.n_layers(),
+            "one sum of squares per layer"
+        );
+        sums.iter()
+            .zip(&self.cfg.weight_decay)
+            .fold(0.0, |total, (&s, &c)| total + c as f64 * 0.5 * s)
     }
 
     /// The weight ranges of the decay term with their coefficients times `scale`, for

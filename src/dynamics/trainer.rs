@@ -348,7 +348,9 @@ pub fn batch_objective(
 pub struct MinibatchTerms {
     /// Σ_m L_m.
     pub objective: f64,
-    pub decay: f64,
+    /// The weight-decay term; `None` where the optimiser step computes it (the native
+    /// trainer's, whose Adam pass reads the weights anyway).
+    pub decay: Option<f64>,
     pub bound: f64,
     /// Each member's risks R_e^m.
     pub risks: Vec<BTreeMap<i32, f64>>,
@@ -397,8 +399,8 @@ struct Batch<'a> {
     row_domains: &'a [Vec<i32>],
 }
 
-/// [`native_minibatch`]; without `decay_grad` the weight-decay gradient is left out of
-/// `grads` (the trainer's optimiser step adds it, see `Trainer::step_optimizers`).
+/// [`native_minibatch`]; without `decay_grad` the weight-decay term is left to the trainer's
+/// optimiser step, gradient and value (see `Trainer::step_optimizers`).
 fn native_minibatch_with(
     model: &GaussianEnsemble,
     batch: Batch,
@@ -422,7 +424,7 @@ fn native_minibatch_with(
     let (obj_loss, row_w, risks) = batch_objective(&ell, row_domains, plan, rex, q_dro);
     model.zero_grads(grads);
     model.backward_rows(&mut scratch.cache, &scratch.keep, &row_w, grads);
-    let decay = model.decay(decay_grad.then_some(&mut grads.net[..]), tau as f32);
+    let decay = decay_grad.then(|| model.decay(Some(&mut grads.net[..]), tau as f32));
     let bound = model.bound_term();
     let c = model.cfg.logvar_bound_coef * tau as f32;
     grads.max_logvar.iter_mut().for_each(|g| *g += c);
@@ -674,15 +676,26 @@ impl<'a> Trainer<'a> {
                 bound,
                 risks,
             } = self.minibatch_gradients(&x, &t, b, &row_domains, plan)?;
+            let epoch = self.epoch;
+            let diverged = |loss: f64| TrainError::Diverged {
+                phase: plan.phase,
+                epoch,
+                reason: format!("non-finite loss {loss} at minibatch {bi}"),
+            };
+            // Checked before the step, so that a diverged model keeps its last finite weights;
+            // the decay term of finite weights is finite.
+            let before = tau * (obj_loss + decay.unwrap_or(0.0) + bound);
+            if !before.is_finite() {
+                return Err(diverged(before));
+            }
+            let stepped = self.step_optimizers(tau as f32);
+            let decay = decay
+                .or(stepped)
+                .expect("the decay term comes from the minibatch or the optimiser step");
             let loss = tau * (obj_loss + decay + bound);
             if !loss.is_finite() {
-                return Err(TrainError::Diverged {
-                    phase: plan.phase,
-                    epoch: self.epoch,
-                    reason: format!("non-finite loss {loss} at minibatch {bi}"),
-                });
+                return Err(diverged(loss));
             }
-            self.step_optimizers(tau as f32);
 
             let nb = n_batches as f64;
             m.loss += loss / nb;
@@ -752,7 +765,7 @@ impl<'a> Trainer<'a> {
                 self.grads = g;
                 Ok(MinibatchTerms {
                     objective: l.objective,
-                    decay: l.decay,
+                    decay: Some(l.decay),
                     bound: l.bound,
                     risks: l.risks,
                 })
@@ -766,14 +779,17 @@ impl<'a> Trainer<'a> {
     }
 
     /// One optimiser step. On the native backend the weight-decay gradient (scaled by `tau`)
-    /// is added inside the Adam pass; burn's gradients already hold it.
-    fn step_optimizers(&mut self, tau: f32) {
+    /// is added inside the Adam pass, which returns the decay term of the weights it read;
+    /// burn's gradients already hold it (and its minibatch, the value: `None` here).
+    fn step_optimizers(&mut self, tau: f32) -> Option<f64> {
         let dout = self.data.out_dim();
-        let decay = match self.cfg.train.backend {
-            Backend::Native => self.model.decay_ranges(tau),
-            Backend::Burn => Vec::new(),
+        let native = self.cfg.train.backend == Backend::Native;
+        let decay = if native {
+            self.model.decay_ranges(tau)
+        } else {
+            Vec::new()
         };
-        self.opt_net.update_decayed(
+        let sums = self.opt_net.update_decayed(
             &mut self.model.net.params,
             &self.grads.net,
             self.threads,
@@ -796,6 +812,7 @@ impl<'a> Trainer<'a> {
         self.opt_bounds.update(&mut bounds, &gb);
         self.model.max_logvar.copy_from_slice(&bounds[..dout]);
         self.model.min_logvar.copy_from_slice(&bounds[dout..]);
+        native.then(|| self.model.decay_value(&sums))
     }
 
     /// β of the phase-2 selection metric (V-REx only).

@@ -34,19 +34,21 @@ impl Adam {
     /// [`update`](Self::update) with the parameters split into blocks over `threads` workers
     /// (element-wise, so the result does not depend on the split).
     pub fn update_threads(&mut self, params: &mut [f32], grads: &[f32], threads: usize) {
-        self.update_decayed(params, grads, threads, &[])
+        self.update_decayed(params, grads, threads, &[]);
     }
 
     /// [`update_threads`](Self::update_threads) on `grads` + c·params within each of the
     /// disjoint `decay` ranges (the same numbers as adding c·params into `grads` first, one
-    /// pass over memory fewer).
+    /// pass over memory fewer). Returns, for each decay range, Σ params² before the step: the
+    /// value of the decay term without a pass of its own, in blocks of [`SUMSQ_BLOCK`] from
+    /// the range's start added in order (the bits of [`sum_squares_blocked`]).
     pub fn update_decayed(
         &mut self,
         params: &mut [f32],
         grads: &[f32],
         threads: usize,
         decay: &[(std::ops::Range<usize>, f32)],
-    ) {
+    ) -> Vec<f64> {
         assert_eq!(params.len(), self.m.len());
         assert_eq!(grads.len(), self.m.len());
         self.step += 1;
@@ -55,47 +57,124 @@ impl Adam {
         let bc2 = 1.0 - b2.powi(self.step as i32);
         let step_size = self.lr / bc1;
         let inv_sqrt_bc2 = 1.0 / bc2.sqrt();
-        // Cut points: the blocks of the threads and the ends of the decay ranges.
-        let block_ends: Vec<usize> = super::par::blocks(params.len(), threads, 1 << 16)
+        // Segments: the sum-of-squares blocks of the decay ranges, and the rest. Each thread
+        // takes whole segments, up to the first segment end at or past its share.
+        let mut cuts = Vec::new();
+        for (r, _) in decay {
+            assert!(r.end <= params.len(), "decay range out of bounds");
+            cuts.extend((r.start..r.end).step_by(SUMSQ_BLOCK));
+            cuts.push(r.end);
+        }
+        cuts.push(params.len());
+        let shares: Vec<usize> = super::par::blocks(params.len(), threads, 1 << 16)
             .into_iter()
             .map(|r| r.end)
             .collect();
-        let mut cuts = block_ends.clone();
-        for (r, _) in decay {
-            assert!(r.end <= params.len(), "decay range out of bounds");
-            cuts.extend([r.start, r.end]);
-        }
+        cuts.extend(
+            shares
+                .iter()
+                .copied()
+                .filter(|&at| !decay.iter().any(|(r, _)| r.start < at && at < r.end)),
+        );
         cuts.sort_unstable();
         cuts.dedup();
-        let coef = |at: usize| {
+        // (range index, coefficient) of the segment starting at `at`.
+        let range_at = |at: usize| {
             decay
                 .iter()
-                .find(|(r, _)| r.contains(&at))
-                .map_or(0.0, |&(_, c)| c)
+                .enumerate()
+                .find(|(_, (r, _))| r.contains(&at))
+                .map(|(i, &(_, c))| (Some(i), c))
+                .unwrap_or((None, 0.0))
         };
-        type Segment<'a> = (&'a mut [f32], &'a [f32], &'a mut [f32], &'a mut [f32], f32);
-        let mut jobs: Vec<Vec<Segment>> = Vec::with_capacity(block_ends.len());
+        struct Segment<'a> {
+            p: &'a mut [f32],
+            g: &'a [f32],
+            m: &'a mut [f32],
+            v: &'a mut [f32],
+            decay: f32,
+            /// Σ p² of this block, for decay range `range`.
+            sumsq: Option<(usize, &'a mut f64)>,
+        }
+        let n_blocks = cuts.iter().filter(|&&c| c > 0).count();
+        let mut sums = vec![0.0f64; n_blocks];
+        let mut block_of = Vec::with_capacity(n_blocks);
+        let mut jobs: Vec<Vec<Segment>> = Vec::with_capacity(shares.len());
         let (mut p, mut m, mut v, mut g) = (params, &mut self.m[..], &mut self.v[..], grads);
-        let (mut at, mut job) = (0, Vec::new());
+        let mut sum_slots = &mut sums[..];
+        let (mut at, mut job, mut share) = (0, Vec::new(), 0);
         for &end in cuts.iter().filter(|&&c| c > 0) {
             let n = end - at;
             let (p0, p1) = p.split_at_mut(n);
             let (m0, m1) = m.split_at_mut(n);
             let (v0, v1) = v.split_at_mut(n);
             let (g0, g1) = g.split_at(n);
-            job.push((p0, g0, m0, v0, coef(at)));
+            let (slot, rest) = sum_slots.split_first_mut().expect("a slot per segment");
+            sum_slots = rest;
+            let (range, c) = range_at(at);
+            block_of.push(range);
+            job.push(Segment {
+                p: p0,
+                g: g0,
+                m: m0,
+                v: v0,
+                decay: c,
+                sumsq: range.map(|r| (r, slot)),
+            });
             (p, m, v, g) = (p1, m1, v1, g1);
             at = end;
-            if block_ends.contains(&end) {
+            if share < shares.len() && end >= shares[share] {
+                while share < shares.len() && shares[share] <= end {
+                    share += 1;
+                }
                 jobs.push(std::mem::take(&mut job));
             }
         }
+        if !job.is_empty() {
+            jobs.push(job);
+        }
         super::par::run(jobs, |segments| {
-            for (p, g, m, v, c) in segments {
-                super::simd::adam_step(p, g, m, v, b1, b2, step_size, inv_sqrt_bc2, eps, c)
+            for s in segments {
+                // The block's sum of squares first: it brings the block's parameters into L2
+                // for the step that follows.
+                if let Some((_, slot)) = s.sumsq {
+                    *slot = super::simd::sum_squares_f64(s.p);
+                }
+                super::simd::adam_step(
+                    s.p,
+                    s.g,
+                    s.m,
+                    s.v,
+                    b1,
+                    b2,
+                    step_size,
+                    inv_sqrt_bc2,
+                    eps,
+                    s.decay,
+                )
             }
         });
+        let mut per_range = vec![0.0f64; decay.len()];
+        for (range, s) in block_of.into_iter().zip(sums) {
+            if let Some(r) = range {
+                per_range[r] += s;
+            }
+        }
+        per_range
     }
+}
+
+/// Elements per block of a blocked sum of squares: blocks are summed on their own (on any
+/// thread) and added in order, so the value does not depend on the thread count.
+pub const SUMSQ_BLOCK: usize = 1 << 16;
+
+/// Σ x² in blocks of [`SUMSQ_BLOCK`] on `threads` threads, added in block order: what
+/// [`Adam::update_decayed`] returns for a decay range, without a step.
+pub fn sum_squares_blocked(x: &[f32], threads: usize) -> f64 {
+    let mut partial = vec![0.0f64; x.len().div_ceil(SUMSQ_BLOCK)];
+    let jobs: Vec<_> = partial.iter_mut().zip(x.chunks(SUMSQ_BLOCK)).collect();
+    super::par::run_on(jobs, threads, |(s, x)| *s = super::simd::sum_squares_f64(x));
+    partial.iter().sum()
 }
 
 #[cfg(test)]
@@ -131,10 +210,21 @@ mod tests {
         }
         let mut want = p0.clone();
         Adam::new(n, 1e-3).update(&mut want, &g_added);
+        // The sums of squares it returns are those of the weights before the step, the bits
+        // of a blocked sum on its own.
+        let want_sums: Vec<f64> = decay
+            .iter()
+            .map(|(r, _)| sum_squares_blocked(&p0[r.clone()], 1))
+            .collect();
         for threads in [1, 2, 3] {
             let mut got = p0.clone();
-            Adam::new(n, 1e-3).update_decayed(&mut got, &g, threads, &decay);
+            let sums = Adam::new(n, 1e-3).update_decayed(&mut got, &g, threads, &decay);
             assert_eq!(got, want, "{threads} threads");
+            assert_eq!(sums, want_sums, "{threads} threads");
+            assert_eq!(
+                sum_squares_blocked(&p0[1000..150_000], threads),
+                want_sums[0]
+            );
         }
     }
 
