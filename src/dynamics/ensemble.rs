@@ -264,19 +264,11 @@ impl GaussianEnsemble {
         let mut s = ModelStep {
             next_obs: Vec::with_capacity(batch * o),
             reward: Vec::with_capacity(batch),
-            penalty: Vec::with_capacity(batch),
+            penalty: Vec::new(),
             member: Vec::with_capacity(batch),
         };
-        let mut var = vec![0.0f32; logvar.len()];
-        crate::nn::simd::exp_into(logvar, &mut var);
+        s.penalty = self.penalty(logvar, batch);
         for b in 0..batch {
-            let mut pen = 0.0f32;
-            for e in 0..self.cfg.members {
-                let norm2: f32 = var[(e * batch + b) * d..(e * batch + b + 1) * d]
-                    .iter()
-                    .sum();
-                pen = pen.max(norm2.sqrt());
-            }
             let e = self.elites[rng.below(self.elites.len())];
             let row = (e * batch + b) * d;
             for j in 0..d {
@@ -288,10 +280,31 @@ impl GaussianEnsemble {
                     s.reward.push(v);
                 }
             }
-            s.penalty.push(pen);
             s.member.push(e);
         }
         s
+    }
+
+    /// MOPO's penalty of each row, max over all members of ‖σ‖₂ = √(Σ_j e^{lv_j}), from
+    /// log-variances `[E, B, out]`: blocks of rows on `self.threads` threads, each row the
+    /// same sum in the same order on any count.
+    fn penalty(&self, logvar: &[f32], batch: usize) -> Vec<f32> {
+        const ROWS: usize = 2048;
+        let d = self.out_dim();
+        let mut pen = vec![0.0f32; batch];
+        let jobs: Vec<_> = pen.chunks_mut(ROWS).enumerate().collect();
+        crate::nn::par::run_on(jobs, self.threads, |(blk, pen)| {
+            let r0 = blk * ROWS;
+            let mut var = vec![0.0f32; pen.len() * d];
+            for e in 0..self.cfg.members {
+                let lv = &logvar[(e * batch + r0) * d..(e * batch + r0 + pen.len()) * d];
+                crate::nn::simd::exp_into(lv, &mut var);
+                for (p, v) in pen.iter_mut().zip(var.chunks_exact(d)) {
+                    *p = p.max(v.iter().sum::<f32>().sqrt());
+                }
+            }
+        });
+        pen
     }
 
     /// Weight-decay term Σ_l c_l·½‖W_l‖² (all members); adds c_l·W into `grads` when given.
@@ -679,6 +692,40 @@ const NLL_ROWS: usize = 16;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A model step of a rollout's size: predictions, penalties (blocks of rows on the
+    /// threads, each row's max of norms checked by hand) and samples are the same bits on 1,
+    /// 2 and 3 threads.
+    #[test]
+    fn model_steps_do_not_depend_on_the_thread_count() {
+        let mut rng = Rng::new(3);
+        let mut model = GaussianEnsemble::new(EnsembleConfig::default(), 17, 6, &mut rng);
+        let batch = 5_000;
+        let obs: Vec<f32> = (0..batch * 17).map(|_| rng.normal() as f32).collect();
+        let act: Vec<f32> = (0..batch * 6)
+            .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+            .collect();
+        let run = |model: &GaussianEnsemble| {
+            let s = model.step(&obs, &act, batch, &mut Rng::new(8));
+            (s.next_obs, s.reward, s.penalty, s.member)
+        };
+        let one = run(&model);
+        let (_, logvar) = model.predict(&obs, &act, batch);
+        let d = model.out_dim();
+        for b in [0, 2047, 2048, 4999] {
+            let want = (0..model.cfg.members)
+                .map(|e| {
+                    let row = &logvar[(e * batch + b) * d..(e * batch + b + 1) * d];
+                    row.iter().map(|lv| lv.exp() as f64).sum::<f64>().sqrt()
+                })
+                .fold(0.0f64, f64::max);
+            assert!((one.2[b] as f64 - want).abs() < 1e-5 * want, "row {b}");
+        }
+        for threads in [2, 3] {
+            model.threads = threads;
+            assert!(run(&model) == one, "{threads} threads");
+        }
+    }
 
     #[test]
     fn soft_bounds_and_their_derivatives() {

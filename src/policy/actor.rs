@@ -159,7 +159,8 @@ impl Actor {
     }
 
     /// Backward of a loss L(a, log π) through the last `sample`. `d_actions` = ∂L/∂a `[B, A]`,
-    /// `d_logp` = ∂L/∂log π `[B]`. Parameter gradients are added into `grads`.
+    /// `d_logp` = ∂L/∂log π `[B]`. Parameter gradients are written to `grads` (its old values
+    /// are neither read nor kept).
     pub fn backward(
         &self,
         cache: &mut Cache,
@@ -185,7 +186,7 @@ impl Actor {
                 };
             }
         }
-        self.net.backward(cache, &d_out, Some(grads), None);
+        self.net.backward_set(cache, &d_out, grads, None);
     }
 
     /// The actor as a PyTorch `nn.Sequential(Linear, ReLU, …, Linear)` named `actor`: layer l

@@ -545,11 +545,11 @@ impl Sac {
                 q_sum += q[e * n + i] as f64;
             }
         }
-        s.grads_c.clear();
+        // Overwritten by the backward pass: no zeroing, and the products do not read it.
         s.grads_c.resize(self.critic.net.params.len(), 0.0);
         self.critic
             .net
-            .backward(&mut s.critic_cache, &d_q, Some(&mut s.grads_c), None);
+            .backward_set(&mut s.critic_cache, &d_q, &mut s.grads_c, None);
         (critic_loss as f32, (q_sum / (2 * n) as f64) as f32)
     }
 
@@ -584,7 +584,6 @@ impl Sac {
             .flat_map(|i| d_in[i * (od + ad) + od..(i + 1) * (od + ad)].to_vec())
             .collect();
         let d_logp = vec![alpha / n as f32; n];
-        s.grads_a.clear();
         s.grads_a.resize(self.actor.net.params.len(), 0.0);
         self.actor.backward(
             &mut s.actor_cache,
