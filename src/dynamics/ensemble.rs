@@ -218,18 +218,17 @@ impl GaussianEnsemble {
             }
         }
         crate::nn::par::run_on(parts, threads, |(r0, mut ms, mut ls)| {
-            let mut cache = crate::nn::Cache::default();
+            let mut bufs = Vec::new();
             let rows = ms[0].len() / d;
-            for c0 in (0..rows).step_by(PREDICT_CHUNK) {
-                let c1 = (c0 + PREDICT_CHUNK).min(rows);
-                let n = c1 - c0;
-                let xs = &x[(r0 + c0) * din..(r0 + c1) * din];
-                self.net.infer(xs, true, n, &mut cache);
-                let y = cache.output();
-                for (e, (m, l)) in ms.iter_mut().zip(ls.iter_mut()).enumerate() {
+            // Member by member, then chunk by chunk: a member's weights stay in L2 over all
+            // its chunks instead of all members' weights streaming through it for each chunk.
+            for (e, (m, l)) in ms.iter_mut().zip(ls.iter_mut()).enumerate() {
+                for c0 in (0..rows).step_by(PREDICT_CHUNK) {
+                    let c1 = (c0 + PREDICT_CHUNK).min(rows);
+                    let xs = &x[(r0 + c0) * din..(r0 + c1) * din];
+                    let y = self.net.infer_member(e, xs, c1 - c0, &mut bufs);
                     let (m, l) = (&mut m[c0 * d..c1 * d], &mut l[c0 * d..c1 * d]);
-                    let ye = &y[e * n * 2 * d..(e + 1) * n * 2 * d];
-                    for ((yr, mr), lr) in ye
+                    for ((yr, mr), lr) in y
                         .chunks_exact(2 * d)
                         .zip(m.chunks_exact_mut(d))
                         .zip(l.chunks_exact_mut(d))

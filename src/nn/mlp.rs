@@ -310,6 +310,34 @@ impl EnsembleMlp {
         });
     }
 
+    /// Inference of member `e` alone on `rows` rows of a shared input `[rows, in]`, one thread:
+    /// returns its output `[rows, out]`, each layer's activations in `bufs` (reused across
+    /// calls). The same bits as that member's rows of [`infer`](Self::infer).
+    pub fn infer_member<'b>(
+        &self,
+        e: usize,
+        input: &[f32],
+        rows: usize,
+        bufs: &'b mut Vec<Vec<f32>>,
+    ) -> &'b [f32] {
+        let nl = self.n_layers();
+        assert!(e < self.members, "member {e} of {}", self.members);
+        assert_eq!(
+            input.len(),
+            rows * self.in_dim(),
+            "infer_member: input shape"
+        );
+        bufs.resize_with(nl, Vec::new);
+        for (l, b) in bufs.iter_mut().enumerate() {
+            b.resize(rows * self.sizes[l + 1], 0.0);
+        }
+        if rows > 0 {
+            let ys = bufs.iter_mut().map(|b| &mut b[..]).collect();
+            self.forward_unit(e, 0, input, true, rows, ys, (0..nl).map(|_| None).collect());
+        }
+        &bufs[nl - 1]
+    }
+
     /// Forward of member e's rows r0.. whose outputs are `ys[l]` (`[rows, out_l]`), keeping
     /// swish's σ(z) in `sigs[l]` where given. The bias starts each product; the activation runs
     /// on each block of rows as the product finishes it.
@@ -759,6 +787,27 @@ mod tests {
 
     /// Forward, backward (weights and inputs) and Adam with 1, 2 and 3 worker threads give the
     /// same bits: members are split across threads, each computed as one thread computes it.
+    /// One member alone (what chunked inference runs) gives the bits of that member's rows
+    /// of the whole ensemble's pass.
+    #[test]
+    fn one_member_inference_is_its_rows_of_the_ensembles() {
+        let mut rng = Rng::new(6);
+        let (e_n, batch) = (7, 37);
+        let mut net = EnsembleMlp::new(e_n, &[23, 200, 200, 36], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let x: Vec<f32> = (0..batch * 23).map(|_| rng.normal() as f32).collect();
+        let mut c = Cache::default();
+        net.infer(&x, true, batch, &mut c);
+        let mut bufs = Vec::new();
+        for e in 0..e_n {
+            let y = net.infer_member(e, &x, batch, &mut bufs);
+            assert!(
+                y == &c.output()[e * batch * 36..(e + 1) * batch * 36],
+                "member {e}"
+            );
+        }
+    }
+
     #[test]
     fn thread_count_does_not_change_a_bit() {
         let mut rng = Rng::new(5);
