@@ -8,12 +8,8 @@
 use mopo_rex::backend::Backend;
 use mopo_rex::dynamics::bench::bench_ensemble;
 
-fn arg(i: usize, default: usize) -> usize {
-    std::env::args()
-        .nth(i)
-        .map(|s| s.parse().expect("a whole number"))
-        .unwrap_or(default)
-}
+mod common;
+use common::arg;
 
 fn main() {
     let (steps, threads) = (arg(1, 600), arg(2, 1));
