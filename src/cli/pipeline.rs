@@ -239,6 +239,8 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
             std::env::var("SLURM_CPUS_PER_TASK")
                 .ok()
                 .and_then(|v| v.parse().ok())
+                // The jobs refuse --threads 0.
+                .filter(|&n: &usize| n > 0)
                 .unwrap_or_else(crate::config::default_threads)
         });
         return run_one(&jobs, id, &exe, threads);
