@@ -9,11 +9,11 @@ use std::time::Instant;
 
 use mopo_rex::nn::gemm::{Init, gemm_into};
 
+mod common;
+use common::arg;
+
 fn main() {
-    let sets: usize = std::env::args()
-        .nth(1)
-        .map(|s| s.parse().expect("a whole number"))
-        .unwrap_or(1);
+    let sets = arg(1, 1);
     // (m, n, k, A transposed): forward 256×200×200, weight gradient 200×200×256 (Aᵀ), the
     // first and last layers' products.
     let shapes = [

@@ -93,8 +93,8 @@ impl Adam {
             m: &'a mut [f32],
             v: &'a mut [f32],
             decay: f32,
-            /// Σ p² of this block, for decay range `range`.
-            sumsq: Option<(usize, &'a mut f64)>,
+            /// Where Σ p² of this block goes (decay ranges' blocks only).
+            sumsq: Option<&'a mut f64>,
         }
         let n_blocks = cuts.iter().filter(|&&c| c > 0).count();
         let mut sums = vec![0.0f64; n_blocks];
@@ -119,14 +119,13 @@ impl Adam {
                 m: m0,
                 v: v0,
                 decay: c,
-                sumsq: range.map(|r| (r, slot)),
+                sumsq: range.map(|_| slot),
             });
             (p, m, v, g) = (p1, m1, v1, g1);
             at = end;
-            if share < shares.len() && end >= shares[share] {
-                while share < shares.len() && shares[share] <= end {
-                    share += 1;
-                }
+            let passed = shares[share..].iter().take_while(|&&s| s <= end).count();
+            if passed > 0 {
+                share += passed;
                 jobs.push(std::mem::take(&mut job));
             }
         }
@@ -137,7 +136,7 @@ impl Adam {
             for s in segments {
                 // The block's sum of squares first: it brings the block's parameters into L2
                 // for the step that follows.
-                if let Some((_, slot)) = s.sumsq {
+                if let Some(slot) = s.sumsq {
                     *slot = super::simd::sum_squares_f64(s.p);
                 }
                 super::simd::adam_step(

@@ -187,24 +187,7 @@ fn soft_bound_body(raw: &mut [f32], max: &[f32], min: &[f32]) {
     let hi: Vec<f32> = max.iter().copied().cycle().take(ROWS * d).collect();
     let lo: Vec<f32> = min.iter().copied().cycle().take(ROWS * d).collect();
     for block in raw.chunks_mut(ROWS * d) {
-        // Fixed groups of W lanes, so that several vectors are in flight at once: each element
-        // is a chain of four transcendental functions, too long for one vector to fill the
-        // pipelines.
-        const W: usize = 64;
-        let mut it = block.chunks_exact_mut(W);
-        let mut at = 0;
-        for g in &mut it {
-            let (h, l) = (&hi[at..at + W], &lo[at..at + W]);
-            let mut t = [0.0f32; W];
-            for i in 0..W {
-                t[i] = h[i] - softplus(h[i] - g[i]);
-            }
-            for i in 0..W {
-                g[i] = l[i] + softplus(t[i] - l[i]);
-            }
-            at += W;
-        }
-        for ((v, &hi), &lo) in it.into_remainder().iter_mut().zip(&hi[at..]).zip(&lo[at..]) {
+        for ((v, &hi), &lo) in block.iter_mut().zip(&hi).zip(&lo) {
             let lv1 = hi - softplus(hi - *v);
             *v = lo + softplus(lv1 - lo);
         }

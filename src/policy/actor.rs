@@ -104,11 +104,19 @@ impl Actor {
             .zip(eps.chunks_exact(a_n))
         {
             for j in 0..a_n {
-                let ls = row[a_n + j].clamp(self.cfg.log_std_min, self.cfg.log_std_max);
-                a[j] = (row[j] + ls.exp() * e[j]).tanh();
+                a[j] = self.pre_squash(row[j], row[a_n + j], e[j]).2.tanh();
             }
         }
         actions
+    }
+
+    /// From a row's mean, raw log-std and noise: the clipped log σ, σ and u = m + σε (the
+    /// action is tanh u), one formula for every sampling path.
+    #[inline]
+    fn pre_squash(&self, mean: f32, raw_log_std: f32, eps: f32) -> (f32, f32, f32) {
+        let ls = raw_log_std.clamp(self.cfg.log_std_min, self.cfg.log_std_max);
+        let std = ls.exp();
+        (ls, std, mean + std * eps)
     }
 
     /// The ε ~ N(0, I) of one [`sample`](Self::sample) of `batch` rows, `[B, A]` row-major:
@@ -143,11 +151,9 @@ impl Actor {
             let mut lp = 0.0;
             for j in 0..a_n {
                 let raw = row[a_n + j];
-                let ls = raw.clamp(self.cfg.log_std_min, self.cfg.log_std_max);
-                let std = ls.exp();
                 let i = b * a_n + j;
                 let eps = eps[i];
-                let u = row[j] + std * eps;
+                let (ls, std, u) = self.pre_squash(row[j], raw, eps);
                 out.actions[i] = u.tanh();
                 out.eps[i] = eps;
                 out.std[i] = std;
