@@ -11,6 +11,7 @@ pub mod data;
 pub mod dynamics;
 pub mod env;
 pub mod eval;
+pub mod huge_pages;
 pub mod io;
 pub mod nn;
 pub mod pipeline;

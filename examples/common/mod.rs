@@ -1,4 +1,4 @@
-//! What the profiling probes share: their positional arguments.
+//! What the profiling probes share: their positional arguments and the binary's allocator.
 
 /// The `i`-th command-line argument as a whole number, `default` when it is absent.
 pub fn arg(i: usize, default: usize) -> usize {
@@ -7,3 +7,7 @@ pub fn arg(i: usize, default: usize) -> usize {
         .map(|s| s.parse().expect("a whole number"))
         .unwrap_or(default)
 }
+
+/// The binary's allocator, so that the probes see the memory the commands see.
+#[global_allocator]
+static ALLOC: mopo_rex::huge_pages::HugePages = mopo_rex::huge_pages::HugePages;

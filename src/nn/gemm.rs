@@ -310,22 +310,22 @@ mod x86 {
 
     /// Picks the const-generic tile for a runtime row count (1..=MAX rows).
     macro_rules! by_rows {
-        ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
+        ($rows:expr, $f:ident, $nv:literal, $u:literal, $($arg:expr),*) => {
             match $rows {
-                14 => $f::<14, $nv>($($arg),*),
-                13 => $f::<13, $nv>($($arg),*),
-                12 => $f::<12, $nv>($($arg),*),
-                11 => $f::<11, $nv>($($arg),*),
-                10 => $f::<10, $nv>($($arg),*),
-                9 => $f::<9, $nv>($($arg),*),
-                8 => $f::<8, $nv>($($arg),*),
-                7 => $f::<7, $nv>($($arg),*),
-                6 => $f::<6, $nv>($($arg),*),
-                5 => $f::<5, $nv>($($arg),*),
-                4 => $f::<4, $nv>($($arg),*),
-                3 => $f::<3, $nv>($($arg),*),
-                2 => $f::<2, $nv>($($arg),*),
-                _ => $f::<1, $nv>($($arg),*),
+                14 => $f::<14, $nv, $u>($($arg),*),
+                13 => $f::<13, $nv, $u>($($arg),*),
+                12 => $f::<12, $nv, $u>($($arg),*),
+                11 => $f::<11, $nv, $u>($($arg),*),
+                10 => $f::<10, $nv, $u>($($arg),*),
+                9 => $f::<9, $nv, $u>($($arg),*),
+                8 => $f::<8, $nv, $u>($($arg),*),
+                7 => $f::<7, $nv, $u>($($arg),*),
+                6 => $f::<6, $nv, $u>($($arg),*),
+                5 => $f::<5, $nv, $u>($($arg),*),
+                4 => $f::<4, $nv, $u>($($arg),*),
+                3 => $f::<3, $nv, $u>($($arg),*),
+                2 => $f::<2, $nv, $u>($($arg),*),
+                _ => $f::<1, $nv, $u>($($arg),*),
             }
         };
     }
@@ -355,38 +355,33 @@ mod x86 {
             };
             // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
             unsafe {
-                if nc > 16 {
-                    by_rows!(
-                        rows,
-                        tile512,
-                        2,
-                        cp.add(j0),
-                        n,
-                        ap,
-                        a_rs,
-                        a_cs,
-                        bp.add(j0),
-                        k,
-                        nc,
-                        init,
-                        bias
-                    )
-                } else {
-                    by_rows!(
-                        rows,
-                        tile512,
-                        1,
-                        cp.add(j0),
-                        n,
-                        ap,
-                        a_rs,
-                        a_cs,
-                        bp.add(j0),
-                        k,
-                        nc,
-                        init,
-                        bias
-                    )
+                // A's rows adjacent (a transposed operand): the broadcasts take fixed offsets
+                // from one pointer instead of an address add each.
+                macro_rules! tile {
+                    ($nv:literal, $unit:literal) => {
+                        by_rows!(
+                            rows,
+                            tile512,
+                            $nv,
+                            $unit,
+                            cp.add(j0),
+                            n,
+                            ap,
+                            a_rs,
+                            a_cs,
+                            bp.add(j0),
+                            k,
+                            nc,
+                            init,
+                            bias
+                        )
+                    };
+                }
+                match (nc > 16, a_rs == 1) {
+                    (true, true) => tile!(2, true),
+                    (true, false) => tile!(2, false),
+                    (false, true) => tile!(1, true),
+                    (false, false) => tile!(1, false),
                 }
             }
             j0 += nc;
@@ -402,10 +397,11 @@ mod x86 {
         }
     }
 
-    /// MR rows × NV·16 columns (the first `nc` valid), accumulated over all k in registers.
+    /// MR rows × NV·16 columns (the first `nc` valid), accumulated over all k in registers;
+    /// `UNIT`: A's rows are adjacent (`a_rs` = 1).
     #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile512<const MR: usize, const NV: usize>(
+    unsafe fn tile512<const MR: usize, const NV: usize, const UNIT: bool>(
         c: *mut f32,
         ldc: usize,
         a: *const f32,
@@ -450,7 +446,7 @@ mod x86 {
                 if NV == 2 {
                     _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb + 16) as *const i8);
                 }
-                if a_cs != 1 {
+                if UNIT {
                     _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PF) * a_cs) as *const i8);
                 }
                 let mut bv = [_mm512_setzero_ps(); NV];
@@ -459,7 +455,7 @@ mod x86 {
                 }
                 let acol = a.add(p * a_cs);
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    let x = _mm512_set1_ps(*acol.add(r * a_rs));
+                    let x = _mm512_set1_ps(*acol.add(if UNIT { r } else { r * a_rs }));
                     for v in 0..NV {
                         acc[v] = _mm512_fmadd_ps(x, bv[v], acc[v]);
                     }
