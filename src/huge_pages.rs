@@ -35,9 +35,10 @@ const KEEP_BYTES: usize = 64 << 20;
 const KEEP_BLOCKS: usize = 8;
 
 /// The bytes mapped for a large `layout`: room for the colour offset, rounded to whole huge
-/// pages. `None` for small layouts (and off Linux).
+/// pages. `None` for small layouts, for alignments the colour offsets (multiples of 64) would
+/// not keep, and off Linux.
 fn block_size(layout: Layout) -> Option<usize> {
-    if !cfg!(target_os = "linux") || layout.size() < THRESHOLD || layout.align() > COLOUR {
+    if !cfg!(target_os = "linux") || layout.size() < THRESHOLD || layout.align() > 64 {
         return None;
     }
     layout
@@ -268,13 +269,14 @@ mod tests {
             THRESHOLD + 4096,
             3 * HUGE_PAGE + 12,
         ];
-        for &s in &sizes {
-            let l = Layout::from_size_align(s, 8).unwrap();
+        for (&s, align) in sizes.iter().flat_map(|s| [8, 64, 4096].map(|a| (s, a))) {
+            let l = Layout::from_size_align(s, align).unwrap();
             #[allow(unsafe_code)]
             // SAFETY: non-zero layouts; every pointer is used within its block and freed once.
             unsafe {
                 let p = a.alloc_zeroed(l);
                 assert!(!p.is_null());
+                assert_eq!(p as usize % align, 0, "a {s}-byte block aligned to {align}");
                 assert!((0..s).step_by(4093).all(|i| *p.add(i) == 0));
                 for i in (0..s).step_by(997) {
                     *p.add(i) = (i % 251) as u8;
@@ -282,10 +284,15 @@ mod tests {
                 let grown = s * 2 + 1;
                 let q = a.realloc(p, l, grown);
                 assert!(!q.is_null());
+                assert_eq!(
+                    q as usize % align,
+                    0,
+                    "grown to {grown} bytes, aligned to {align}"
+                );
                 for i in (0..s).step_by(997) {
                     assert_eq!(*q.add(i), (i % 251) as u8, "byte {i} of a {s}-byte block");
                 }
-                a.dealloc(q, Layout::from_size_align(grown, 8).unwrap());
+                a.dealloc(q, Layout::from_size_align(grown, align).unwrap());
             }
         }
     }
