@@ -95,12 +95,13 @@ for o in dirs:
     ens = {t: j(o, f"ensemble_t{t}.json") for t in (1, 2)}
     mopo = {t: j(o, f"mopo_epoch_t{t}.json") for t in (1, 2)}
     e2e = {t: j(o, f"train_demo_e2e_t{t}.json")["env_steps_per_s_after_warmup"] for t in (1, 2)}
-    peak = sac[1]["machine"]["sgemm_peak_gflops"]
-    print(f"\nmopo-rex (GFLOP/s and % of the 1-thread SGEMM peak, {peak:.1f} in {o}):")
+    # Each figure against the SGEMM peak its own process measured (the host's speed drifts).
+    pk = lambda d: d["machine"]["sgemm_peak_gflops"]
+    print(f"\nmopo-rex in {o} (GFLOP/s and % of the 1-thread SGEMM peak measured beside it):")
     for t in (1, 2):
-        print(f"  {t} thread(s): SAC update {sac[t]['median_ms']:.2f} ms ({sac[t]['update_gflops']:.1f}, {100*sac[t]['update_gflops']/peak:.0f} %)"
-              f"  ensemble step {ens[t]['train_step_median_ms']:.2f} ms ({ens[t]['train_step_gflops']:.1f}, {100*ens[t]['train_step_gflops']/peak:.0f} %)"
-              f"  50k inference {ens[t]['inference_50k_median_s']:.3f} s ({ens[t]['inference_gflops']:.1f}, {100*ens[t]['inference_gflops']/peak:.0f} %)"
+        print(f"  {t} thread(s): SAC update {sac[t]['median_ms']:.2f} ms ({sac[t]['update_gflops']:.1f}, {100*sac[t]['update_gflops']/pk(sac[t]):.0f} % of {pk(sac[t]):.0f})"
+              f"  ensemble step {ens[t]['train_step_median_ms']:.2f} ms ({ens[t]['train_step_gflops']:.1f}, {100*ens[t]['train_step_gflops']/pk(ens[t]):.0f} % of {pk(ens[t]):.0f})"
+              f"  50k inference {ens[t]['inference_50k_median_s']:.3f} s ({ens[t]['inference_gflops']:.1f}, {100*ens[t]['inference_gflops']/pk(ens[t]):.0f} %)"
               f"  MOPO epoch {mopo[t]['epoch_s']:.2f} s  train-demo {e2e[t]:.1f} steps/s")
     if not (os.path.exists(f"{o}/torch_bench_t1.json") and os.path.exists(f"{o}/torch_bench_t2.json")):
         continue

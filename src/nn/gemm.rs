@@ -330,6 +330,20 @@ mod x86 {
         };
     }
 
+    /// Runs the const-generic tile for a runtime row count, width (`wide`: two vectors) and A
+    /// layout (`unit`: A's rows adjacent, a transposed operand, so that the broadcasts take
+    /// fixed offsets from one pointer instead of an address add each).
+    macro_rules! run_tile {
+        ($by_rows:ident, $tile:ident, $rows:expr, $wide:expr, $unit:expr, $($arg:expr),*) => {
+            match ($wide, $unit) {
+                (true, true) => $by_rows!($rows, $tile, 2, true, $($arg),*),
+                (true, false) => $by_rows!($rows, $tile, 2, false, $($arg),*),
+                (false, true) => $by_rows!($rows, $tile, 1, true, $($arg),*),
+                (false, false) => $by_rows!($rows, $tile, 1, false, $($arg),*),
+            }
+        };
+    }
+
     /// One block of `rows` ≤ 14 rows, all n columns, in tiles of 32 columns (2 zmm) and a last
     /// one of 16 where at most 16 columns are left.
     #[target_feature(enable = "avx512f,fma")]
@@ -355,34 +369,23 @@ mod x86 {
             };
             // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
             unsafe {
-                // A's rows adjacent (a transposed operand): the broadcasts take fixed offsets
-                // from one pointer instead of an address add each.
-                macro_rules! tile {
-                    ($nv:literal, $unit:literal) => {
-                        by_rows!(
-                            rows,
-                            tile512,
-                            $nv,
-                            $unit,
-                            cp.add(j0),
-                            n,
-                            ap,
-                            a_rs,
-                            a_cs,
-                            bp.add(j0),
-                            k,
-                            nc,
-                            init,
-                            bias
-                        )
-                    };
-                }
-                match (nc > 16, a_rs == 1) {
-                    (true, true) => tile!(2, true),
-                    (true, false) => tile!(2, false),
-                    (false, true) => tile!(1, true),
-                    (false, false) => tile!(1, false),
-                }
+                run_tile!(
+                    by_rows,
+                    tile512,
+                    rows,
+                    nc > 16,
+                    a_rs == 1,
+                    cp.add(j0),
+                    n,
+                    ap,
+                    a_rs,
+                    a_cs,
+                    bp.add(j0),
+                    k,
+                    nc,
+                    init,
+                    bias
+                )
             }
             j0 += nc;
         }
@@ -517,14 +520,14 @@ mod x86 {
     }
 
     macro_rules! by_rows6 {
-        ($rows:expr, $f:ident, $nv:literal, $($arg:expr),*) => {
+        ($rows:expr, $f:ident, $nv:literal, $u:literal, $($arg:expr),*) => {
             match $rows {
-                6 => $f::<6, $nv>($($arg),*),
-                5 => $f::<5, $nv>($($arg),*),
-                4 => $f::<4, $nv>($($arg),*),
-                3 => $f::<3, $nv>($($arg),*),
-                2 => $f::<2, $nv>($($arg),*),
-                _ => $f::<1, $nv>($($arg),*),
+                6 => $f::<6, $nv, $u>($($arg),*),
+                5 => $f::<5, $nv, $u>($($arg),*),
+                4 => $f::<4, $nv, $u>($($arg),*),
+                3 => $f::<3, $nv, $u>($($arg),*),
+                2 => $f::<2, $nv, $u>($($arg),*),
+                _ => $f::<1, $nv, $u>($($arg),*),
             }
         };
     }
@@ -553,39 +556,23 @@ mod x86 {
             };
             // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
             unsafe {
-                if nc > 8 {
-                    by_rows6!(
-                        rows,
-                        tile256,
-                        2,
-                        cp.add(j0),
-                        n,
-                        ap,
-                        a_rs,
-                        a_cs,
-                        bp.add(j0),
-                        k,
-                        nc,
-                        init,
-                        bias
-                    )
-                } else {
-                    by_rows6!(
-                        rows,
-                        tile256,
-                        1,
-                        cp.add(j0),
-                        n,
-                        ap,
-                        a_rs,
-                        a_cs,
-                        bp.add(j0),
-                        k,
-                        nc,
-                        init,
-                        bias
-                    )
-                }
+                run_tile!(
+                    by_rows6,
+                    tile256,
+                    rows,
+                    nc > 8,
+                    a_rs == 1,
+                    cp.add(j0),
+                    n,
+                    ap,
+                    a_rs,
+                    a_cs,
+                    bp.add(j0),
+                    k,
+                    nc,
+                    init,
+                    bias
+                )
             }
             j0 += nc;
         }
@@ -601,10 +588,11 @@ mod x86 {
         unsafe { _mm256_loadu_si256(MASK_SRC.as_ptr().add(8 - cols) as *const __m256i) }
     }
 
-    /// MR rows × NV·8 columns (the first `nc` valid). Full tiles use plain loads.
+    /// MR rows × NV·8 columns (the first `nc` valid). Full tiles use plain loads. `UNIT`: A's
+    /// rows are adjacent (`a_rs` = 1).
     #[target_feature(enable = "avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile256<const MR: usize, const NV: usize>(
+    unsafe fn tile256<const MR: usize, const NV: usize, const UNIT: bool>(
         c: *mut f32,
         ldc: usize,
         a: *const f32,
@@ -651,7 +639,7 @@ mod x86 {
                 let brow = b.add(p * ldb);
                 // As in tile512.
                 _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb) as *const i8);
-                if a_cs != 1 {
+                if UNIT {
                     _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PF) * a_cs) as *const i8);
                 }
                 let mut bv = [_mm256_setzero_ps(); NV];
@@ -660,7 +648,7 @@ mod x86 {
                 }
                 let acol = a.add(p * a_cs);
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    let x = _mm256_broadcast_ss(&*acol.add(r * a_rs));
+                    let x = _mm256_broadcast_ss(&*acol.add(if UNIT { r } else { r * a_rs }));
                     for v in 0..NV {
                         acc[v] = _mm256_fmadd_ps(x, bv[v], acc[v]);
                     }
