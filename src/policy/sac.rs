@@ -9,6 +9,11 @@
 //! 4. temperature: −mean(log α · (log π(ã|s) + target_entropy))
 //! 5. targets: Q̄ ← τ Q + (1 − τ) Q̄
 //!
+//! softlearning (MOPO's `_do_training`) runs the training ops of 2–4 in one `session.run`, so
+//! every loss comes from the parameters the update started with; the critics' and the actor's
+//! gradient passes are then independent, and run on two threads when there are two. The other
+//! flavours step the actor after the critics (`actor_after_critic`).
+//!
 //! The `d3rlpy` flavour follows the author's d3rlpy fork (`d3rlpy/algos/torch/sac_impl.py`, as
 //! `dogo/sac_trainer/sac_trainer.py` ran it): the temperature first, on a fresh sample, with
 //! loss −mean(α·(log π + target_entropy)); then the critics (with the new α, loss Σ_i MSE, no ½);
@@ -74,6 +79,12 @@ pub struct SacConfig {
     pub policy_delay: usize,
     /// When and how the temperature is learned.
     pub temperature: TemperatureRule,
+    /// The actor's step sees the critics after this update's critic step (CleanRL, d3rlpy:
+    /// one optimiser step after the other). When false (softlearning, as MOPO runs it), every
+    /// loss of an update comes from the same parameters: `_do_training` runs the Q, policy
+    /// and α training ops in one `session.run`. Further actor steps of a delayed update
+    /// (`policy_delay` > 1) always see the updated critics.
+    pub actor_after_critic: bool,
     /// Who computes the gradients (`--backend`): native (src/nn) or burn (autodiff, needs a
     /// build with `--features burn`). The noise, Adam and the targets are native either way.
     pub backend: Backend,
@@ -108,6 +119,7 @@ impl Default for SacConfig {
             reward_scale: 1.0,
             policy_delay: 1,
             temperature: TemperatureRule::AfterActor,
+            actor_after_critic: false,
             backend: Backend::Native,
         }
     }
@@ -126,8 +138,9 @@ impl SacConfig {
         self.policy_delay = d.policy_delay;
         self.q_loss_scale = d.q_loss_scale;
         self.temperature = d.temperature;
+        self.actor_after_critic = true;
         match flavour {
-            Flavour::Softlearning => {}
+            Flavour::Softlearning => self.actor_after_critic = false,
             Flavour::Delayed => self.policy_delay = 2,
             Flavour::D3rlpy => {
                 // d3rlpy's `EnsembleQFunction.compute_error` sums the critics' plain MSEs.
@@ -220,15 +233,32 @@ impl SacStats {
     }
 }
 
+/// The buffers of the critics' gradient pass (steps 1–2).
 #[derive(Default)]
-struct Scratch {
+struct CriticScratch {
     actor_cache: Cache,
     critic_cache: Cache,
     target_cache: Cache,
     sample: ActorSample,
     input: Vec<f32>,
-    grads_c: Vec<f32>,
-    grads_a: Vec<f32>,
+    grads: Vec<f32>,
+}
+
+/// The buffers of the actor's gradient pass (step 3, and d3rlpy's first temperature sample):
+/// apart from the critics', so that both passes can run at once.
+#[derive(Default)]
+struct ActorScratch {
+    actor_cache: Cache,
+    critic_cache: Cache,
+    sample: ActorSample,
+    input: Vec<f32>,
+    grads: Vec<f32>,
+}
+
+#[derive(Default)]
+struct Scratch {
+    critic: CriticScratch,
+    actor: ActorScratch,
 }
 
 impl Scratch {
@@ -236,9 +266,11 @@ impl Scratch {
     /// by member, the actor's forward by rows and its backward into weight and input units.
     fn use_threads(&mut self, threads: usize) {
         for c in [
-            &mut self.actor_cache,
-            &mut self.critic_cache,
-            &mut self.target_cache,
+            &mut self.critic.actor_cache,
+            &mut self.critic.critic_cache,
+            &mut self.critic.target_cache,
+            &mut self.actor.actor_cache,
+            &mut self.actor.critic_cache,
         ] {
             c.threads = threads;
         }
@@ -355,29 +387,47 @@ impl Sac {
         let alpha = self.alpha();
         let threads = self.threads;
 
-        // 1–2. Targets and critics.
-        let eps = self.actor.noise(n, rng);
-        let (critic_loss, q_mean) = self.critic_grads(backend, b, &eps);
-        self.critic_opt
-            .update_threads(&mut self.critic.net.params, &self.scratch.grads_c, threads);
-
-        // 3–4. Actor and temperature.
         let mut stats = SacStats {
-            critic_loss,
+            critic_loss: f32::NAN,
             actor_loss: f32::NAN,
             alpha_loss: first_alpha_loss.unwrap_or(f32::NAN),
             alpha,
-            q_mean,
+            q_mean: f32::NAN,
             log_prob_mean: f32::NAN,
         };
         let delay = self.cfg.policy_delay.max(1) as u64;
-        if self.updates.is_multiple_of(delay) {
+        let actor_turn = self.updates.is_multiple_of(delay);
+        // 1–2. Targets and critics; under softlearning's order the first actor step's
+        // gradient comes from the same parameters, computed beside them.
+        let eps_next = self.actor.noise(n, rng);
+        let mut pending_actor = None;
+        if actor_turn && !self.cfg.actor_after_critic {
+            let eps = self.actor.noise(n, rng);
+            let ((cl, qm), (al, lp)) = self.both_grads(backend, b, &eps_next, &eps);
+            (stats.critic_loss, stats.q_mean) = (cl, qm);
+            pending_actor = Some((al, lp));
+        } else {
+            (stats.critic_loss, stats.q_mean) = self.critic_grads(backend, b, &eps_next);
+        }
+        self.critic_opt.update_threads(
+            &mut self.critic.net.params,
+            &self.scratch.critic.grads,
+            threads,
+        );
+
+        // 3–4. Actor and temperature.
+        if actor_turn {
             for _ in 0..delay {
-                let eps = self.actor.noise(n, rng);
-                let (al, lp) = self.actor_grads(backend, b, &eps);
+                let (al, lp) = match pending_actor.take() {
+                    Some(done) => done,
+                    None => {
+                        let eps = self.actor.noise(n, rng);
+                        self.actor_grads(backend, b, &eps)
+                    }
+                };
                 self.actor_opt.update_threads(
                     &mut self.actor.net.params,
-                    &self.scratch.grads_a,
+                    &self.scratch.actor.grads,
                     threads,
                 );
                 stats.actor_loss = al;
@@ -416,8 +466,8 @@ impl Sac {
         eps: &[f32],
     ) -> UpdateGrads {
         self.scratch.use_threads(self.threads);
-        let (critic_loss, q_mean) = self.critic_grads(backend, b, eps_next);
-        let (actor_loss, log_prob_mean) = self.actor_grads(backend, b, eps);
+        let ((critic_loss, q_mean), (actor_loss, log_prob_mean)) =
+            self.both_grads(backend, b, eps_next, eps);
         let (alpha_loss, log_alpha) = match self.cfg.temperature {
             TemperatureRule::FirstScaled => self.first_temperature_grad(backend, b, eps_first),
             TemperatureRule::AfterActor => self.temperature_grad(backend, log_prob_mean),
@@ -425,25 +475,34 @@ impl Sac {
         UpdateGrads {
             critic_loss,
             q_mean,
-            critic: self.scratch.grads_c.clone(),
+            critic: self.scratch.critic.grads.clone(),
             actor_loss,
             log_prob_mean,
-            actor: self.scratch.grads_a.clone(),
+            actor: self.scratch.actor.grads.clone(),
             alpha_loss,
             log_alpha,
         }
     }
 
     /// Steps 1–2 on `b` with a' = tanh(m + σ·`eps`) at s': critic loss and mean Q; the critics'
-    /// gradient goes to `scratch.grads_c`.
+    /// gradient goes to `scratch.critic.grads`.
     fn critic_grads(&mut self, backend: Backend, b: &Batch, eps: &[f32]) -> (f32, f32) {
         let alpha = self.alpha();
         match backend {
-            Backend::Native => self.critic_grads_native(b, eps, alpha),
+            Backend::Native => critic_grads_native(
+                &self.actor,
+                &self.critic,
+                &self.target,
+                &self.cfg,
+                alpha,
+                b,
+                eps,
+                &mut self.scratch.critic,
+            ),
             #[cfg(feature = "burn")]
             Backend::Burn => {
                 let (loss, q_mean, g) = BurnSac::from_native(self).critic_step(self, b, eps);
-                self.scratch.grads_c = g;
+                self.scratch.critic.grads = g;
                 (loss, q_mean)
             }
             #[cfg(not(feature = "burn"))]
@@ -452,14 +511,21 @@ impl Sac {
     }
 
     /// Step 3 with ã = tanh(m + σ·`eps`) at s: actor loss and mean log π; the actor's
-    /// gradient goes to `scratch.grads_a`.
+    /// gradient goes to `scratch.actor.grads`.
     fn actor_grads(&mut self, backend: Backend, b: &Batch, eps: &[f32]) -> (f32, f32) {
         match backend {
-            Backend::Native => self.actor_grads_native(b, eps),
+            Backend::Native => actor_grads_native(
+                &self.actor,
+                &self.critic,
+                self.alpha(),
+                b,
+                eps,
+                &mut self.scratch.actor,
+            ),
             #[cfg(feature = "burn")]
             Backend::Burn => {
                 let (loss, lp, g) = BurnSac::from_native(self).actor_step(self, b, eps);
-                self.scratch.grads_a = g;
+                self.scratch.actor.grads = g;
                 (loss, lp)
             }
             #[cfg(not(feature = "burn"))]
@@ -489,7 +555,7 @@ impl Sac {
         match backend {
             Backend::Native => {
                 let n = b.len;
-                let s = &mut self.scratch;
+                let s = &mut self.scratch.actor;
                 self.actor
                     .sample_with(&b.obs, n, eps, &mut s.actor_cache, &mut s.sample);
                 let lp =
@@ -509,90 +575,49 @@ impl Sac {
         }
     }
 
-    fn critic_grads_native(&mut self, b: &Batch, eps: &[f32], alpha: f32) -> (f32, f32) {
-        let n = b.len;
-        let cfg = &self.cfg;
-        let s = &mut self.scratch;
-
-        // 1. Targets from the target critics at (s', a' ~ π).
-        self.actor
-            .sample_with(&b.next_obs, n, eps, &mut s.actor_cache, &mut s.sample);
-        self.critic
-            .input(&b.next_obs, &s.sample.actions, n, &mut s.input);
-        self.target.infer(&s.input, true, n, &mut s.target_cache);
-        let tq = s.target_cache.output();
-        let y: Vec<f32> = (0..n)
-            .map(|i| {
-                let min_q = tq[i].min(tq[n + i]);
-                let not_done = if b.done[i] { 0.0 } else { 1.0 };
-                cfg.reward_scale * b.rew[i]
-                    + cfg.gamma * not_done * (min_q - alpha * s.sample.log_probs[i])
-            })
-            .collect();
-
-        // 2. Critics.
-        self.critic.input(&b.obs, &b.act, n, &mut s.input);
-        self.critic.forward(&s.input, n, &mut s.critic_cache);
-        let q = s.critic_cache.output();
-        let mut d_q = vec![0.0f32; 2 * n];
-        let mut critic_loss = 0.0f64;
-        let mut q_sum = 0.0f64;
-        for e in 0..2 {
-            for i in 0..n {
-                let diff = q[e * n + i] - y[i];
-                critic_loss += (cfg.q_loss_scale * diff * diff) as f64 / n as f64;
-                d_q[e * n + i] = 2.0 * cfg.q_loss_scale * diff / n as f32;
-                q_sum += q[e * n + i] as f64;
-            }
+    /// The critics' gradient (steps 1–2, noise `eps_next`) and the actor's (step 3, noise
+    /// `eps`), both from the current parameters. Natively the two passes are independent jobs,
+    /// on two threads when there are two (each pass then on one): the same bits either way.
+    fn both_grads(
+        &mut self,
+        backend: Backend,
+        b: &Batch,
+        eps_next: &[f32],
+        eps: &[f32],
+    ) -> ((f32, f32), (f32, f32)) {
+        if backend != Backend::Native || self.threads < 2 {
+            let critic = self.critic_grads(backend, b, eps_next);
+            return (critic, self.actor_grads(backend, b, eps));
         }
-        // Overwritten by the backward pass: no zeroing, and the products do not read it.
-        s.grads_c.resize(self.critic.net.params.len(), 0.0);
-        self.critic
-            .net
-            .backward_set(&mut s.critic_cache, &d_q, &mut s.grads_c, None);
-        (critic_loss as f32, (q_sum / (2 * n) as f64) as f32)
-    }
-
-    /// One actor step's loss and mean log π; the gradient into `scratch.grads_a`.
-    fn actor_grads_native(&mut self, b: &Batch, eps: &[f32]) -> (f32, f32) {
-        let n = b.len;
-        let (od, ad) = (self.critic.obs_dim, self.critic.act_dim);
         let alpha = self.alpha();
-        let s = &mut self.scratch;
-        self.actor
-            .sample_with(&b.obs, n, eps, &mut s.actor_cache, &mut s.sample);
-        self.critic
-            .input(&b.obs, &s.sample.actions, n, &mut s.input);
-        self.critic.forward(&s.input, n, &mut s.critic_cache);
-        let q = s.critic_cache.output();
-        let mut d_q = vec![0.0f32; 2 * n];
-        let mut loss = 0.0f64;
-        let mut lp_sum = 0.0f64;
-        for i in 0..n {
-            let (q1, q2) = (q[i], q[n + i]);
-            let lp = s.sample.log_probs[i];
-            loss += (alpha * lp - q1.min(q2)) as f64 / n as f64;
-            lp_sum += lp as f64;
-            d_q[if q1 <= q2 { i } else { n + i }] = -1.0 / n as f32;
+        let Sac {
+            actor,
+            critic,
+            target,
+            cfg,
+            scratch,
+            ..
+        } = self;
+        scratch.use_threads(1);
+        let (mut c_out, mut a_out) = ((f32::NAN, f32::NAN), (f32::NAN, f32::NAN));
+        enum Job<'a> {
+            Critic(&'a mut CriticScratch, &'a mut (f32, f32)),
+            Actor(&'a mut ActorScratch, &'a mut (f32, f32)),
         }
-        // ∂L/∂a through the critics (their weights are not updated here).
-        let mut d_in = vec![0.0f32; n * (od + ad)];
-        self.critic
-            .net
-            .backward(&mut s.critic_cache, &d_q, None, Some(&mut d_in));
-        let d_act: Vec<f32> = (0..n)
-            .flat_map(|i| d_in[i * (od + ad) + od..(i + 1) * (od + ad)].to_vec())
-            .collect();
-        let d_logp = vec![alpha / n as f32; n];
-        s.grads_a.resize(self.actor.net.params.len(), 0.0);
-        self.actor.backward(
-            &mut s.actor_cache,
-            &s.sample,
-            &d_act,
-            &d_logp,
-            &mut s.grads_a,
-        );
-        (loss as f32, (lp_sum / n as f64) as f32)
+        let jobs = vec![
+            Job::Critic(&mut scratch.critic, &mut c_out),
+            Job::Actor(&mut scratch.actor, &mut a_out),
+        ];
+        let (actor, critic, target, cfg) = (&*actor, &*critic, &*target, &*cfg);
+        // The two sides measured about even (≈ 2.6–2.9 ms each at 256×256, batch 256).
+        crate::nn::par::run(jobs, |job| match job {
+            Job::Critic(s, out) => {
+                *out = critic_grads_native(actor, critic, target, cfg, alpha, b, eps_next, s)
+            }
+            Job::Actor(s, out) => *out = actor_grads_native(actor, critic, alpha, b, eps, s),
+        });
+        scratch.use_threads(self.threads);
+        (c_out, a_out)
     }
 
     pub fn params_finite(&self) -> bool {
@@ -701,6 +726,96 @@ impl Sac {
     }
 }
 
+/// Steps 1–2 natively: critic loss and mean Q, the critics' gradient into `s.grads`.
+#[allow(clippy::too_many_arguments)]
+fn critic_grads_native(
+    actor: &Actor,
+    critic: &TwinCritic,
+    target: &EnsembleMlp,
+    cfg: &SacConfig,
+    alpha: f32,
+    b: &Batch,
+    eps: &[f32],
+    s: &mut CriticScratch,
+) -> (f32, f32) {
+    let n = b.len;
+
+    // 1. Targets from the target critics at (s', a' ~ π).
+    actor.sample_with(&b.next_obs, n, eps, &mut s.actor_cache, &mut s.sample);
+    critic.input(&b.next_obs, &s.sample.actions, n, &mut s.input);
+    target.infer(&s.input, true, n, &mut s.target_cache);
+    let tq = s.target_cache.output();
+    let y: Vec<f32> = (0..n)
+        .map(|i| {
+            let min_q = tq[i].min(tq[n + i]);
+            let not_done = if b.done[i] { 0.0 } else { 1.0 };
+            cfg.reward_scale * b.rew[i]
+                + cfg.gamma * not_done * (min_q - alpha * s.sample.log_probs[i])
+        })
+        .collect();
+
+    // 2. Critics.
+    critic.input(&b.obs, &b.act, n, &mut s.input);
+    critic.forward(&s.input, n, &mut s.critic_cache);
+    let q = s.critic_cache.output();
+    let mut d_q = vec![0.0f32; 2 * n];
+    let mut critic_loss = 0.0f64;
+    let mut q_sum = 0.0f64;
+    for e in 0..2 {
+        for i in 0..n {
+            let diff = q[e * n + i] - y[i];
+            critic_loss += (cfg.q_loss_scale * diff * diff) as f64 / n as f64;
+            d_q[e * n + i] = 2.0 * cfg.q_loss_scale * diff / n as f32;
+            q_sum += q[e * n + i] as f64;
+        }
+    }
+    // Overwritten by the backward pass: no zeroing, and the products do not read it.
+    s.grads.resize(critic.net.params.len(), 0.0);
+    critic
+        .net
+        .backward_set(&mut s.critic_cache, &d_q, &mut s.grads, None);
+    (critic_loss as f32, (q_sum / (2 * n) as f64) as f32)
+}
+
+/// Step 3 natively: the actor step's loss and mean log π, its gradient into `s.grads`.
+fn actor_grads_native(
+    actor: &Actor,
+    critic: &TwinCritic,
+    alpha: f32,
+    b: &Batch,
+    eps: &[f32],
+    s: &mut ActorScratch,
+) -> (f32, f32) {
+    let n = b.len;
+    let (od, ad) = (critic.obs_dim, critic.act_dim);
+    actor.sample_with(&b.obs, n, eps, &mut s.actor_cache, &mut s.sample);
+    critic.input(&b.obs, &s.sample.actions, n, &mut s.input);
+    critic.forward(&s.input, n, &mut s.critic_cache);
+    let q = s.critic_cache.output();
+    let mut d_q = vec![0.0f32; 2 * n];
+    let mut loss = 0.0f64;
+    let mut lp_sum = 0.0f64;
+    for i in 0..n {
+        let (q1, q2) = (q[i], q[n + i]);
+        let lp = s.sample.log_probs[i];
+        loss += (alpha * lp - q1.min(q2)) as f64 / n as f64;
+        lp_sum += lp as f64;
+        d_q[if q1 <= q2 { i } else { n + i }] = -1.0 / n as f32;
+    }
+    // ∂L/∂a through the critics (their weights are not updated here).
+    let mut d_in = vec![0.0f32; n * (od + ad)];
+    critic
+        .net
+        .backward(&mut s.critic_cache, &d_q, None, Some(&mut d_in));
+    let d_act: Vec<f32> = (0..n)
+        .flat_map(|i| d_in[i * (od + ad) + od..(i + 1) * (od + ad)].to_vec())
+        .collect();
+    let d_logp = vec![alpha / n as f32; n];
+    s.grads.resize(actor.net.params.len(), 0.0);
+    actor.backward(&mut s.actor_cache, &s.sample, &d_act, &d_logp, &mut s.grads);
+    (loss as f32, (lp_sum / n as f64) as f32)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -752,6 +867,41 @@ mod tests {
         );
         // α moves toward the entropy target.
         assert!(a.alpha() != 1.0);
+    }
+
+    /// softlearning's actor step comes from the parameters the critic step started from (one
+    /// `session.run` of every training op); CleanRL's and d3rlpy's order sees the new critics.
+    #[test]
+    fn softlearning_takes_every_gradient_from_the_same_parameters() {
+        let base = SacConfig {
+            hidden: vec![32, 32],
+            target_entropy: -2.0,
+            ..SacConfig::default()
+        };
+        let b = toy_batch(&mut Rng::new(1), 64);
+        for after in [false, true] {
+            let cfg = SacConfig {
+                actor_after_critic: after,
+                ..base.clone()
+            };
+            for threads in [1, 2] {
+                let mut sac = Sac::new(cfg.clone(), 3, 2, &mut Rng::new(7));
+                sac.threads = threads;
+                let mut probe = Sac::new(cfg.clone(), 3, 2, &mut Rng::new(7));
+                let mut r = Rng::new(2);
+                let eps_next = probe.actor.noise(64, &mut r);
+                let eps = probe.actor.noise(64, &mut r);
+                let g = probe.gradients(Backend::Native, &b, &[], &eps_next, &eps);
+                let mut want = probe.actor.net.params.clone();
+                probe.actor_opt.update(&mut want, &g.actor);
+                let st = sac.update(&b, &mut Rng::new(2));
+                assert_eq!(st.actor_loss == g.actor_loss, !after, "after {after}");
+                assert_eq!(sac.actor.net.params == want, !after, "after {after}");
+            }
+        }
+        assert!(!SacConfig::for_flavour(Flavour::Softlearning).actor_after_critic);
+        assert!(SacConfig::for_flavour(Flavour::Delayed).actor_after_critic);
+        assert!(SacConfig::for_flavour(Flavour::D3rlpy).actor_after_critic);
     }
 
     /// N updates at the default sizes (256×256, batch 256: large enough that the twin critics
@@ -889,10 +1039,10 @@ mod tests {
             &b.obs,
             32,
             &mut r,
-            &mut probe.scratch.actor_cache,
-            &mut probe.scratch.sample,
+            &mut probe.scratch.actor.actor_cache,
+            &mut probe.scratch.actor.sample,
         );
-        let lp: f32 = probe.scratch.sample.log_probs.iter().sum::<f32>() / 32.0;
+        let lp: f32 = probe.scratch.actor.sample.log_probs.iter().sum::<f32>() / 32.0;
         assert!((st.alpha_loss - (-(lp - 2.0))).abs() < 1e-4);
         let want = before - 3e-4 * (-(lp - 2.0)).signum();
         assert!(
