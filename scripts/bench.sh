@@ -4,9 +4,9 @@
 # (python3 -m venv /tmp/peers && /tmp/peers/bin/pip install "gymnasium[mujoco]" torch
 # stable-baselines3). Run it on an otherwise idle machine; results go to $OUT (default
 # bench-out/). Ratios are printed at the end. MEMORY=1 adds the memory figures (a 1M-row set).
-# ROUNDS=N repeats the timed part N times (into $OUT/round1..N), each round mopo-rex's figures
-# and then the peers', and prints each ratio's median over the rounds beside every round's value:
-# on a noisy host, figures taken minutes apart move by 10-20 %.
+# ROUNDS=N repeats the timed part N times (into $OUT/round1..N) and prints each ratio's median
+# over the rounds beside every round's value: on a noisy host, figures taken minutes apart move
+# by 10-20 %. Within a round each mopo-rex figure is taken right before its peer's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-bench-out}
@@ -21,40 +21,62 @@ ROUNDS=${ROUNDS:-1}
 
 echo "machine: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores, $(uname -sr); MOPO_REX_ISA=${MOPO_REX_ISA:-unset}"
 $B bench env --json | tee "$OUT/env.json"
+# Each measurement of mopo-rex waits for an idle machine as the peers' scripts do before each of
+# theirs (benchutil.wait_idle: 1-min load < 1.2, 5-s CPU busy < 25 %), and each is followed by its
+# peer: a ratio's two sides minutes apart would carry the host's drift (10-20 % here).
+idle() { python3 -c "import sys; sys.path.insert(0, '$PEERS'); from benchutil import wait_idle; wait_idle()" 2>/dev/null || sleep 5; }
+have_peers() { [ -x "$PY" ] && [ -d "$PEERS" ]; }
+# peer NAME SCRIPT ARGS...: runs a peer script with its results in $R/NAME/.
+peer() {
+  local name=$1; shift
+  mkdir -p "$R/$name"
+  (cd "$PEERS" && OUT="$(cd - >/dev/null; cd "$R/$name"; pwd)" "$PY" "$@" > /dev/null)
+}
 dirs=()
 for r in $(seq "$ROUNDS"); do
   R="$OUT"
   [ "$ROUNDS" -gt 1 ] && R="$OUT/round$r" && echo "round $r of $ROUNDS"
   mkdir -p "$R"
   dirs+=("$R")
-  for t in 1 2; do
-    $B bench sac --threads $t --json | tee "$R/sac_t$t.json"
-    $B bench ensemble --threads $t --json | tee "$R/ensemble_t$t.json"
-  done
-  $B bench mopo-epoch --threads 1 --json | tee "$R/mopo_epoch_t1.json"
-  $B bench mopo-epoch --threads 2 --json | tee "$R/mopo_epoch_t2.json"
+  # 1 thread: the SAC update, then the ensemble step and inference, each beside its peer.
+  idle; $B bench sac --threads 1 --json | tee "$R/sac_t1.json"
+  have_peers && peer torch-sac-t1 torch_bench.py --threads 1 --which sac --reps "$REPS"
+  idle; $B bench ensemble --threads 1 --json | tee "$R/ensemble_t1.json"
+  have_peers && peer torch-dyn-t1 torch_bench.py --threads 1 --which dyn,inf --reps "$REPS"
+  # The MOPO epoch on 2 threads, right after the PyTorch 1-thread figures its peer loop is
+  # made of; on 1 thread for reference.
+  idle; $B bench mopo-epoch --threads 2 --json | tee "$R/mopo_epoch_t2.json"
+  idle; $B bench mopo-epoch --threads 1 --json | tee "$R/mopo_epoch_t1.json"
+  # 2 threads: SAC, ensemble step and inference, then PyTorch's on 2 threads.
+  idle; $B bench sac --threads 2 --json | tee "$R/sac_t2.json"
+  idle; $B bench ensemble --threads 2 --json | tee "$R/ensemble_t2.json"
+  have_peers && peer torch-t2 torch_bench.py --threads 2 --reps "$REPS"
   # End to end: 5000 env steps + 5000 updates after 1000 warm-up steps, as sb3_bench.py measures.
   for t in 1 2; do
     rm -rf "$R/demo-e2e-t$t"
+    idle
     $B train-demo --out "$R/demo-e2e-t$t" --threads $t --env-steps 6000 --snapshots 6000 \
       --set train.warmup_steps=1000 --set train.eval_every=0 --set train.log_every=1000 > /dev/null
   done
+  have_peers && peer sb3-t1 sb3_bench.py --threads 1 --reps "$REPS"
   python3 - "$R" <<'PY'
-import csv, json, sys
+import csv, json, os, sys
+r = sys.argv[1]
 for t in (1, 2):
-    rows = list(csv.DictReader(open(f"{sys.argv[1]}/demo-e2e-t{t}/metrics.csv")))
-    w = {int(r["step"]): float(r["wall_s"]) for r in rows}
+    rows = list(csv.DictReader(open(f"{r}/demo-e2e-t{t}/metrics.csv")))
+    w = {int(x["step"]): float(x["wall_s"]) for x in rows}
     sps = 4000 / (w[5000] - w[1000])
-    json.dump({"env_steps_per_s_after_warmup": sps}, open(f"{sys.argv[1]}/train_demo_e2e_t{t}.json", "w"))
+    json.dump({"env_steps_per_s_after_warmup": sps}, open(f"{r}/train_demo_e2e_t{t}.json", "w"))
     print(f"train-demo end to end: {sps:.1f} env steps/s after warm-up ({t} thread(s))")
+# The peers' pieces, merged into the files of one run of each script.
+if os.path.isdir(f"{r}/torch-sac-t1"):
+    t1 = json.load(open(f"{r}/torch-sac-t1/torch_bench_t1.json"))
+    t1.update({k: v for k, v in json.load(open(f"{r}/torch-dyn-t1/torch_bench_t1.json")).items()
+               if k in ("dyn", "inf")})
+    json.dump(t1, open(f"{r}/torch_bench_t1.json", "w"), indent=1)
+    for src, name in (("torch-t2", "torch_bench_t2.json"), ("sb3-t1", "sb3_bench_t1.json")):
+        os.replace(f"{r}/{src}/{name}", f"{r}/{name}")
 PY
-
-  if [ -x "$PY" ] && [ -d "$PEERS" ]; then
-    for t in 1 2; do
-      (cd "$PEERS" && OUT="$(cd - >/dev/null; cd "$R"; pwd)" "$PY" torch_bench.py --threads $t --reps "$REPS" > /dev/null)
-    done
-    (cd "$PEERS" && OUT="$(cd - >/dev/null; cd "$R"; pwd)" "$PY" sb3_bench.py --threads 1 --reps "$REPS" > /dev/null)
-  fi
 done
 
 # Memory (MEMORY=1): a 1M-row dataset in memory against its arrays, and the peak resident set

@@ -11,6 +11,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::gemm::{Init, gemm_into, matmul_epi};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{RwLock, RwLockReadGuard};
+
 use super::simd;
 use crate::rng::Rng;
 
@@ -47,8 +50,8 @@ pub struct Cache {
     sig: Vec<Vec<f32>>,
     /// dLoss/dInput per member, `[E, B, in]`.
     d_in: Vec<f32>,
-    /// dLoss/dOutput of the layer the backward pass is in and of the one below, `[E, B, ·]`.
-    grad: [Vec<f32>; 2],
+    /// dLoss/dOutput of each hidden layer in the backward pass, `[E, B, ·]`.
+    grad: Vec<Vec<f32>>,
     /// Worker threads (0 and 1 both mean one). The work of a pass is cut into units (a
     /// member's block of rows, or of weight rows), each computed the same way whichever
     /// thread takes it, so results do not depend on the count.
@@ -460,110 +463,191 @@ impl EnsembleMlp {
             }
             None => layer_grads.resize_with(nl, || None),
         }
-        let max_w = self.sizes.iter().copied().max().unwrap_or(0);
-        let [mut cur, mut below] = std::mem::take(&mut cache.grad);
-        cur.clear();
-        cur.extend_from_slice(d_out);
-        cur.resize(e_n * batch * max_w, 0.0);
-        below.resize(e_n * batch * max_w, 0.0);
-        let (acts, sig, shared) = (&cache.acts, &cache.sig, cache.shared);
-        // Each layer is one phase of units: a member's weight gradients (each element one
-        // chain over the batch), and its input gradients through the activation below.
-        enum Unit<'a> {
-            Weights(usize, &'a mut [f32], &'a mut [f32]),
-            Input(usize, usize, &'a mut [f32]),
+        // dLoss/d(output of layer l) for the hidden layers, a buffer each: units of
+        // neighbouring layers run at the same time (below), so two buffers in turn would not do.
+        let mut bufs = std::mem::take(&mut cache.grad);
+        bufs.resize_with(nl - 1, Vec::new);
+        for (l, b) in bufs.iter_mut().enumerate() {
+            b.resize(e_n * batch * self.sizes[l + 1], 0.0);
         }
+        let (acts, sig, shared) = (&cache.acts, &cache.sig, cache.shared);
+        // Where the weight gradients are one unit (the first layer), the input gradients of a
+        // member are cut in two to match it.
+        let cuts = if layer_grads[0].is_some() {
+            1
+        } else {
+            threads.min(2)
+        };
+        let rows_per = batch.div_ceil(cuts);
+        let cuts = batch.div_ceil(rows_per);
+        // inbox[l][e][p]: rows of cut p of member e in bufs[l], written by one input unit of
+        // layer l + 1 and read by layer l's units of member e once `ready`.
+        struct Block<'a> {
+            rows: RwLock<&'a mut [f32]>,
+            ready: AtomicBool,
+        }
+        let inbox: Vec<Vec<Vec<Block>>> = bufs
+            .iter_mut()
+            .enumerate()
+            .map(|(l, b)| {
+                let w = self.sizes[l + 1];
+                b.chunks_mut(batch * w)
+                    .map(|m| {
+                        m.chunks_mut(rows_per * w)
+                            .map(|r| Block {
+                                rows: RwLock::new(r),
+                                ready: AtomicBool::new(false),
+                            })
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect();
+        /// Sets a block's flag when dropped: also when its unit panics, so that its readers
+        /// stop waiting (and then meet the poisoned lock).
+        struct Ready<'b>(&'b AtomicBool);
+        impl Drop for Ready<'_> {
+            fn drop(&mut self) {
+                self.0.store(true, Ordering::Release);
+            }
+        }
+        enum Src<'s, 'a> {
+            Out(&'s [f32]),
+            Buf(RwLockReadGuard<'s, &'a mut [f32]>),
+        }
+        impl std::ops::Deref for Src<'_, '_> {
+            type Target = [f32];
+            fn deref(&self) -> &[f32] {
+                match self {
+                    Src::Out(s) => s,
+                    Src::Buf(g) => g,
+                }
+            }
+        }
+        // dLoss/d(output of layer l), rows of cut p of member e (all of them where there is
+        // one cut), once the unit that writes them is done. That unit comes earlier in the
+        // order units are taken in, so it has been taken, and it waits on nothing later.
+        let read = |l: usize, e: usize, p: usize| -> Src {
+            if l + 1 == nl {
+                let (w, r0) = (self.out_dim(), p * rows_per);
+                let r1 = (r0 + rows_per).min(batch);
+                Src::Out(&d_out[(e * batch + r0) * w..(e * batch + r1) * w])
+            } else {
+                let b = &inbox[l][e][p];
+                while !b.ready.load(Ordering::Acquire) {
+                    std::hint::spin_loop();
+                }
+                Src::Buf(b.rows.read().expect("gradient block"))
+            }
+        };
+        // A member's weight gradients (each element one chain over the batch) and its input
+        // gradients through the activation below, layer by layer from the top. A unit waits
+        // only for its own member's gradient from the layer above, not for a whole layer:
+        // no barrier between layers.
+        enum Unit<'a> {
+            Weights(usize, usize, &'a mut [f32], &'a mut [f32]),
+            Input(usize, usize, usize, Option<&'a mut [f32]>),
+        }
+        let mut first_in = want_input.then(|| {
+            cache.d_in[..e_n * batch * din0]
+                .chunks_mut(batch * din0)
+                .flat_map(|m| m.chunks_mut(rows_per * din0))
+        });
+        let mut jobs = Vec::new();
         for (l, lg) in layer_grads.into_iter().enumerate().rev() {
-            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-            let lg_some = lg.is_some();
-            let mut jobs = Vec::new();
             if let Some((w, b)) = lg {
+                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
                 for (e, (we, be)) in w.chunks_mut(din * dout).zip(b.chunks_mut(dout)).enumerate() {
-                    jobs.push(Unit::Weights(e, we, be));
+                    jobs.push(Unit::Weights(l, e, we, be));
                 }
             }
             if l > 0 || want_input {
-                let target: &mut [f32] = if l == 0 {
-                    &mut cache.d_in[..]
-                } else {
-                    &mut below[..e_n * batch * din]
-                };
-                // Where the weight gradients are one unit (the first layer), the input
-                // gradients of a member are cut in two to match it.
-                let cuts = if lg_some { 1 } else { threads.min(2) };
-                let rows_per = batch.div_ceil(cuts);
-                for (e, te) in target.chunks_mut(batch * din).enumerate() {
-                    for (p, blk) in te.chunks_mut(rows_per * din).enumerate() {
-                        jobs.push(Unit::Input(e, p * rows_per, blk));
+                for e in 0..e_n {
+                    for p in 0..cuts {
+                        let dx = match (l, first_in.as_mut()) {
+                            (0, Some(it)) => Some(it.next().expect("input gradient block")),
+                            _ => None,
+                        };
+                        jobs.push(Unit::Input(l, e, p, dx));
                     }
                 }
-            }
-            let d = &cur[..e_n * batch * dout];
-            let x = &acts[l];
-            let act = self.activation;
-            super::par::run_on(jobs, threads, |unit| match unit {
-                Unit::Weights(e, dw, db) => {
-                    let de = &d[e * batch * dout..(e + 1) * batch * dout];
-                    let xe = if l == 0 && shared {
-                        &x[..]
-                    } else {
-                        &x[e * batch * din..(e + 1) * batch * din]
-                    };
-                    gemm_into(
-                        dw,
-                        xe,
-                        1,
-                        din,
-                        de,
-                        din,
-                        dout,
-                        batch,
-                        if overwrite { Init::Zero } else { Init::Dst },
-                        &mut |_, _| {},
-                    );
-                    if overwrite {
-                        db.fill(0.0);
-                    }
-                    simd::add_rows(db, de);
-                }
-                Unit::Input(e, r0, dx) => {
-                    let nr = dx.len() / din;
-                    let de = &d[(e * batch + r0) * dout..(e * batch + r0 + nr) * dout];
-                    let base = (e * batch + r0) * din;
-                    // W is transposed into a scratch of this thread's (L2-resident; a
-                    // buffer of every member's W^T was measured slower).
-                    matmul_epi(
-                        dx,
-                        de,
-                        false,
-                        &self.params[self.w_member(l, e)],
-                        true,
-                        nr,
-                        din,
-                        dout,
-                        false,
-                        &mut |i0, rows| {
-                            if l == 0 {
-                                return;
-                            }
-                            // Through the activation of hidden layer l − 1, whose output is
-                            // acts[l].
-                            let r = base + i0 * din..base + i0 * din + rows.len();
-                            match act {
-                                Activation::Relu => simd::relu_backward(rows, &x[r]),
-                                Activation::Swish => {
-                                    simd::swish_backward_kept(rows, &x[r.clone()], &sig[l - 1][r])
-                                }
-                            }
-                        },
-                    );
-                }
-            });
-            if l > 0 {
-                std::mem::swap(&mut cur, &mut below);
             }
         }
-        cache.grad = [cur, below];
+        let act = self.activation;
+        super::par::run_on(jobs, threads, |unit| match unit {
+            Unit::Weights(l, e, dw, db) => {
+                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                let de = read(l, e, 0);
+                let x = &acts[l];
+                let xe = if l == 0 && shared {
+                    &x[..]
+                } else {
+                    &x[e * batch * din..(e + 1) * batch * din]
+                };
+                gemm_into(
+                    dw,
+                    xe,
+                    1,
+                    din,
+                    &de,
+                    din,
+                    dout,
+                    batch,
+                    if overwrite { Init::Zero } else { Init::Dst },
+                    &mut |_, _| {},
+                );
+                if overwrite {
+                    db.fill(0.0);
+                }
+                simd::add_rows(db, &de);
+            }
+            Unit::Input(l, e, p, first) => {
+                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                let de = read(l, e, p);
+                let nr = de.len() / dout;
+                let base = (e * batch + p * rows_per) * din;
+                let x = &acts[l];
+                let (_ready, mut guard);
+                let dx: &mut [f32] = match first {
+                    Some(dx) => dx,
+                    None => {
+                        let b = &inbox[l - 1][e][p];
+                        _ready = Ready(&b.ready);
+                        guard = b.rows.write().expect("gradient block");
+                        &mut guard
+                    }
+                };
+                // W is transposed into a scratch of this thread's (L2-resident; a buffer of
+                // every member's W^T was measured slower).
+                matmul_epi(
+                    dx,
+                    &de,
+                    false,
+                    &self.params[self.w_member(l, e)],
+                    true,
+                    nr,
+                    din,
+                    dout,
+                    false,
+                    &mut |i0, rows| {
+                        if l == 0 {
+                            return;
+                        }
+                        // Through the activation of hidden layer l − 1, whose output is
+                        // acts[l].
+                        let r = base + i0 * din..base + i0 * din + rows.len();
+                        match act {
+                            Activation::Relu => simd::relu_backward(rows, &x[r]),
+                            Activation::Swish => {
+                                simd::swish_backward_kept(rows, &x[r.clone()], &sig[l - 1][r])
+                            }
+                        }
+                    },
+                );
+            }
+        });
+        drop(inbox);
+        cache.grad = bufs;
         if let Some(di) = d_input {
             let n = batch * din0;
             let dx = &cache.d_in;
