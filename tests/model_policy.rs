@@ -217,11 +217,12 @@ fn tiny_policy_run(extra: &[&str]) -> (tempfile::TempDir, PathBuf, assert_cmd::a
 
 #[test]
 fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
-    // The first critic step throws the weights to ±1e38; the actor step after it overflows.
+    // The first critic step throws the weights to ±1e38 (its actor step, softlearning's,
+    // still saw the critics before it); the second update's critics overflow.
     let (_d, out, assert) = tiny_policy_run(&["--set", "sac.critic_lr=1e38"]);
-    assert.stdout(contains("diverged at step 1"));
+    assert.stdout(contains("diverged at step 2"));
     let info = RunInfo::read(&out).unwrap();
-    assert_eq!((info.status.as_str(), info.step), ("diverged", 1));
+    assert_eq!((info.status.as_str(), info.step), ("diverged", 2));
     assert!(info.message.contains("non-finite"), "{}", info.message);
 }
 

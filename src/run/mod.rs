@@ -72,9 +72,11 @@ pub struct QBlowup {
 }
 
 impl QBlowup {
-    /// Records an update's mean Q at `step` when it exceeds `max_abs_q`.
+    /// Records an update's mean Q at `step` when it exceeds `max_abs_q`. A non-finite mean
+    /// is divergence, recorded as such by the caller, not a value here (JSON has no NaN or
+    /// infinity: run.json would no longer read back).
     pub fn record(slot: &mut Option<QBlowup>, step: u64, q_mean: f32, max_abs_q: f32) {
-        if q_mean.abs() <= max_abs_q {
+        if !q_mean.is_finite() || q_mean.abs() <= max_abs_q {
             return;
         }
         match slot {
@@ -493,6 +495,31 @@ pub fn run_name(p: &Path) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A non-finite mean Q is left to the divergence record: a NaN or infinite extreme would
+    /// be written as JSON null and the run's run.json would no longer read back.
+    #[test]
+    fn q_blowups_keep_finite_extremes_and_read_back() {
+        let mut b = None;
+        QBlowup::record(&mut b, 1, f32::NAN, 1e5);
+        QBlowup::record(&mut b, 2, f32::INFINITY, 1e5);
+        assert_eq!(b, None);
+        QBlowup::record(&mut b, 3, -2e5, 1e5);
+        QBlowup::record(&mut b, 4, f32::NEG_INFINITY, 1e5);
+        QBlowup::record(&mut b, 5, 3e5, 1e5);
+        let want = QBlowup {
+            first_step: 3,
+            extreme_q: 3e5,
+        };
+        assert_eq!(b, Some(want));
+        let dir = tempfile::tempdir().unwrap();
+        let info = RunInfo {
+            q_blowup: b,
+            ..RunInfo::default()
+        };
+        info.write(dir.path()).unwrap();
+        assert_eq!(RunInfo::read(dir.path()).unwrap().q_blowup, Some(want));
+    }
 
     #[test]
     fn status_is_written_lowercase_and_read_back() {
