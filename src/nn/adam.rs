@@ -134,23 +134,30 @@ impl Adam {
         }
         super::par::run(jobs, |segments| {
             for s in segments {
-                // The block's sum of squares first: it brings the block's parameters into L2
-                // for the step that follows.
-                if let Some(slot) = s.sumsq {
-                    *slot = super::simd::sum_squares_f64(s.p);
-                }
-                super::simd::adam_step(
-                    s.p,
-                    s.g,
-                    s.m,
-                    s.v,
+                let coef = super::simd::AdamCoef {
                     b1,
                     b2,
                     step_size,
                     inv_sqrt_bc2,
                     eps,
-                    s.decay,
-                )
+                    decay: s.decay,
+                };
+                match s.sumsq {
+                    // The decay term's Σ p² in the same pass as the step.
+                    Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef),
+                    None => super::simd::adam_step(
+                        s.p,
+                        s.g,
+                        s.m,
+                        s.v,
+                        b1,
+                        b2,
+                        step_size,
+                        inv_sqrt_bc2,
+                        eps,
+                        s.decay,
+                    ),
+                }
             }
         });
         let mut per_range = vec![0.0f64; decay.len()];

@@ -593,9 +593,132 @@ pub fn adam_step(
     );
 }
 
+/// The scalars of one Adam step (see [`adam_step`]).
+#[derive(Clone, Copy, Debug)]
+pub struct AdamCoef {
+    pub b1: f32,
+    pub b2: f32,
+    pub step_size: f32,
+    pub inv_sqrt_bc2: f32,
+    pub eps: f32,
+    pub decay: f32,
+}
+
+by_isa!(
+    /// [`adam_step`] that also returns Σ p² of the parameters before the step, the bits of
+    /// [`sum_squares_f64`] on them: the weight-decay term's value without a pass of its own
+    /// over p (which comes from L3 in a train step).
+    pub fn adam_step_sumsq(
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        c: AdamCoef,
+    ) -> f64 => adam_sumsq_body
+);
+
+#[inline(always)]
+fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) -> f64 {
+    let n = p.len();
+    assert!(
+        g.len() == n && m.len() == n && v.len() == n,
+        "adam_step_sumsq: lengths differ"
+    );
+    let AdamCoef {
+        b1,
+        b2,
+        step_size,
+        inv_sqrt_bc2,
+        eps,
+        decay,
+    } = c;
+    // The same expressions as adam_step, so the same bits.
+    #[inline(always)]
+    fn step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: [f32; 6]) {
+        let [b1, b2, step_size, inv_sqrt_bc2, eps, decay] = c;
+        for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
+            let g = if decay == 0.0 { g } else { g + decay * *p };
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+        }
+    }
+    let k = [b1, b2, step_size, inv_sqrt_bc2, eps, decay];
+    // sum_squares_body's order: lane j of every chunk of 8 into partial sum j, the tail's
+    // element j into sum j. Chunks of 16 are two chunks of 8 in turn.
+    let mut acc = [0.0f64; 8];
+    let full = n / 16 * 16;
+    {
+        let (p16, g16, m16, v16) = (&mut p[..full], &g[..full], &mut m[..full], &mut v[..full]);
+        for (((p, g), m), v) in p16
+            .chunks_exact_mut(16)
+            .zip(g16.chunks_exact(16))
+            .zip(m16.chunks_exact_mut(16))
+            .zip(v16.chunks_exact_mut(16))
+        {
+            for half in p.chunks_exact(8) {
+                for (a, &x) in acc.iter_mut().zip(half) {
+                    *a += x as f64 * x as f64;
+                }
+            }
+            step(p, g, m, v, k);
+        }
+    }
+    let mut rest = full;
+    if n - rest >= 8 {
+        for (a, &x) in acc.iter_mut().zip(&p[rest..rest + 8]) {
+            *a += x as f64 * x as f64;
+        }
+        rest += 8;
+    }
+    for (a, &x) in acc.iter_mut().zip(&p[rest..]) {
+        *a += x as f64 * x as f64;
+    }
+    step(
+        &mut p[full..],
+        &g[full..],
+        &mut m[full..],
+        &mut v[full..],
+        k,
+    );
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn adam_with_sum_of_squares_is_adam_and_sum_squares() {
+        for n in [0usize, 5, 8, 13, 16, 24, 29, 1031] {
+            for decay in [0.0f32, 1e-4] {
+                let p0: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+                let g: Vec<f32> = (0..n).map(|i| (i as f32 * 0.11).cos()).collect();
+                let m0: Vec<f32> = (0..n).map(|i| (i as f32 * 0.05).sin() * 0.1).collect();
+                let v0: Vec<f32> = (0..n)
+                    .map(|i| (i as f32 * 0.07).cos().abs() * 0.01)
+                    .collect();
+                let (b1, b2, step_size, inv, eps) = (0.9, 0.999, 1e-3, 1.3, 1e-8);
+                let (mut p, mut m, mut v) = (p0.clone(), m0.clone(), v0.clone());
+                let want_sum = sum_squares_f64(&p);
+                adam_step(
+                    &mut p, &g, &mut m, &mut v, b1, b2, step_size, inv, eps, decay,
+                );
+                let (mut p2, mut m2, mut v2) = (p0.clone(), m0.clone(), v0.clone());
+                let coef = AdamCoef {
+                    b1,
+                    b2,
+                    step_size,
+                    inv_sqrt_bc2: inv,
+                    eps,
+                    decay,
+                };
+                let sum = adam_step_sumsq(&mut p2, &g, &mut m2, &mut v2, coef);
+                assert_eq!(sum.to_bits(), want_sum.to_bits(), "n = {n}");
+                assert_eq!((p2, m2, v2), (p, m, v), "n = {n}");
+            }
+        }
+    }
 
     #[test]
     fn ln_and_softplus_are_accurate() {
