@@ -50,16 +50,19 @@ pub fn bench_ensemble(
     let mut keep = RowCache::default();
     let x: Vec<f32> = (0..e_n * bs * din).map(|_| rng.normal() as f32).collect();
     let t: Vec<f32> = (0..e_n * bs * dout).map(|_| rng.normal() as f32).collect();
-    let w = vec![1.0 / bs as f32; e_n * bs];
+    let w = vec![1.0 / bs as f32; bs];
     let mut times = Vec::new();
     for i in 0..steps + 10 {
         let t0 = Instant::now();
         match backend {
             Backend::Native => {
-                let ell = model.forward_rows(&x, &t, bs, &mut cache, &mut keep);
-                std::hint::black_box(&ell);
+                // The path of train-model's steps, with ERM's weights.
                 model.zero_grads(&mut grads);
-                model.backward_rows(&mut cache, &keep, &w, &mut grads);
+                let ell =
+                    model.train_rows(&x, &t, bs, &mut cache, &mut keep, &mut grads, |_, _| {
+                        w.clone()
+                    });
+                std::hint::black_box(&ell);
             }
             #[cfg(feature = "burn")]
             Backend::Burn => {

@@ -365,17 +365,8 @@ impl GaussianEnsemble {
     ) -> Vec<f32> {
         let d = self.out_dim();
         self.net.forward(x, false, batch, cache);
-        let y = cache.output();
         let rows = self.cfg.members * batch;
-        for v in [
-            &mut keep.d_mu,
-            &mut keep.d_lv,
-            &mut keep.g_raw,
-            &mut keep.g_max,
-            &mut keep.g_min,
-        ] {
-            v.resize(rows * d, 0.0);
-        }
+        keep.size(rows * d);
         let mut ell = vec![0.0f32; rows];
         // Rows are independent: blocks of them go to `cache.threads` workers, each a multiple
         // of the kernel's row block so that the split does not change a bit.
@@ -392,47 +383,71 @@ impl GaussianEnsemble {
             .zip(keep.g_max.chunks_mut(block * d))
             .zip(keep.g_min.chunks_mut(block * d))
             .enumerate()
-            .map(|(i, (((((e, m), l), gr), gx), gn))| (i * block, e, m, l, gr, gx, gn))
+            .map(|(i, (((((e, m), l), gr), gx), gn))| (i * block, e, [m, l, gr, gx, gn]))
             .collect();
-        // The bounds repeated for NLL_ROWS rows, so that a block is one flat element-wise pass.
-        let tile =
-            |v: &[f32]| -> Vec<f32> { v.iter().copied().cycle().take(NLL_ROWS * d).collect() };
-        let (max_t, min_t) = (tile(&self.max_logvar), tile(&self.min_logvar));
-        crate::nn::par::run(jobs, |(r0, ell, d_mu, d_lv, g_raw, g_max, g_min)| {
-            let (mut mu, mut raw) = (Vec::new(), Vec::new());
-            let mut term = vec![0.0f32; NLL_ROWS * d];
-            for (b, ell) in ell.chunks_mut(NLL_ROWS).enumerate() {
-                let (n, first) = (ell.len(), r0 + b * NLL_ROWS);
-                mu.clear();
-                raw.clear();
-                for yr in y[first * 2 * d..(first + n) * 2 * d].chunks_exact(2 * d) {
-                    mu.extend_from_slice(&yr[..d]);
-                    raw.extend_from_slice(&yr[d..]);
-                }
-                let span = b * NLL_ROWS * d..(b * NLL_ROWS + n) * d;
-                crate::nn::simd::gaussian_nll(
-                    crate::nn::simd::NllBlock {
-                        mu: &mu,
-                        raw: &raw,
-                        target: &t[first * d..(first + n) * d],
-                        max: &max_t[..n * d],
-                        min: &min_t[..n * d],
-                        term: &mut term[..n * d],
-                        // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of the row (÷ d: the mean over dims).
-                        d_mu: &mut d_mu[span.clone()],
-                        d_lv: &mut d_lv[span.clone()],
-                        g_raw: &mut g_raw[span.clone()],
-                        g_max: &mut g_max[span.clone()],
-                        g_min: &mut g_min[span],
-                    },
-                    1.0 / d as f32,
-                );
-                for (e, tr) in ell.iter_mut().zip(term.chunks_exact(d)) {
-                    *e = tr.iter().sum::<f32>() / d as f32;
-                }
-            }
+        let bounds = self.tiled_bounds();
+        let y = cache.output();
+        crate::nn::par::run(jobs, |(r0, ell, kept)| {
+            self.nll_rows(y, t, r0, ell, kept, &bounds)
         });
         ell
+    }
+
+    /// The log-variance bounds repeated for NLL_ROWS rows, so that a block of rows is one flat
+    /// element-wise pass.
+    fn tiled_bounds(&self) -> [Vec<f32>; 2] {
+        let d = self.out_dim();
+        let tile =
+            |v: &[f32]| -> Vec<f32> { v.iter().copied().cycle().take(NLL_ROWS * d).collect() };
+        [tile(&self.max_logvar), tile(&self.min_logvar)]
+    }
+
+    /// ℓ of rows r0.. (`ell`'s length) of the network's output `y` against `t`, and their
+    /// derivatives into `kept` (d_mu, d_lv, g_raw, g_max, g_min of those rows). Each row's
+    /// numbers are the same whichever rows are taken together.
+    fn nll_rows(
+        &self,
+        y: &[f32],
+        t: &[f32],
+        r0: usize,
+        ell: &mut [f32],
+        kept: [&mut [f32]; 5],
+        [max_t, min_t]: &[Vec<f32>; 2],
+    ) {
+        let d = self.out_dim();
+        let [d_mu, d_lv, g_raw, g_max, g_min] = kept;
+        let (mut mu, mut raw) = (Vec::new(), Vec::new());
+        let mut term = vec![0.0f32; NLL_ROWS * d];
+        for (b, ell) in ell.chunks_mut(NLL_ROWS).enumerate() {
+            let (n, first) = (ell.len(), r0 + b * NLL_ROWS);
+            mu.clear();
+            raw.clear();
+            for yr in y[first * 2 * d..(first + n) * 2 * d].chunks_exact(2 * d) {
+                mu.extend_from_slice(&yr[..d]);
+                raw.extend_from_slice(&yr[d..]);
+            }
+            let span = b * NLL_ROWS * d..(b * NLL_ROWS + n) * d;
+            crate::nn::simd::gaussian_nll(
+                crate::nn::simd::NllBlock {
+                    mu: &mu,
+                    raw: &raw,
+                    target: &t[first * d..(first + n) * d],
+                    max: &max_t[..n * d],
+                    min: &min_t[..n * d],
+                    term: &mut term[..n * d],
+                    // ∂ℓ/∂μ and ∂ℓ/∂lv per unit weight of the row (÷ d: the mean over dims).
+                    d_mu: &mut d_mu[span.clone()],
+                    d_lv: &mut d_lv[span.clone()],
+                    g_raw: &mut g_raw[span.clone()],
+                    g_max: &mut g_max[span.clone()],
+                    g_min: &mut g_min[span],
+                },
+                1.0 / d as f32,
+            );
+            for (e, tr) in ell.iter_mut().zip(term.chunks_exact(d)) {
+                *e = tr.iter().sum::<f32>() / d as f32;
+            }
+        }
     }
 
     /// Backward given ∂L/∂ℓ per (member, row) `[E, B]` from the objective: sets `g.net`, adds
@@ -447,8 +462,24 @@ impl GaussianEnsemble {
         let d = self.out_dim();
         let rows = row_weight.len();
         let mut d_out = vec![0.0f32; rows * 2 * d];
-        for r in 0..rows {
-            let w = row_weight[r];
+        self.output_grads(keep, row_weight, 0, &mut d_out, g);
+        self.net.backward_set(cache, &d_out, &mut g.net, None);
+    }
+
+    /// ∂L/∂(network output) of rows r0.. (`row_weight`'s length) into their rows of `d_out`
+    /// (rows of weight 0 are left as they are), and their terms of the bounds' gradients added
+    /// into `g`, row by row in order.
+    fn output_grads(
+        &self,
+        keep: &RowCache,
+        row_weight: &[f32],
+        r0: usize,
+        d_out: &mut [f32],
+        g: &mut EnsembleGrads,
+    ) {
+        let d = self.out_dim();
+        for (i, &w) in row_weight.iter().enumerate() {
+            let r = r0 + i;
             if w == 0.0 {
                 continue;
             }
@@ -461,7 +492,62 @@ impl GaussianEnsemble {
                 g.min_logvar[j] += dlv * keep.g_min[k];
             }
         }
-        self.net.backward_set(cache, &d_out, &mut g.net, None);
+    }
+
+    /// One train step's gradients: [`forward_rows`](Self::forward_rows), then `weights(e, ℓ
+    /// of member e's rows)` for each member in order (∂L/∂ℓ of those rows: the objective is
+    /// taken per member), then [`backward_rows`](Self::backward_rows). On one thread
+    /// (`cache.threads` ≤ 1) member by member instead, each member's backward right after its
+    /// forward, while its activations are still in L2 (all forwards first have the other
+    /// members' evict them; −3.5 % of a step, measured alternating); on more, members side by
+    /// side. Either way the same bits. Returns ℓ `[E, B]`; `g` as
+    /// [`zero_grads`](Self::zero_grads) left it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_rows(
+        &self,
+        x: &[f32],
+        t: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        keep: &mut RowCache,
+        g: &mut EnsembleGrads,
+        mut weights: impl FnMut(usize, &[f32]) -> Vec<f32>,
+    ) -> Vec<f32> {
+        let (d, e_n) = (self.out_dim(), self.cfg.members);
+        if cache.threads > 1 {
+            let ell = self.forward_rows(x, t, batch, cache, keep);
+            let mut row_w = Vec::with_capacity(ell.len());
+            for (e, ell_e) in ell.chunks(batch.max(1)).enumerate().take(e_n) {
+                let w = weights(e, ell_e);
+                assert_eq!(w.len(), batch, "a weight per row of member {e}");
+                row_w.extend(w);
+            }
+            self.backward_rows(cache, keep, &row_w, g);
+            return ell;
+        }
+        let rows = e_n * batch;
+        keep.size(rows * d);
+        let mut ell = vec![0.0f32; rows];
+        let mut d_out = vec![0.0f32; rows * 2 * d];
+        let bounds = self.tiled_bounds();
+        for e in 0..e_n {
+            self.net.forward_one(e, x, false, batch, cache);
+            let (r0, span) = (e * batch, e * batch * d..(e + 1) * batch * d);
+            let kept = [
+                &mut keep.d_mu[span.clone()],
+                &mut keep.d_lv[span.clone()],
+                &mut keep.g_raw[span.clone()],
+                &mut keep.g_max[span.clone()],
+                &mut keep.g_min[span],
+            ];
+            let ell_e = &mut ell[r0..r0 + batch];
+            self.nll_rows(cache.output(), t, r0, ell_e, kept, &bounds);
+            let w = weights(e, ell_e);
+            assert_eq!(w.len(), batch, "a weight per row of member {e}");
+            self.output_grads(keep, &w, r0, &mut d_out, g);
+            self.net.backward_set_one(e, cache, &d_out, &mut g.net);
+        }
+        ell
     }
 
     /// Readies `g` for [`backward_rows`](Self::backward_rows): the bounds' gradients zeroed;
@@ -683,6 +769,20 @@ pub struct RowCache {
     g_raw: Vec<f32>,
     g_max: Vec<f32>,
     g_min: Vec<f32>,
+}
+
+impl RowCache {
+    fn size(&mut self, len: usize) {
+        for v in [
+            &mut self.d_mu,
+            &mut self.d_lv,
+            &mut self.g_raw,
+            &mut self.g_max,
+            &mut self.g_min,
+        ] {
+            v.resize(len, 0.0);
+        }
+    }
 }
 
 /// Rows per element-wise pass of the NLL kernel.

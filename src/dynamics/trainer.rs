@@ -311,36 +311,50 @@ pub fn batch_objective(
     rex: &RexConfig,
     q_dro: &mut [BTreeMap<i32, f64>],
 ) -> (f64, Vec<f32>, Vec<BTreeMap<i32, f64>>) {
-    let e_n = row_domains.len();
     let b = row_domains.first().map_or(0, |r| r.len());
-    let tau = plan.tau;
-    // Member m's risks R_e^m: the mean ℓ of domain e's rows in m's minibatch.
-    let mut counts: Vec<BTreeMap<i32, usize>> = vec![BTreeMap::new(); e_n];
-    let mut risks: Vec<BTreeMap<i32, f64>> = vec![BTreeMap::new(); e_n];
-    for (e, doms) in row_domains.iter().enumerate() {
-        for (i, &d) in doms.iter().enumerate() {
-            *risks[e].entry(d).or_insert(0.0) += ell[e * b + i] as f64;
-            *counts[e].entry(d).or_insert(0) += 1;
-        }
-        for (d, v) in risks[e].iter_mut() {
-            *v /= counts[e][d] as f64;
-        }
-    }
     let mut obj_loss = 0.0f64;
-    let mut row_w = vec![0.0f32; e_n * b];
+    let mut row_w = Vec::with_capacity(ell.len());
+    let mut risks = Vec::with_capacity(row_domains.len());
     for (e, doms) in row_domains.iter().enumerate() {
-        if plan.objective == Objective::Erm {
-            obj_loss += (0..b).map(|i| ell[e * b + i] as f64).sum::<f64>() / b as f64;
-            row_w[e * b..(e + 1) * b].fill((tau / b as f64) as f32);
-            continue;
-        }
-        let (l, w) = member_objective(plan.objective, &risks[e], plan.strength, rex, &mut q_dro[e]);
+        let (l, w, r) =
+            member_rows_objective(&ell[e * b..(e + 1) * b], doms, plan, rex, &mut q_dro[e]);
         obj_loss += l;
-        for (i, d) in doms.iter().enumerate() {
-            row_w[e * b + i] = (tau * w[d] / counts[e][d] as f64) as f32;
-        }
+        row_w.extend(w);
+        risks.push(r);
     }
     (obj_loss, row_w, risks)
+}
+
+/// One member's part of [`batch_objective`]: its L_m, ∂(τ·L_m)/∂ℓ of its rows, and its risks
+/// R_e^m (the mean ℓ of domain e's rows in its minibatch).
+fn member_rows_objective(
+    ell: &[f32],
+    doms: &[i32],
+    plan: EpochPlan,
+    rex: &RexConfig,
+    q_dro: &mut BTreeMap<i32, f64>,
+) -> (f64, Vec<f32>, BTreeMap<i32, f64>) {
+    let b = doms.len();
+    let tau = plan.tau;
+    let mut counts: BTreeMap<i32, usize> = BTreeMap::new();
+    let mut risks: BTreeMap<i32, f64> = BTreeMap::new();
+    for (i, &d) in doms.iter().enumerate() {
+        *risks.entry(d).or_insert(0.0) += ell[i] as f64;
+        *counts.entry(d).or_insert(0) += 1;
+    }
+    for (d, v) in risks.iter_mut() {
+        *v /= counts[d] as f64;
+    }
+    if plan.objective == Objective::Erm {
+        let l = ell.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
+        return (l, vec![(tau / b as f64) as f32; b], risks);
+    }
+    let (l, w) = member_objective(plan.objective, &risks, plan.strength, rex, q_dro);
+    let row_w = doms
+        .iter()
+        .map(|d| (tau * w[d] / counts[d] as f64) as f32)
+        .collect();
+    (l, row_w, risks)
 }
 
 /// The loss terms of one minibatch (before τ), either backend.
@@ -420,10 +434,16 @@ fn native_minibatch_with(
         row_domains,
     } = batch;
     let tau = plan.tau;
-    let ell = model.forward_rows(x, t, b, &mut scratch.cache, &mut scratch.keep);
-    let (obj_loss, row_w, risks) = batch_objective(&ell, row_domains, plan, rex, q_dro);
     model.zero_grads(grads);
-    model.backward_rows(&mut scratch.cache, &scratch.keep, &row_w, grads);
+    let (mut obj_loss, mut risks) = (0.0f64, Vec::with_capacity(row_domains.len()));
+    let weights = |e: usize, ell: &[f32]| {
+        let (l, w, r) = member_rows_objective(ell, &row_domains[e], plan, rex, &mut q_dro[e]);
+        obj_loss += l;
+        risks.push(r);
+        w
+    };
+    let (cache, keep) = (&mut scratch.cache, &mut scratch.keep);
+    model.train_rows(x, t, b, cache, keep, grads, weights);
     let decay = decay_grad.then(|| model.decay(Some(&mut grads.net[..]), tau as f32));
     let bound = model.bound_term();
     let c = model.cfg.logvar_bound_coef * tau as f32;

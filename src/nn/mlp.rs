@@ -193,12 +193,25 @@ impl EnsembleMlp {
     /// Forward pass of all members. `input` is `[B, in]` fed to every member when `shared`,
     /// else `[E, B, in]`. The output `[E, B, out]` is `cache.output()`.
     pub fn forward(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
-        self.forward_impl(input, shared, batch, cache, true)
+        self.forward_impl(input, shared, batch, cache, true, None)
+    }
+
+    /// [`forward`](Self::forward) of member `e` alone: its rows of the cache (the input of
+    /// every member is still `input`'s full shape; only member e's part is read).
+    pub fn forward_one(
+        &self,
+        e: usize,
+        input: &[f32],
+        shared: bool,
+        batch: usize,
+        cache: &mut Cache,
+    ) {
+        self.forward_impl(input, shared, batch, cache, true, Some(e))
     }
 
     /// [`forward`](Self::forward) for inference: nothing is kept for a backward pass.
     pub fn infer(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
-        self.forward_impl(input, shared, batch, cache, false)
+        self.forward_impl(input, shared, batch, cache, false, None)
     }
 
     /// Threads a pass over `batch` rows uses: one for small work (a wake-up would cost more
@@ -221,6 +234,7 @@ impl EnsembleMlp {
         batch: usize,
         cache: &mut Cache,
         keep_pre: bool,
+        only: Option<usize>,
     ) {
         let (e_n, nl) = (self.members, self.n_layers());
         let in_len = if shared {
@@ -239,8 +253,18 @@ impl EnsembleMlp {
         cache.shared = shared;
         cache.acts.resize_with(nl + 1, Vec::new);
         cache.sig.resize_with(nl, Vec::new);
-        cache.acts[0].clear();
-        cache.acts[0].extend_from_slice(input);
+        match only {
+            // Member e's rows of the input only: the other members' are theirs to copy.
+            Some(e) if !shared => {
+                let n = batch * self.in_dim();
+                cache.acts[0].resize(in_len, 0.0);
+                cache.acts[0][e * n..(e + 1) * n].copy_from_slice(&input[e * n..(e + 1) * n]);
+            }
+            _ => {
+                cache.acts[0].clear();
+                cache.acts[0].extend_from_slice(input);
+            }
+        }
         let keep_pre = keep_pre && self.activation == Activation::Swish;
         for l in 0..nl {
             let len = e_n * batch * self.sizes[l + 1];
@@ -296,6 +320,17 @@ impl EnsembleMlp {
         let mut jobs: Vec<Job> = Vec::new();
         for e in 0..e_n {
             let step = if e < split_from { batch } else { rows_per };
+            if only.is_some_and(|o| o != e) {
+                for _ in (0..batch).step_by(step) {
+                    for it in ys.iter_mut() {
+                        it.next();
+                    }
+                    for it in sigs.iter_mut().flatten() {
+                        it.next();
+                    }
+                }
+                continue;
+            }
             for r0 in (0..batch).step_by(step) {
                 let y = ys
                     .iter_mut()
@@ -410,7 +445,7 @@ impl EnsembleMlp {
         grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
     ) {
-        self.backward_impl(cache, d_out, grads, d_input, false)
+        self.backward_impl(cache, d_out, grads, d_input, false, None)
     }
 
     /// [`backward`](Self::backward) that overwrites `grads` instead of adding into it (no
@@ -422,7 +457,14 @@ impl EnsembleMlp {
         grads: &mut [f32],
         d_input: Option<&mut [f32]>,
     ) {
-        self.backward_impl(cache, d_out, Some(grads), d_input, true)
+        self.backward_impl(cache, d_out, Some(grads), d_input, true, None)
+    }
+
+    /// [`backward_set`](Self::backward_set) of member `e` alone, after
+    /// [`forward_one`](Self::forward_one): only its rows of `d_out` are read and only its
+    /// blocks of `grads` written.
+    pub fn backward_set_one(&self, e: usize, cache: &mut Cache, d_out: &[f32], grads: &mut [f32]) {
+        self.backward_impl(cache, d_out, Some(grads), None, true, Some(e))
     }
 
     fn backward_impl(
@@ -432,6 +474,7 @@ impl EnsembleMlp {
         grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
         overwrite: bool,
+        only: Option<usize>,
     ) {
         let (e_n, nl, batch) = (self.members, self.n_layers(), cache.batch);
         assert_eq!(
@@ -580,6 +623,9 @@ impl EnsembleMlp {
         // a unit writes, and the activations a member's weight and input units share, are
         // then still in L2 when they are read. Measured against the layer-major order, step by
         // step in one process: 1 thread −3 %, 2 threads −1 %.
+        if let Some(o) = only {
+            jobs.retain(|(e, _)| *e == o);
+        }
         jobs.sort_by_key(|(e, _)| *e / threads);
         let jobs: Vec<Unit> = jobs.into_iter().map(|(_, u)| u).collect();
         let act = self.activation;
@@ -741,14 +787,21 @@ impl EnsembleMlp {
             let r1 = (r0 + chunk).min(batch);
             let rows = r1 - r0;
             if shared {
-                self.forward_impl(&input[r0 * din..r1 * din], true, rows, &mut cache, false);
+                self.forward_impl(
+                    &input[r0 * din..r1 * din],
+                    true,
+                    rows,
+                    &mut cache,
+                    false,
+                    None,
+                );
             } else {
                 gathered.clear();
                 for e in 0..e_n {
                     gathered
                         .extend_from_slice(&input[(e * batch + r0) * din..(e * batch + r1) * din]);
                 }
-                self.forward_impl(&gathered, false, rows, &mut cache, false);
+                self.forward_impl(&gathered, false, rows, &mut cache, false, None);
             }
             let y = cache.output();
             for e in 0..e_n {
@@ -939,6 +992,33 @@ mod tests {
                 assert_eq!(run(2), one, "E = {e_n}, shared = {shared}");
                 assert_eq!(run(3), one, "E = {e_n}, shared = {shared}");
             }
+        }
+    }
+
+    /// Member by member (each member's forward, then its backward) gives the bits of the
+    /// passes over all members, on one thread and on two.
+    #[test]
+    fn one_member_at_a_time_gives_the_bits_of_all_members() {
+        let mut rng = Rng::new(8);
+        let (e_n, batch) = (3, 40);
+        let mut net = EnsembleMlp::new(e_n, &[5, 48, 48, 6], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let x: Vec<f32> = (0..e_n * batch * 5).map(|_| rng.normal() as f32).collect();
+        let d: Vec<f32> = (0..e_n * batch * 6).map(|_| rng.normal() as f32).collect();
+        for threads in [1, 2] {
+            let mut c = Cache::with_threads(threads);
+            net.forward(&x, false, batch, &mut c);
+            let out = c.output().to_vec();
+            let mut g = vec![f32::NAN; net.params.len()];
+            net.backward_set(&mut c, &d, &mut g, None);
+            let mut c1 = Cache::with_threads(threads);
+            let mut g1 = vec![f32::NAN; net.params.len()];
+            for e in 0..e_n {
+                net.forward_one(e, &x, false, batch, &mut c1);
+                net.backward_set_one(e, &mut c1, &d, &mut g1);
+            }
+            assert_eq!(c1.output(), &out[..], "{threads} thread(s)");
+            assert_eq!(g1, g, "{threads} thread(s)");
         }
     }
 }
