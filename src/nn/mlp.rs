@@ -436,8 +436,8 @@ impl EnsembleMlp {
     /// dLoss/dInput is added into `d_input` (`[B, in]` when the input was shared, summed over
     /// members in member order; else `[E, B, in]`) when given.
     ///
-    /// Each member layer by layer from the top; members side by side on several threads (see
-    /// `backward_impl`).
+    /// Each member layer by layer from the top (on one thread a member at a time, on more the
+    /// layers in turn across members, without a barrier between them; see `backward_impl`).
     pub fn backward(
         &self,
         cache: &mut Cache,
@@ -617,16 +617,20 @@ impl EnsembleMlp {
                 }
             }
         }
-        // One thread takes a member's layers one after another, and two or more threads that
-        // many members side by side (a stable sort keeps each member's units top down, the
-        // order its gradients need, so a unit's producer still comes before it): the gradient
-        // a unit writes, and the activations a member's weight and input units share, are
-        // then still in L2 when they are read. Measured against the layer-major order, step by
-        // step in one process: 1 thread −3 %, 2 threads −1 %.
+        // One thread takes a member's layers one after another (a stable sort keeps each
+        // member's units top down, the order its gradients need): the gradient a unit writes,
+        // and the activations a member's weight and input units share, are then still in L2
+        // (−3 % of a 1-thread step, alternated step by step in one process). More threads keep
+        // the layer-major order: taking that many members side by side measured 1 % faster on
+        // a quiet host, but a thread whose core is taken away for a while then soon stalls the
+        // other on its member's next unit, where layer-major leaves the other members' units
+        // to go on with.
         if let Some(o) = only {
             jobs.retain(|(e, _)| *e == o);
         }
-        jobs.sort_by_key(|(e, _)| *e / threads);
+        if threads <= 1 {
+            jobs.sort_by_key(|(e, _)| *e);
+        }
         let jobs: Vec<Unit> = jobs.into_iter().map(|(_, u)| u).collect();
         let act = self.activation;
         super::par::run_on(jobs, threads, |unit| match unit {
@@ -1019,6 +1023,11 @@ mod tests {
             }
             assert_eq!(c1.output(), &out[..], "{threads} thread(s)");
             assert_eq!(g1, g, "{threads} thread(s)");
+            // One member's backward writes that member's gradients only.
+            let mut g0 = vec![f32::NAN; net.params.len()];
+            net.backward_set_one(0, &mut c1, &d, &mut g0);
+            let untouched = g0.iter().filter(|v| v.is_nan()).count();
+            assert_eq!(untouched, net.params.len() / e_n * (e_n - 1));
         }
     }
 }
