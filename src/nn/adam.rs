@@ -145,18 +145,7 @@ impl Adam {
                 match s.sumsq {
                     // The decay term's Σ p² in the same pass as the step.
                     Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef),
-                    None => super::simd::adam_step(
-                        s.p,
-                        s.g,
-                        s.m,
-                        s.v,
-                        b1,
-                        b2,
-                        step_size,
-                        inv_sqrt_bc2,
-                        eps,
-                        s.decay,
-                    ),
+                    None => super::simd::adam_step(s.p, s.g, s.m, s.v, coef),
                 }
             }
         });

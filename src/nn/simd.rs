@@ -542,6 +542,12 @@ fn sum_squares_body(x: &[f32]) -> f64 {
     for (a, &v) in acc.iter_mut().zip(it.remainder()) {
         *a += v as f64 * v as f64;
     }
+    fold8(acc)
+}
+
+/// The 8 partial sums of [`sum_squares_f64`] added pairwise.
+#[inline(always)]
+fn fold8(acc: [f64; 8]) -> f64 {
     ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
 }
 
@@ -565,34 +571,6 @@ pub fn add_rows(a: &mut [f32], rows: &[f32]) {
     );
 }
 
-/// One Adam step over slices (PyTorch semantics), on the gradient g + decay·p (L2 weight
-/// decay added here rather than in a pass of its own; decay = 0 leaves g as it is).
-#[allow(clippy::too_many_arguments)]
-pub fn adam_step(
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    b1: f32,
-    b2: f32,
-    step_size: f32,
-    inv_sqrt_bc2: f32,
-    eps: f32,
-    decay: f32,
-) {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
-                let g = if decay == 0.0 { g } else { g + decay * *p };
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-            }
-        },
-    );
-}
-
 /// The scalars of one Adam step (see [`adam_step`]).
 #[derive(Clone, Copy, Debug)]
 pub struct AdamCoef {
@@ -602,6 +580,35 @@ pub struct AdamCoef {
     pub inv_sqrt_bc2: f32,
     pub eps: f32,
     pub decay: f32,
+}
+
+/// One Adam step over slices (PyTorch semantics), on the gradient g + decay·p (L2 weight
+/// decay added here rather than in a pass of its own; decay = 0 leaves g as it is).
+pub fn adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) {
+    arch().dispatch(
+        #[inline(always)]
+        || adam_body(p, g, m, v, c),
+    );
+}
+
+/// The loop of [`adam_step`] and [`adam_step_sumsq`]: one expression for both, so the same
+/// bits.
+#[inline(always)]
+fn adam_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) {
+    let AdamCoef {
+        b1,
+        b2,
+        step_size,
+        inv_sqrt_bc2,
+        eps,
+        decay,
+    } = c;
+    for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
+        let g = if decay == 0.0 { g } else { g + decay * *p };
+        *m = b1 * *m + (1.0 - b1) * g;
+        *v = b2 * *v + (1.0 - b2) * g * g;
+        *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+    }
 }
 
 by_isa!(
@@ -624,26 +631,6 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
         g.len() == n && m.len() == n && v.len() == n,
         "adam_step_sumsq: lengths differ"
     );
-    let AdamCoef {
-        b1,
-        b2,
-        step_size,
-        inv_sqrt_bc2,
-        eps,
-        decay,
-    } = c;
-    // The same expressions as adam_step, so the same bits.
-    #[inline(always)]
-    fn step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: [f32; 6]) {
-        let [b1, b2, step_size, inv_sqrt_bc2, eps, decay] = c;
-        for ((p, &g), (m, v)) in p.iter_mut().zip(g).zip(m.iter_mut().zip(v.iter_mut())) {
-            let g = if decay == 0.0 { g } else { g + decay * *p };
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-        }
-    }
-    let k = [b1, b2, step_size, inv_sqrt_bc2, eps, decay];
     // sum_squares_body's order: lane j of every chunk of 8 into partial sum j, the tail's
     // element j into sum j. Chunks of 16 are two chunks of 8 in turn.
     let mut acc = [0.0f64; 8];
@@ -661,7 +648,7 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
                     *a += x as f64 * x as f64;
                 }
             }
-            step(p, g, m, v, k);
+            adam_body(p, g, m, v, c);
         }
     }
     let mut rest = full;
@@ -674,14 +661,14 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
     for (a, &x) in acc.iter_mut().zip(&p[rest..]) {
         *a += x as f64 * x as f64;
     }
-    step(
+    adam_body(
         &mut p[full..],
         &g[full..],
         &mut m[full..],
         &mut v[full..],
-        k,
+        c,
     );
-    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+    fold8(acc)
 }
 
 #[cfg(test)]
@@ -701,10 +688,6 @@ mod tests {
                 let (b1, b2, step_size, inv, eps) = (0.9, 0.999, 1e-3, 1.3, 1e-8);
                 let (mut p, mut m, mut v) = (p0.clone(), m0.clone(), v0.clone());
                 let want_sum = sum_squares_f64(&p);
-                adam_step(
-                    &mut p, &g, &mut m, &mut v, b1, b2, step_size, inv, eps, decay,
-                );
-                let (mut p2, mut m2, mut v2) = (p0.clone(), m0.clone(), v0.clone());
                 let coef = AdamCoef {
                     b1,
                     b2,
@@ -713,6 +696,8 @@ mod tests {
                     eps,
                     decay,
                 };
+                adam_step(&mut p, &g, &mut m, &mut v, coef);
+                let (mut p2, mut m2, mut v2) = (p0.clone(), m0.clone(), v0.clone());
                 let sum = adam_step_sumsq(&mut p2, &g, &mut m2, &mut v2, coef);
                 assert_eq!(sum.to_bits(), want_sum.to_bits(), "n = {n}");
                 assert_eq!((p2, m2, v2), (p, m, v), "n = {n}");
