@@ -6,15 +6,22 @@
 //!
 //! Arguments: passes (default 10), threads (default 1).
 use mopo_rex::backend::Backend;
-use mopo_rex::dynamics::bench::bench_ensemble;
+use mopo_rex::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
 
 mod common;
 use common::arg;
 
 fn main() {
     let (passes, threads) = (arg(1, 10), arg(2, 1));
-    // bench_ensemble always runs ten warm-up train steps first; no timed ones here.
-    let b = bench_ensemble(0, passes, 50_000, threads, Backend::Native).expect("native backend");
+    // No train steps; one untimed pass first.
+    let plan = EnsembleBenchPlan {
+        steps: 0,
+        warmup: 0,
+        passes,
+        pass_warmup: 1,
+        rows: 50_000,
+    };
+    let b = bench_ensemble(plan, threads, Backend::Native).expect("native backend");
     println!(
         "inference of 50000 rows: median {:.3} s over {passes} passes, {threads} thread(s)",
         b.inference_50k_median_s

@@ -6,15 +6,22 @@
 //!
 //! Arguments: steps (default 600), threads (default 1).
 use mopo_rex::backend::Backend;
-use mopo_rex::dynamics::bench::bench_ensemble;
+use mopo_rex::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
 
 mod common;
 use common::arg;
 
 fn main() {
     let (steps, threads) = (arg(1, 600), arg(2, 1));
-    // One inference pass of 100 rows: bench_ensemble always runs one.
-    let b = bench_ensemble(steps, 1, 100, threads, Backend::Native).expect("native backend");
+    // Ten untimed steps first; one inference pass of 100 rows (bench_ensemble always runs one).
+    let plan = EnsembleBenchPlan {
+        steps,
+        warmup: 10,
+        passes: 1,
+        pass_warmup: 0,
+        rows: 100,
+    };
+    let b = bench_ensemble(plan, threads, Backend::Native).expect("native backend");
     println!(
         "train step: median {:.2} ms over {steps} steps, {threads} thread(s)",
         b.train_step_median_ms

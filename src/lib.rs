@@ -18,3 +18,4 @@ pub mod pipeline;
 pub mod policy;
 pub mod rng;
 pub mod run;
+pub mod timing;

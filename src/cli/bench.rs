@@ -1,7 +1,7 @@
 use clap::Subcommand;
 
 use crate::backend::Backend;
-use crate::dynamics::bench::bench_ensemble;
+use crate::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
 use crate::env::bench::bench_env;
 use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
 
@@ -109,12 +109,18 @@ pub enum BenchCommand {
     /// Dynamics ensemble: one training step (7 members, batch 256) and 50k-row inference with
     /// MOPO sampling and penalty.
     Ensemble {
-        /// Timed training steps.
-        #[arg(long, default_value_t = 200)]
+        /// Timed training steps (the PyTorch peer times 2000).
+        #[arg(long, default_value_t = 2000)]
         steps: usize,
-        /// Timed inference passes.
-        #[arg(long, default_value_t = 3)]
+        /// Untimed training steps before them (the peer's 200).
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
+        /// Timed inference passes (the peer's 10; at least one runs).
+        #[arg(long, default_value_t = 10)]
         reps: usize,
+        /// Untimed inference passes before them (the peer's 2).
+        #[arg(long, default_value_t = 2)]
+        warmup_reps: usize,
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000)]
         rows: usize,
@@ -201,14 +207,23 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
         }
         BenchCommand::Ensemble {
             steps,
+            warmup,
             reps,
+            warmup_reps,
             rows,
             threads,
             backend,
             json,
         } => {
             let m = Machine::measure();
-            let r = bench_ensemble(steps, reps, rows, threads, backend)?;
+            let plan = EnsembleBenchPlan {
+                steps,
+                warmup,
+                passes: reps,
+                pass_warmup: warmup_reps,
+                rows,
+            };
+            let r = bench_ensemble(plan, threads, backend)?;
             let rates = [
                 (
                     "train_step",
@@ -222,17 +237,24 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             } else {
                 m.print();
                 println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms ({} thread(s)); {:.2} GFLOP, {}",
+                    "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} steps, {} thread(s)); {:.2} GFLOP, {}",
                     r.backend,
                     r.train_step_median_ms,
+                    r.train_step_mean_ms,
+                    r.train_step_p10_ms,
+                    r.train_step_p90_ms,
+                    r.steps,
                     r.threads,
                     r.train_step_flop / 1e9,
                     m.rate(rates[0].1, rates[0].2)
                 );
                 println!(
-                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s ({} thread(s)); {:.1} GFLOP, {}",
+                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s  p10 {:.3}  p90 {:.3}  ({} passes, {} thread(s)); {:.1} GFLOP, {}",
                     r.inference_rows,
                     r.inference_50k_median_s,
+                    r.inference_50k_p10_s,
+                    r.inference_50k_p90_s,
+                    r.inference_passes,
                     r.threads,
                     r.inference_flop / 1e9,
                     m.rate(rates[1].1, rates[1].2)

@@ -7,12 +7,24 @@ use crate::backend::{Backend, Unavailable};
 use crate::nn::gemm::mlp_flops;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
+use crate::timing::Spread;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EnsembleBench {
     pub backend: Backend,
     pub train_step_median_ms: f64,
+    pub train_step_mean_ms: f64,
+    pub train_step_p10_ms: f64,
+    pub train_step_p90_ms: f64,
+    /// Timed train steps, after `warmup` untimed ones.
+    pub steps: usize,
+    pub warmup: usize,
     pub inference_50k_median_s: f64,
+    pub inference_50k_p10_s: f64,
+    pub inference_50k_p90_s: f64,
+    /// Timed inference passes, after `inference_warmup` untimed ones.
+    pub inference_passes: usize,
+    pub inference_warmup: usize,
     pub inference_rows: usize,
     /// Threads of the train step and of inference.
     pub threads: usize,
@@ -21,19 +33,25 @@ pub struct EnsembleBench {
     pub inference_flop: f64,
 }
 
-/// NaN when nothing was timed (zero steps asked for).
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+/// What [`bench_ensemble`] times: `steps` train steps after `warmup` untimed ones, then
+/// `passes` inference passes of `rows` rows after `pass_warmup` untimed ones (at least one
+/// pass runs). The CLI's defaults are the PyTorch peer's counts (`torch_bench.py`: 200 + 2000
+/// steps, 2 + 10 passes), so that both sides' medians cover windows of about the same length
+/// on a host whose speed drifts from one second to the next.
+#[derive(Clone, Copy, Debug)]
+pub struct EnsembleBenchPlan {
+    pub steps: usize,
+    pub warmup: usize,
+    pub passes: usize,
+    pub pass_warmup: usize,
+    pub rows: usize,
 }
 
 /// On `Backend::Burn` the training step is burn's forward and autodiff plus the native Adam
 /// (as `train-model --backend burn` trains), and inference is burn's forward followed by the
 /// native sampling; burn runs on one thread whatever `threads` says.
 pub fn bench_ensemble(
-    steps: usize,
-    inference_reps: usize,
-    rows: usize,
+    plan: EnsembleBenchPlan,
     threads: usize,
     backend: Backend,
 ) -> Result<EnsembleBench, Unavailable> {
@@ -52,7 +70,14 @@ pub fn bench_ensemble(
     let t: Vec<f32> = (0..e_n * bs * dout).map(|_| rng.normal() as f32).collect();
     let w = vec![1.0 / bs as f32; bs];
     let mut times = Vec::new();
-    for i in 0..steps + 10 {
+    let EnsembleBenchPlan {
+        steps,
+        warmup,
+        passes,
+        pass_warmup,
+        rows,
+    } = plan;
+    for i in 0..steps + warmup {
         let t0 = Instant::now();
         match backend {
             Backend::Native => {
@@ -80,7 +105,7 @@ pub fn bench_ensemble(
         if backend == Backend::Native {
             std::hint::black_box(model.decay_value(&sums));
         }
-        if i >= 10 {
+        if i >= warmup {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
         }
     }
@@ -89,7 +114,8 @@ pub fn bench_ensemble(
         .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
         .collect();
     let mut inf = Vec::new();
-    for _ in 0..inference_reps.max(1) {
+    let passes = passes.max(1);
+    for i in 0..passes + pass_warmup {
         let t0 = Instant::now();
         let s = match backend {
             Backend::Native => model.step(&obs, &act, rows, &mut rng),
@@ -104,12 +130,24 @@ pub fn bench_ensemble(
             Backend::Burn => unreachable!("required above"),
         };
         std::hint::black_box(&s);
-        inf.push(t0.elapsed().as_secs_f64());
+        if i >= pass_warmup {
+            inf.push(t0.elapsed().as_secs_f64());
+        }
     }
+    let (st, si) = (Spread::of(&times), Spread::of(&inf));
     Ok(EnsembleBench {
         backend,
-        train_step_median_ms: median(times),
-        inference_50k_median_s: median(inf),
+        train_step_median_ms: st.median,
+        train_step_mean_ms: st.mean,
+        train_step_p10_ms: st.p10,
+        train_step_p90_ms: st.p90,
+        steps,
+        warmup,
+        inference_50k_median_s: si.median,
+        inference_50k_p10_s: si.p10,
+        inference_50k_p90_s: si.p90,
+        inference_passes: passes,
+        inference_warmup: pass_warmup,
         inference_rows: rows,
         threads: match backend {
             Backend::Native => threads,

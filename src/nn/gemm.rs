@@ -310,22 +310,22 @@ mod x86 {
 
     /// Picks the const-generic tile for a runtime row count (1..=MAX rows).
     macro_rules! by_rows {
-        ($rows:expr, $f:ident, $nv:literal, $u:literal, $($arg:expr),*) => {
+        ($rows:expr, $f:ident, [$($g:tt),*], $($arg:expr),*) => {
             match $rows {
-                14 => $f::<14, $nv, $u>($($arg),*),
-                13 => $f::<13, $nv, $u>($($arg),*),
-                12 => $f::<12, $nv, $u>($($arg),*),
-                11 => $f::<11, $nv, $u>($($arg),*),
-                10 => $f::<10, $nv, $u>($($arg),*),
-                9 => $f::<9, $nv, $u>($($arg),*),
-                8 => $f::<8, $nv, $u>($($arg),*),
-                7 => $f::<7, $nv, $u>($($arg),*),
-                6 => $f::<6, $nv, $u>($($arg),*),
-                5 => $f::<5, $nv, $u>($($arg),*),
-                4 => $f::<4, $nv, $u>($($arg),*),
-                3 => $f::<3, $nv, $u>($($arg),*),
-                2 => $f::<2, $nv, $u>($($arg),*),
-                _ => $f::<1, $nv, $u>($($arg),*),
+                14 => $f::<14, $($g),*>($($arg),*),
+                13 => $f::<13, $($g),*>($($arg),*),
+                12 => $f::<12, $($g),*>($($arg),*),
+                11 => $f::<11, $($g),*>($($arg),*),
+                10 => $f::<10, $($g),*>($($arg),*),
+                9 => $f::<9, $($g),*>($($arg),*),
+                8 => $f::<8, $($g),*>($($arg),*),
+                7 => $f::<7, $($g),*>($($arg),*),
+                6 => $f::<6, $($g),*>($($arg),*),
+                5 => $f::<5, $($g),*>($($arg),*),
+                4 => $f::<4, $($g),*>($($arg),*),
+                3 => $f::<3, $($g),*>($($arg),*),
+                2 => $f::<2, $($g),*>($($arg),*),
+                _ => $f::<1, $($g),*>($($arg),*),
             }
         };
     }
@@ -336,10 +336,28 @@ mod x86 {
     macro_rules! run_tile {
         ($by_rows:ident, $tile:ident, $rows:expr, $wide:expr, $unit:expr, $($arg:expr),*) => {
             match ($wide, $unit) {
-                (true, true) => $by_rows!($rows, $tile, 2, true, $($arg),*),
-                (true, false) => $by_rows!($rows, $tile, 2, false, $($arg),*),
-                (false, true) => $by_rows!($rows, $tile, 1, true, $($arg),*),
-                (false, false) => $by_rows!($rows, $tile, 1, false, $($arg),*),
+                (true, true) => $by_rows!($rows, $tile, [2, true], $($arg),*),
+                (true, false) => $by_rows!($rows, $tile, [2, false], $($arg),*),
+                (false, true) => $by_rows!($rows, $tile, [1, true], $($arg),*),
+                (false, false) => $by_rows!($rows, $tile, [1, false], $($arg),*),
+            }
+        };
+    }
+
+    /// [`run_tile`] for the AVX-512 tile, which also takes whether the tile's columns are all
+    /// valid (`full`: plain loads of B, measured 1 % faster in the train step than masked
+    /// loads with every lane set).
+    macro_rules! run_tile512 {
+        ($rows:expr, $wide:expr, $unit:expr, $full:expr, $($arg:expr),*) => {
+            match ($wide, $unit, $full) {
+                (true, true, true) => by_rows!($rows, tile512, [2, true, true], $($arg),*),
+                (true, false, true) => by_rows!($rows, tile512, [2, false, true], $($arg),*),
+                (false, true, true) => by_rows!($rows, tile512, [1, true, true], $($arg),*),
+                (false, false, true) => by_rows!($rows, tile512, [1, false, true], $($arg),*),
+                (true, true, false) => by_rows!($rows, tile512, [2, true, false], $($arg),*),
+                (true, false, false) => by_rows!($rows, tile512, [2, false, false], $($arg),*),
+                (false, true, false) => by_rows!($rows, tile512, [1, true, false], $($arg),*),
+                (false, false, false) => by_rows!($rows, tile512, [1, false, false], $($arg),*),
             }
         };
     }
@@ -369,12 +387,11 @@ mod x86 {
             };
             // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
             unsafe {
-                run_tile!(
-                    by_rows,
-                    tile512,
+                run_tile512!(
                     rows,
                     nc > 16,
                     a_rs == 1,
+                    nc == 16 || nc == 32,
                     cp.add(j0),
                     n,
                     ap,
@@ -401,10 +418,10 @@ mod x86 {
     }
 
     /// MR rows × NV·16 columns (the first `nc` valid), accumulated over all k in registers;
-    /// `UNIT`: A's rows are adjacent (`a_rs` = 1).
+    /// `UNIT`: A's rows are adjacent (`a_rs` = 1); `FULL`: all NV·16 columns are valid.
     #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
-    unsafe fn tile512<const MR: usize, const NV: usize, const UNIT: bool>(
+    unsafe fn tile512<const MR: usize, const NV: usize, const UNIT: bool, const FULL: bool>(
         c: *mut f32,
         ldc: usize,
         a: *const f32,
@@ -454,7 +471,11 @@ mod x86 {
                 }
                 let mut bv = [_mm512_setzero_ps(); NV];
                 for (v, bv) in bv.iter_mut().enumerate() {
-                    *bv = _mm512_maskz_loadu_ps(masks[v], brow.add(16 * v));
+                    *bv = if FULL {
+                        _mm512_loadu_ps(brow.add(16 * v))
+                    } else {
+                        _mm512_maskz_loadu_ps(masks[v], brow.add(16 * v))
+                    };
                 }
                 let acol = a.add(p * a_cs);
                 for (r, acc) in acc.iter_mut().enumerate() {
@@ -520,14 +541,14 @@ mod x86 {
     }
 
     macro_rules! by_rows6 {
-        ($rows:expr, $f:ident, $nv:literal, $u:literal, $($arg:expr),*) => {
+        ($rows:expr, $f:ident, [$($g:tt),*], $($arg:expr),*) => {
             match $rows {
-                6 => $f::<6, $nv, $u>($($arg),*),
-                5 => $f::<5, $nv, $u>($($arg),*),
-                4 => $f::<4, $nv, $u>($($arg),*),
-                3 => $f::<3, $nv, $u>($($arg),*),
-                2 => $f::<2, $nv, $u>($($arg),*),
-                _ => $f::<1, $nv, $u>($($arg),*),
+                6 => $f::<6, $($g),*>($($arg),*),
+                5 => $f::<5, $($g),*>($($arg),*),
+                4 => $f::<4, $($g),*>($($arg),*),
+                3 => $f::<3, $($g),*>($($arg),*),
+                2 => $f::<2, $($g),*>($($arg),*),
+                _ => $f::<1, $($g),*>($($arg),*),
             }
         };
     }
@@ -815,6 +836,9 @@ mod tests {
             (17, 36, 200),
             (6, 8, 3),
             (13, 47, 0),
+            // Every AVX-512 tile kind: two vectors and one, all columns valid or not.
+            (14, 48, 9),
+            (3, 20, 5),
         ] {
             let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
             let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();

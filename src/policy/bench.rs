@@ -6,6 +6,7 @@ use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
 use crate::backend::{Backend, Unavailable};
 use crate::rng::Rng;
+use crate::timing::Spread;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct SacBench {
@@ -59,13 +60,12 @@ pub fn bench_sac_update(
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let mut sorted = times.clone();
-    sorted.sort_by(f64::total_cmp);
+    let s = Spread::of(&times);
     Ok(SacBench {
-        median_ms: sorted[sorted.len() / 2],
-        mean_ms: times.iter().sum::<f64>() / times.len() as f64,
-        p10_ms: sorted[sorted.len() / 10],
-        p90_ms: sorted[9 * sorted.len() / 10],
+        median_ms: s.median,
+        mean_ms: s.mean,
+        p10_ms: s.p10,
+        p90_ms: s.p90,
         updates,
         threads,
         backend,
