@@ -105,7 +105,8 @@ py, dirs = sys.argv[1], sys.argv[2:]
 j = lambda o, n: json.load(open(f"{o}/{n}"))
 m = j(dirs[0], "sac_t1.json")["machine"]
 print(f"\nmachine: {m['cpu']} ({m['cores']} cores); kernels: element-wise {m['elementwise_isa']}, "
-      f"GEMM {m['gemm_isa']}; SGEMM {m['sgemm_n']}³ peak {m['sgemm_peak_gflops']:.1f} GFLOP/s (1 thread)")
+      f"GEMM {m['gemm_isa']}; SGEMM {m['sgemm_n']}³ peak {m['sgemm_peak_gflops']:.1f} GFLOP/s (1 thread)"
+      + (f"; FMA ceiling {m['fma_peak_gflops']:.1f} GFLOP/s" if "fma_peak_gflops" in m else ""))
 # A train-model epoch on 100k rows: each member's bootstrap of the 99k training rows (the
 # holdout is 20 % capped at 1000 rows) in minibatches of 256, i.e. this many ensemble steps;
 # estimated from the step time (holdout evaluation left out).

@@ -18,6 +18,8 @@ struct Machine {
     isa_cap: Option<String>,
     sgemm_n: usize,
     sgemm_peak_gflops: f64,
+    /// The FMA ceiling of the GEMM's kernel level (`nn::gemm::fma_peak_gflops`).
+    fma_peak_gflops: f64,
 }
 
 /// The CPU's model name from /proc/cpuinfo.
@@ -44,6 +46,7 @@ impl Machine {
             isa_cap: std::env::var(crate::nn::simd::ISA_ENV).ok(),
             sgemm_n: n,
             sgemm_peak_gflops: crate::nn::gemm::sgemm_peak_gflops(n, 5),
+            fma_peak_gflops: crate::nn::gemm::fma_peak_gflops(),
         }
     }
 
@@ -60,8 +63,9 @@ impl Machine {
                 .unwrap_or_default()
         );
         println!(
-            "peak:    SGEMM {n}×{n}×{n}, 1 thread: {:.1} GFLOP/s",
+            "peak:    SGEMM {n}×{n}×{n}, 1 thread: {:.1} GFLOP/s; FMA ceiling (register-only loop) {:.1} GFLOP/s",
             self.sgemm_peak_gflops,
+            self.fma_peak_gflops,
             n = self.sgemm_n
         );
     }
@@ -70,8 +74,9 @@ impl Machine {
     fn rate(&self, flop: f64, secs: f64) -> String {
         let g = flop / secs / 1e9;
         format!(
-            "{g:.1} GFLOP/s = {:.0} % of the 1-thread peak",
-            100.0 * g / self.sgemm_peak_gflops
+            "{g:.1} GFLOP/s = {:.0} % of the 1-thread peak ({:.0} % of the FMA ceiling)",
+            100.0 * g / self.sgemm_peak_gflops,
+            100.0 * g / self.fma_peak_gflops
         )
     }
 

@@ -67,6 +67,40 @@ pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
     2.0 * (n as f64).powi(3) / best / 1e9
 }
 
+/// The core's FMA ceiling on the GEMM's kernel level: sixteen independent chains of vector
+/// fused multiply-adds in registers, no memory traffic, the best of six runs, in GFLOP/s.
+/// No product can beat it; the SGEMM peak is what a tuned product reaches of it.
+#[allow(unsafe_code)]
+pub fn fma_peak_gflops() -> f64 {
+    const ITERS: usize = 4_000_000;
+    let (lanes, run): (usize, fn(usize) -> f32) = match isa() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: isa() is AVX-512 only where the CPU has AVX-512F and FMA.
+        Isa::Avx512 => (16, |n| unsafe { x86::fma_chains512(n) }),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: isa() is AVX2 only where the CPU has AVX2 and FMA.
+        Isa::Avx2 => (8, |n| unsafe { x86::fma_chains256(n) }),
+        _ => (1, fma_chains_scalar),
+    };
+    let mut best = f64::INFINITY;
+    for _ in 0..6 {
+        let t = std::time::Instant::now();
+        std::hint::black_box(run(std::hint::black_box(ITERS)));
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    (16 * lanes * 2 * ITERS) as f64 / best / 1e9
+}
+
+fn fma_chains_scalar(iters: usize) -> f32 {
+    let mut acc = [1.0f32; 16];
+    for _ in 0..iters {
+        for a in acc.iter_mut() {
+            *a = a.mul_add(0.999_999, 1e-7);
+        }
+    }
+    acc.iter().sum()
+}
+
 /// FLOPs of the matrix products of one pass through an `EnsembleMlp` of widths `sizes`: the
 /// forward (2·B·in·out per layer and member), plus in the backward the weight gradients when
 /// `weight_grads` and the input gradients of every layer but the first, and of the first too
@@ -491,6 +525,41 @@ mod x86 {
                 }
             }
         }
+    }
+
+    /// Sixteen chains of `iters` AVX-512 FMAs each, in registers ([`super::fma_peak_gflops`]).
+    #[target_feature(enable = "avx512f,fma")]
+    pub fn fma_chains512(iters: usize) -> f32 {
+        let (x, y) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+        let mut acc = [_mm512_set1_ps(1.0); 16];
+        for _ in 0..iters {
+            for a in acc.iter_mut() {
+                *a = _mm512_fmadd_ps(*a, x, y);
+            }
+        }
+        let s = acc
+            .iter()
+            .fold(_mm512_setzero_ps(), |s, &a| _mm512_add_ps(s, a));
+        _mm512_reduce_add_ps(s)
+    }
+
+    /// As [`fma_chains512`] with AVX2 vectors.
+    #[target_feature(enable = "avx2,fma")]
+    pub fn fma_chains256(iters: usize) -> f32 {
+        let (x, y) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+        let mut acc = [_mm256_set1_ps(1.0); 16];
+        for _ in 0..iters {
+            for a in acc.iter_mut() {
+                *a = _mm256_fmadd_ps(*a, x, y);
+            }
+        }
+        let s = acc
+            .iter()
+            .fold(_mm256_setzero_ps(), |s, &a| _mm256_add_ps(s, a));
+        let mut out = [0.0f32; 8];
+        // SAFETY: out holds eight floats.
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+        out.iter().sum()
     }
 
     /// The 8 × 8 blocks of `dst = src^T` (src rows × cols) that lie wholly inside it, each
