@@ -24,6 +24,8 @@ fn main() {
         (23, 200, 256, true),
         (200, 36, 256, true),
         (256, 200, 36, false),
+        // One block of 14 rows × one 32-column tile, all in L1: the kernel's own ceiling.
+        (14, 32, 200, false),
     ];
     for (m, n, k, tr) in shapes {
         let fill = |len: usize, s: usize, q: usize| -> Vec<f32> {

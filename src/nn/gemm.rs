@@ -82,13 +82,15 @@ pub fn fma_peak_gflops() -> f64 {
         Isa::Avx2 => (8, |n| unsafe { x86::fma_chains256(n) }),
         _ => (1, fma_chains_scalar),
     };
+    // The same FLOPs on every level: the scalar chains' `mul_add` may be a library call.
+    let iters = ITERS * lanes / 16;
     let mut best = f64::INFINITY;
     for _ in 0..6 {
         let t = std::time::Instant::now();
-        std::hint::black_box(run(std::hint::black_box(ITERS)));
+        std::hint::black_box(run(std::hint::black_box(iters)));
         best = best.min(t.elapsed().as_secs_f64());
     }
-    (16 * lanes * 2 * ITERS) as f64 / best / 1e9
+    (16 * lanes * 2 * iters) as f64 / best / 1e9
 }
 
 fn fma_chains_scalar(iters: usize) -> f32 {
