@@ -83,10 +83,10 @@ pub fn bench_ensemble(
             Backend::Native => {
                 // The path of train-model's steps, with ERM's weights.
                 model.zero_grads(&mut grads);
-                let ell =
-                    model.train_rows(&x, &t, bs, &mut cache, &mut keep, &mut grads, |_, _| {
-                        w.clone()
-                    });
+                let mut states = vec![(); e_n];
+                let weights = |_: usize, _: &[f32], _: &mut ()| w.clone();
+                let (c, k) = (&mut cache, &mut keep);
+                let ell = model.train_rows(&x, &t, bs, c, k, &mut grads, &mut states, weights);
                 std::hint::black_box(&ell);
             }
             #[cfg(feature = "burn")]

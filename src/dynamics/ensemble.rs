@@ -354,7 +354,7 @@ impl GaussianEnsemble {
     }
 
     /// Forward for training on per-member inputs `x` (`[E, B, in]`, standardised). Returns
-    /// ℓ for every (member, row), `[E, B]`, and keeps what `backward_rows` needs.
+    /// ℓ for every (member, row), `[E, B]`, and the derivatives `train_rows` keeps.
     pub fn forward_rows(
         &self,
         x: &[f32],
@@ -450,60 +450,14 @@ impl GaussianEnsemble {
         }
     }
 
-    /// Backward given ∂L/∂ℓ per (member, row) `[E, B]` from the objective: sets `g.net`, adds
-    /// into the bounds' gradients.
-    pub fn backward_rows(
-        &self,
-        cache: &mut Cache,
-        keep: &RowCache,
-        row_weight: &[f32],
-        g: &mut EnsembleGrads,
-    ) {
-        let d = self.out_dim();
-        let rows = row_weight.len();
-        let mut d_out = vec![0.0f32; rows * 2 * d];
-        self.output_grads(keep, row_weight, 0, &mut d_out, g);
-        self.net.backward_set(cache, &d_out, &mut g.net, None);
-    }
-
-    /// ∂L/∂(network output) of rows r0.. (`row_weight`'s length) into their rows of `d_out`
-    /// (rows of weight 0 are left as they are), and their terms of the bounds' gradients added
-    /// into `g`, row by row in order.
-    fn output_grads(
-        &self,
-        keep: &RowCache,
-        row_weight: &[f32],
-        r0: usize,
-        d_out: &mut [f32],
-        g: &mut EnsembleGrads,
-    ) {
-        let d = self.out_dim();
-        for (i, &w) in row_weight.iter().enumerate() {
-            let r = r0 + i;
-            if w == 0.0 {
-                continue;
-            }
-            for j in 0..d {
-                let k = r * d + j;
-                d_out[r * 2 * d + j] = w * keep.d_mu[k];
-                let dlv = w * keep.d_lv[k];
-                d_out[r * 2 * d + d + j] = dlv * keep.g_raw[k];
-                g.max_logvar[j] += dlv * keep.g_max[k];
-                g.min_logvar[j] += dlv * keep.g_min[k];
-            }
-        }
-    }
-
-    /// One train step's gradients: [`forward_rows`](Self::forward_rows), then `weights(e, ℓ
-    /// of member e's rows)` for each member in order (∂L/∂ℓ of those rows: the objective is
-    /// taken per member), then [`backward_rows`](Self::backward_rows). On one thread
-    /// (`cache.threads` ≤ 1) member by member instead, each member's backward right after its
-    /// forward, while its activations are still in L2 (all forwards first have the other
-    /// members' evict them; −3.5 % of a step, measured alternating); on more, members side by
-    /// side. Either way the same bits. Returns ℓ `[E, B]`; `g` as
-    /// [`zero_grads`](Self::zero_grads) left it.
+    /// One train step's gradients: each member's forward and ℓ of its rows, then
+    /// `weights(e, ℓ of member e's rows, states[e])` (∂L/∂ℓ of those rows: the objective is
+    /// taken per member), then its backward; members side by side on `cache.threads` threads
+    /// (see [`EnsembleMlp::train_members`]), the same bits on any count. Sets `g.net`; adds
+    /// the bounds' terms into `g` row by row in order, after every member is done. Returns ℓ
+    /// `[E, B]`.
     #[allow(clippy::too_many_arguments)]
-    pub fn train_rows(
+    pub fn train_rows<S: Send>(
         &self,
         x: &[f32],
         t: &[f32],
@@ -511,46 +465,90 @@ impl GaussianEnsemble {
         cache: &mut Cache,
         keep: &mut RowCache,
         g: &mut EnsembleGrads,
-        mut weights: impl FnMut(usize, &[f32]) -> Vec<f32>,
+        states: &mut [S],
+        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
     ) -> Vec<f32> {
         let (d, e_n) = (self.out_dim(), self.cfg.members);
-        if cache.threads > 1 {
-            let ell = self.forward_rows(x, t, batch, cache, keep);
-            let mut row_w = Vec::with_capacity(ell.len());
-            for (e, ell_e) in ell.chunks(batch.max(1)).enumerate().take(e_n) {
-                let w = weights(e, ell_e);
-                assert_eq!(w.len(), batch, "a weight per row of member {e}");
-                row_w.extend(w);
-            }
-            self.backward_rows(cache, keep, &row_w, g);
-            return ell;
-        }
         let rows = e_n * batch;
         keep.size(rows * d);
         let mut ell = vec![0.0f32; rows];
-        let mut d_out = vec![0.0f32; rows * 2 * d];
+        let mut row_w = vec![0.0f32; rows];
         let bounds = self.tiled_bounds();
-        for e in 0..e_n {
-            self.net.forward_one(e, x, false, batch, cache);
-            let (r0, span) = (e * batch, e * batch * d..(e + 1) * batch * d);
-            let kept = [
-                &mut keep.d_mu[span.clone()],
-                &mut keep.d_lv[span.clone()],
-                &mut keep.g_raw[span.clone()],
-                &mut keep.g_max[span.clone()],
-                &mut keep.g_min[span],
-            ];
-            let ell_e = &mut ell[r0..r0 + batch];
-            self.nll_rows(cache.output(), t, r0, ell_e, kept, &bounds);
-            let w = weights(e, ell_e);
+        /// Member e's rows of ℓ, of the kept derivatives and of the row weights, and the
+        /// caller's state.
+        struct Head<'a, S> {
+            ell: &'a mut [f32],
+            kept: [&'a mut [f32]; 5],
+            w: &'a mut [f32],
+            state: &'a mut S,
+        }
+        let n = batch.max(1);
+        let mut heads: Vec<Head<S>> = ell
+            .chunks_mut(n)
+            .zip(row_w.chunks_mut(n))
+            .zip(keep.d_mu.chunks_mut(n * d))
+            .zip(keep.d_lv.chunks_mut(n * d))
+            .zip(keep.g_raw.chunks_mut(n * d))
+            .zip(keep.g_max.chunks_mut(n * d))
+            .zip(keep.g_min.chunks_mut(n * d))
+            .zip(states.iter_mut())
+            .map(|(((((((ell, w), m), l), gr), gx), gn), state)| Head {
+                ell,
+                kept: [m, l, gr, gx, gn],
+                w,
+                state,
+            })
+            .collect();
+        if batch > 0 {
+            assert_eq!(heads.len(), e_n, "train_rows: a state per member");
+        }
+        let head = |e: usize, y: &[f32], d_out: &mut [f32], h: &mut Head<S>| {
+            let t_e = &t[e * batch * d..(e + 1) * batch * d];
+            self.nll_rows(
+                y,
+                t_e,
+                0,
+                h.ell,
+                h.kept.each_mut().map(|k| &mut **k),
+                &bounds,
+            );
+            let w = weights(e, h.ell, h.state);
             assert_eq!(w.len(), batch, "a weight per row of member {e}");
-            self.output_grads(keep, &w, r0, &mut d_out, g);
-            self.net.backward_set_one(e, cache, &d_out, &mut g.net);
+            h.w.copy_from_slice(&w);
+            let [d_mu, d_lv, g_raw, ..] = &h.kept;
+            // ∂L/∂(network output) of the member's rows.
+            for (i, &w) in w.iter().enumerate() {
+                if w == 0.0 {
+                    // A row out of the objective adds nothing, whatever its ℓ.
+                    d_out[i * 2 * d..(i + 1) * 2 * d].fill(0.0);
+                    continue;
+                }
+                for j in 0..d {
+                    let k = i * d + j;
+                    d_out[i * 2 * d + j] = w * d_mu[k];
+                    d_out[i * 2 * d + d + j] = w * d_lv[k] * g_raw[k];
+                }
+            }
+        };
+        self.net
+            .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
+        drop(heads);
+        // The bounds' gradients, one sum over every row in order.
+        for (r, &w) in row_w.iter().enumerate() {
+            if w == 0.0 {
+                continue;
+            }
+            for j in 0..d {
+                let k = r * d + j;
+                let dlv = w * keep.d_lv[k];
+                g.max_logvar[j] += dlv * keep.g_max[k];
+                g.min_logvar[j] += dlv * keep.g_min[k];
+            }
         }
         ell
     }
 
-    /// Readies `g` for [`backward_rows`](Self::backward_rows): the bounds' gradients zeroed;
+    /// Readies `g` for [`train_rows`](Self::train_rows): the bounds' gradients zeroed;
     /// the network's are overwritten there, so they are only sized.
     pub fn zero_grads(&self, g: &mut EnsembleGrads) {
         g.net.resize(self.net.params.len(), 0.0);
@@ -760,7 +758,7 @@ pub fn select_elites(metric: &[f64], k: usize) -> Vec<usize> {
     el
 }
 
-/// Per-row derivatives kept between `forward_rows` and `backward_rows`.
+/// Per-row derivatives of ℓ, kept for the backward pass.
 #[derive(Clone, Debug, Default)]
 pub struct RowCache {
     d_mu: Vec<f32>,

@@ -435,15 +435,20 @@ fn native_minibatch_with(
     } = batch;
     let tau = plan.tau;
     model.zero_grads(grads);
-    let (mut obj_loss, mut risks) = (0.0f64, Vec::with_capacity(row_domains.len()));
-    let weights = |e: usize, ell: &[f32]| {
-        let (l, w, r) = member_rows_objective(ell, &row_domains[e], plan, rex, &mut q_dro[e]);
-        obj_loss += l;
-        risks.push(r);
+    // Each member's DRO weights, then its loss and risks, summed in member order afterwards.
+    let mut members: Vec<_> = q_dro
+        .iter_mut()
+        .map(|q| (q, 0.0f64, BTreeMap::new()))
+        .collect();
+    let weights = |e: usize, ell: &[f32], (q, l, r): &mut (&mut BTreeMap<i32, f64>, f64, _)| {
+        let (loss, w, risks) = member_rows_objective(ell, &row_domains[e], plan, rex, q);
+        (*l, *r) = (loss, risks);
         w
     };
     let (cache, keep) = (&mut scratch.cache, &mut scratch.keep);
-    model.train_rows(x, t, b, cache, keep, grads, weights);
+    model.train_rows(x, t, b, cache, keep, grads, &mut members, weights);
+    let obj_loss = members.iter().fold(0.0f64, |acc, m| acc + m.1);
+    let risks: Vec<_> = members.into_iter().map(|m| m.2).collect();
     let decay = decay_grad.then(|| model.decay(Some(&mut grads.net[..]), tau as f32));
     let bound = model.bound_term();
     let c = model.cfg.logvar_bound_coef * tau as f32;

@@ -52,6 +52,8 @@ pub struct Cache {
     d_in: Vec<f32>,
     /// dLoss/dOutput of each hidden layer in the backward pass, `[E, B, ·]`.
     grad: Vec<Vec<f32>>,
+    /// dLoss/dOutput of [`EnsembleMlp::train_members`]'s heads, `[E, B, out]`.
+    d_top: Vec<f32>,
     /// Worker threads (0 and 1 both mean one). The work of a pass is cut into units (a
     /// member's block of rows, or of weight rows), each computed the same way whichever
     /// thread takes it, so results do not depend on the count.
@@ -71,6 +73,24 @@ impl Cache {
     pub fn output(&self) -> &[f32] {
         self.acts.last().map(|v| &v[..]).unwrap_or(&[])
     }
+}
+
+/// What [`EnsembleMlp::train_members`] runs between a member's forward and backward:
+/// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
+pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
+
+/// One member's blocks of a [`Cache`] and of the gradients, for
+/// [`EnsembleMlp::train_members`]: per layer its outputs, kept σ (empty for ReLU) and
+/// dLoss/d(output) of the hidden layers, dLoss/dOutput of the network, and its weights' and
+/// biases' gradients.
+#[derive(Default)]
+struct MemberView<'a> {
+    ys: Vec<&'a mut [f32]>,
+    sig: Vec<&'a mut [f32]>,
+    grad: Vec<&'a mut [f32]>,
+    d_out: &'a mut [f32],
+    dw: Vec<&'a mut [f32]>,
+    db: Vec<&'a mut [f32]>,
 }
 
 /// Length of the flat parameter vector of `members` MLPs with layer widths `sizes`; `None` when
@@ -193,25 +213,12 @@ impl EnsembleMlp {
     /// Forward pass of all members. `input` is `[B, in]` fed to every member when `shared`,
     /// else `[E, B, in]`. The output `[E, B, out]` is `cache.output()`.
     pub fn forward(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
-        self.forward_impl(input, shared, batch, cache, true, None)
-    }
-
-    /// [`forward`](Self::forward) of member `e` alone: its rows of the cache (the input of
-    /// every member is still `input`'s full shape; only member e's part is read).
-    pub fn forward_one(
-        &self,
-        e: usize,
-        input: &[f32],
-        shared: bool,
-        batch: usize,
-        cache: &mut Cache,
-    ) {
-        self.forward_impl(input, shared, batch, cache, true, Some(e))
+        self.forward_impl(input, shared, batch, cache, true)
     }
 
     /// [`forward`](Self::forward) for inference: nothing is kept for a backward pass.
     pub fn infer(&self, input: &[f32], shared: bool, batch: usize, cache: &mut Cache) {
-        self.forward_impl(input, shared, batch, cache, false, None)
+        self.forward_impl(input, shared, batch, cache, false)
     }
 
     /// Threads a pass over `batch` rows uses: one for small work (a wake-up would cost more
@@ -234,7 +241,6 @@ impl EnsembleMlp {
         batch: usize,
         cache: &mut Cache,
         keep_pre: bool,
-        only: Option<usize>,
     ) {
         let (e_n, nl) = (self.members, self.n_layers());
         let in_len = if shared {
@@ -253,18 +259,8 @@ impl EnsembleMlp {
         cache.shared = shared;
         cache.acts.resize_with(nl + 1, Vec::new);
         cache.sig.resize_with(nl, Vec::new);
-        match only {
-            // Member e's rows of the input only: the other members' are theirs to copy.
-            Some(e) if !shared => {
-                let n = batch * self.in_dim();
-                cache.acts[0].resize(in_len, 0.0);
-                cache.acts[0][e * n..(e + 1) * n].copy_from_slice(&input[e * n..(e + 1) * n]);
-            }
-            _ => {
-                cache.acts[0].clear();
-                cache.acts[0].extend_from_slice(input);
-            }
-        }
+        cache.acts[0].clear();
+        cache.acts[0].extend_from_slice(input);
         let keep_pre = keep_pre && self.activation == Activation::Swish;
         for l in 0..nl {
             let len = e_n * batch * self.sizes[l + 1];
@@ -320,17 +316,6 @@ impl EnsembleMlp {
         let mut jobs: Vec<Job> = Vec::new();
         for e in 0..e_n {
             let step = if e < split_from { batch } else { rows_per };
-            if only.is_some_and(|o| o != e) {
-                for _ in (0..batch).step_by(step) {
-                    for it in ys.iter_mut() {
-                        it.next();
-                    }
-                    for it in sigs.iter_mut().flatten() {
-                        it.next();
-                    }
-                }
-                continue;
-            }
             for r0 in (0..batch).step_by(step) {
                 let y = ys
                     .iter_mut()
@@ -445,7 +430,7 @@ impl EnsembleMlp {
         grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
     ) {
-        self.backward_impl(cache, d_out, grads, d_input, false, None)
+        self.backward_impl(cache, d_out, grads, d_input, false)
     }
 
     /// [`backward`](Self::backward) that overwrites `grads` instead of adding into it (no
@@ -457,14 +442,7 @@ impl EnsembleMlp {
         grads: &mut [f32],
         d_input: Option<&mut [f32]>,
     ) {
-        self.backward_impl(cache, d_out, Some(grads), d_input, true, None)
-    }
-
-    /// [`backward_set`](Self::backward_set) of member `e` alone, after
-    /// [`forward_one`](Self::forward_one): only its rows of `d_out` are read and only its
-    /// blocks of `grads` written.
-    pub fn backward_set_one(&self, e: usize, cache: &mut Cache, d_out: &[f32], grads: &mut [f32]) {
-        self.backward_impl(cache, d_out, Some(grads), None, true, Some(e))
+        self.backward_impl(cache, d_out, Some(grads), d_input, true)
     }
 
     fn backward_impl(
@@ -474,7 +452,6 @@ impl EnsembleMlp {
         grads: Option<&mut [f32]>,
         d_input: Option<&mut [f32]>,
         overwrite: bool,
-        only: Option<usize>,
     ) {
         let (e_n, nl, batch) = (self.members, self.n_layers(), cache.batch);
         assert_eq!(
@@ -625,9 +602,6 @@ impl EnsembleMlp {
         // a quiet host, but a thread whose core is taken away for a while then soon stalls the
         // other on its member's next unit, where layer-major leaves the other members' units
         // to go on with.
-        if let Some(o) = only {
-            jobs.retain(|(e, _)| *e == o);
-        }
         if threads <= 1 {
             jobs.sort_by_key(|(e, _)| *e);
         }
@@ -635,37 +609,18 @@ impl EnsembleMlp {
         let act = self.activation;
         super::par::run_on(jobs, threads, |unit| match unit {
             Unit::Weights(l, e, dw, db) => {
-                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-                let de = read(l, e, 0);
+                let din = self.sizes[l];
                 let x = &acts[l];
                 let xe = if l == 0 && shared {
                     &x[..]
                 } else {
                     &x[e * batch * din..(e + 1) * batch * din]
                 };
-                gemm_into(
-                    dw,
-                    xe,
-                    1,
-                    din,
-                    &de,
-                    din,
-                    dout,
-                    batch,
-                    if overwrite { Init::Zero } else { Init::Dst },
-                    &mut |_, _| {},
-                );
-                if overwrite {
-                    db.fill(0.0);
-                }
-                simd::add_rows(db, &de);
+                self.weight_grads(l, xe, &read(l, e, 0), 0..din, dw, Some(db), overwrite);
             }
             Unit::Input(l, e, p, first) => {
-                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
                 let de = read(l, e, p);
-                let nr = de.len() / dout;
-                let base = (e * batch + p * rows_per) * din;
-                let x = &acts[l];
+                let base = (e * batch + p * rows_per) * self.sizes[l];
                 let (_ready, mut guard);
                 let dx: &mut [f32] = match first {
                     Some(dx) => dx,
@@ -676,33 +631,16 @@ impl EnsembleMlp {
                         &mut guard
                     }
                 };
-                // W is transposed into a scratch of this thread's (L2-resident; a buffer of
-                // every member's W^T was measured slower).
-                matmul_epi(
-                    dx,
-                    &de,
-                    false,
-                    &self.params[self.w_member(l, e)],
-                    true,
-                    nr,
-                    din,
-                    dout,
-                    false,
-                    &mut |i0, rows| {
-                        if l == 0 {
-                            return;
-                        }
-                        // Through the activation of hidden layer l − 1, whose output is
-                        // acts[l].
-                        let r = base + i0 * din..base + i0 * din + rows.len();
-                        match act {
-                            Activation::Relu => simd::relu_backward(rows, &x[r]),
-                            Activation::Swish => {
-                                simd::swish_backward_kept(rows, &x[r.clone()], &sig[l - 1][r])
-                            }
-                        }
-                    },
-                );
+                let span = base..base + dx.len();
+                let below = (l > 0).then(|| {
+                    let s = if act == Activation::Swish {
+                        &sig[l - 1][span.clone()]
+                    } else {
+                        &[][..]
+                    };
+                    (&acts[l][span], s)
+                });
+                self.input_grads(l, e, &de, dx, below);
             }
         });
         drop(inbox);
@@ -724,6 +662,372 @@ impl EnsembleMlp {
                 }
             }
         }
+    }
+
+    /// One training pass over per-member inputs `input` (`[E, B, in]`): every member's
+    /// forward, then `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set,
+    /// states[e])`, then its backward, the parameters' gradients written into `grads`. The
+    /// bits of [`forward`](Self::forward), the heads, and [`backward_set`](Self::backward_set)
+    /// on any thread count.
+    ///
+    /// Each thread takes whole members, a member's backward right after its forward while its
+    /// activations are still in L2 (forwards of all members first have the others evict them:
+    /// −3.5 % of a 1-thread step, alternated). The members left over from an even share
+    /// (E mod threads) are cut: their forward and input gradients by rows, their weight
+    /// gradients by weight rows, each weight still one chain over the batch.
+    pub fn train_members<S: Send>(
+        &self,
+        input: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        grads: &mut [f32],
+        states: &mut [S],
+        head: &MemberHead<'_, S>,
+    ) {
+        let (e_n, nl) = (self.members, self.n_layers());
+        assert_eq!(
+            input.len(),
+            e_n * batch * self.in_dim(),
+            "EnsembleMlp::train_members: input is not {e_n}×{batch}×{}",
+            self.in_dim()
+        );
+        assert_eq!(states.len(), e_n, "train_members: a state per member");
+        assert_eq!(grads.len(), self.params.len(), "grads has the wrong size");
+        // The input is read where it is: a later `backward` on this cache would find none.
+        cache.batch = batch;
+        cache.shared = false;
+        cache.acts.resize_with(nl + 1, Vec::new);
+        cache.acts[0].clear();
+        let swish = self.activation == Activation::Swish;
+        cache.sig.resize_with(nl, Vec::new);
+        cache.grad.resize_with(nl - 1, Vec::new);
+        for l in 0..nl {
+            let len = e_n * batch * self.sizes[l + 1];
+            cache.acts[l + 1].resize(len, 0.0);
+            if l + 1 < nl {
+                cache.sig[l].resize(if swish { len } else { 0 }, 0.0);
+                cache.grad[l].resize(len, 0.0);
+            }
+        }
+        cache.d_top.resize(e_n * batch * self.out_dim(), 0.0);
+        if batch == 0 {
+            grads.fill(0.0);
+            return;
+        }
+        let threads = self.threads_for(batch, cache.threads);
+        let split_from = e_n - e_n % threads;
+
+        // Each member's blocks of the cache and of the gradients.
+        let mut views: Vec<MemberView> = (0..e_n).map(|_| MemberView::default()).collect();
+        for (l, a) in cache.acts[1..].iter_mut().enumerate() {
+            for (v, y) in views
+                .iter_mut()
+                .zip(a.chunks_mut(batch * self.sizes[l + 1]))
+            {
+                v.ys.push(y);
+            }
+        }
+        for (l, (s, g)) in cache.sig.iter_mut().zip(cache.grad.iter_mut()).enumerate() {
+            let w = self.sizes[l + 1];
+            let sig = s.chunks_mut(if swish { batch * w } else { 1 });
+            let sig = sig.chain(std::iter::repeat_with(|| &mut [][..]));
+            for ((v, s), g) in views.iter_mut().zip(sig).zip(g.chunks_mut(batch * w)) {
+                v.sig.push(s);
+                v.grad.push(g);
+            }
+        }
+        let out = self.out_dim();
+        for (v, d) in views.iter_mut().zip(cache.d_top.chunks_mut(batch * out)) {
+            v.d_out = d;
+        }
+        let mut rest = grads;
+        for l in 0..nl {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let (w, r) = std::mem::take(&mut rest).split_at_mut(e_n * din * dout);
+            let (b, r) = r.split_at_mut(e_n * dout);
+            rest = r;
+            for ((v, we), be) in views
+                .iter_mut()
+                .zip(w.chunks_mut(din * dout))
+                .zip(b.chunks_mut(dout))
+            {
+                v.dw.push(we);
+                v.db.push(be);
+            }
+        }
+
+        let (whole, cut) = views.split_at_mut(split_from);
+        let (s_whole, s_cut) = states.split_at_mut(split_from);
+        let rows_per = batch.div_ceil(threads);
+        // Whole members, and the cut members' forwards by rows, in one call.
+        enum Job<'v, 'a, S> {
+            Member(usize, &'v mut MemberView<'a>, &'v mut S),
+            Rows(usize, usize, Vec<&'v mut [f32]>, Vec<Option<&'v mut [f32]>>),
+        }
+        let mut jobs: Vec<Job<S>> = whole
+            .iter_mut()
+            .zip(s_whole.iter_mut())
+            .enumerate()
+            .map(|(e, (v, s))| Job::Member(e, v, s))
+            .collect();
+        for (i, v) in cut.iter_mut().enumerate() {
+            let e = split_from + i;
+            let mut ys: Vec<_> =
+                v.ys.iter_mut()
+                    .enumerate()
+                    .map(|(l, y)| y.chunks_mut(rows_per * self.sizes[l + 1]))
+                    .collect();
+            let mut sigs: Vec<_> = v
+                .sig
+                .iter_mut()
+                .enumerate()
+                .map(|(l, s)| (swish).then(|| s.chunks_mut(rows_per * self.sizes[l + 1])))
+                .collect();
+            for r0 in (0..batch).step_by(rows_per) {
+                let y = ys
+                    .iter_mut()
+                    .map(|it| it.next().expect("row block"))
+                    .collect();
+                let mut s: Vec<Option<&mut [f32]>> = sigs
+                    .iter_mut()
+                    .map(|it| it.as_mut().map(|it| it.next().expect("σ block")))
+                    .collect();
+                s.push(None);
+                jobs.push(Job::Rows(e, r0, y, s));
+            }
+        }
+        super::par::run_on(jobs, threads, |job| match job {
+            Job::Member(e, v, s) => self.train_member(e, input, batch, v, s, head),
+            Job::Rows(e, r0, ys, sigs) => self.forward_unit(e, r0, input, false, batch, ys, sigs),
+        });
+        if cut.is_empty() {
+            return;
+        }
+        for (i, (v, s)) in cut.iter_mut().zip(s_cut.iter_mut()).enumerate() {
+            head(split_from + i, &v.ys[nl - 1][..], &mut v.d_out[..], s);
+        }
+        // Their input gradients, a block of rows each through every layer.
+        let mut jobs = Vec::new();
+        for (i, v) in cut.iter_mut().enumerate() {
+            let e = split_from + i;
+            let mut grads: Vec<_> = v
+                .grad
+                .iter_mut()
+                .enumerate()
+                .map(|(l, g)| g.chunks_mut(rows_per * self.sizes[l + 1]))
+                .collect();
+            let mut ys: Vec<_> =
+                v.ys.iter()
+                    .enumerate()
+                    .map(|(l, y)| y.chunks(rows_per * self.sizes[l + 1]))
+                    .collect();
+            let mut sigs: Vec<_> = v
+                .sig
+                .iter()
+                .enumerate()
+                .map(|(l, s)| {
+                    s.chunks(if swish {
+                        rows_per * self.sizes[l + 1]
+                    } else {
+                        1
+                    })
+                    .chain(std::iter::repeat_with(|| &[][..]))
+                })
+                .collect();
+            let mut top = v.d_out.chunks(rows_per * out);
+            for _ in (0..batch).step_by(rows_per) {
+                let g: Vec<_> = grads
+                    .iter_mut()
+                    .map(|it| it.next().expect("row block"))
+                    .collect();
+                let y: Vec<_> = ys
+                    .iter_mut()
+                    .map(|it| it.next().expect("row block"))
+                    .collect();
+                let s: Vec<_> = sigs
+                    .iter_mut()
+                    .map(|it| it.next().expect("σ block"))
+                    .collect();
+                jobs.push((e, top.next().expect("row block"), g, y, s));
+            }
+        }
+        super::par::run_on(jobs, threads, |(e, top, mut g, y, s)| {
+            for l in (1..nl).rev() {
+                let (lo, hi) = g.split_at_mut(l);
+                let de: &[f32] = if l + 1 == nl { top } else { &hi[0][..] };
+                self.input_grads(l, e, de, &mut lo[l - 1][..], Some((y[l - 1], s[l - 1])));
+            }
+        });
+        // Their weight gradients, each layer's weight rows cut in blocks.
+        let mut jobs = Vec::new();
+        for (i, v) in cut.iter_mut().enumerate() {
+            let e = split_from + i;
+            let MemberView {
+                ys,
+                grad,
+                d_out,
+                dw,
+                db,
+                ..
+            } = v;
+            for (l, (dw_l, db_l)) in dw.iter_mut().zip(db.iter_mut()).enumerate() {
+                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                let x: &[f32] = if l == 0 {
+                    &input[e * batch * din..(e + 1) * batch * din]
+                } else {
+                    &ys[l - 1][..]
+                };
+                let de: &[f32] = if l + 1 == nl {
+                    &d_out[..]
+                } else {
+                    &grad[l][..]
+                };
+                let parts = if super::gemm::rows_are_independent(dout, batch) {
+                    threads
+                } else {
+                    1
+                };
+                let per = din.div_ceil(parts);
+                let mut db = Some(&mut **db_l);
+                for (p, block) in dw_l.chunks_mut(per * dout).enumerate() {
+                    let units = p * per..(p * per + per).min(din);
+                    jobs.push((l, x, de, units, block, db.take()));
+                }
+            }
+        }
+        super::par::run_on(jobs, threads, |(l, x, de, units, dw, db)| {
+            self.weight_grads(l, x, de, units, dw, db, true)
+        });
+    }
+
+    /// A whole member of [`train_members`](Self::train_members) on this thread: its forward,
+    /// its head, its backward from the top.
+    fn train_member<S>(
+        &self,
+        e: usize,
+        input: &[f32],
+        batch: usize,
+        v: &mut MemberView,
+        s: &mut S,
+        head: &MemberHead<'_, S>,
+    ) {
+        let nl = self.n_layers();
+        let ys = v.ys.iter_mut().map(|y| &mut **y).collect();
+        let swish = self.activation == Activation::Swish;
+        let mut sigs: Vec<Option<&mut [f32]>> = v
+            .sig
+            .iter_mut()
+            .map(|s| swish.then_some(&mut **s))
+            .collect();
+        sigs.push(None);
+        self.forward_unit(e, 0, input, false, batch, ys, sigs);
+        head(e, &v.ys[nl - 1][..], &mut v.d_out[..], s);
+        for l in (0..nl).rev() {
+            let din = self.sizes[l];
+            let (lo, hi) = v.grad.split_at_mut(l.min(nl - 1));
+            let de: &[f32] = if l + 1 == nl {
+                &v.d_out[..]
+            } else {
+                &hi[0][..]
+            };
+            let x: &[f32] = if l == 0 {
+                &input[e * batch * din..(e + 1) * batch * din]
+            } else {
+                &v.ys[l - 1][..]
+            };
+            self.weight_grads(
+                l,
+                x,
+                de,
+                0..din,
+                &mut v.dw[l][..],
+                Some(&mut v.db[l][..]),
+                true,
+            );
+            if l > 0 {
+                self.input_grads(
+                    l,
+                    e,
+                    de,
+                    &mut lo[l - 1][..],
+                    Some((&v.ys[l - 1][..], &v.sig[l - 1][..])),
+                );
+            }
+        }
+    }
+
+    /// Gradients of layer l's weights of one member, for the weight rows (input units) `units`
+    /// only (`dw` holds those rows), from the layer's input `x` (`[B, in]`) and
+    /// dLoss/d(its output) `de` (`[B, out]`): each weight one chain over the rows, so rows
+    /// computed apart are the bits of rows computed together. The biases' where `db` is given.
+    /// `overwrite`: set the gradients instead of adding to them.
+    #[allow(clippy::too_many_arguments)]
+    fn weight_grads(
+        &self,
+        l: usize,
+        x: &[f32],
+        de: &[f32],
+        units: std::ops::Range<usize>,
+        dw: &mut [f32],
+        db: Option<&mut [f32]>,
+        overwrite: bool,
+    ) {
+        let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+        let rows = de.len() / dout;
+        gemm_into(
+            dw,
+            &x[units.start..],
+            1,
+            din,
+            de,
+            units.len(),
+            dout,
+            rows,
+            if overwrite { Init::Zero } else { Init::Dst },
+            &mut |_, _| {},
+        );
+        if let Some(db) = db {
+            if overwrite {
+                db.fill(0.0);
+            }
+            simd::add_rows(db, de);
+        }
+    }
+
+    /// dLoss/d(input of layer l) of member e's rows whose dLoss/d(output) is `de`, into `dx`;
+    /// through the activation of layer l − 1 when `below` gives that layer's outputs and
+    /// kept σ (empty for ReLU) for the same rows.
+    fn input_grads(
+        &self,
+        l: usize,
+        e: usize,
+        de: &[f32],
+        dx: &mut [f32],
+        below: Option<(&[f32], &[f32])>,
+    ) {
+        let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+        let act = self.activation;
+        // W is transposed into a scratch of this thread's (L2-resident; a buffer of every
+        // member's W^T was measured slower).
+        matmul_epi(
+            dx,
+            de,
+            false,
+            &self.params[self.w_member(l, e)],
+            true,
+            de.len() / dout,
+            din,
+            dout,
+            false,
+            &mut |i0, rows| {
+                let Some((y, sig)) = below else { return };
+                let r = i0 * din..i0 * din + rows.len();
+                match act {
+                    Activation::Relu => simd::relu_backward(rows, &y[r]),
+                    Activation::Swish => simd::swish_backward_kept(rows, &y[r.clone()], &sig[r]),
+                }
+            },
+        );
     }
 
     /// [`predict`](Self::predict) with the rows split into `threads` contiguous blocks run in
@@ -791,21 +1095,14 @@ impl EnsembleMlp {
             let r1 = (r0 + chunk).min(batch);
             let rows = r1 - r0;
             if shared {
-                self.forward_impl(
-                    &input[r0 * din..r1 * din],
-                    true,
-                    rows,
-                    &mut cache,
-                    false,
-                    None,
-                );
+                self.forward_impl(&input[r0 * din..r1 * din], true, rows, &mut cache, false);
             } else {
                 gathered.clear();
                 for e in 0..e_n {
                     gathered
                         .extend_from_slice(&input[(e * batch + r0) * din..(e * batch + r1) * din]);
                 }
-                self.forward_impl(&gathered, false, rows, &mut cache, false, None);
+                self.forward_impl(&gathered, false, rows, &mut cache, false);
             }
             let y = cache.output();
             for e in 0..e_n {
@@ -999,35 +1296,46 @@ mod tests {
         }
     }
 
-    /// Member by member (each member's forward, then its backward) gives the bits of the
-    /// passes over all members, on one thread and on two.
+    /// Training member by member ([`EnsembleMlp::train_members`]: members side by side, each
+    /// backward right after its forward, the members left over cut by rows and weight rows)
+    /// gives the bits of the passes over all members, on 1, 2 and 3 threads; every head runs
+    /// once and every gradient is written. The one-member network's 256-wide layers over 260
+    /// rows go to the `gemm` crate, whose products are not cut.
     #[test]
-    fn one_member_at_a_time_gives_the_bits_of_all_members() {
+    fn member_by_member_training_gives_the_bits_of_whole_passes() {
         let mut rng = Rng::new(8);
-        let (e_n, batch) = (3, 40);
-        let mut net = EnsembleMlp::new(e_n, &[5, 48, 48, 6], Activation::Swish);
-        net.init_truncated_normal(&mut rng);
-        let x: Vec<f32> = (0..e_n * batch * 5).map(|_| rng.normal() as f32).collect();
-        let d: Vec<f32> = (0..e_n * batch * 6).map(|_| rng.normal() as f32).collect();
-        for threads in [1, 2] {
-            let mut c = Cache::with_threads(threads);
+        for (e_n, width, batch, act) in [
+            (7, 200, 64, Activation::Swish),
+            (2, 200, 50, Activation::Relu),
+            (1, 256, 260, Activation::Swish),
+        ] {
+            let mut net = EnsembleMlp::new(e_n, &[23, width, width, 36], act);
+            net.init_truncated_normal(&mut rng);
+            let x: Vec<f32> = (0..e_n * batch * 23).map(|_| rng.normal() as f32).collect();
+            let t: Vec<f32> = (0..e_n * batch * 36).map(|_| rng.normal() as f32).collect();
+            let mut c = Cache::with_threads(1);
             net.forward(&x, false, batch, &mut c);
             let out = c.output().to_vec();
+            let d: Vec<f32> = out.iter().zip(&t).map(|(y, t)| y - t).collect();
             let mut g = vec![f32::NAN; net.params.len()];
             net.backward_set(&mut c, &d, &mut g, None);
-            let mut c1 = Cache::with_threads(threads);
-            let mut g1 = vec![f32::NAN; net.params.len()];
-            for e in 0..e_n {
-                net.forward_one(e, &x, false, batch, &mut c1);
-                net.backward_set_one(e, &mut c1, &d, &mut g1);
+            let head = |e: usize, y: &[f32], d_out: &mut [f32], calls: &mut usize| {
+                *calls += 1;
+                let t = &t[e * batch * 36..(e + 1) * batch * 36];
+                for ((d, y), t) in d_out.iter_mut().zip(y).zip(t) {
+                    *d = y - t;
+                }
+            };
+            for threads in [1, 2, 3] {
+                let mut c1 = Cache::with_threads(threads);
+                let mut g1 = vec![f32::NAN; net.params.len()];
+                let mut calls = vec![0usize; e_n];
+                net.train_members(&x, batch, &mut c1, &mut g1, &mut calls, &head);
+                let at = format!("E = {e_n}, {threads} thread(s)");
+                assert!(c1.output() == &out[..], "outputs, {at}");
+                assert!(g1 == g, "gradients, {at}");
+                assert!(calls.iter().all(|&n| n == 1), "heads {calls:?}, {at}");
             }
-            assert_eq!(c1.output(), &out[..], "{threads} thread(s)");
-            assert_eq!(g1, g, "{threads} thread(s)");
-            // One member's backward writes that member's gradients only.
-            let mut g0 = vec![f32::NAN; net.params.len()];
-            net.backward_set_one(0, &mut c1, &d, &mut g0);
-            let untouched = g0.iter().filter(|v| v.is_nan()).count();
-            assert_eq!(untouched, net.params.len() / e_n * (e_n - 1));
         }
     }
 }
