@@ -173,13 +173,6 @@ fn crate_is_faster(n: usize, k: usize) -> bool {
     n < 8 || (n >= 256 && k >= 256)
 }
 
-/// Whether [`gemm_into`] of an `n`-column result over `k` computes every element as one
-/// chain over k in order (its own kernels), so that blocks of rows computed apart give the
-/// bits of the whole product; the `gemm` crate's panels need not.
-pub fn rows_are_independent(n: usize, k: usize) -> bool {
-    !crate_is_faster(n, k) || isa() == Isa::Scalar
-}
-
 /// [`gemm_into`] through the `gemm` crate, the epilogue on all rows at the end.
 #[allow(clippy::too_many_arguments)]
 fn crate_gemm(

@@ -79,6 +79,39 @@ impl Cache {
 /// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
 pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
 
+/// A block of gradients one unit of a pass writes and others read once it is `ready`.
+struct Block<'a> {
+    rows: RwLock<&'a mut [f32]>,
+    ready: AtomicBool,
+}
+
+impl<'a> Block<'a> {
+    fn new(rows: &'a mut [f32]) -> Block<'a> {
+        Block {
+            rows: RwLock::new(rows),
+            ready: AtomicBool::new(false),
+        }
+    }
+
+    /// The rows, once their writer is done.
+    fn wait(&self) -> RwLockReadGuard<'_, &'a mut [f32]> {
+        while !self.ready.load(Ordering::Acquire) {
+            std::hint::spin_loop();
+        }
+        self.rows.read().expect("gradient block")
+    }
+}
+
+/// Sets a block's flag when dropped: also when its writer panics, so that its readers stop
+/// waiting (and then meet the poisoned lock).
+struct Ready<'b>(&'b AtomicBool);
+
+impl Drop for Ready<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
+}
+
 /// One member's blocks of a [`Cache`] and of the gradients, for
 /// [`EnsembleMlp::train_members`]: per layer its outputs, kept σ (empty for ReLU) and
 /// dLoss/d(output) of the hidden layers, dLoss/dOutput of the network, and its weights' and
@@ -503,35 +536,16 @@ impl EnsembleMlp {
         let cuts = batch.div_ceil(rows_per);
         // inbox[l][e][p]: rows of cut p of member e in bufs[l], written by one input unit of
         // layer l + 1 and read by layer l's units of member e once `ready`.
-        struct Block<'a> {
-            rows: RwLock<&'a mut [f32]>,
-            ready: AtomicBool,
-        }
         let inbox: Vec<Vec<Vec<Block>>> = bufs
             .iter_mut()
             .enumerate()
             .map(|(l, b)| {
                 let w = self.sizes[l + 1];
                 b.chunks_mut(batch * w)
-                    .map(|m| {
-                        m.chunks_mut(rows_per * w)
-                            .map(|r| Block {
-                                rows: RwLock::new(r),
-                                ready: AtomicBool::new(false),
-                            })
-                            .collect()
-                    })
+                    .map(|m| m.chunks_mut(rows_per * w).map(Block::new).collect())
                     .collect()
             })
             .collect();
-        /// Sets a block's flag when dropped: also when its unit panics, so that its readers
-        /// stop waiting (and then meet the poisoned lock).
-        struct Ready<'b>(&'b AtomicBool);
-        impl Drop for Ready<'_> {
-            fn drop(&mut self) {
-                self.0.store(true, Ordering::Release);
-            }
-        }
         enum Src<'s, 'a> {
             Out(&'s [f32]),
             Buf(RwLockReadGuard<'s, &'a mut [f32]>),
@@ -554,11 +568,7 @@ impl EnsembleMlp {
                 let r1 = (r0 + rows_per).min(batch);
                 Src::Out(&d_out[(e * batch + r0) * w..(e * batch + r1) * w])
             } else {
-                let b = &inbox[l][e][p];
-                while !b.ready.load(Ordering::Acquire) {
-                    std::hint::spin_loop();
-                }
-                Src::Buf(b.rows.read().expect("gradient block"))
+                Src::Buf(inbox[l][e][p].wait())
             }
         };
         // A member's weight gradients (each element one chain over the batch) and its input
@@ -616,7 +626,7 @@ impl EnsembleMlp {
                 } else {
                     &x[e * batch * din..(e + 1) * batch * din]
                 };
-                self.weight_grads(l, xe, &read(l, e, 0), 0..din, dw, Some(db), overwrite);
+                self.weight_grads(l, xe, &read(l, e, 0), dw, Some(db), overwrite);
             }
             Unit::Input(l, e, p, first) => {
                 let de = read(l, e, p);
@@ -673,8 +683,10 @@ impl EnsembleMlp {
     /// Each thread takes whole members, a member's backward right after its forward while its
     /// activations are still in L2 (forwards of all members first have the others evict them:
     /// −3.5 % of a 1-thread step, alternated). The members left over from an even share
-    /// (E mod threads) are cut: their forward and input gradients by rows, their weight
-    /// gradients by weight rows, each weight still one chain over the batch.
+    /// (E mod threads) are cut: their forwards by rows, then one thread runs a member's head
+    /// and input gradients, another its weight gradients a layer behind. (On 2 threads the
+    /// step is then about half the 1-thread step, so no cut could gain much: cutting the
+    /// backward by rows as well measured the same.)
     pub fn train_members<S: Send>(
         &self,
         input: &[f32],
@@ -803,100 +815,87 @@ impl EnsembleMlp {
         if cut.is_empty() {
             return;
         }
-        for (i, (v, s)) in cut.iter_mut().zip(s_cut.iter_mut()).enumerate() {
-            head(split_from + i, &v.ys[nl - 1][..], &mut v.d_out[..], s);
+        // Each cut member's head and backward on two threads: one runs the head and the input
+        // gradients down the layers, the other the weight gradients a layer behind (each as
+        // soon as the gradient of its layer's output is there). One of the products each
+        // instead of both threads on every product: W is transposed once, and no product is
+        // cut short.
+        struct Cut<'c, 'a> {
+            e: usize,
+            /// dLoss/d(output of layer l): `grad[l]` below the top, the head's at the top.
+            blocks: Vec<Block<'c>>,
+            ys: &'c [&'a mut [f32]],
+            sig: &'c [&'a mut [f32]],
         }
-        // Their input gradients, a block of rows each through every layer.
-        let mut jobs = Vec::new();
+        let mut cuts = Vec::new();
+        let mut weights = Vec::new();
         for (i, v) in cut.iter_mut().enumerate() {
-            let e = split_from + i;
-            let mut grads: Vec<_> = v
-                .grad
-                .iter_mut()
-                .enumerate()
-                .map(|(l, g)| g.chunks_mut(rows_per * self.sizes[l + 1]))
-                .collect();
-            let mut ys: Vec<_> =
-                v.ys.iter()
-                    .enumerate()
-                    .map(|(l, y)| y.chunks(rows_per * self.sizes[l + 1]))
-                    .collect();
-            let mut sigs: Vec<_> = v
-                .sig
-                .iter()
-                .enumerate()
-                .map(|(l, s)| {
-                    s.chunks(if swish {
-                        rows_per * self.sizes[l + 1]
-                    } else {
-                        1
-                    })
-                    .chain(std::iter::repeat_with(|| &[][..]))
-                })
-                .collect();
-            let mut top = v.d_out.chunks(rows_per * out);
-            for _ in (0..batch).step_by(rows_per) {
-                let g: Vec<_> = grads
-                    .iter_mut()
-                    .map(|it| it.next().expect("row block"))
-                    .collect();
-                let y: Vec<_> = ys
-                    .iter_mut()
-                    .map(|it| it.next().expect("row block"))
-                    .collect();
-                let s: Vec<_> = sigs
-                    .iter_mut()
-                    .map(|it| it.next().expect("σ block"))
-                    .collect();
-                jobs.push((e, top.next().expect("row block"), g, y, s));
-            }
-        }
-        super::par::run_on(jobs, threads, |(e, top, mut g, y, s)| {
-            for l in (1..nl).rev() {
-                let (lo, hi) = g.split_at_mut(l);
-                let de: &[f32] = if l + 1 == nl { top } else { &hi[0][..] };
-                self.input_grads(l, e, de, &mut lo[l - 1][..], Some((y[l - 1], s[l - 1])));
-            }
-        });
-        // Their weight gradients, each layer's weight rows cut in blocks.
-        let mut jobs = Vec::new();
-        for (i, v) in cut.iter_mut().enumerate() {
-            let e = split_from + i;
             let MemberView {
                 ys,
+                sig,
                 grad,
                 d_out,
                 dw,
                 db,
-                ..
             } = v;
-            for (l, (dw_l, db_l)) in dw.iter_mut().zip(db.iter_mut()).enumerate() {
-                let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-                let x: &[f32] = if l == 0 {
-                    &input[e * batch * din..(e + 1) * batch * din]
-                } else {
-                    &ys[l - 1][..]
-                };
-                let de: &[f32] = if l + 1 == nl {
-                    &d_out[..]
-                } else {
-                    &grad[l][..]
-                };
-                let parts = if super::gemm::rows_are_independent(dout, batch) {
-                    threads
-                } else {
-                    1
-                };
-                let per = din.div_ceil(parts);
-                let mut db = Some(&mut **db_l);
-                for (p, block) in dw_l.chunks_mut(per * dout).enumerate() {
-                    let units = p * per..(p * per + per).min(din);
-                    jobs.push((l, x, de, units, block, db.take()));
+            let blocks = grad
+                .iter_mut()
+                .map(|g| &mut **g)
+                .chain([&mut **d_out])
+                .map(Block::new)
+                .collect();
+            cuts.push(Cut {
+                e: split_from + i,
+                blocks,
+                ys: &ys[..],
+                sig: &sig[..],
+            });
+            weights.push((dw, db));
+        }
+        enum CutJob<'j, 'c, 'a, S> {
+            Input(&'j Cut<'c, 'a>, &'j mut S),
+            Weights(
+                &'j Cut<'c, 'a>,
+                &'j mut Vec<&'a mut [f32]>,
+                &'j mut Vec<&'a mut [f32]>,
+            ),
+        }
+        // Each member's input job first: the weight job waits on it, and a job waits only on
+        // one taken before it (so also when the jobs run one after another).
+        let mut jobs = Vec::new();
+        for ((c, s), (dw, db)) in cuts.iter().zip(s_cut.iter_mut()).zip(weights) {
+            jobs.push(CutJob::Input(c, s));
+            jobs.push(CutJob::Weights(c, dw, db));
+        }
+        super::par::run_on(jobs, threads, |job| match job {
+            CutJob::Input(c, s) => {
+                {
+                    let top = &c.blocks[nl - 1];
+                    let _ready = Ready(&top.ready);
+                    let mut d = top.rows.write().expect("gradient block");
+                    head(c.e, &c.ys[nl - 1][..], &mut d, s);
+                }
+                for l in (1..nl).rev() {
+                    let de = c.blocks[l].rows.read().expect("gradient block");
+                    let below = &c.blocks[l - 1];
+                    let _ready = Ready(&below.ready);
+                    let mut dx = below.rows.write().expect("gradient block");
+                    let at = Some((&c.ys[l - 1][..], &c.sig[l - 1][..]));
+                    self.input_grads(l, c.e, &de, &mut dx, at);
                 }
             }
-        }
-        super::par::run_on(jobs, threads, |(l, x, de, units, dw, db)| {
-            self.weight_grads(l, x, de, units, dw, db, true)
+            CutJob::Weights(c, dw, db) => {
+                for l in (0..nl).rev() {
+                    let din = self.sizes[l];
+                    let de = c.blocks[l].wait();
+                    let x: &[f32] = if l == 0 {
+                        &input[c.e * batch * din..(c.e + 1) * batch * din]
+                    } else {
+                        &c.ys[l - 1][..]
+                    };
+                    self.weight_grads(l, x, &de, &mut dw[l][..], Some(&mut db[l][..]), true);
+                }
+            }
         });
     }
 
@@ -935,15 +934,7 @@ impl EnsembleMlp {
             } else {
                 &v.ys[l - 1][..]
             };
-            self.weight_grads(
-                l,
-                x,
-                de,
-                0..din,
-                &mut v.dw[l][..],
-                Some(&mut v.db[l][..]),
-                true,
-            );
+            self.weight_grads(l, x, de, &mut v.dw[l][..], Some(&mut v.db[l][..]), true);
             if l > 0 {
                 self.input_grads(
                     l,
@@ -956,18 +947,14 @@ impl EnsembleMlp {
         }
     }
 
-    /// Gradients of layer l's weights of one member, for the weight rows (input units) `units`
-    /// only (`dw` holds those rows), from the layer's input `x` (`[B, in]`) and
-    /// dLoss/d(its output) `de` (`[B, out]`): each weight one chain over the rows, so rows
-    /// computed apart are the bits of rows computed together. The biases' where `db` is given.
-    /// `overwrite`: set the gradients instead of adding to them.
-    #[allow(clippy::too_many_arguments)]
+    /// Gradients of layer l's weights of one member from the layer's input `x` (`[B, in]`) and
+    /// dLoss/d(its output) `de` (`[B, out]`), each weight one chain over the rows; the biases'
+    /// where `db` is given. `overwrite`: set the gradients instead of adding to them.
     fn weight_grads(
         &self,
         l: usize,
         x: &[f32],
         de: &[f32],
-        units: std::ops::Range<usize>,
         dw: &mut [f32],
         db: Option<&mut [f32]>,
         overwrite: bool,
@@ -976,11 +963,11 @@ impl EnsembleMlp {
         let rows = de.len() / dout;
         gemm_into(
             dw,
-            &x[units.start..],
+            x,
             1,
             din,
             de,
-            units.len(),
+            din,
             dout,
             rows,
             if overwrite { Init::Zero } else { Init::Dst },
@@ -1299,8 +1286,8 @@ mod tests {
     /// Training member by member ([`EnsembleMlp::train_members`]: members side by side, each
     /// backward right after its forward, the members left over cut by rows and weight rows)
     /// gives the bits of the passes over all members, on 1, 2 and 3 threads; every head runs
-    /// once and every gradient is written. The one-member network's 256-wide layers over 260
-    /// rows go to the `gemm` crate, whose products are not cut.
+    /// once and every gradient is written. The two- and one-member networks are all cut
+    /// members on 3 threads (and the second uses ReLU, which keeps no σ).
     #[test]
     fn member_by_member_training_gives_the_bits_of_whole_passes() {
         let mut rng = Rng::new(8);
