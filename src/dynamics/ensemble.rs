@@ -499,9 +499,6 @@ impl GaussianEnsemble {
                 state,
             })
             .collect();
-        if batch > 0 {
-            assert_eq!(heads.len(), e_n, "train_rows: a state per member");
-        }
         let head = |e: usize, y: &[f32], d_out: &mut [f32], h: &mut Head<S>| {
             let t_e = &t[e * batch * d..(e + 1) * batch * d];
             self.nll_rows(

@@ -79,6 +79,13 @@ impl Cache {
 /// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
 pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
 
+thread_local! {
+    /// A whole member's hidden-layer outputs, kept σ and gradients in
+    /// [`EnsembleMlp::train_members`], reused by every member this thread takes.
+    static MEMBER_SCRATCH: std::cell::RefCell<Vec<Vec<f32>>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// A block of gradients one unit of a pass writes and others read once it is `ready`.
 struct Block<'a> {
     rows: RwLock<&'a mut [f32]>,
@@ -682,7 +689,9 @@ impl EnsembleMlp {
     ///
     /// Each thread takes whole members, a member's backward right after its forward while its
     /// activations are still in L2 (forwards of all members first have the others evict them:
-    /// −3.5 % of a 1-thread step, alternated). The members left over from an even share
+    /// −3.5 % of a 1-thread step, alternated), in buffers of the thread's own that the next
+    /// member it takes writes again while they are still in L2 (−5 % of a 1-thread step
+    /// against a block of the cache per member, 1500-step runs alternated). The members left over from an even share
     /// (E mod threads) are cut: their forwards by rows, then one thread runs a member's head
     /// and input gradients, another its weight gradients a layer behind. (On 2 threads the
     /// step is then about half the 1-thread step, so no cut could gain much: cutting the
@@ -703,22 +712,33 @@ impl EnsembleMlp {
             "EnsembleMlp::train_members: input is not {e_n}×{batch}×{}",
             self.in_dim()
         );
-        assert_eq!(states.len(), e_n, "train_members: a state per member");
+        assert!(
+            states.len() == e_n || batch == 0,
+            "train_members: a state per member"
+        );
         assert_eq!(grads.len(), self.params.len(), "grads has the wrong size");
-        // The input is read where it is: a later `backward` on this cache would find none.
+        let threads = self.threads_for(batch, cache.threads);
+        let split_from = e_n - e_n % threads;
+        let n_cut = e_n - split_from;
+        let swish = self.activation == Activation::Swish;
+        // The cache holds the network's outputs, and the hidden layers of the cut members
+        // only: a whole member's go to its thread's scratch, which the next member it takes
+        // reuses while it is still in L2 (the input is read where it is: a later `backward`
+        // on this cache would find none).
         cache.batch = batch;
         cache.shared = false;
         cache.acts.resize_with(nl + 1, Vec::new);
         cache.acts[0].clear();
-        let swish = self.activation == Activation::Swish;
         cache.sig.resize_with(nl, Vec::new);
         cache.grad.resize_with(nl - 1, Vec::new);
         for l in 0..nl {
-            let len = e_n * batch * self.sizes[l + 1];
-            cache.acts[l + 1].resize(len, 0.0);
             if l + 1 < nl {
+                let len = n_cut * batch * self.sizes[l + 1];
+                cache.acts[l + 1].resize(len, 0.0);
                 cache.sig[l].resize(if swish { len } else { 0 }, 0.0);
                 cache.grad[l].resize(len, 0.0);
+            } else {
+                cache.acts[nl].resize(e_n * batch * self.out_dim(), 0.0);
             }
         }
         cache.d_top.resize(e_n * batch * self.out_dim(), 0.0);
@@ -726,30 +746,33 @@ impl EnsembleMlp {
             grads.fill(0.0);
             return;
         }
-        let threads = self.threads_for(batch, cache.threads);
-        let split_from = e_n - e_n % threads;
 
-        // Each member's blocks of the cache and of the gradients.
+        // Each member's blocks of the outputs and of the gradients; the cut members' of the
+        // hidden layers.
         let mut views: Vec<MemberView> = (0..e_n).map(|_| MemberView::default()).collect();
-        for (l, a) in cache.acts[1..].iter_mut().enumerate() {
-            for (v, y) in views
-                .iter_mut()
-                .zip(a.chunks_mut(batch * self.sizes[l + 1]))
-            {
-                v.ys.push(y);
-            }
-        }
-        for (l, (s, g)) in cache.sig.iter_mut().zip(cache.grad.iter_mut()).enumerate() {
-            let w = self.sizes[l + 1];
-            let sig = s.chunks_mut(if swish { batch * w } else { 1 });
+        let (hidden, top) = cache.acts[1..].split_at_mut(nl - 1);
+        for (l, ((a, s), g)) in hidden
+            .iter_mut()
+            .zip(cache.sig.iter_mut())
+            .zip(cache.grad.iter_mut())
+            .enumerate()
+        {
+            let w = batch * self.sizes[l + 1];
+            let sig = s.chunks_mut(if swish { w } else { 1 });
             let sig = sig.chain(std::iter::repeat_with(|| &mut [][..]));
-            for ((v, s), g) in views.iter_mut().zip(sig).zip(g.chunks_mut(batch * w)) {
+            let cut = views[split_from..].iter_mut();
+            for (((v, y), s), g) in cut.zip(a.chunks_mut(w)).zip(sig).zip(g.chunks_mut(w)) {
+                v.ys.push(y);
                 v.sig.push(s);
                 v.grad.push(g);
             }
         }
         let out = self.out_dim();
-        for (v, d) in views.iter_mut().zip(cache.d_top.chunks_mut(batch * out)) {
+        let tops = top[0]
+            .chunks_mut(batch * out)
+            .zip(cache.d_top.chunks_mut(batch * out));
+        for (v, (y, d)) in views.iter_mut().zip(tops) {
+            v.ys.push(y);
             v.d_out = d;
         }
         let mut rest = grads;
@@ -809,7 +832,36 @@ impl EnsembleMlp {
             }
         }
         super::par::run_on(jobs, threads, |job| match job {
-            Job::Member(e, v, s) => self.train_member(e, input, batch, v, s, head),
+            Job::Member(e, v, s) => MEMBER_SCRATCH.with(|m| {
+                let mut m = m.borrow_mut();
+                m.resize_with(3 * (nl - 1), Vec::new);
+                let (ys, rest) = m.split_at_mut(nl - 1);
+                let (sig, grad) = rest.split_at_mut(nl - 1);
+                for (l, ((y, s), g)) in ys
+                    .iter_mut()
+                    .zip(sig.iter_mut())
+                    .zip(grad.iter_mut())
+                    .enumerate()
+                {
+                    let len = batch * self.sizes[l + 1];
+                    y.resize(len, 0.0);
+                    s.resize(if swish { len } else { 0 }, 0.0);
+                    g.resize(len, 0.0);
+                }
+                let mut own = MemberView {
+                    ys: ys
+                        .iter_mut()
+                        .map(|y| &mut y[..])
+                        .chain(v.ys.iter_mut().map(|y| &mut **y))
+                        .collect(),
+                    sig: sig.iter_mut().map(|s| &mut s[..]).collect(),
+                    grad: grad.iter_mut().map(|g| &mut g[..]).collect(),
+                    d_out: &mut *v.d_out,
+                    dw: v.dw.iter_mut().map(|w| &mut **w).collect(),
+                    db: v.db.iter_mut().map(|b| &mut **b).collect(),
+                };
+                self.train_member(e, input, batch, &mut own, s, head);
+            }),
             Job::Rows(e, r0, ys, sigs) => self.forward_unit(e, r0, input, false, batch, ys, sigs),
         });
         if cut.is_empty() {
