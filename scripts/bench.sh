@@ -51,6 +51,10 @@ for r in $(seq "$ROUNDS"); do
   idle; $B bench sac --threads 2 --json | tee "$R/sac_t2.json"
   idle; $B bench ensemble --threads 2 --json | tee "$R/ensemble_t2.json"
   have_peers && peer torch-t2 torch_bench.py --threads 2 --reps "$REPS"
+  # Whether the two threads still had two physical cores after PyTorch's run (each mopo-rex
+  # 2-thread figure reads this before and after itself): a VM's two virtual CPUs are at times
+  # two hardware threads of one core, and then two threads have one core's FMA units.
+  $B bench fma --threads 2 --json > "$R/fma_t2_after_peer.json"
   # End to end: 5000 env steps + 5000 updates after 1000 warm-up steps, as sb3_bench.py measures.
   for t in 1 2; do
     rm -rf "$R/demo-e2e-t$t"
@@ -112,6 +116,7 @@ print(f"\nmachine: {m['cpu']} ({m['cores']} cores); kernels: element-wise {m['el
 # estimated from the step time (holdout evaluation left out).
 steps_100k = -(-99_000 // 256)
 rounds = []
+shared_rounds = []
 for o in dirs:
     f = {}
     sac = {t: j(o, f"sac_t{t}.json") for t in (1, 2)}
@@ -128,6 +133,21 @@ for o in dirs:
               f"  MOPO epoch {mopo[t]['epoch_s']:.2f} s  train-demo {e2e[t]:.1f} steps/s")
     if not (os.path.exists(f"{o}/torch_bench_t1.json") and os.path.exists(f"{o}/torch_bench_t2.json")):
         continue
+    # The 2-thread FMA ceiling around each 2-thread figure, in units of the 1-thread one.
+    probes = [("SAC", sac[2]["machine"]), ("ensemble", ens[2]["machine"]),
+              ("MOPO epoch", mopo[2]["machine"])]
+    if os.path.exists(f"{o}/fma_t2_after_peer.json"):
+        probes.append(("after PyTorch's 2-thread run", j(o, "fma_t2_after_peer.json")))
+    shared = {}
+    for name, pm in probes:
+        shared[name] = bool(pm.get("shared_cores"))
+    if any("fma_together_gflops" in pm for _, pm in probes):
+        print("  2 threads' FMA ceiling at once (× 1 thread's), before / after each: " + "; ".join(
+            f"{name} " + " / ".join(f"{g / pm['fma_peak_gflops']:.2f}" for g in pm.get("fma_together_gflops", []))
+            for name, pm in probes)
+            + (" (under 1.5: the two threads shared a physical core)" if any(shared.values()) else ""))
+    # The train-model ratio's two sides: our ensemble step and PyTorch's 2-thread run after it.
+    shared_round = shared.get("ensemble", False) or shared.get("after PyTorch's 2-thread run", False)
     tt = {t: j(o, f"torch_bench_t{t}.json") for t in (1, 2)}
     sb3 = j(o, "sb3_bench_t1.json")["median_steps_per_s"]
     ts = {t: tt[t]["sac"]["median_of_reps_ms"] for t in (1, 2)}
@@ -135,6 +155,7 @@ for o in dirs:
     ti = {t: tt[t]["inf"]["full_median_of_reps_ms"] / 1e3 for t in (1, 2)}
     tepoch = {t: ts[t] * 1000 / 1e3 + 5 * ti[t] for t in (1, 2)}
     # (label, ours, peer, unit, target, better)
+    shared_rounds.append(shared_round)
     rounds.append([
         ("SAC update, 1 thread vs PyTorch 1", sac[1]["median_ms"], ts[1], "ms", 0.45, "<="),
         ("ensemble step, 1 thread vs PyTorch 1", ens[1]["train_step_median_ms"], td[1], "ms", 0.6, "<="),
@@ -161,8 +182,17 @@ for i, (what, ours, peer, unit, target, better) in enumerate(rounds[0]):
     if target is not None:
         ok = r <= target if better == "<=" else r >= target
         verdict = f"(target {better} {target}) {'ok' if ok else 'MISSED'}"
-    each = f"  rounds: {' '.join(f'{x:.2f}' for x in rs)}" if len(rs) > 1 else ""
+    two = "PyTorch 2" in what
+    mark = lambda k: "s" if two and shared_rounds[k] else ""
+    each = f"  rounds: {' '.join(f'{x:.2f}{mark(k)}' for k, x in enumerate(rs))}" if len(rs) > 1 else ""
+    sep = [x for k, x in enumerate(rs) if not shared_rounds[k]]
+    if two and any(shared_rounds) and sep:
+        each += f"; on separate cores {statistics.median(sep):.2f}"
     print(f"{what:<48} mopo-rex {ours:9.3f} {unit:<5} peer {peer:9.3f} {unit:<5} ratio {r:5.2f} {verdict}{each}")
 if len(rounds) > 1:
     print("(the mopo-rex and peer columns are round 1's)")
+if any(shared_rounds):
+    print("s: a round whose ensemble step or PyTorch's 2-thread run found the two threads on one "
+          "physical core (their FMA ceiling at once under 1.5 × one thread's); 'on separate "
+          "cores': the median of the other rounds")
 PY

@@ -66,7 +66,7 @@ fn train_commands_reject_bad_values_before_creating_their_run_directory() {
 fn every_threads_flag_refuses_zero() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let cases: [&[&str]; 11] = [
+    let cases: [&[&str]; 12] = [
         &["train-demo"],
         &["collect", "--policy", "random", "--episodes", "1"],
         &["train-model", "--data", "missing.h5"],
@@ -77,6 +77,7 @@ fn every_threads_flag_refuses_zero() {
         &["bench", "sac"],
         &["bench", "ensemble"],
         &["bench", "mopo-epoch"],
+        &["bench", "fma"],
         &["train-model", "--data", "missing.h5", "--threads", "two"],
     ];
     for (i, args) in cases.iter().enumerate() {

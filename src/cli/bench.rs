@@ -20,6 +20,15 @@ struct Machine {
     sgemm_peak_gflops: f64,
     /// The FMA ceiling of the GEMM's kernel level (`nn::gemm::fma_peak_gflops`).
     fma_peak_gflops: f64,
+    /// Threads of the benchmark.
+    threads: usize,
+    /// With more than one thread: the FMA ceiling of that many threads at once, right before
+    /// and right after the timed part (`nn::gemm::fma_peak_gflops_on`).
+    fma_together_gflops: Vec<f64>,
+    /// Whether either of those read less than 3/4 of `threads` × the 1-thread ceiling: some of
+    /// the threads were hardware threads of one physical core (a VM's virtual CPUs can be,
+    /// at times), so that the run had fewer cores' FMA units than threads.
+    shared_cores: Option<bool>,
 }
 
 /// The CPU's model name from /proc/cpuinfo.
@@ -36,9 +45,9 @@ fn cpu_model() -> String {
 }
 
 impl Machine {
-    fn measure() -> Machine {
+    fn measure(threads: usize) -> Machine {
         let n = 1024;
-        Machine {
+        let mut m = Machine {
             cpu: cpu_model(),
             cores: crate::config::default_threads(),
             elementwise_isa: crate::nn::simd::isa().name(),
@@ -47,7 +56,45 @@ impl Machine {
             sgemm_n: n,
             sgemm_peak_gflops: crate::nn::gemm::sgemm_peak_gflops(n, 5),
             fma_peak_gflops: crate::nn::gemm::fma_peak_gflops(),
+            threads,
+            fma_together_gflops: Vec::new(),
+            shared_cores: None,
+        };
+        m.measure_together();
+        m
+    }
+
+    /// Adds a reading of the threads' FMA ceiling together (after the timed part).
+    fn measure_together(&mut self) {
+        if self.threads < 2 {
+            return;
         }
+        let g = crate::nn::gemm::fma_peak_gflops_on(self.threads);
+        self.fma_together_gflops.push(g);
+        let floor = 0.75 * self.threads as f64 * self.fma_peak_gflops;
+        self.shared_cores = Some(self.fma_together_gflops.iter().any(|&g| g < floor));
+    }
+
+    /// The line on the threads' FMA ceiling together, where there is more than one.
+    fn print_together(&self) {
+        if self.fma_together_gflops.is_empty() {
+            return;
+        }
+        let each: Vec<String> = self
+            .fma_together_gflops
+            .iter()
+            .map(|g| format!("{g:.1} ({:.2}×)", g / self.fma_peak_gflops))
+            .collect();
+        println!(
+            "FMA ceiling of the {} threads at once, before / after: {} GFLOP/s (× the 1-thread ceiling){}",
+            self.threads,
+            each.join(" / "),
+            if self.shared_cores == Some(true) {
+                ": some threads shared a physical core"
+            } else {
+                ""
+            }
+        );
     }
 
     fn print(&self) {
@@ -68,6 +115,7 @@ impl Machine {
             self.fma_peak_gflops,
             n = self.sgemm_n
         );
+        self.print_together();
     }
 
     /// "x GFLOP/s = y % of peak" for `flop` in `secs`.
@@ -166,6 +214,16 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// The FMA ceiling on one thread and on `threads` at once: whether the threads run on
+    /// separate physical cores just now (a VM's virtual CPUs may share one at times).
+    Fma {
+        /// Threads run at once.
+        #[arg(long, default_value_t = 2, value_parser = super::thread_count)]
+        threads: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// One SAC update (critic + actor + α + Polyak, batch 256, 256×256 nets), median ms.
     Sac {
         /// Timed updates.
@@ -220,7 +278,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             backend,
             json,
         } => {
-            let m = Machine::measure();
+            let mut m = Machine::measure(threads);
             let plan = EnsembleBenchPlan {
                 steps,
                 warmup,
@@ -229,6 +287,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 rows,
             };
             let r = bench_ensemble(plan, threads, backend)?;
+            m.measure_together();
             let rates = [
                 (
                     "train_step",
@@ -274,8 +333,9 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             threads,
             json,
         } => {
-            let m = Machine::measure();
+            let mut m = Machine::measure(threads);
             let r = bench_mopo_epoch(rollout_batch, horizon, updates, threads);
+            m.measure_together();
             let rates = [
                 ("rollout", r.rollout_flop, r.rollout_s),
                 ("updates", r.updates_flop, r.updates_s),
@@ -299,6 +359,15 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                     m.rate(rates[0].1, rates[0].2),
                     m.rate(rates[1].1, rates[1].2)
                 );
+            }
+            Ok(())
+        }
+        BenchCommand::Fma { threads, json } => {
+            let m = Machine::measure(threads);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&m)?);
+            } else {
+                m.print();
             }
             Ok(())
         }
@@ -328,8 +397,9 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             backend,
             json,
         } => {
-            let m = Machine::measure();
+            let mut m = Machine::measure(threads);
             let r = bench_sac_update(updates, warmup, threads, backend)?;
+            m.measure_together();
             let rates = [("update", r.update_flop, r.median_ms / 1e3)];
             if json {
                 println!("{}", m.json(&r, &rates)?);
@@ -350,5 +420,30 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn machine_reads_the_threads_ceiling_together_before_and_after() {
+        let one = Machine::measure(1);
+        assert!(one.fma_together_gflops.is_empty() && one.shared_cores.is_none());
+        let mut two = Machine::measure(2);
+        assert_eq!(two.fma_together_gflops.len(), 1);
+        two.measure_together();
+        assert_eq!(two.fma_together_gflops.len(), 2);
+        let floor = 1.5 * two.fma_peak_gflops;
+        let shared = two.fma_together_gflops.iter().any(|&g| g < floor);
+        assert_eq!(two.shared_cores, Some(shared));
+        let j: serde_json::Value = serde_json::to_value(&two).unwrap();
+        assert_eq!(j["threads"], 2);
+        assert!(
+            j["fma_together_gflops"]
+                .as_array()
+                .is_some_and(|a| a.len() == 2)
+        );
     }
 }

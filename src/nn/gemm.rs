@@ -70,9 +70,18 @@ pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
 /// The core's FMA ceiling on the GEMM's kernel level: sixteen independent chains of vector
 /// fused multiply-adds in registers, no memory traffic, the best of six runs, in GFLOP/s.
 /// No product can beat it; the SGEMM peak is what a tuned product reaches of it.
-#[allow(unsafe_code)]
 pub fn fma_peak_gflops() -> f64 {
+    fma_peak_gflops_on(1)
+}
+
+/// [`fma_peak_gflops`] on `threads` threads at once, their total: each run starts them
+/// together and ends with the slowest. On a VM whose virtual CPUs are at times two hardware
+/// threads of one physical core, two threads read about one core's ceiling then, and twice
+/// it when the host puts them on separate cores.
+#[allow(unsafe_code)]
+pub fn fma_peak_gflops_on(threads: usize) -> f64 {
     const ITERS: usize = 4_000_000;
+    let threads = threads.max(1);
     let (lanes, run): (usize, fn(usize) -> f32) = match isa() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: isa() is AVX-512 only where the CPU has AVX-512F and FMA.
@@ -84,13 +93,33 @@ pub fn fma_peak_gflops() -> f64 {
     };
     // The same FLOPs on every level: the scalar chains' `mul_add` may be a library call.
     let iters = ITERS * lanes / 16;
-    let mut best = f64::INFINITY;
-    for _ in 0..6 {
-        let t = std::time::Instant::now();
-        std::hint::black_box(run(std::hint::black_box(iters)));
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    (16 * lanes * 2 * iters) as f64 / best / 1e9
+    const RUNS: usize = 6;
+    let start = std::sync::Barrier::new(threads);
+    let timed = || -> Vec<f64> {
+        (0..RUNS)
+            .map(|_| {
+                start.wait();
+                let t = std::time::Instant::now();
+                std::hint::black_box(run(std::hint::black_box(iters)));
+                t.elapsed().as_secs_f64()
+            })
+            .collect()
+    };
+    let per_thread: Vec<Vec<f64>> = if threads == 1 {
+        vec![timed()]
+    } else {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (0..threads).map(|_| s.spawn(timed)).collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("FMA ceiling thread"))
+                .collect()
+        })
+    };
+    let best = (0..RUNS)
+        .map(|r| per_thread.iter().map(|t| t[r]).fold(0.0, f64::max))
+        .fold(f64::INFINITY, f64::min);
+    (threads * 16 * lanes * 2 * iters) as f64 / best / 1e9
 }
 
 fn fma_chains_scalar(iters: usize) -> f32 {
@@ -966,6 +995,15 @@ mod tests {
 
     /// The blocked transpose and its left-over strips, on shapes with and without whole
     /// 8 × 8 blocks.
+    #[test]
+    fn fma_ceiling_runs_on_any_thread_count() {
+        // A rate on every count (more threads than cores too); how high is the bench's to say.
+        for threads in [1, 2, 3] {
+            let g = fma_peak_gflops_on(threads);
+            assert!(g.is_finite() && g > 0.0, "{threads} threads: {g}");
+        }
+    }
+
     #[test]
     fn transpose_is_exact_on_every_shape() {
         for (rows, cols) in [
