@@ -185,14 +185,12 @@ for i, (what, ours, peer, unit, target, better) in enumerate(rounds[0]):
     two = "PyTorch 2" in what
     mark = lambda k: "s" if two and shared_rounds[k] else ""
     each = f"  rounds: {' '.join(f'{x:.2f}{mark(k)}' for k, x in enumerate(rs))}" if len(rs) > 1 else ""
-    sep = [x for k, x in enumerate(rs) if not shared_rounds[k]]
-    if two and any(shared_rounds) and sep:
-        each += f"; on separate cores {statistics.median(sep):.2f}"
     print(f"{what:<48} mopo-rex {ours:9.3f} {unit:<5} peer {peer:9.3f} {unit:<5} ratio {r:5.2f} {verdict}{each}")
 if len(rounds) > 1:
     print("(the mopo-rex and peer columns are round 1's)")
 if any(shared_rounds):
-    print("s: a round whose ensemble step or PyTorch's 2-thread run found the two threads on one "
-          "physical core (their FMA ceiling at once under 1.5 × one thread's); 'on separate "
-          "cores': the median of the other rounds")
+    print("s: a round where a reading of the two threads' FMA ceiling at once, around the ensemble "
+          "step or after PyTorch's 2-thread run, fell under 1.5 × one thread's: the two virtual "
+          "CPUs shared a physical core for part of that round at least (60-ms readings; the "
+          "host moves them within seconds, so an unmarked round may have shared one too)")
 PY
