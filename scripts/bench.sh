@@ -138,9 +138,7 @@ for o in dirs:
               ("MOPO epoch", mopo[2]["machine"])]
     if os.path.exists(f"{o}/fma_t2_after_peer.json"):
         probes.append(("after PyTorch's 2-thread run", j(o, "fma_t2_after_peer.json")))
-    shared = {}
-    for name, pm in probes:
-        shared[name] = bool(pm.get("shared_cores"))
+    shared = {name: bool(pm.get("shared_cores")) for name, pm in probes}
     if any("fma_together_gflops" in pm for _, pm in probes):
         print("  2 threads' FMA ceiling at once (× 1 thread's), before / after each: " + "; ".join(
             f"{name} " + " / ".join(f"{g / pm['fma_peak_gflops']:.2f}" for g in pm.get("fma_together_gflops", []))

@@ -64,7 +64,8 @@ impl Machine {
         m
     }
 
-    /// Adds a reading of the threads' FMA ceiling together (after the timed part).
+    /// Adds a reading of the threads' FMA ceiling together (`measure` takes the one before the
+    /// timed part; the command, the one after).
     fn measure_together(&mut self) {
         if self.threads < 2 {
             return;

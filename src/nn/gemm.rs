@@ -993,8 +993,6 @@ mod tests {
         }
     }
 
-    /// The blocked transpose and its left-over strips, on shapes with and without whole
-    /// 8 × 8 blocks.
     #[test]
     fn fma_ceiling_runs_on_any_thread_count() {
         // A rate on every count (more threads than cores too); how high is the bench's to say.
@@ -1004,6 +1002,8 @@ mod tests {
         }
     }
 
+    /// The blocked transpose and its left-over strips, on shapes with and without whole
+    /// 8 × 8 blocks.
     #[test]
     fn transpose_is_exact_on_every_shape() {
         for (rows, cols) in [
