@@ -23,7 +23,7 @@ fn main() {
     };
     let b = bench_ensemble(plan, threads, Backend::Native).expect("native backend");
     println!(
-        "train step: median {:.2} ms over {steps} steps, {threads} thread(s)",
-        b.train_step_median_ms
+        "train step: median {:.2} ms (p10 {:.2}) over {steps} steps, {threads} thread(s)",
+        b.train_step_median_ms, b.train_step_p10_ms
     );
 }

@@ -530,16 +530,18 @@ impl GaussianEnsemble {
         self.net
             .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
         drop(heads);
-        // The bounds' gradients, one sum over every row in order.
-        for (r, &w) in row_w.iter().enumerate() {
+        // The bounds' gradients, one sum over every row in order (a row's d outputs side by
+        // side, which vectorises: 43 µs of a 2-thread step on one thread, indexed).
+        let (gx, gn) = (&mut g.max_logvar[..d], &mut g.min_logvar[..d]);
+        let rows_kept = keep.d_lv.chunks_exact(d).zip(keep.g_max.chunks_exact(d));
+        for ((&w, (dlv, x)), n) in row_w.iter().zip(rows_kept).zip(keep.g_min.chunks_exact(d)) {
             if w == 0.0 {
                 continue;
             }
             for j in 0..d {
-                let k = r * d + j;
-                let dlv = w * keep.d_lv[k];
-                g.max_logvar[j] += dlv * keep.g_max[k];
-                g.min_logvar[j] += dlv * keep.g_min[k];
+                let dlv = w * dlv[j];
+                gx[j] += dlv * x[j];
+                gn[j] += dlv * n[j];
             }
         }
         ell

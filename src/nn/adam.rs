@@ -57,8 +57,11 @@ impl Adam {
         let bc2 = 1.0 - b2.powi(self.step as i32);
         let step_size = self.lr / bc1;
         let inv_sqrt_bc2 = 1.0 / bc2.sqrt();
-        // Segments: the sum-of-squares blocks of the decay ranges, and the rest. Each thread
-        // takes whole segments, up to the first segment end at or past its share.
+        // Segments: the sum-of-squares blocks of the decay ranges, and the rest cut into each
+        // thread's share. The threads take segments one at a time, so that one running slower
+        // (a core shared with another tenant, data in the other core's cache: 150–250 µs of
+        // the ensemble's ~450 µs Adam pass on 2 threads, measured) leaves the rest to the
+        // other instead of holding the step up at a fixed split.
         let mut cuts = Vec::new();
         for (r, _) in decay {
             assert!(r.end <= params.len(), "decay range out of bounds");
@@ -66,14 +69,10 @@ impl Adam {
             cuts.push(r.end);
         }
         cuts.push(params.len());
-        let shares: Vec<usize> = super::par::blocks(params.len(), threads, 1 << 16)
-            .into_iter()
-            .map(|r| r.end)
-            .collect();
         cuts.extend(
-            shares
-                .iter()
-                .copied()
+            super::par::blocks(params.len(), threads, 1 << 16)
+                .into_iter()
+                .map(|r| r.end)
                 .filter(|&at| !decay.iter().any(|(r, _)| r.start < at && at < r.end)),
         );
         cuts.sort_unstable();
@@ -99,10 +98,10 @@ impl Adam {
         let n_blocks = cuts.iter().filter(|&&c| c > 0).count();
         let mut sums = vec![0.0f64; n_blocks];
         let mut block_of = Vec::with_capacity(n_blocks);
-        let mut jobs: Vec<Vec<Segment>> = Vec::with_capacity(shares.len());
+        let mut jobs: Vec<Segment> = Vec::with_capacity(n_blocks);
         let (mut p, mut m, mut v, mut g) = (params, &mut self.m[..], &mut self.v[..], grads);
         let mut sum_slots = &mut sums[..];
-        let (mut at, mut job, mut share) = (0, Vec::new(), 0);
+        let mut at = 0;
         for &end in cuts.iter().filter(|&&c| c > 0) {
             let n = end - at;
             let (p0, p1) = p.split_at_mut(n);
@@ -113,7 +112,7 @@ impl Adam {
             sum_slots = rest;
             let (range, c) = range_at(at);
             block_of.push(range);
-            job.push(Segment {
+            jobs.push(Segment {
                 p: p0,
                 g: g0,
                 m: m0,
@@ -123,30 +122,20 @@ impl Adam {
             });
             (p, m, v, g) = (p1, m1, v1, g1);
             at = end;
-            let passed = shares[share..].iter().take_while(|&&s| s <= end).count();
-            if passed > 0 {
-                share += passed;
-                jobs.push(std::mem::take(&mut job));
-            }
         }
-        if !job.is_empty() {
-            jobs.push(job);
-        }
-        super::par::run(jobs, |segments| {
-            for s in segments {
-                let coef = super::simd::AdamCoef {
-                    b1,
-                    b2,
-                    step_size,
-                    inv_sqrt_bc2,
-                    eps,
-                    decay: s.decay,
-                };
-                match s.sumsq {
-                    // The decay term's Σ p² in the same pass as the step.
-                    Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef),
-                    None => super::simd::adam_step(s.p, s.g, s.m, s.v, coef),
-                }
+        super::par::run_on(jobs, threads, |s| {
+            let coef = super::simd::AdamCoef {
+                b1,
+                b2,
+                step_size,
+                inv_sqrt_bc2,
+                eps,
+                decay: s.decay,
+            };
+            match s.sumsq {
+                // The decay term's Σ p² in the same pass as the step.
+                Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef),
+                None => super::simd::adam_step(s.p, s.g, s.m, s.v, coef),
             }
         });
         let mut per_range = vec![0.0f64; decay.len()];

@@ -793,7 +793,12 @@ impl EnsembleMlp {
 
         let (whole, cut) = views.split_at_mut(split_from);
         let (s_whole, s_cut) = states.split_at_mut(split_from);
-        let rows_per = batch.div_ceil(threads);
+        // Three blocks of rows per thread: the threads take jobs in order, so the cut
+        // members' forwards fill what is left when one thread got through its whole members
+        // faster (on this VM a thread's core is at times shared with another tenant's); two
+        // blocks per member left ~400 µs of a 2-thread step's 14 ms of thread time idle,
+        // three per thread ~350.
+        let rows_per = batch.div_ceil(3 * threads);
         // Whole members, and the cut members' forwards by rows, in one call.
         enum Job<'v, 'a, S> {
             Member(usize, &'v mut MemberView<'a>, &'v mut S),
