@@ -58,10 +58,9 @@ impl Adam {
         let step_size = self.lr / bc1;
         let inv_sqrt_bc2 = 1.0 / bc2.sqrt();
         // Segments: the sum-of-squares blocks of the decay ranges, and the rest cut into each
-        // thread's share. The threads take segments one at a time, so that one running slower
-        // (a core shared with another tenant, data in the other core's cache: 150–250 µs of
-        // the ensemble's ~450 µs Adam pass on 2 threads, measured) leaves the rest to the
-        // other instead of holding the step up at a fixed split.
+        // thread's share. The threads take segments one at a time: a fixed split at a segment
+        // end left the thread holding the ensemble's later layers 150–250 µs behind the other
+        // in every 2-thread step (of a ~450 µs pass; swapping the halves swapped the delay).
         let mut cuts = Vec::new();
         for (r, _) in decay {
             assert!(r.end <= params.len(), "decay range out of bounds");
