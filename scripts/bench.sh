@@ -117,6 +117,7 @@ print(f"\nmachine: {m['cpu']} ({m['cores']} cores); kernels: element-wise {m['el
 steps_100k = -(-99_000 // 256)
 rounds = []
 shared_rounds = []
+p10s = []
 for o in dirs:
     f = {}
     sac = {t: j(o, f"sac_t{t}.json") for t in (1, 2)}
@@ -152,6 +153,9 @@ for o in dirs:
     td = {t: tt[t]["dyn"]["median_of_reps_ms"] for t in (1, 2)}
     ti = {t: tt[t]["inf"]["full_median_of_reps_ms"] / 1e3 for t in (1, 2)}
     tepoch = {t: ts[t] * 1000 / 1e3 + 5 * ti[t] for t in (1, 2)}
+    # The quietest tenth of each side's 2-thread steps: what the host's bursts move least.
+    p10s.append((ens[2]["train_step_p10_ms"],
+                 statistics.median(run["p10_ms"] for run in tt[2]["dyn"]["runs"])))
     # (label, ours, peer, unit, target, better)
     shared_rounds.append(shared_round)
     rounds.append([
@@ -186,6 +190,11 @@ for i, (what, ours, peer, unit, target, better) in enumerate(rounds[0]):
     print(f"{what:<48} mopo-rex {ours:9.3f} {unit:<5} peer {peer:9.3f} {unit:<5} ratio {r:5.2f} {verdict}{each}")
 if len(rounds) > 1:
     print("(the mopo-rex and peer columns are round 1's)")
+rp = [o / p for o, p in p10s]
+print(f"2-thread ensemble step, p10 against PyTorch's p10 (no target; the quietest tenth of each "
+      f"side's steps): ratio {statistics.median(rp):.2f}"
+      + (f"  rounds: {' '.join(f'{x:.2f}' for x in rp)}" if len(rp) > 1 else "")
+      + f"  (round 1: {p10s[0][0]:.2f} ms against {p10s[0][1]:.2f} ms)")
 if any(shared_rounds):
     print("s: a round where a reading of the two threads' FMA ceiling at once, around the ensemble "
           "step or after PyTorch's 2-thread run, fell under 1.5 × one thread's: the two virtual "
