@@ -643,6 +643,19 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
             .zip(m16.chunks_exact_mut(16))
             .zip(v16.chunks_exact_mut(16))
         {
+            // p, g, m and v come from L3 in a train step (the kernels' operands pushed them
+            // out of L2), where the hardware prefetchers keep too few of four streams in
+            // flight: fetching 2 KiB ahead measured 2-3 % off a 1-thread ensemble step.
+            #[cfg(target_arch = "x86_64")]
+            #[allow(unsafe_code)]
+            // SAFETY: a prefetch does not fault, whatever the address.
+            unsafe {
+                use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+                const AHEAD: usize = 512;
+                for s in [p.as_ptr(), g.as_ptr(), m.as_ptr(), v.as_ptr()] {
+                    _mm_prefetch::<_MM_HINT_T0>(s.wrapping_add(AHEAD) as *const i8);
+                }
+            }
             for half in p.chunks_exact(8) {
                 for (a, &x) in acc.iter_mut().zip(half) {
                     *a += x as f64 * x as f64;
