@@ -427,8 +427,25 @@ mod x86 {
         };
     }
 
+    /// Picks the const-generic column count (1..=8) of [`tail_t512`].
+    macro_rules! by_cols {
+        ($nc:expr, $f:ident, $($arg:expr),*) => {
+            match $nc {
+                8 => $f::<8>($($arg),*),
+                7 => $f::<7>($($arg),*),
+                6 => $f::<6>($($arg),*),
+                5 => $f::<5>($($arg),*),
+                4 => $f::<4>($($arg),*),
+                3 => $f::<3>($($arg),*),
+                2 => $f::<2>($($arg),*),
+                _ => $f::<1>($($arg),*),
+            }
+        };
+    }
+
     /// One block of `rows` ≤ 14 rows, all n columns, in tiles of 32 columns (2 zmm) and a last
-    /// one of 16 where at most 16 columns are left.
+    /// one of 16 where at most 16 columns are left ([`tail_t512`] where at most 8 are and A's
+    /// rows are adjacent).
     #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
     pub unsafe fn rows512(
@@ -450,6 +467,26 @@ mod x86 {
                 Init::Bias(v) => v.as_ptr().wrapping_add(j0),
                 _ => std::ptr::null(),
             };
+            if a_rs == 1 && nc <= 8 {
+                // SAFETY: the last nc ≤ 8 columns of the rows the caller checked, A's rows
+                // adjacent (a_rs = 1).
+                unsafe {
+                    by_cols!(
+                        nc,
+                        tail_t512,
+                        cp.add(j0),
+                        n,
+                        rows,
+                        ap,
+                        a_cs,
+                        bp.add(j0),
+                        k,
+                        init,
+                        bias
+                    )
+                }
+                break;
+            }
             // SAFETY (both arms): columns j0..j0+nc of the rows the caller checked.
             unsafe {
                 run_tile512!(
@@ -470,6 +507,67 @@ mod x86 {
                 )
             }
             j0 += nc;
+        }
+    }
+
+    /// The last NC ≤ 8 columns of a block of `rows` ≤ 14 rows when A's rows are adjacent (a
+    /// transposed operand, as in the weight gradients): the rows go across one vector and each
+    /// column has an accumulator, so a k step is one load of A and NC broadcasts of B for NC
+    /// FMAs on whole rows, where the row-wise tile spends 14 broadcasts on FMAs of NC of 16
+    /// lanes (256 × 200 × 200's last 8 columns took 12 % of its time for 4 % of the work).
+    /// Each element is still one chain of FMAs over k in order: the same bits.
+    #[target_feature(enable = "avx512f,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tail_t512<const NC: usize>(
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        a: *const f32,
+        a_cs: usize,
+        b: *const f32,
+        k: usize,
+        init: Init,
+        bias: *const f32,
+    ) {
+        let ldb = ldc;
+        let rm = mask16(rows);
+        let mut acc = [_mm512_setzero_ps(); NC];
+        // SAFETY: rows < 16 of columns 0..NC of C and B, of A's columns 0..k, and NC bias
+        // values, all inside what the caller checked; masked-off lanes are not read.
+        unsafe {
+            match init {
+                Init::Zero => {}
+                Init::Dst => {
+                    for (j, acc) in acc.iter_mut().enumerate() {
+                        let mut col = [0.0f32; 16];
+                        for (r, x) in col.iter_mut().enumerate().take(rows) {
+                            *x = *c.add(r * ldc + j);
+                        }
+                        *acc = _mm512_loadu_ps(col.as_ptr());
+                    }
+                }
+                Init::Bias(_) => {
+                    for (j, acc) in acc.iter_mut().enumerate() {
+                        *acc = _mm512_set1_ps(*bias.add(j));
+                    }
+                }
+            }
+            for p in 0..k {
+                let brow = b.add(p * ldb);
+                _mm_prefetch::<_MM_HINT_T0>(brow.wrapping_add(PF * ldb) as *const i8);
+                _mm_prefetch::<_MM_HINT_T0>(a.wrapping_add((p + PF) * a_cs) as *const i8);
+                let x = _mm512_maskz_loadu_ps(rm, a.add(p * a_cs));
+                for (j, acc) in acc.iter_mut().enumerate() {
+                    *acc = _mm512_fmadd_ps(x, _mm512_set1_ps(*brow.add(j)), *acc);
+                }
+            }
+            for (j, acc) in acc.iter().enumerate() {
+                let mut col = [0.0f32; 16];
+                _mm512_storeu_ps(col.as_mut_ptr(), *acc);
+                for (r, &x) in col.iter().enumerate().take(rows) {
+                    *c.add(r * ldc + j) = x;
+                }
+            }
         }
     }
 
@@ -939,6 +1037,10 @@ mod tests {
             // Every AVX-512 tile kind: two vectors and one, all columns valid or not.
             (14, 48, 9),
             (3, 20, 5),
+            // The transposed tail's column counts (A transposed), k = 0 among them.
+            (16, 37, 11),
+            (5, 40, 0),
+            (29, 71, 19),
         ] {
             let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
             let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
