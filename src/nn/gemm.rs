@@ -514,7 +514,7 @@ mod x86 {
     /// transposed operand, as in the weight gradients): the rows go across one vector and each
     /// column has an accumulator, so a k step is one load of A and NC broadcasts of B for NC
     /// FMAs on whole rows, where the row-wise tile spends 14 broadcasts on FMAs of NC of 16
-    /// lanes (256 × 200 × 200's last 8 columns took 12 % of its time for 4 % of the work).
+    /// lanes (200 × 200 × 256 with Aᵀ: 134 µs against 138–140, 200 × 36 × 256: 27 against 33).
     /// Each element is still one chain of FMAs over k in order: the same bits.
     #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
