@@ -514,36 +514,16 @@ impl GaussianEnsemble {
             h.w.copy_from_slice(&w);
             let [d_mu, d_lv, g_raw, ..] = &h.kept;
             // ∂L/∂(network output) of the member's rows.
-            for (i, &w) in w.iter().enumerate() {
-                if w == 0.0 {
-                    // A row out of the objective adds nothing, whatever its ℓ.
-                    d_out[i * 2 * d..(i + 1) * 2 * d].fill(0.0);
-                    continue;
-                }
-                for j in 0..d {
-                    let k = i * d + j;
-                    d_out[i * 2 * d + j] = w * d_mu[k];
-                    d_out[i * 2 * d + d + j] = w * d_lv[k] * g_raw[k];
-                }
-            }
+            crate::nn::simd::head_grads(d_out, &w, d_mu, d_lv, g_raw);
         };
         self.net
             .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
         drop(heads);
         // The bounds' gradients, one sum over every row in order (a row's d outputs side by
-        // side, which vectorises: 43 µs of a 2-thread step on one thread, indexed).
+        // side, which vectorises: 43 µs of a 2-thread step on one thread indexed in place;
+        // the kernel's slices are its own arguments, so the compiler knows they are apart).
         let (gx, gn) = (&mut g.max_logvar[..d], &mut g.min_logvar[..d]);
-        let rows_kept = keep.d_lv.chunks_exact(d).zip(keep.g_max.chunks_exact(d));
-        for ((&w, (dlv, x)), n) in row_w.iter().zip(rows_kept).zip(keep.g_min.chunks_exact(d)) {
-            if w == 0.0 {
-                continue;
-            }
-            for j in 0..d {
-                let dlv = w * dlv[j];
-                gx[j] += dlv * x[j];
-                gn[j] += dlv * n[j];
-            }
-        }
+        crate::nn::simd::bound_grads(gx, gn, &row_w, &keep.d_lv, &keep.g_max, &keep.g_min);
         ell
     }
 

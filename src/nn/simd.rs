@@ -241,17 +241,78 @@ by_isa!(fn nll_isa(b: NllBlock, scale: f32) => nll_body);
 /// multiply-adds, so every instruction set gives the same bits.
 #[inline(always)]
 fn nll_body(b: NllBlock, scale: f32) {
-    let n = b.mu.len();
-    let (mu, raw, target, max, min) = (
-        &b.mu[..n],
-        &b.raw[..n],
-        &b.target[..n],
-        &b.max[..n],
-        &b.min[..n],
-    );
-    let (term, d_mu, d_lv) = (&mut b.term[..n], &mut b.d_mu[..n], &mut b.d_lv[..n]);
-    let (g_raw, g_max, g_min) = (&mut b.g_raw[..n], &mut b.g_max[..n], &mut b.g_min[..n]);
-    for i in 0..n {
+    // Each slice its own argument: a reference argument is `noalias` to the compiler, fields
+    // of a struct are not, and with eleven streams to check against each other at run time
+    // the loop was left scalar (1.6 % of a 2-thread train step).
+    nll_slices(
+        [b.mu, b.raw, b.target, b.max, b.min],
+        b.term,
+        b.d_mu,
+        b.d_lv,
+        b.g_raw,
+        b.g_max,
+        b.g_min,
+        scale,
+    )
+}
+
+/// Elements per chunk of [`nll_slices`]: each step of the formula runs over a whole chunk
+/// before the next, so the chunk's vectors are independent chains side by side. One element
+/// after another, a vector's chain through two softplus and an exponential (~220
+/// instructions) is longer than the core's reorder window holds twice, and the loop ran at
+/// about one instruction a cycle: no faster than the scalar loop.
+const NLL_LANES: usize = 96;
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn nll_slices(
+    [mu, raw, target, max, min]: [&[f32]; 5],
+    term: &mut [f32],
+    d_mu: &mut [f32],
+    d_lv: &mut [f32],
+    g_raw: &mut [f32],
+    g_max: &mut [f32],
+    g_min: &mut [f32],
+    scale: f32,
+) {
+    let n = mu.len();
+    let (mu, raw, target, max, min) = (&mu[..n], &raw[..n], &target[..n], &max[..n], &min[..n]);
+    let (term, d_mu, d_lv) = (&mut term[..n], &mut d_mu[..n], &mut d_lv[..n]);
+    let (g_raw, g_max, g_min) = (&mut g_raw[..n], &mut g_max[..n], &mut g_min[..n]);
+    const L: usize = NLL_LANES;
+    let lanes =
+        |x: &[f32], at: usize| -> [f32; L] { x[at..at + L].try_into().expect("a chunk of lanes") };
+    let full = n / L * L;
+    for at in (0..full).step_by(L) {
+        let (hi, lo) = (lanes(max, at), lanes(min, at));
+        let (raw, mu, target) = (lanes(raw, at), lanes(mu, at), lanes(target, at));
+        let x1: [f32; L] = std::array::from_fn(|j| hi[j] - raw[j]);
+        let (sp1, a) = softplus_sigmoid_lanes(&x1);
+        let x2: [f32; L] = std::array::from_fn(|j| (hi[j] - sp1[j]) - lo[j]);
+        let (sp2, s) = softplus_sigmoid_lanes(&x2);
+        let lv: [f32; L] = std::array::from_fn(|j| lo[j] + sp2[j]);
+        let inv: [f32; L] = exp_lanes(&std::array::from_fn(|j| -lv[j]));
+        let r = at..at + L;
+        let outs = term[r.clone()]
+            .iter_mut()
+            .zip(&mut d_mu[r.clone()])
+            .zip(&mut d_lv[r.clone()]);
+        let gs = g_raw[r.clone()]
+            .iter_mut()
+            .zip(&mut g_max[r.clone()])
+            .zip(&mut g_min[r]);
+        for (j, (((term, d_mu), d_lv), ((g_raw, g_max), g_min))) in outs.zip(gs).enumerate() {
+            let diff = mu[j] - target[j];
+            let q = diff * diff * inv[j];
+            *term = q + lv[j];
+            *d_mu = 2.0 * diff * inv[j] * scale;
+            *d_lv = (1.0 - q) * scale;
+            *g_raw = s[j] * a[j];
+            *g_max = s[j] * (1.0 - a[j]);
+            *g_min = 1.0 - s[j];
+        }
+    }
+    for i in full..n {
         let (hi, lo) = (max[i], min[i]);
         let (sp1, a) = softplus_sigmoid(hi - raw[i]);
         let lv1 = hi - sp1;
@@ -267,6 +328,25 @@ fn nll_body(b: NllBlock, scale: f32) {
         g_max[i] = s * (1.0 - a);
         g_min[i] = 1.0 - s;
     }
+}
+
+/// [`exp`] of every lane.
+#[inline(always)]
+fn exp_lanes<const L: usize>(x: &[f32; L]) -> [f32; L] {
+    std::array::from_fn(|j| exp(x[j]))
+}
+
+/// [`softplus_sigmoid`] of every lane, step by step over the lanes (the same operations).
+#[inline(always)]
+fn softplus_sigmoid_lanes<const L: usize>(x: &[f32; L]) -> ([f32; L], [f32; L]) {
+    let e: [f32; L] = exp_lanes(&std::array::from_fn(|j| -x[j].abs()));
+    let l: [f32; L] = std::array::from_fn(|j| ln(1.0 + e[j]));
+    let sp = std::array::from_fn(|j| x[j].max(0.0) + l[j]);
+    let sig = std::array::from_fn(|j| {
+        let s = 1.0 / (1.0 + e[j]);
+        if x[j] >= 0.0 { s } else { e[j] * s }
+    });
+    (sp, sig)
 }
 
 by_isa!(
@@ -571,6 +651,90 @@ pub fn add_rows(a: &mut [f32], rows: &[f32]) {
     );
 }
 
+by_isa!(
+    /// The Gaussian head's ∂L/∂(network output) of rows of `d` outputs each, weighted per
+    /// row by `w`: for row i, `d_out[i]` = (w·d_mu, w·d_lv·g_raw) of its `d` values, zeros for
+    /// a row of weight 0 (out of the objective, whatever its terms).
+    pub fn head_grads(d_out: &mut [f32], w: &[f32], d_mu: &[f32], d_lv: &[f32], g_raw: &[f32])
+        => head_grads_body
+);
+
+#[inline(always)]
+fn head_grads_body(d_out: &mut [f32], w: &[f32], d_mu: &[f32], d_lv: &[f32], g_raw: &[f32]) {
+    let rows = w.len();
+    if rows == 0 {
+        return;
+    }
+    let d = d_mu.len() / rows;
+    assert!(
+        d_mu.len() == rows * d && d_lv.len() == rows * d && g_raw.len() == rows * d,
+        "head_grads: the kept terms are not rows × d"
+    );
+    assert_eq!(
+        d_out.len(),
+        rows * 2 * d,
+        "head_grads: d_out is not rows × 2d"
+    );
+    for (i, &w) in w.iter().enumerate() {
+        let (mu_o, lv_o) = d_out[i * 2 * d..(i + 1) * 2 * d].split_at_mut(d);
+        if w == 0.0 {
+            mu_o.fill(0.0);
+            lv_o.fill(0.0);
+            continue;
+        }
+        let r = i * d..(i + 1) * d;
+        for (o, &m) in mu_o.iter_mut().zip(&d_mu[r.clone()]) {
+            *o = w * m;
+        }
+        for ((o, &l), &g) in lv_o.iter_mut().zip(&d_lv[r.clone()]).zip(&g_raw[r]) {
+            *o = w * l * g;
+        }
+    }
+}
+
+by_isa!(
+    /// The log-variance bounds' gradients over rows of `d` values, one sum per element in row
+    /// order: gx += (w·d_lv)·g_max and gn += (w·d_lv)·g_min for each row of nonzero weight.
+    pub fn bound_grads(
+        gx: &mut [f32],
+        gn: &mut [f32],
+        w: &[f32],
+        d_lv: &[f32],
+        g_max: &[f32],
+        g_min: &[f32],
+    ) => bound_grads_body
+);
+
+#[inline(always)]
+fn bound_grads_body(
+    gx: &mut [f32],
+    gn: &mut [f32],
+    w: &[f32],
+    d_lv: &[f32],
+    g_max: &[f32],
+    g_min: &[f32],
+) {
+    let d = gx.len();
+    assert_eq!(gn.len(), d, "bound_grads: gx and gn differ in length");
+    let n = w.len() * d;
+    assert!(
+        d_lv.len() == n && g_max.len() == n && g_min.len() == n,
+        "bound_grads: the kept terms are not rows × d"
+    );
+    for (i, &w) in w.iter().enumerate() {
+        if w == 0.0 {
+            continue;
+        }
+        let r = i * d..(i + 1) * d;
+        let rows = d_lv[r.clone()].iter().zip(&g_max[r.clone()]).zip(&g_min[r]);
+        for ((gx, gn), ((&dlv, &x), &m)) in gx.iter_mut().zip(gn.iter_mut()).zip(rows) {
+            let dlv = w * dlv;
+            *gx += dlv * x;
+            *gn += dlv * m;
+        }
+    }
+}
+
 /// The scalars of one Adam step (see [`adam_step`]).
 #[derive(Clone, Copy, Debug)]
 pub struct AdamCoef {
@@ -822,5 +986,101 @@ mod tests {
         assert_eq!(g3, want);
         let seq: f64 = z.iter().map(|x| (*x as f64).powi(2)).sum();
         assert!((sum_squares_f64(&z) - seq).abs() < 1e-12 * seq);
+    }
+
+    /// The NLL kernel (chunks of lanes side by side, and the elements after the last chunk),
+    /// the head's gradients and the bounds' sums give, on the dispatched instruction set, the
+    /// bits of their formulas taken one element at a time.
+    #[test]
+    fn nll_and_head_kernels_give_the_bits_of_the_formulas() {
+        let n = 2 * NLL_LANES + 17;
+        let wave =
+            |f: f32, a: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * f).sin() * a).collect() };
+        let (mu, raw, target) = (wave(0.37, 2.0), wave(0.71, 12.0), wave(1.13, 2.0));
+        let max: Vec<f32> = (0..n).map(|i| 0.5 - (i % 3) as f32 * 0.25).collect();
+        let min: Vec<f32> = (0..n).map(|i| -10.0 + (i % 5) as f32).collect();
+        let mut o: Vec<Vec<f32>> = (0..6).map(|_| vec![0.0; n]).collect();
+        let [term, d_mu, d_lv, g_raw, g_max, g_min] = &mut o[..] else {
+            unreachable!()
+        };
+        let scale = 1.0 / 18.0;
+        gaussian_nll(
+            NllBlock {
+                mu: &mu,
+                raw: &raw,
+                target: &target,
+                max: &max,
+                min: &min,
+                term,
+                d_mu,
+                d_lv,
+                g_raw,
+                g_max,
+                g_min,
+            },
+            scale,
+        );
+        for i in 0..n {
+            let (sp1, a) = softplus_sigmoid(max[i] - raw[i]);
+            let (sp2, s) = softplus_sigmoid((max[i] - sp1) - min[i]);
+            let lv = min[i] + sp2;
+            let inv = exp(-lv);
+            let diff = mu[i] - target[i];
+            let q = diff * diff * inv;
+            let want = [
+                q + lv,
+                2.0 * diff * inv * scale,
+                (1.0 - q) * scale,
+                s * a,
+                s * (1.0 - a),
+                1.0 - s,
+            ];
+            let got = [term[i], d_mu[i], d_lv[i], g_raw[i], g_max[i], g_min[i]];
+            assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "element {i}");
+        }
+
+        let (rows, d) = (n / 9, 9);
+        let w: Vec<f32> = (0..rows)
+            .map(|i| {
+                if i % 4 == 1 {
+                    0.0
+                } else {
+                    0.3 + i as f32 * 0.01
+                }
+            })
+            .collect();
+        let (dm, dl, gr) = (&mu[..rows * d], &raw[..rows * d], &target[..rows * d]);
+        let mut out = vec![f32::NAN; rows * 2 * d];
+        head_grads(&mut out, &w, dm, dl, gr);
+        let (mut gx, mut gn) = (vec![0.5f32; d], vec![-0.25f32; d]);
+        bound_grads(&mut gx, &mut gn, &w, dl, &max[..rows * d], &min[..rows * d]);
+        let (mut wx, mut wn) = (vec![0.5f32; d], vec![-0.25f32; d]);
+        for (i, &w) in w.iter().enumerate() {
+            for j in 0..d {
+                let k = i * d + j;
+                let (m, l) = if w == 0.0 {
+                    (0.0, 0.0)
+                } else {
+                    (w * dm[k], w * dl[k] * gr[k])
+                };
+                assert_eq!(
+                    out[i * 2 * d + j].to_bits(),
+                    m.to_bits(),
+                    "row {i}, mean {j}"
+                );
+                assert_eq!(
+                    out[i * 2 * d + d + j].to_bits(),
+                    l.to_bits(),
+                    "row {i}, lv {j}"
+                );
+                if w != 0.0 {
+                    let dlv = w * dl[k];
+                    wx[j] += dlv * max[k];
+                    wn[j] += dlv * min[k];
+                }
+            }
+        }
+        assert_eq!(gx, wx);
+        assert_eq!(gn, wn);
     }
 }
