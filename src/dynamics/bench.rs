@@ -81,29 +81,34 @@ pub fn bench_ensemble(
         let t0 = Instant::now();
         match backend {
             Backend::Native => {
-                // The path of train-model's steps, with ERM's weights.
+                // The path of train-model's steps, with ERM's weights: the Adam step (with the
+                // decay term's gradient and value) in the same pass.
                 model.zero_grads(&mut grads);
                 let mut states = vec![(); e_n];
                 let weights = |_: usize, _: &[f32], _: &mut ()| w.clone();
                 let (c, k) = (&mut cache, &mut keep);
-                let ell = model.train_rows(&x, &t, bs, c, k, &mut grads, &mut states, weights);
-                std::hint::black_box(&ell);
+                let (ell, decay) = model.train_rows_step(
+                    &x,
+                    &t,
+                    bs,
+                    c,
+                    k,
+                    &mut grads,
+                    &mut states,
+                    weights,
+                    &mut opt,
+                    1.0,
+                    &|_| true,
+                );
+                std::hint::black_box((&ell, decay));
             }
             #[cfg(feature = "burn")]
             Backend::Burn => {
                 grads = burn_train_step(&model, &x, &t, bs);
+                opt.update_threads(&mut model.net.params, &grads.net, threads);
             }
             #[cfg(not(feature = "burn"))]
             Backend::Burn => unreachable!("required above"),
-        }
-        let decay = match backend {
-            Backend::Native => model.decay_ranges(1.0),
-            Backend::Burn => Vec::new(),
-        };
-        // The decay term's gradient and value come from the Adam pass, as in training.
-        let sums = opt.update_decayed(&mut model.net.params, &grads.net, threads, &decay);
-        if backend == Backend::Native {
-            std::hint::black_box(model.decay_value(&sums));
         }
         if i >= warmup {
             times.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -501,12 +501,7 @@ mod tests {
             let be = BurnEnsemble::from_native(&m, &train_device());
             let (l, g_b) = be.minibatch(&m, &x, &t, b, &doms, plan, &rex, &mut q_b);
 
-            let (obj_n, decay_n, bound_n, risks_n) = (
-                n.objective,
-                n.decay.expect("native_minibatch computes the decay"),
-                n.bound,
-                n.risks,
-            );
+            let (obj_n, decay_n, bound_n, risks_n) = (n.objective, n.decay, n.bound, n.risks);
             let mut keep = Default::default();
             let ell_n = m.forward_rows(&x, &t, b, &mut Default::default(), &mut keep);
             close(&format!("{what}: ℓ"), &l.ell, &ell_n);

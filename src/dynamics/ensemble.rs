@@ -307,15 +307,18 @@ impl GaussianEnsemble {
     }
 
     /// Weight-decay term Σ_l c_l·½‖W_l‖² (all members); adds c_l·W into `grads` when given.
-    /// The sums of squares run over fixed blocks of weights on `self.threads` threads and are
-    /// added in block order, so the value does not depend on the thread count.
+    /// Each layer's sum of squares is every member's ([`sum_squares_f64`](
+    /// crate::nn::simd::sum_squares_f64)) added in member order: what the step in
+    /// [`train_rows_step`](Self::train_rows_step) returns, whatever the thread count.
     pub fn decay(&self, grads: Option<&mut [f32]>, scale: f32) -> f64 {
         let mut grads = grads;
         let mut sums = Vec::with_capacity(self.net.n_layers());
         for l in 0..self.net.n_layers() {
             let r = self.net.weight_range(l);
             let w = &self.net.params[r.clone()];
-            sums.push(crate::nn::adam::sum_squares_blocked(w, self.threads));
+            let per = (w.len() / self.cfg.members.max(1)).max(1);
+            let per_member = w.chunks(per).map(crate::nn::simd::sum_squares_f64);
+            sums.push(per_member.fold(0.0, |acc, s| acc + s));
             if let Some(g) = grads.as_deref_mut() {
                 crate::nn::simd::add_scaled(&mut g[r], w, scale * self.cfg.weight_decay[l]);
             }
@@ -323,9 +326,8 @@ impl GaussianEnsemble {
         self.decay_value(&sums)
     }
 
-    /// The decay term from each layer's Σ W² (in layer order): what
-    /// [`Adam::update_decayed`](crate::nn::Adam::update_decayed) returns for
-    /// [`decay_ranges`](Self::decay_ranges), the same bits as [`decay`](Self::decay).
+    /// The decay term from each layer's Σ W² (in layer order), as [`decay`](Self::decay)
+    /// and [`train_rows_step`](Self::train_rows_step) sum them.
     pub fn decay_value(&self, sums: &[f64]) -> f64 {
         assert_eq!(
             sums.len(),
@@ -335,15 +337,6 @@ impl GaussianEnsemble {
         sums.iter()
             .zip(&self.cfg.weight_decay)
             .fold(0.0, |total, (&s, &c)| total + c as f64 * 0.5 * s)
-    }
-
-    /// The weight ranges of the decay term with their coefficients times `scale`, for
-    /// [`Adam::update_decayed`](crate::nn::Adam::update_decayed) (the gradient of
-    /// [`decay`](Self::decay) applied inside the optimiser step).
-    pub fn decay_ranges(&self, scale: f32) -> Vec<(std::ops::Range<usize>, f32)> {
-        (0..self.net.n_layers())
-            .map(|l| (self.net.weight_range(l), scale * self.cfg.weight_decay[l]))
-            .collect()
     }
 
     /// The bound penalty coef·(Σ max_logvar − Σ min_logvar).
@@ -468,6 +461,57 @@ impl GaussianEnsemble {
         states: &mut [S],
         weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
     ) -> Vec<f32> {
+        self.train_rows_impl(x, t, batch, cache, keep, g, states, weights, None)
+            .0
+    }
+
+    /// [`train_rows`](Self::train_rows) with the network's Adam step in the same pass
+    /// ([`EnsembleMlp::train_members_step`]): member e steps when `step_if(states[e])` after
+    /// its head; the weights' decay gradient is `decay_scale`·c_l·W (c_l the layer's
+    /// coefficient). The bounds are not stepped (their gradients are in `g`). Returns ℓ and
+    /// the decay term of the weights before the step.
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_rows_step<S: Send>(
+        &mut self,
+        x: &[f32],
+        t: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        keep: &mut RowCache,
+        g: &mut EnsembleGrads,
+        states: &mut [S],
+        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
+        opt: &mut crate::nn::Adam,
+        decay_scale: f32,
+        step_if: &(dyn Fn(&S) -> bool + Sync),
+    ) -> (Vec<f32>, f64) {
+        let decay: Vec<f32> = self
+            .cfg
+            .weight_decay
+            .iter()
+            .map(|&c| decay_scale * c)
+            .collect();
+        let mut params = std::mem::take(&mut self.net.params);
+        let step = (&mut params[..], opt, &decay[..], step_if);
+        let (ell, sums) =
+            self.train_rows_impl(x, t, batch, cache, keep, g, states, weights, Some(step));
+        self.net.params = params;
+        (ell, self.decay_value(&sums))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn train_rows_impl<S: Send>(
+        &self,
+        x: &[f32],
+        t: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        keep: &mut RowCache,
+        g: &mut EnsembleGrads,
+        states: &mut [S],
+        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
+        step: Option<NetStep<'_, S>>,
+    ) -> (Vec<f32>, Vec<f64>) {
         let (d, e_n) = (self.out_dim(), self.cfg.members);
         let rows = e_n * batch;
         keep.size(rows * d);
@@ -516,15 +560,34 @@ impl GaussianEnsemble {
             // ∂L/∂(network output) of the member's rows.
             crate::nn::simd::head_grads(d_out, &w, d_mu, d_lv, g_raw);
         };
-        self.net
-            .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
+        let sums = match step {
+            Some((params, opt, decay, step_if)) => self.net.train_members_taken(
+                x,
+                batch,
+                cache,
+                &mut g.net,
+                &mut heads,
+                &head,
+                params,
+                crate::nn::mlp::MembersStep {
+                    opt,
+                    decay,
+                    step_if: &|h: &Head<S>| step_if(h.state),
+                },
+            ),
+            None => {
+                self.net
+                    .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
+                Vec::new()
+            }
+        };
         drop(heads);
         // The bounds' gradients, one sum over every row in order (a row's d outputs side by
         // side, which vectorises: 43 µs of a 2-thread step on one thread indexed in place;
         // the kernel's slices are its own arguments, so the compiler knows they are apart).
         let (gx, gn) = (&mut g.max_logvar[..d], &mut g.min_logvar[..d]);
         crate::nn::simd::bound_grads(gx, gn, &row_w, &keep.d_lv, &keep.g_max, &keep.g_min);
-        ell
+        (ell, sums)
     }
 
     /// Readies `g` for [`train_rows`](Self::train_rows): the bounds' gradients zeroed;
@@ -761,6 +824,16 @@ impl RowCache {
         }
     }
 }
+
+/// The parameters taken out of the network for a step in the pass, its optimiser, each
+/// layer's decay coefficient, and which members step (see
+/// [`GaussianEnsemble::train_rows_step`]).
+type NetStep<'a, S> = (
+    &'a mut [f32],
+    &'a mut crate::nn::Adam,
+    &'a [f32],
+    &'a (dyn Fn(&S) -> bool + Sync),
+);
 
 /// Rows per element-wise pass of the NLL kernel.
 const NLL_ROWS: usize = 16;

@@ -362,9 +362,8 @@ fn member_rows_objective(
 pub struct MinibatchTerms {
     /// Σ_m L_m.
     pub objective: f64,
-    /// The weight-decay term; `None` where the optimiser step computes it (the native
-    /// trainer's, whose Adam pass reads the weights anyway).
-    pub decay: Option<f64>,
+    /// The weight-decay term of the weights before the step.
+    pub decay: f64,
     pub bound: f64,
     /// Each member's risks R_e^m.
     pub risks: Vec<BTreeMap<i32, f64>>,
@@ -402,7 +401,7 @@ pub fn native_minibatch(
         },
         (rex, q_dro, scratch, grads),
     );
-    native_minibatch_with(model, x, plan, t, true)
+    native_minibatch_with(Model::Read(model), x, plan, t)
 }
 
 /// One minibatch's inputs: `x` `[E, B, in]`, `t` `[E, B, d]`, `row_domains` `[E][B]`.
@@ -413,10 +412,17 @@ struct Batch<'a> {
     row_domains: &'a [Vec<i32>],
 }
 
-/// [`native_minibatch`]; without `decay_grad` the weight-decay term is left to the trainer's
-/// optimiser step, gradient and value (see `Trainer::step_optimizers`).
+/// The model of a native minibatch: read only, or with the network's Adam step taken in the
+/// same pass (each member whose loss is finite; see [`GaussianEnsemble::train_rows_step`]).
+enum Model<'m> {
+    Read(&'m GaussianEnsemble),
+    Step(&'m mut GaussianEnsemble, &'m mut Adam),
+}
+
+/// [`native_minibatch`], the decay's gradient added into `grads`; with [`Model::Step`] the
+/// network is stepped here instead, the decay's gradient added in the step.
 fn native_minibatch_with(
-    model: &GaussianEnsemble,
+    model: Model,
     batch: Batch,
     plan: EpochPlan,
     (rex, q_dro, scratch, grads): (
@@ -425,7 +431,6 @@ fn native_minibatch_with(
         &mut NativeScratch,
         &mut EnsembleGrads,
     ),
-    decay_grad: bool,
 ) -> MinibatchTerms {
     let Batch {
         x,
@@ -434,7 +439,6 @@ fn native_minibatch_with(
         row_domains,
     } = batch;
     let tau = plan.tau;
-    model.zero_grads(grads);
     // Each member's DRO weights, then its loss and risks, summed in member order afterwards.
     let mut members: Vec<_> = q_dro
         .iter_mut()
@@ -446,10 +450,35 @@ fn native_minibatch_with(
         w
     };
     let (cache, keep) = (&mut scratch.cache, &mut scratch.keep);
-    model.train_rows(x, t, b, cache, keep, grads, &mut members, weights);
+    let (model, decay) = match model {
+        Model::Read(model) => {
+            model.zero_grads(grads);
+            model.train_rows(x, t, b, cache, keep, grads, &mut members, weights);
+            let decay = model.decay(Some(&mut grads.net[..]), tau as f32);
+            (model, decay)
+        }
+        Model::Step(model, opt) => {
+            model.zero_grads(grads);
+            // A member whose loss is not finite keeps its weights (the trainer then stops).
+            let finite = |m: &(&mut BTreeMap<i32, f64>, f64, _)| m.1.is_finite();
+            let (_, decay) = model.train_rows_step(
+                x,
+                t,
+                b,
+                cache,
+                keep,
+                grads,
+                &mut members,
+                weights,
+                opt,
+                tau as f32,
+                &finite,
+            );
+            (&*model, decay)
+        }
+    };
     let obj_loss = members.iter().fold(0.0f64, |acc, m| acc + m.1);
     let risks: Vec<_> = members.into_iter().map(|m| m.2).collect();
-    let decay = decay_grad.then(|| model.decay(Some(&mut grads.net[..]), tau as f32));
     let bound = model.bound_term();
     let c = model.cfg.logvar_bound_coef * tau as f32;
     grads.max_logvar.iter_mut().for_each(|g| *g += c);
@@ -707,20 +736,13 @@ impl<'a> Trainer<'a> {
                 epoch,
                 reason: format!("non-finite loss {loss} at minibatch {bi}"),
             };
-            // Checked before the step, so that a diverged model keeps its last finite weights;
-            // the decay term of finite weights is finite.
-            let before = tau * (obj_loss + decay.unwrap_or(0.0) + bound);
-            if !before.is_finite() {
-                return Err(diverged(before));
-            }
-            let stepped = self.step_optimizers(tau as f32);
-            let decay = decay
-                .or(stepped)
-                .expect("the decay term comes from the minibatch or the optimiser step");
+            // Checked before the bounds' step (and burn's), so that a diverged model keeps
+            // finite weights: the native pass stepped only the members whose loss is finite.
             let loss = tau * (obj_loss + decay + bound);
             if !loss.is_finite() {
                 return Err(diverged(loss));
             }
+            self.step_optimizers();
 
             let nb = n_batches as f64;
             m.loss += loss / nb;
@@ -756,7 +778,7 @@ impl<'a> Trainer<'a> {
     ) -> Result<MinibatchTerms, TrainError> {
         match self.cfg.train.backend {
             Backend::Native => Ok(native_minibatch_with(
-                &self.model,
+                Model::Step(&mut self.model, &mut self.opt_net),
                 Batch {
                     x,
                     t,
@@ -770,7 +792,6 @@ impl<'a> Trainer<'a> {
                     &mut self.scratch,
                     &mut self.grads,
                 ),
-                false,
             )),
             #[cfg(feature = "burn")]
             Backend::Burn => {
@@ -790,7 +811,7 @@ impl<'a> Trainer<'a> {
                 self.grads = g;
                 Ok(MinibatchTerms {
                     objective: l.objective,
-                    decay: Some(l.decay),
+                    decay: l.decay,
                     bound: l.bound,
                     risks: l.risks,
                 })
@@ -803,23 +824,15 @@ impl<'a> Trainer<'a> {
         }
     }
 
-    /// One optimiser step. On the native backend the weight-decay gradient (scaled by `tau`)
-    /// is added inside the Adam pass, which returns the decay term of the weights it read;
-    /// burn's gradients already hold it (and its minibatch, the value: `None` here).
-    fn step_optimizers(&mut self, tau: f32) -> Option<f64> {
+    /// The rest of one optimiser step: the log-variance bounds', and on burn the network's
+    /// (burn's gradients hold the decay term). The native backend steps the network in the
+    /// minibatch's pass (`Model::Step`), with the decay gradient added there.
+    fn step_optimizers(&mut self) {
         let dout = self.data.out_dim();
-        let native = self.cfg.train.backend == Backend::Native;
-        let decay = if native {
-            self.model.decay_ranges(tau)
-        } else {
-            Vec::new()
-        };
-        let sums = self.opt_net.update_decayed(
-            &mut self.model.net.params,
-            &self.grads.net,
-            self.threads,
-            &decay,
-        );
+        if self.cfg.train.backend != Backend::Native {
+            self.opt_net
+                .update_threads(&mut self.model.net.params, &self.grads.net, self.threads);
+        }
         let mut bounds: Vec<f32> = self
             .model
             .max_logvar
@@ -837,7 +850,6 @@ impl<'a> Trainer<'a> {
         self.opt_bounds.update(&mut bounds, &gb);
         self.model.max_logvar.copy_from_slice(&bounds[..dout]);
         self.model.min_logvar.copy_from_slice(&bounds[dout..]);
-        native.then(|| self.model.decay_value(&sums))
     }
 
     /// β of the phase-2 selection metric (V-REx only).

@@ -37,6 +37,23 @@ impl Adam {
         self.update_decayed(params, grads, threads, &[]);
     }
 
+    /// Counts one more step and returns its scalars (bias corrections folded in; no decay):
+    /// for an update whose element-wise passes run elsewhere, as in a train step's jobs.
+    pub fn next_coef(&mut self) -> super::simd::AdamCoef {
+        self.step += 1;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        super::simd::AdamCoef {
+            b1,
+            b2,
+            step_size: self.lr / bc1,
+            inv_sqrt_bc2: 1.0 / bc2.sqrt(),
+            eps,
+            decay: 0.0,
+        }
+    }
+
     /// [`update_threads`](Self::update_threads) on `grads` + c·params within each of the
     /// disjoint `decay` ranges (the same numbers as adding c·params into `grads` first, one
     /// pass over memory fewer). Returns, for each decay range, Σ params² before the step: the
@@ -51,12 +68,14 @@ impl Adam {
     ) -> Vec<f64> {
         assert_eq!(params.len(), self.m.len());
         assert_eq!(grads.len(), self.m.len());
-        self.step += 1;
-        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
-        let bc1 = 1.0 - b1.powi(self.step as i32);
-        let bc2 = 1.0 - b2.powi(self.step as i32);
-        let step_size = self.lr / bc1;
-        let inv_sqrt_bc2 = 1.0 / bc2.sqrt();
+        let super::simd::AdamCoef {
+            b1,
+            b2,
+            step_size,
+            inv_sqrt_bc2,
+            eps,
+            ..
+        } = self.next_coef();
         // Segments: the sum-of-squares blocks of the decay ranges, and the rest cut into each
         // thread's share. The threads take segments one at a time: a fixed split at a segment
         // end left the thread holding the ensemble's later layers 150–250 µs behind the other

@@ -79,6 +79,65 @@ impl Cache {
 /// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
 pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
 
+/// Where a pass reads a member's weights: the network's vector, or the member's own pieces
+/// (W₀, b₀, W₁, b₁, …) that a train step holds while it updates other members' pieces.
+#[derive(Clone, Copy)]
+enum Weights<'p> {
+    Net(&'p [f32]),
+    Member(&'p [&'p mut [f32]]),
+}
+
+/// What [`EnsembleMlp::train_members_step`] does after the backward: one Adam step of each
+/// member whose state passes `step_if`, with the decay coefficient of each layer's weights
+/// added to their gradient.
+pub struct MembersStep<'o, S> {
+    pub opt: &'o mut super::Adam,
+    /// Per layer: c, the gradient of the weights taken as g + c·W.
+    pub decay: &'o [f32],
+    /// Whether member e, from its state after its head, takes the step.
+    pub step_if: &'o (dyn Fn(&S) -> bool + Sync),
+}
+
+/// Where a member's jobs leave its parameters (with whether it steps) and its gradients for
+/// its update.
+type Handed<'a> = std::sync::Mutex<(Option<(MemberOwn<'a>, bool)>, Option<Vec<&'a mut [f32]>>)>;
+
+fn hand_over<'a>(
+    slot: &Handed<'a>,
+    own: Option<(MemberOwn<'a>, bool)>,
+    grads: Option<Vec<&'a mut [f32]>>,
+) {
+    let mut h = slot.lock().expect("hand-over slot");
+    if own.is_some() {
+        h.0 = own;
+    }
+    if grads.is_some() {
+        h.1 = grads;
+    }
+}
+
+/// A member's gradient pieces out of its view, in the layout of [`Weights::Member`].
+fn grads_of<'a>(v: &mut MemberView<'a>) -> Vec<&'a mut [f32]> {
+    let (dw, db) = (std::mem::take(&mut v.dw), std::mem::take(&mut v.db));
+    dw.into_iter().zip(db).flat_map(|(w, b)| [w, b]).collect()
+}
+
+/// The weights a member's jobs read: its own pieces in a step, else the network's vector.
+fn weights_src<'p>(net: &'p [f32], own: &'p Option<MemberOwn<'_>>) -> Weights<'p> {
+    match own {
+        Some(o) => Weights::Member(&o.p),
+        None => Weights::Net(net),
+    }
+}
+
+/// One member's pieces of the parameters and of Adam's moments, in the layout of
+/// [`Weights::Member`].
+struct MemberOwn<'p> {
+    p: Vec<&'p mut [f32]>,
+    m: Vec<&'p mut [f32]>,
+    v: Vec<&'p mut [f32]>,
+}
+
 thread_local! {
     /// A whole member's hidden-layer outputs, kept σ and gradients in
     /// [`EnsembleMlp::train_members`], reused by every member this thread takes.
@@ -194,6 +253,15 @@ impl EnsembleMlp {
     pub fn member_biases(&self, l: usize, e: usize) -> &[f32] {
         &self.params[self.b_member(l, e)]
     }
+    /// Member e's weights (`biases`: its biases) of layer l from `src`.
+    fn weights_of<'p>(&self, src: Weights<'p>, l: usize, e: usize, biases: bool) -> &'p [f32] {
+        match src {
+            Weights::Net(p) if biases => &p[self.b_member(l, e)],
+            Weights::Net(p) => &p[self.w_member(l, e)],
+            Weights::Member(pieces) => &pieces[2 * l + usize::from(biases)][..],
+        }
+    }
+
     /// Range of member e's weights of layer l.
     fn w_member(&self, l: usize, e: usize) -> std::ops::Range<usize> {
         let n = self.sizes[l] * self.sizes[l + 1];
@@ -369,7 +437,16 @@ impl EnsembleMlp {
             }
         }
         super::par::run_on(jobs, threads, |(e, r0, ys, sigs)| {
-            self.forward_unit(e, r0, x0, shared, batch, ys, sigs)
+            self.forward_unit(
+                e,
+                r0,
+                x0,
+                shared,
+                batch,
+                ys,
+                sigs,
+                Weights::Net(&self.params),
+            )
         });
     }
 
@@ -396,7 +473,17 @@ impl EnsembleMlp {
         }
         if rows > 0 {
             let ys = bufs.iter_mut().map(|b| &mut b[..]).collect();
-            self.forward_unit(e, 0, input, true, rows, ys, (0..nl).map(|_| None).collect());
+            let sigs = (0..nl).map(|_| None).collect();
+            self.forward_unit(
+                e,
+                0,
+                input,
+                true,
+                rows,
+                ys,
+                sigs,
+                Weights::Net(&self.params),
+            );
         }
         &bufs[nl - 1]
     }
@@ -414,6 +501,7 @@ impl EnsembleMlp {
         batch: usize,
         mut ys: Vec<&mut [f32]>,
         mut sigs: Vec<Option<&mut [f32]>>,
+        src: Weights,
     ) {
         let nl = self.n_layers();
         for l in 0..nl {
@@ -435,11 +523,11 @@ impl EnsembleMlp {
                 x,
                 din,
                 1,
-                &self.params[self.w_member(l, e)],
+                self.weights_of(src, l, e, false),
                 rows,
                 dout,
                 din,
-                Init::Bias(&self.params[self.b_member(l, e)]),
+                Init::Bias(self.weights_of(src, l, e, true)),
                 &mut |i0, blk| {
                     if !hidden {
                         return;
@@ -657,7 +745,7 @@ impl EnsembleMlp {
                     };
                     (&acts[l][span], s)
                 });
-                self.input_grads(l, e, &de, dx, below);
+                self.input_grads(l, e, &de, dx, below, Weights::Net(&self.params));
             }
         });
         drop(inbox);
@@ -686,16 +774,6 @@ impl EnsembleMlp {
     /// states[e])`, then its backward, the parameters' gradients written into `grads`. The
     /// bits of [`forward`](Self::forward), the heads, and [`backward_set`](Self::backward_set)
     /// on any thread count.
-    ///
-    /// Each thread takes whole members, a member's backward right after its forward while its
-    /// activations are still in L2 (forwards of all members first have the others evict them:
-    /// −3.5 % of a 1-thread step, alternated), in buffers of the thread's own that the next
-    /// member it takes writes again while they are still in L2 (−5 % of a 1-thread step
-    /// against a block of the cache per member, 1500-step runs alternated). The members left over from an even share
-    /// (E mod threads) are cut: their forwards by rows, then one thread runs a member's head
-    /// and input gradients, another its weight gradients a layer behind. (On 2 threads the
-    /// step is then about half the 1-thread step, so no cut could gain much: cutting the
-    /// backward by rows as well measured the same.)
     pub fn train_members<S: Send>(
         &self,
         input: &[f32],
@@ -705,7 +783,101 @@ impl EnsembleMlp {
         states: &mut [S],
         head: &MemberHead<'_, S>,
     ) {
+        self.train_members_impl(input, batch, cache, grads, states, head, None);
+    }
+
+    /// [`train_members`](Self::train_members) and then, member by member as each one's
+    /// gradients are done, `step`'s Adam update of its weights and biases (the bits of
+    /// [`Adam::update_decayed`](super::Adam::update_decayed) on them; a member that fails
+    /// `step_if` keeps its parameters and moments). Returns each layer's Σ W² before the
+    /// step: every member's sum of squares ([`simd::sum_squares_f64`]) added in member order.
+    ///
+    /// The updates are jobs of the same queue as the members: on 2 threads they fill the
+    /// time one thread would wait for the other's last member, which a pass of its own after
+    /// the step could not use (6.29 ms against 6.51 for the bench's step, p10s of six runs
+    /// each, alternated).
+    #[allow(clippy::too_many_arguments)]
+    pub fn train_members_step<S: Send>(
+        &mut self,
+        input: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        grads: &mut [f32],
+        states: &mut [S],
+        head: &MemberHead<'_, S>,
+        step: MembersStep<'_, S>,
+    ) -> Vec<f64> {
+        // The parameters go to the jobs piece by piece, mutable where they are updated, so
+        // the network itself must not hold them meanwhile (nothing reads `self.params` here).
+        let mut params = std::mem::take(&mut self.params);
+        let sums =
+            self.train_members_taken(input, batch, cache, grads, states, head, &mut params, step);
+        self.params = params;
+        sums
+    }
+
+    /// [`train_members_step`](Self::train_members_step) on parameters taken out of this
+    /// network (`self.params` empty), for a caller whose heads borrow the network's owner.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn train_members_taken<S: Send>(
+        &self,
+        input: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        grads: &mut [f32],
+        states: &mut [S],
+        head: &MemberHead<'_, S>,
+        params: &mut [f32],
+        step: MembersStep<'_, S>,
+    ) -> Vec<f64> {
+        assert!(
+            self.params.is_empty(),
+            "train_members_taken: the parameters are still in the network"
+        );
+        let n = param_count(self.members, &self.sizes);
+        assert_eq!(
+            Some(params.len()),
+            n,
+            "train_members_taken: parameters of the wrong size"
+        );
+        self.train_members_impl(
+            input,
+            batch,
+            cache,
+            grads,
+            states,
+            head,
+            Some((params, step)),
+        )
+    }
+
+    /// The pass of [`train_members`](Self::train_members), with the step of
+    /// [`train_members_step`](Self::train_members_step) when `step` gives the parameters
+    /// (then `self.params` is empty and never read).
+    ///
+    /// Each thread takes whole members from one queue, a member's backward right after its
+    /// forward while its activations are still in L2 (forwards of all members first have the
+    /// others evict them: −3.5 % of a 1-thread step, alternated), in buffers of the thread's
+    /// own that the next member it takes writes again while they are still in L2 (−5 % of a
+    /// 1-thread step against a block of the cache per member, 1500-step runs alternated).
+    /// The members left over from an even share (E mod threads) are cut in two jobs: one runs
+    /// the member's forward, head and input gradients down the layers, first in the queue;
+    /// the other its weight gradients, after every whole member, each layer as soon as the
+    /// gradient of its output is there. Then each member's optimiser step, in the order the
+    /// members finish, waiting for the member where it has to.
+    #[allow(clippy::too_many_arguments)]
+    fn train_members_impl<S: Send>(
+        &self,
+        input: &[f32],
+        batch: usize,
+        cache: &mut Cache,
+        grads: &mut [f32],
+        states: &mut [S],
+        head: &MemberHead<'_, S>,
+        step: Option<(&mut [f32], MembersStep<'_, S>)>,
+    ) -> Vec<f64> {
         let (e_n, nl) = (self.members, self.n_layers());
+        let n_params = step.as_ref().map_or(self.params.len(), |(p, _)| p.len());
         assert_eq!(
             input.len(),
             e_n * batch * self.in_dim(),
@@ -716,7 +888,7 @@ impl EnsembleMlp {
             states.len() == e_n || batch == 0,
             "train_members: a state per member"
         );
-        assert_eq!(grads.len(), self.params.len(), "grads has the wrong size");
+        assert_eq!(grads.len(), n_params, "grads has the wrong size");
         let threads = self.threads_for(batch, cache.threads);
         let split_from = e_n - e_n % threads;
         let n_cut = e_n - split_from;
@@ -744,7 +916,16 @@ impl EnsembleMlp {
         cache.d_top.resize(e_n * batch * self.out_dim(), 0.0);
         if batch == 0 {
             grads.fill(0.0);
-            return;
+            // No rows: no gradient, so no step either (Adam would still move the weights).
+            return step.map_or_else(Vec::new, |(p, _)| {
+                (0..nl)
+                    .map(|l| {
+                        (0..e_n)
+                            .map(|e| simd::sum_squares_f64(&p[self.w_member(l, e)]))
+                            .sum()
+                    })
+                    .collect()
+            });
         }
 
         // Each member's blocks of the outputs and of the gradients; the cut members' of the
@@ -775,125 +956,81 @@ impl EnsembleMlp {
             v.ys.push(y);
             v.d_out = d;
         }
-        let mut rest = grads;
-        for l in 0..nl {
-            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-            let (w, r) = std::mem::take(&mut rest).split_at_mut(e_n * din * dout);
-            let (b, r) = r.split_at_mut(e_n * dout);
-            rest = r;
-            for ((v, we), be) in views
-                .iter_mut()
-                .zip(w.chunks_mut(din * dout))
-                .zip(b.chunks_mut(dout))
-            {
-                v.dw.push(we);
-                v.db.push(be);
+        for (l, chunks) in self.member_pieces(grads).into_iter().enumerate() {
+            for (v, c) in views.iter_mut().zip(chunks) {
+                if l % 2 == 0 {
+                    v.dw.push(c);
+                } else {
+                    v.db.push(c);
+                }
             }
         }
+        // With a step: each member's pieces of the parameters and moments, which its jobs
+        // read the weights from and hand over to its update.
+        let (mut own, coef, decay, step_if): (Vec<Option<MemberOwn>>, _, &[f32], _) = match step {
+            Some((
+                params,
+                MembersStep {
+                    opt,
+                    decay,
+                    step_if,
+                },
+            )) => {
+                assert_eq!(decay.len(), nl, "a decay coefficient per layer");
+                let coef = opt.next_coef();
+                let mut own: Vec<MemberOwn> = (0..e_n)
+                    .map(|_| MemberOwn {
+                        p: Vec::new(),
+                        m: Vec::new(),
+                        v: Vec::new(),
+                    })
+                    .collect();
+                let pieces =
+                    [params, &mut opt.m[..], &mut opt.v[..]].map(|x| self.member_pieces(x));
+                let [p, m, v] = pieces;
+                for ((p, m), v) in p.into_iter().zip(m).zip(v) {
+                    for (o, ((p, m), v)) in own.iter_mut().zip(p.into_iter().zip(m).zip(v)) {
+                        o.p.push(p);
+                        o.m.push(m);
+                        o.v.push(v);
+                    }
+                }
+                (
+                    own.into_iter().map(Some).collect(),
+                    Some(coef),
+                    decay,
+                    Some(step_if),
+                )
+            }
+            None => ((0..e_n).map(|_| None).collect(), None, &[], None),
+        };
+        let net: &[f32] = &self.params;
+        // A member's parameters (with whether it steps) and its gradients, handed over to its
+        // update by the jobs that finish with them.
+        let handed: Vec<Handed> = (0..e_n).map(|_| Default::default()).collect();
+        let stepping = coef.is_some();
 
         let (whole, cut) = views.split_at_mut(split_from);
         let (s_whole, s_cut) = states.split_at_mut(split_from);
-        // Three blocks of rows per thread: the threads take jobs in order, so the cut
-        // members' forwards fill what is left when one thread got through its whole members
-        // faster (on this VM a thread's core is at times shared with another tenant's); two
-        // blocks per member left ~400 µs of a 2-thread step's 14 ms of thread time idle,
-        // three per thread ~350.
-        let rows_per = batch.div_ceil(3 * threads);
-        // Whole members, and the cut members' forwards by rows, in one call.
-        enum Job<'v, 'a, S> {
-            Member(usize, &'v mut MemberView<'a>, &'v mut S),
-            Rows(usize, usize, Vec<&'v mut [f32]>, Vec<Option<&'v mut [f32]>>),
-        }
-        let mut jobs: Vec<Job<S>> = whole
-            .iter_mut()
-            .zip(s_whole.iter_mut())
-            .enumerate()
-            .map(|(e, (v, s))| Job::Member(e, v, s))
-            .collect();
-        for (i, v) in cut.iter_mut().enumerate() {
-            let e = split_from + i;
-            let mut ys: Vec<_> =
-                v.ys.iter_mut()
-                    .enumerate()
-                    .map(|(l, y)| y.chunks_mut(rows_per * self.sizes[l + 1]))
-                    .collect();
-            let mut sigs: Vec<_> = v
-                .sig
-                .iter_mut()
-                .enumerate()
-                .map(|(l, s)| (swish).then(|| s.chunks_mut(rows_per * self.sizes[l + 1])))
-                .collect();
-            for r0 in (0..batch).step_by(rows_per) {
-                let y = ys
-                    .iter_mut()
-                    .map(|it| it.next().expect("row block"))
-                    .collect();
-                let mut s: Vec<Option<&mut [f32]>> = sigs
-                    .iter_mut()
-                    .map(|it| it.as_mut().map(|it| it.next().expect("σ block")))
-                    .collect();
-                s.push(None);
-                jobs.push(Job::Rows(e, r0, y, s));
-            }
-        }
-        super::par::run_on(jobs, threads, |job| match job {
-            Job::Member(e, v, s) => MEMBER_SCRATCH.with(|m| {
-                let mut m = m.borrow_mut();
-                m.resize_with(3 * (nl - 1), Vec::new);
-                let (ys, rest) = m.split_at_mut(nl - 1);
-                let (sig, grad) = rest.split_at_mut(nl - 1);
-                for (l, ((y, s), g)) in ys
-                    .iter_mut()
-                    .zip(sig.iter_mut())
-                    .zip(grad.iter_mut())
-                    .enumerate()
-                {
-                    let len = batch * self.sizes[l + 1];
-                    y.resize(len, 0.0);
-                    s.resize(if swish { len } else { 0 }, 0.0);
-                    g.resize(len, 0.0);
-                }
-                let mut own = MemberView {
-                    ys: ys
-                        .iter_mut()
-                        .map(|y| &mut y[..])
-                        .chain(v.ys.iter_mut().map(|y| &mut **y))
-                        .collect(),
-                    sig: sig.iter_mut().map(|s| &mut s[..]).collect(),
-                    grad: grad.iter_mut().map(|g| &mut g[..]).collect(),
-                    d_out: &mut *v.d_out,
-                    dw: v.dw.iter_mut().map(|w| &mut **w).collect(),
-                    db: v.db.iter_mut().map(|b| &mut **b).collect(),
-                };
-                self.train_member(e, input, batch, &mut own, s, head);
-            }),
-            Job::Rows(e, r0, ys, sigs) => self.forward_unit(e, r0, input, false, batch, ys, sigs),
-        });
-        if cut.is_empty() {
-            return;
-        }
-        // Each cut member's head and backward on two threads: one runs the head and the input
-        // gradients down the layers, the other the weight gradients a layer behind (each as
-        // soon as the gradient of its layer's output is there). One of the products each
-        // instead of both threads on every product: W is transposed once, and no product is
-        // cut short.
-        struct Cut<'c, 'a> {
+        let (own_whole, own_cut) = own.split_at_mut(split_from);
+        /// A cut member: its gradient blocks, which its weights job waits on, and its outputs.
+        struct Cut<'c> {
             e: usize,
             /// dLoss/d(output of layer l): `grad[l]` below the top, the head's at the top.
             blocks: Vec<Block<'c>>,
-            ys: &'c [&'a mut [f32]],
-            sig: &'c [&'a mut [f32]],
+            ys: RwLock<Vec<&'c mut [f32]>>,
+            sig: RwLock<Vec<&'c mut [f32]>>,
         }
         let mut cuts = Vec::new();
-        let mut weights = Vec::new();
+        let mut cut_grads = Vec::new();
         for (i, v) in cut.iter_mut().enumerate() {
+            let g = grads_of(v);
             let MemberView {
                 ys,
                 sig,
                 grad,
                 d_out,
-                dw,
-                db,
+                ..
             } = v;
             let blocks = grad
                 .iter_mut()
@@ -904,60 +1041,197 @@ impl EnsembleMlp {
             cuts.push(Cut {
                 e: split_from + i,
                 blocks,
-                ys: &ys[..],
-                sig: &sig[..],
+                ys: RwLock::new(ys.iter_mut().map(|y| &mut **y).collect()),
+                sig: RwLock::new(sig.iter_mut().map(|s| &mut **s).collect()),
             });
-            weights.push((dw, db));
+            cut_grads.push(g);
         }
-        enum CutJob<'j, 'c, 'a, S> {
-            Input(&'j Cut<'c, 'a>, &'j mut S),
-            Weights(
-                &'j Cut<'c, 'a>,
-                &'j mut Vec<&'a mut [f32]>,
-                &'j mut Vec<&'a mut [f32]>,
+        enum Job<'j, 'v, 'c, 'a, S> {
+            Chain(&'j Cut<'c>, &'j mut S, Option<MemberOwn<'a>>),
+            Member(
+                usize,
+                &'v mut MemberView<'a>,
+                &'v mut S,
+                Option<MemberOwn<'a>>,
             ),
+            Weights(&'j Cut<'c>, Vec<&'a mut [f32]>),
+            Step(usize),
         }
-        // Each member's input job first: the weight job waits on it, and a job waits only on
-        // one taken before it (so also when the jobs run one after another).
-        let mut jobs = Vec::new();
-        for ((c, s), (dw, db)) in cuts.iter().zip(s_cut.iter_mut()).zip(weights) {
-            jobs.push(CutJob::Input(c, s));
-            jobs.push(CutJob::Weights(c, dw, db));
+        let mut jobs: Vec<Job<S>> = Vec::new();
+        for ((c, s), o) in cuts.iter().zip(s_cut.iter_mut()).zip(own_cut.iter_mut()) {
+            jobs.push(Job::Chain(c, s, o.take()));
         }
+        let members = whole
+            .iter_mut()
+            .zip(s_whole.iter_mut())
+            .zip(own_whole.iter_mut());
+        for (e, ((v, s), o)) in members.enumerate() {
+            jobs.push(Job::Member(e, v, s, o.take()));
+        }
+        for (c, g) in cuts.iter().zip(cut_grads) {
+            jobs.push(Job::Weights(c, g));
+        }
+        if stepping {
+            jobs.extend((0..e_n).map(Job::Step));
+        }
+        let sums: Vec<std::sync::Mutex<Vec<f64>>> = (0..e_n).map(|_| Default::default()).collect();
         super::par::run_on(jobs, threads, |job| match job {
-            CutJob::Input(c, s) => {
+            Job::Member(e, v, s, o) => {
+                MEMBER_SCRATCH.with(|m| {
+                    let mut m = m.borrow_mut();
+                    m.resize_with(3 * (nl - 1), Vec::new);
+                    let (ys, rest) = m.split_at_mut(nl - 1);
+                    let (sig, grad) = rest.split_at_mut(nl - 1);
+                    for (l, ((y, s), g)) in ys
+                        .iter_mut()
+                        .zip(sig.iter_mut())
+                        .zip(grad.iter_mut())
+                        .enumerate()
+                    {
+                        let len = batch * self.sizes[l + 1];
+                        y.resize(len, 0.0);
+                        s.resize(if swish { len } else { 0 }, 0.0);
+                        g.resize(len, 0.0);
+                    }
+                    let mut mine = MemberView {
+                        ys: ys
+                            .iter_mut()
+                            .map(|y| &mut y[..])
+                            .chain(v.ys.iter_mut().map(|y| &mut **y))
+                            .collect(),
+                        sig: sig.iter_mut().map(|s| &mut s[..]).collect(),
+                        grad: grad.iter_mut().map(|g| &mut g[..]).collect(),
+                        d_out: &mut *v.d_out,
+                        dw: v.dw.iter_mut().map(|w| &mut **w).collect(),
+                        db: v.db.iter_mut().map(|b| &mut **b).collect(),
+                    };
+                    self.train_member(e, input, batch, &mut mine, s, head, weights_src(net, &o));
+                });
+                if stepping {
+                    let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
+                    hand_over(&handed[e], o, Some(grads_of(v)));
+                }
+            }
+            Job::Chain(c, s, o) => {
+                {
+                    let mut ys = c.ys.write().expect("outputs");
+                    let mut sig = c.sig.write().expect("σ");
+                    let ys = ys.iter_mut().map(|y| &mut **y).collect();
+                    let mut sigs: Vec<Option<&mut [f32]>> =
+                        sig.iter_mut().map(|s| swish.then_some(&mut **s)).collect();
+                    sigs.push(None);
+                    self.forward_unit(c.e, 0, input, false, batch, ys, sigs, weights_src(net, &o));
+                }
+                let (ys, sig) = (c.ys.read().expect("outputs"), c.sig.read().expect("σ"));
                 {
                     let top = &c.blocks[nl - 1];
                     let _ready = Ready(&top.ready);
                     let mut d = top.rows.write().expect("gradient block");
-                    head(c.e, &c.ys[nl - 1][..], &mut d, s);
+                    head(c.e, &ys[nl - 1][..], &mut d, s);
                 }
                 for l in (1..nl).rev() {
                     let de = c.blocks[l].rows.read().expect("gradient block");
                     let below = &c.blocks[l - 1];
                     let _ready = Ready(&below.ready);
                     let mut dx = below.rows.write().expect("gradient block");
-                    let at = Some((&c.ys[l - 1][..], &c.sig[l - 1][..]));
-                    self.input_grads(l, c.e, &de, &mut dx, at);
+                    let at = Some((&ys[l - 1][..], &sig[l - 1][..]));
+                    self.input_grads(l, c.e, &de, &mut dx, at, weights_src(net, &o));
+                }
+                if stepping {
+                    let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
+                    hand_over(&handed[c.e], o, None);
                 }
             }
-            CutJob::Weights(c, dw, db) => {
+            Job::Weights(c, mut g) => {
                 for l in (0..nl).rev() {
                     let din = self.sizes[l];
+                    // Its forward is done: the head's block is ready only after it.
                     let de = c.blocks[l].wait();
+                    let ys = c.ys.read().expect("outputs");
                     let x: &[f32] = if l == 0 {
                         &input[c.e * batch * din..(c.e + 1) * batch * din]
                     } else {
-                        &c.ys[l - 1][..]
+                        &ys[l - 1][..]
                     };
-                    self.weight_grads(l, x, &de, &mut dw[l][..], Some(&mut db[l][..]), true);
+                    let (w, b) = g[2 * l..].split_at_mut(1);
+                    self.weight_grads(l, x, &de, &mut w[0][..], Some(&mut b[0][..]), true);
+                }
+                if stepping {
+                    hand_over(&handed[c.e], None, Some(g));
                 }
             }
+            Job::Step(e) => {
+                let (o, g) = loop {
+                    {
+                        let mut h = handed[e].lock().expect("hand-over slot");
+                        if h.0.is_some() && h.1.is_some() {
+                            break (h.0.take(), h.1.take());
+                        }
+                    }
+                    std::hint::spin_loop();
+                };
+                let ((o, ok), g) = (o.expect("parameters"), g.expect("gradients"));
+                let coef = coef.expect("a step's coefficients");
+                let MemberOwn {
+                    mut p,
+                    mut m,
+                    mut v,
+                } = o;
+                let mut layer_sums = Vec::with_capacity(nl);
+                for (i, (((p, g), m), v)) in p
+                    .iter_mut()
+                    .zip(&g)
+                    .zip(m.iter_mut())
+                    .zip(v.iter_mut())
+                    .enumerate()
+                {
+                    let (l, bias) = (i / 2, i % 2 == 1);
+                    let c = simd::AdamCoef {
+                        decay: if bias { 0.0 } else { decay[l] },
+                        ..coef
+                    };
+                    match (bias, ok) {
+                        (false, true) => layer_sums.push(simd::adam_step_sumsq(p, g, m, v, c)),
+                        (false, false) => layer_sums.push(simd::sum_squares_f64(p)),
+                        (true, true) => simd::adam_step(p, g, m, v, c),
+                        (true, false) => {}
+                    }
+                }
+                *sums[e].lock().expect("sums") = layer_sums;
+            }
         });
+        if !stepping {
+            return Vec::new();
+        }
+        let sums: Vec<Vec<f64>> = sums
+            .into_iter()
+            .map(|s| s.into_inner().expect("sums"))
+            .collect();
+        (0..nl)
+            .map(|l| sums.iter().fold(0.0, |acc, s| acc + s[l]))
+            .collect()
+    }
+
+    /// `x` (in the layout of the parameters) cut into each member's pieces: per layer its
+    /// weights, then per layer its biases, as `[W₀ pieces, b₀ pieces, W₁ pieces, …]`, each a
+    /// piece per member in member order.
+    fn member_pieces<'x>(&self, x: &'x mut [f32]) -> Vec<Vec<&'x mut [f32]>> {
+        let mut rest = x;
+        let mut out = Vec::with_capacity(2 * self.n_layers());
+        for l in 0..self.n_layers() {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let (w, r) = std::mem::take(&mut rest).split_at_mut(self.members * din * dout);
+            let (b, r) = r.split_at_mut(self.members * dout);
+            rest = r;
+            out.push(w.chunks_mut(din * dout).collect());
+            out.push(b.chunks_mut(dout).collect());
+        }
+        out
     }
 
     /// A whole member of [`train_members`](Self::train_members) on this thread: its forward,
     /// its head, its backward from the top.
+    #[allow(clippy::too_many_arguments)]
     fn train_member<S>(
         &self,
         e: usize,
@@ -966,6 +1240,7 @@ impl EnsembleMlp {
         v: &mut MemberView,
         s: &mut S,
         head: &MemberHead<'_, S>,
+        src: Weights,
     ) {
         let nl = self.n_layers();
         let ys = v.ys.iter_mut().map(|y| &mut **y).collect();
@@ -976,7 +1251,7 @@ impl EnsembleMlp {
             .map(|s| swish.then_some(&mut **s))
             .collect();
         sigs.push(None);
-        self.forward_unit(e, 0, input, false, batch, ys, sigs);
+        self.forward_unit(e, 0, input, false, batch, ys, sigs, src);
         head(e, &v.ys[nl - 1][..], &mut v.d_out[..], s);
         for l in (0..nl).rev() {
             let din = self.sizes[l];
@@ -999,6 +1274,7 @@ impl EnsembleMlp {
                     de,
                     &mut lo[l - 1][..],
                     Some((&v.ys[l - 1][..], &v.sig[l - 1][..])),
+                    src,
                 );
             }
         }
@@ -1048,6 +1324,7 @@ impl EnsembleMlp {
         de: &[f32],
         dx: &mut [f32],
         below: Option<(&[f32], &[f32])>,
+        src: Weights,
     ) {
         let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
         let act = self.activation;
@@ -1057,7 +1334,7 @@ impl EnsembleMlp {
             dx,
             de,
             false,
-            &self.params[self.w_member(l, e)],
+            self.weights_of(src, l, e, false),
             true,
             de.len() / dout,
             din,
@@ -1379,6 +1656,95 @@ mod tests {
                 assert!(c1.output() == &out[..], "outputs, {at}");
                 assert!(g1 == g, "gradients, {at}");
                 assert!(calls.iter().all(|&n| n == 1), "heads {calls:?}, {at}");
+            }
+        }
+    }
+
+    /// The optimiser step inside the pass gives the bits of the pass followed by Adam's own
+    /// update (with each layer's decay), on any thread count; a member that fails `step_if`
+    /// keeps its parameters and moments; the sums of squares are each member's in order.
+    #[test]
+    fn the_step_in_the_pass_is_the_pass_then_adam() {
+        let mut rng = Rng::new(9);
+        for (e_n, batch) in [(7, 64), (2, 50), (1, 40)] {
+            let mut net = EnsembleMlp::new(e_n, &[23, 200, 200, 36], Activation::Swish);
+            net.init_truncated_normal(&mut rng);
+            let x: Vec<f32> = (0..e_n * batch * 23).map(|_| rng.normal() as f32).collect();
+            let t: Vec<f32> = (0..e_n * batch * 36).map(|_| rng.normal() as f32).collect();
+            let head = |e: usize, y: &[f32], d_out: &mut [f32], _: &mut usize| {
+                let t = &t[e * batch * 36..(e + 1) * batch * 36];
+                for ((d, y), t) in d_out.iter_mut().zip(y).zip(t) {
+                    *d = y - t;
+                }
+            };
+            let decay = [2.5e-5f32, 5e-5, 1e-4];
+            let mut opt0 = super::super::Adam::new(net.params.len(), 1e-3);
+            opt0.m
+                .iter_mut()
+                .enumerate()
+                .for_each(|(i, m)| *m = (i % 7) as f32 * 1e-4);
+            opt0.v
+                .iter_mut()
+                .enumerate()
+                .for_each(|(i, v)| *v = (i % 5) as f32 * 1e-6);
+            let skip = e_n / 2;
+            // The reference: the pass, then Adam on the members that step.
+            let mut want = net.clone();
+            let mut opt_w = opt0.clone();
+            let mut g = vec![0.0; net.params.len()];
+            let mut states = vec![0usize; e_n];
+            want.train_members(
+                &x,
+                batch,
+                &mut Cache::with_threads(1),
+                &mut g,
+                &mut states,
+                &head,
+            );
+            let coef = opt_w.next_coef();
+            let mut sums = [0.0f64; 3];
+            for l in 0..3 {
+                for e in 0..e_n {
+                    let (rw, rb) = (want.w_member(l, e), want.b_member(l, e));
+                    for (r, c, is_w) in [(rw, decay[l], true), (rb, 0.0, false)] {
+                        let c = simd::AdamCoef { decay: c, ..coef };
+                        let p = &mut want.params[r.clone()];
+                        let (m, v) = (&mut opt_w.m[r.clone()], &mut opt_w.v[r.clone()]);
+                        if e == skip {
+                            if is_w {
+                                sums[l] += simd::sum_squares_f64(p);
+                            }
+                        } else if is_w {
+                            sums[l] += simd::adam_step_sumsq(p, &g[r], m, v, c);
+                        } else {
+                            simd::adam_step(p, &g[r], m, v, c);
+                        }
+                    }
+                }
+            }
+            for threads in [1, 2, 3] {
+                let mut got = net.clone();
+                let mut opt = opt0.clone();
+                let mut g1 = vec![f32::NAN; net.params.len()];
+                let mut states: Vec<usize> = (0..e_n).collect();
+                let step = MembersStep {
+                    opt: &mut opt,
+                    decay: &decay,
+                    step_if: &|&e: &usize| e != skip,
+                };
+                let mut c = Cache::with_threads(threads);
+                let s =
+                    got.train_members_step(&x, batch, &mut c, &mut g1, &mut states, &head, step);
+                let at = format!("E = {e_n}, {threads} thread(s)");
+                assert!(g1 == g, "gradients, {at}");
+                assert!(got.params == want.params, "parameters, {at}");
+                assert!(opt.m == opt_w.m && opt.v == opt_w.v, "moments, {at}");
+                assert_eq!(opt.step, 1, "{at}");
+                assert_eq!(
+                    s.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    sums.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    "sums of squares, {at}"
+                );
             }
         }
     }
