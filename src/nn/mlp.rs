@@ -98,21 +98,61 @@ pub struct MembersStep<'o, S> {
     pub step_if: &'o (dyn Fn(&S) -> bool + Sync),
 }
 
-/// Where a member's jobs leave its parameters (with whether it steps) and its gradients for
-/// its update.
-type Handed<'a> = std::sync::Mutex<(Option<(MemberOwn<'a>, bool)>, Option<Vec<&'a mut [f32]>>)>;
+/// A member's pieces of a vector in the parameters' layout (see [`Weights::Member`]).
+type Pieces<'a> = Vec<&'a mut [f32]>;
 
-fn hand_over<'a>(
-    slot: &Handed<'a>,
-    own: Option<(MemberOwn<'a>, bool)>,
-    grads: Option<Vec<&'a mut [f32]>>,
-) {
-    let mut h = slot.lock().expect("hand-over slot");
-    if own.is_some() {
-        h.0 = own;
+/// A member's parameters and moments, and whether it steps.
+type Stepping<'a> = (MemberOwn<'a>, bool);
+
+/// Where a member's jobs leave its parameters (with whether it steps) and its gradients for
+/// its update, and how many of those jobs have not ended yet.
+#[derive(Default)]
+struct Handed<'a> {
+    slot: std::sync::Mutex<(Option<Stepping<'a>>, Option<Pieces<'a>>)>,
+    left: std::sync::atomic::AtomicUsize,
+}
+
+impl<'a> Handed<'a> {
+    fn give(&self, own: Option<Stepping<'a>>, grads: Option<Pieces<'a>>) {
+        let mut h = self.slot.lock().expect("hand-over slot");
+        if own.is_some() {
+            h.0 = own;
+        }
+        if grads.is_some() {
+            h.1 = grads;
+        }
     }
-    if grads.is_some() {
-        h.1 = grads;
+
+    /// What the member's jobs left, once they have all ended; `None` when one of them ended
+    /// without handing over (it panicked: the pass then panics too).
+    fn wait(&self) -> Option<(Stepping<'a>, Pieces<'a>)> {
+        while self.left.load(Ordering::Acquire) != 0 {
+            std::hint::spin_loop();
+        }
+        let mut h = self.slot.lock().ok()?;
+        Some((h.0.take()?, h.1.take()?))
+    }
+}
+
+/// Counts one of a member's jobs as ended when dropped, also when it panics, so that its
+/// update stops waiting.
+struct Ended<'h>(&'h std::sync::atomic::AtomicUsize);
+
+impl Drop for Ended<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// Sets every block's flag when dropped: a cut member's chain job holds it, so that its
+/// weights job stops waiting whatever the chain did (each block is also set as it is done).
+struct AllReady<'b, 'c>(&'b [Block<'c>]);
+
+impl Drop for AllReady<'_, '_> {
+    fn drop(&mut self) {
+        for b in self.0 {
+            b.ready.store(true, Ordering::Release);
+        }
     }
 }
 
@@ -1007,7 +1047,12 @@ impl EnsembleMlp {
         let net: &[f32] = &self.params;
         // A member's parameters (with whether it steps) and its gradients, handed over to its
         // update by the jobs that finish with them.
-        let handed: Vec<Handed> = (0..e_n).map(|_| Default::default()).collect();
+        let handed: Vec<Handed> = (0..e_n)
+            .map(|e| Handed {
+                left: (if e < split_from { 1 } else { 2 }).into(),
+                ..Default::default()
+            })
+            .collect();
         let stepping = coef.is_some();
 
         let (whole, cut) = views.split_at_mut(split_from);
@@ -1077,6 +1122,7 @@ impl EnsembleMlp {
         let sums: Vec<std::sync::Mutex<Vec<f64>>> = (0..e_n).map(|_| Default::default()).collect();
         super::par::run_on(jobs, threads, |job| match job {
             Job::Member(e, v, s, o) => {
+                let _ended = Ended(&handed[e].left);
                 MEMBER_SCRATCH.with(|m| {
                     let mut m = m.borrow_mut();
                     m.resize_with(3 * (nl - 1), Vec::new);
@@ -1109,10 +1155,12 @@ impl EnsembleMlp {
                 });
                 if stepping {
                     let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
-                    hand_over(&handed[e], o, Some(grads_of(v)));
+                    handed[e].give(o, Some(grads_of(v)));
                 }
             }
             Job::Chain(c, s, o) => {
+                let _ended = Ended(&handed[c.e].left);
+                let _ready = AllReady(&c.blocks);
                 {
                     let mut ys = c.ys.write().expect("outputs");
                     let mut sig = c.sig.write().expect("σ");
@@ -1139,10 +1187,11 @@ impl EnsembleMlp {
                 }
                 if stepping {
                     let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
-                    hand_over(&handed[c.e], o, None);
+                    handed[c.e].give(o, None);
                 }
             }
             Job::Weights(c, mut g) => {
+                let _ended = Ended(&handed[c.e].left);
                 for l in (0..nl).rev() {
                     let din = self.sizes[l];
                     // Its forward is done: the head's block is ready only after it.
@@ -1157,20 +1206,13 @@ impl EnsembleMlp {
                     self.weight_grads(l, x, &de, &mut w[0][..], Some(&mut b[0][..]), true);
                 }
                 if stepping {
-                    hand_over(&handed[c.e], None, Some(g));
+                    handed[c.e].give(None, Some(g));
                 }
             }
             Job::Step(e) => {
-                let (o, g) = loop {
-                    {
-                        let mut h = handed[e].lock().expect("hand-over slot");
-                        if h.0.is_some() && h.1.is_some() {
-                            break (h.0.take(), h.1.take());
-                        }
-                    }
-                    std::hint::spin_loop();
+                let Some(((o, ok), g)) = handed[e].wait() else {
+                    return;
                 };
-                let ((o, ok), g) = (o.expect("parameters"), g.expect("gradients"));
                 let coef = coef.expect("a step's coefficients");
                 let MemberOwn {
                     mut p,
@@ -1746,6 +1788,37 @@ mod tests {
                     "sums of squares, {at}"
                 );
             }
+        }
+    }
+
+    /// A head that panics, in a whole member or in the one cut on 2 threads, makes the pass
+    /// with its step panic rather than leave the step's jobs waiting.
+    #[test]
+    fn a_panicking_head_ends_the_pass_with_its_step() {
+        let mut rng = Rng::new(10);
+        let (e_n, batch) = (7, 64);
+        let mut net = EnsembleMlp::new(e_n, &[23, 200, 200, 36], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let x: Vec<f32> = (0..e_n * batch * 23).map(|_| rng.normal() as f32).collect();
+        for bad in [2, 6] {
+            let head = |e: usize, _: &[f32], d_out: &mut [f32], _: &mut ()| {
+                assert!(e != bad, "head of member {e}");
+                d_out.fill(0.1);
+            };
+            let mut opt = super::super::Adam::new(net.params.len(), 1e-3);
+            let mut g = vec![0.0; net.params.len()];
+            let mut states = vec![(); e_n];
+            let mut c = Cache::with_threads(2);
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                let step = MembersStep {
+                    opt: &mut opt,
+                    decay: &[0.0; 3],
+                    step_if: &|_: &()| true,
+                };
+                net.clone()
+                    .train_members_step(&x, batch, &mut c, &mut g, &mut states, &head, step)
+            }));
+            assert!(r.is_err(), "member {bad}'s head panicked: so must the pass");
         }
     }
 }

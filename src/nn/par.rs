@@ -43,7 +43,10 @@ pub fn units(n: usize, threads: usize, f: &(dyn Fn(usize) + Sync)) {
     // than wait: it gets the same numbers either way.
     match pool.try_lock() {
         Ok(pool) => pool.run(n, helpers, f),
-        Err(_) => (0..n).for_each(f),
+        // A call that panicked left the lock poisoned but the pool sound (`Pool::run` waits
+        // for every worker and clears the job before it unwinds).
+        Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner().run(n, helpers, f),
+        Err(std::sync::TryLockError::WouldBlock) => (0..n).for_each(f),
     }
 }
 
