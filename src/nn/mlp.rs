@@ -834,8 +834,8 @@ impl EnsembleMlp {
     ///
     /// The updates are jobs of the same queue as the members: on 2 threads they fill the
     /// time one thread would wait for the other's last member, which a pass of its own after
-    /// the step could not use (6.29 ms against 6.51 for the bench's step, p10s of six runs
-    /// each, alternated).
+    /// the step could not use (the bench's 2-thread step: 6.18 ms against 6.45, the median of
+    /// six runs' p10s each, alternated).
     #[allow(clippy::too_many_arguments)]
     pub fn train_members_step<S: Send>(
         &mut self,
