@@ -492,10 +492,12 @@ impl GaussianEnsemble {
             .map(|&c| decay_scale * c)
             .collect();
         let mut params = std::mem::take(&mut self.net.params);
-        let step = (&mut params[..], opt, &decay[..], step_if);
+        let mut wt = std::mem::take(&mut self.net.transposes);
+        let step = (&mut params[..], opt, &decay[..], step_if, &mut wt);
         let (ell, sums) =
             self.train_rows_impl(x, t, batch, cache, keep, g, states, weights, Some(step));
         self.net.params = params;
+        self.net.transposes = wt;
         (ell, self.decay_value(&sums))
     }
 
@@ -561,7 +563,7 @@ impl GaussianEnsemble {
             crate::nn::simd::head_grads(d_out, &w, d_mu, d_lv, g_raw);
         };
         let sums = match step {
-            Some((params, opt, decay, step_if)) => self.net.train_members_taken(
+            Some((params, opt, decay, step_if, wt)) => self.net.train_members_taken(
                 x,
                 batch,
                 cache,
@@ -569,6 +571,7 @@ impl GaussianEnsemble {
                 &mut heads,
                 &head,
                 params,
+                wt,
                 crate::nn::mlp::MembersStep {
                     opt,
                     decay,
@@ -833,6 +836,7 @@ type NetStep<'a, S> = (
     &'a mut crate::nn::Adam,
     &'a [f32],
     &'a (dyn Fn(&S) -> bool + Sync),
+    &'a mut crate::nn::mlp::Transposes,
 );
 
 /// Rows per element-wise pass of the NLL kernel.

@@ -832,6 +832,7 @@ impl<'a> Trainer<'a> {
         if self.cfg.train.backend != Backend::Native {
             self.opt_net
                 .update_threads(&mut self.model.net.params, &self.grads.net, self.threads);
+            self.model.net.forget_transposes();
         }
         let mut bounds: Vec<f32> = self
             .model
@@ -991,7 +992,9 @@ impl<'a> Trainer<'a> {
         let np = self.model.net.params.len();
         let d = self.data.out_dim();
         self.model.net.params = r.f32("trainer/net", Some(np))?;
+        self.model.net.forget_transposes();
         self.best.params = r.f32("trainer/best", Some(np))?;
+        self.best.forget_transposes();
         self.model.max_logvar = r.f32("trainer/max_logvar", Some(d))?;
         self.model.min_logvar = r.f32("trainer/min_logvar", Some(d))?;
         (

@@ -152,7 +152,7 @@ impl Adam {
             };
             match s.sumsq {
                 // The decay term's Σ p² in the same pass as the step.
-                Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef),
+                Some(slot) => *slot = super::simd::adam_step_sumsq(s.p, s.g, s.m, s.v, coef).0,
                 None => super::simd::adam_step(s.p, s.g, s.m, s.v, coef),
             }
         });

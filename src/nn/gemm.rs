@@ -693,17 +693,21 @@ mod x86 {
 
     /// The 8 × 8 blocks of `dst = src^T` (src rows × cols) that lie wholly inside it, each
     /// through eight AVX registers (unpack, shuffle, lane permute); the strips left over are
-    /// the caller's.
+    /// the caller's. Returns the XOR of the bits of the elements it moved. A column strip of
+    /// blocks at a time, so that each row of dst is written in order (a row of blocks at a
+    /// time was 25-30 % slower on 200 × 200).
     #[target_feature(enable = "avx")]
-    pub unsafe fn transpose_blocks8(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+    pub unsafe fn transpose_blocks8(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) -> u32 {
         let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
-        for r0 in (0..rows - rows % 8).step_by(8) {
-            for c0 in (0..cols - cols % 8).step_by(8) {
+        let mut bits = _mm256_setzero_ps();
+        for c0 in (0..cols - cols % 8).step_by(8) {
+            for r0 in (0..rows - rows % 8).step_by(8) {
                 // SAFETY: rows r0..r0+8 and columns c0..c0+8 lie inside src (rows × cols),
                 // and their images inside dst (cols × rows), whose lengths the caller checked.
                 unsafe {
                     let r: [__m256; 8] =
                         std::array::from_fn(|i| _mm256_loadu_ps(sp.add((r0 + i) * cols + c0)));
+                    bits = r.iter().fold(bits, |b, &x| _mm256_xor_ps(b, x));
                     let t0 = _mm256_unpacklo_ps(r[0], r[1]);
                     let t1 = _mm256_unpackhi_ps(r[0], r[1]);
                     let t2 = _mm256_unpacklo_ps(r[2], r[3]);
@@ -736,6 +740,10 @@ mod x86 {
                 }
             }
         }
+        let mut lanes = [0u32; 8];
+        // SAFETY: lanes holds eight 32-bit values.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr().cast(), bits) };
+        lanes.iter().fold(0, |a, &b| a ^ b)
     }
 
     macro_rules! by_rows6 {
@@ -894,26 +902,31 @@ thread_local! {
 
 /// `dst = src^T` for `src` rows × cols: 8 × 8 blocks through AVX registers where the CPU has
 /// them, the strips left over (and everything on the scalar path) element by element.
-fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+/// `dst` (cols × rows) = the transpose of `src` (rows × cols), both row-major. Returns the
+/// XOR of the bits of all elements ([`simd::bits_xor`](super::simd::bits_xor) of `src`),
+/// a fingerprint of what was transposed.
+pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) -> u32 {
     assert!(src.len() == rows * cols && dst.len() == rows * cols);
-    let (full_r, full_c) = match isa() {
+    let (full_r, full_c, mut bits) = match isa() {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 | Isa::Avx2 => {
             // SAFETY: isa() found AVX2 (so AVX) on this CPU; the lengths are checked above.
-            unsafe { x86::transpose_blocks8(src, rows, cols, dst) };
-            (rows - rows % 8, cols - cols % 8)
+            let bits = unsafe { x86::transpose_blocks8(src, rows, cols, dst) };
+            (rows - rows % 8, cols - cols % 8, bits)
         }
-        _ => (0, 0),
+        _ => (0, 0, 0),
     };
     let mut scalar = |r0: usize, r1: usize, c0: usize, c1: usize| {
         for r in r0..r1 {
             for c in c0..c1 {
                 dst[c * rows + r] = src[r * cols + c];
+                bits ^= src[r * cols + c].to_bits();
             }
         }
     };
     scalar(0, full_r, full_c, cols);
     scalar(full_r, rows, 0, cols);
+    bits
 }
 
 /// `dst (m×n) = [dst +] op(a) · op(b)`, all row-major. `op(a)` is m×k: `a` is stored m×k, or

@@ -10,7 +10,7 @@
 //! transpose of one block. The safetensors files beside each weight file hold them by name.
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{Init, gemm_into, matmul_epi};
+use super::gemm::{self, Init, gemm_into, matmul_epi};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{RwLock, RwLockReadGuard};
 
@@ -34,6 +34,45 @@ pub struct EnsembleMlp {
     pub params: Vec<f32>,
     /// (weight offset, bias offset) of each layer.
     offsets: Vec<(usize, usize)>,
+    /// Wᵀ of the weights the last train step left (see [`Transposes`]).
+    pub(crate) transposes: Transposes,
+}
+
+/// Each member's Wᵀ (`[out, in]`) of the layers above the first, as the last
+/// [`EnsembleMlp::train_members_step`] left the weights: its updates write them while the
+/// new weights are still in cache, and the next step's input gradients read them instead of
+/// transposing W into a scratch of their own (with no transposes at all a step measured 4 %
+/// faster; these measured 2.4 % off a 2-thread step, nothing on one thread). A cache, not
+/// state: a clone starts without one, equality ignores it, and the methods that change the
+/// weights drop it. Each member's update compares a fingerprint of the bits of the weights
+/// it steps from with that of the ones the transposes were made of, and a mismatch fails
+/// the step (the pass panics; nothing is written): weights changed by hand in between
+/// without [`EnsembleMlp::forget_transposes`] stop the run instead of training it on stale
+/// transposes.
+#[derive(Default)]
+pub(crate) struct Transposes {
+    data: Vec<f32>,
+    /// Per member, the XOR of the bits of the weights (layers ≥ 1) the transposes are of.
+    fingerprints: Vec<u32>,
+    valid: bool,
+}
+
+impl Clone for Transposes {
+    fn clone(&self) -> Transposes {
+        Transposes::default()
+    }
+}
+
+impl PartialEq for Transposes {
+    fn eq(&self, _: &Transposes) -> bool {
+        true
+    }
+}
+
+impl std::fmt::Debug for Transposes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Transposes {{ valid: {} }}", self.valid)
+    }
 }
 
 /// Activations kept by [`EnsembleMlp::forward`] for the backward pass, and the number of
@@ -176,6 +215,15 @@ struct MemberOwn<'p> {
     p: Vec<&'p mut [f32]>,
     m: Vec<&'p mut [f32]>,
     v: Vec<&'p mut [f32]>,
+    /// Its Wᵀ of layers 1.. ([`Transposes`]): read by its input gradients where they are
+    /// those of its weights, written by its update.
+    wt: Vec<&'p mut [f32]>,
+}
+
+/// The transposes a member's input gradients read: its own in a step whose transposes are
+/// of the weights it found, else none (W is transposed where it is needed).
+fn transposes_src<'p>(own: &'p Option<MemberOwn<'_>>, valid: bool) -> Option<&'p [&'p mut [f32]]> {
+    own.as_ref().filter(|_| valid).map(|o| &o.wt[..])
 }
 
 thread_local! {
@@ -263,6 +311,7 @@ impl EnsembleMlp {
             activation,
             params: vec![0.0; off],
             offsets,
+            transposes: Transposes::default(),
         }
     }
 
@@ -314,8 +363,15 @@ impl EnsembleMlp {
         s..s + n
     }
 
+    /// Drops the transposes the last train step left ([`Transposes`]): to be called after
+    /// changing `params` other than by a train step (the methods here that change them do).
+    pub fn forget_transposes(&mut self) {
+        self.transposes.valid = false;
+    }
+
     /// Copies member `e`'s weights and biases from `src` (same architecture).
     pub fn copy_member_from(&mut self, src: &EnsembleMlp, e: usize) {
+        self.forget_transposes();
         assert_eq!(self.sizes, src.sizes);
         assert_eq!(self.members, src.members);
         for l in 0..self.n_layers() {
@@ -328,6 +384,7 @@ impl EnsembleMlp {
 
     /// Glorot-uniform weights, zero biases (Keras Dense defaults, as softlearning).
     pub fn init_glorot_uniform(&mut self, rng: &mut Rng) {
+        self.forget_transposes();
         for l in 0..self.n_layers() {
             let limit = (6.0 / (self.sizes[l] + self.sizes[l + 1]) as f64).sqrt();
             for i in self.weight_range(l) {
@@ -341,6 +398,7 @@ impl EnsembleMlp {
 
     /// Truncated normal (±2σ) with σ = 1/(2√fan_in), zero biases (MOPO's dynamics init).
     pub fn init_truncated_normal(&mut self, rng: &mut Rng) {
+        self.forget_transposes();
         for l in 0..self.n_layers() {
             let std = 1.0 / (2.0 * (self.sizes[l] as f64).sqrt());
             for i in self.weight_range(l) {
@@ -785,7 +843,7 @@ impl EnsembleMlp {
                     };
                     (&acts[l][span], s)
                 });
-                self.input_grads(l, e, &de, dx, below, Weights::Net(&self.params));
+                self.input_grads(l, e, &de, dx, below, Weights::Net(&self.params), None);
             }
         });
         drop(inbox);
@@ -850,9 +908,20 @@ impl EnsembleMlp {
         // The parameters go to the jobs piece by piece, mutable where they are updated, so
         // the network itself must not hold them meanwhile (nothing reads `self.params` here).
         let mut params = std::mem::take(&mut self.params);
-        let sums =
-            self.train_members_taken(input, batch, cache, grads, states, head, &mut params, step);
+        let mut wt = std::mem::take(&mut self.transposes);
+        let sums = self.train_members_taken(
+            input,
+            batch,
+            cache,
+            grads,
+            states,
+            head,
+            &mut params,
+            &mut wt,
+            step,
+        );
         self.params = params;
+        self.transposes = wt;
         sums
     }
 
@@ -868,6 +937,7 @@ impl EnsembleMlp {
         states: &mut [S],
         head: &MemberHead<'_, S>,
         params: &mut [f32],
+        transposes: &mut Transposes,
         step: MembersStep<'_, S>,
     ) -> Vec<f64> {
         assert!(
@@ -887,7 +957,7 @@ impl EnsembleMlp {
             grads,
             states,
             head,
-            Some((params, step)),
+            Some((params, step, transposes)),
         )
     }
 
@@ -914,10 +984,10 @@ impl EnsembleMlp {
         grads: &mut [f32],
         states: &mut [S],
         head: &MemberHead<'_, S>,
-        step: Option<(&mut [f32], MembersStep<'_, S>)>,
+        step: Option<(&mut [f32], MembersStep<'_, S>, &mut Transposes)>,
     ) -> Vec<f64> {
         let (e_n, nl) = (self.members, self.n_layers());
-        let n_params = step.as_ref().map_or(self.params.len(), |(p, _)| p.len());
+        let n_params = step.as_ref().map_or(self.params.len(), |(p, ..)| p.len());
         assert_eq!(
             input.len(),
             e_n * batch * self.in_dim(),
@@ -957,7 +1027,7 @@ impl EnsembleMlp {
         if batch == 0 {
             grads.fill(0.0);
             // No rows: no gradient, so no step either (Adam would still move the weights).
-            return step.map_or_else(Vec::new, |(p, _)| {
+            return step.map_or_else(Vec::new, |(p, ..)| {
                 (0..nl)
                     .map(|l| {
                         (0..e_n)
@@ -1007,6 +1077,11 @@ impl EnsembleMlp {
         }
         // With a step: each member's pieces of the parameters and moments, which its jobs
         // read the weights from and hand over to its update.
+        // The transposes are read where the last step made them of these weights (checked by
+        // each update); they stay invalid until this pass has written them all.
+        let mut wt_valid = false;
+        let mut wt_found: Vec<u32> = Vec::new();
+        let mut wt_out: Option<(&mut Vec<u32>, &mut bool)> = None;
         let (mut own, coef, decay, step_if): (Vec<Option<MemberOwn>>, _, &[f32], _) = match step {
             Some((
                 params,
@@ -1015,16 +1090,39 @@ impl EnsembleMlp {
                     decay,
                     step_if,
                 },
+                wt,
             )) => {
                 assert_eq!(decay.len(), nl, "a decay coefficient per layer");
                 let coef = opt.next_coef();
+                let len: usize = (1..nl)
+                    .map(|l| e_n * self.sizes[l] * self.sizes[l + 1])
+                    .sum();
+                let Transposes {
+                    data,
+                    fingerprints,
+                    valid,
+                } = wt;
+                wt_valid = *valid && data.len() == len && fingerprints.len() == e_n;
+                wt_found = std::mem::take(fingerprints);
+                *valid = false;
+                data.resize(len, 0.0);
                 let mut own: Vec<MemberOwn> = (0..e_n)
                     .map(|_| MemberOwn {
                         p: Vec::new(),
                         m: Vec::new(),
                         v: Vec::new(),
+                        wt: Vec::new(),
                     })
                     .collect();
+                let mut rest = &mut data[..];
+                for l in 1..nl {
+                    for o in own.iter_mut() {
+                        let (piece, r) = rest.split_at_mut(self.sizes[l] * self.sizes[l + 1]);
+                        o.wt.push(piece);
+                        rest = r;
+                    }
+                }
+                wt_out = Some((fingerprints, valid));
                 let pieces =
                     [params, &mut opt.m[..], &mut opt.v[..]].map(|x| self.member_pieces(x));
                 let [p, m, v] = pieces;
@@ -1119,7 +1217,8 @@ impl EnsembleMlp {
         if stepping {
             jobs.extend((0..e_n).map(Job::Step));
         }
-        let sums: Vec<std::sync::Mutex<Vec<f64>>> = (0..e_n).map(|_| Default::default()).collect();
+        let sums: Vec<std::sync::Mutex<(Vec<f64>, u32)>> =
+            (0..e_n).map(|_| Default::default()).collect();
         super::par::run_on(jobs, threads, |job| match job {
             Job::Member(e, v, s, o) => {
                 let _ended = Ended(&handed[e].left);
@@ -1151,7 +1250,9 @@ impl EnsembleMlp {
                         dw: v.dw.iter_mut().map(|w| &mut **w).collect(),
                         db: v.db.iter_mut().map(|b| &mut **b).collect(),
                     };
-                    self.train_member(e, input, batch, &mut mine, s, head, weights_src(net, &o));
+                    let src = weights_src(net, &o);
+                    let wt = transposes_src(&o, wt_valid);
+                    self.train_member(e, input, batch, &mut mine, s, head, src, wt);
                 });
                 if stepping {
                     let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
@@ -1183,7 +1284,8 @@ impl EnsembleMlp {
                     let _ready = Ready(&below.ready);
                     let mut dx = below.rows.write().expect("gradient block");
                     let at = Some((&ys[l - 1][..], &sig[l - 1][..]));
-                    self.input_grads(l, c.e, &de, &mut dx, at, weights_src(net, &o));
+                    let wt = transposes_src(&o, wt_valid).map(|w| &w[l - 1][..]);
+                    self.input_grads(l, c.e, &de, &mut dx, at, weights_src(net, &o), wt);
                 }
                 if stepping {
                     let o = o.map(|o| (o, step_if.is_some_and(|f| f(s))));
@@ -1218,8 +1320,11 @@ impl EnsembleMlp {
                     mut p,
                     mut m,
                     mut v,
+                    mut wt,
                 } = o;
                 let mut layer_sums = Vec::with_capacity(nl);
+                // The XOR of the bits of its weights above the first layer before the update.
+                let mut found = 0;
                 for (i, (((p, g), m), v)) in p
                     .iter_mut()
                     .zip(&g)
@@ -1232,23 +1337,55 @@ impl EnsembleMlp {
                         decay: if bias { 0.0 } else { decay[l] },
                         ..coef
                     };
-                    match (bias, ok) {
-                        (false, true) => layer_sums.push(simd::adam_step_sumsq(p, g, m, v, c)),
-                        (false, false) => layer_sums.push(simd::sum_squares_f64(p)),
-                        (true, true) => simd::adam_step(p, g, m, v, c),
-                        (true, false) => {}
+                    let bits = match (bias, ok) {
+                        (false, true) => {
+                            let (sum, bits) = simd::adam_step_sumsq(p, g, m, v, c);
+                            layer_sums.push(sum);
+                            bits
+                        }
+                        (false, false) => {
+                            layer_sums.push(simd::sum_squares_f64(p));
+                            simd::bits_xor(p)
+                        }
+                        (true, true) => {
+                            simd::adam_step(p, g, m, v, c);
+                            0
+                        }
+                        (true, false) => 0,
+                    };
+                    if l > 0 {
+                        found ^= bits;
                     }
                 }
-                *sums[e].lock().expect("sums") = layer_sums;
+                // Checked with the update (its pass over the weights computes the fingerprint),
+                // so after the backward that read the transposes: a mismatch fails the step.
+                if wt_valid {
+                    assert_eq!(
+                        found, wt_found[e],
+                        "EnsembleMlp: member {e}'s weights changed since the last train step \
+                         without forget_transposes, and this step's input gradients read \
+                         transposes of the old ones"
+                    );
+                }
+                // Wᵀ of the new weights while they are in cache, with their fingerprint.
+                let made = (1..nl).fold(0, |acc, l| {
+                    let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                    acc ^ gemm::transpose(p[2 * l], din, dout, wt[l - 1])
+                });
+                *sums[e].lock().expect("sums") = (layer_sums, made);
             }
         });
         if !stepping {
             return Vec::new();
         }
-        let sums: Vec<Vec<f64>> = sums
+        let (sums, made): (Vec<Vec<f64>>, Vec<u32>) = sums
             .into_iter()
             .map(|s| s.into_inner().expect("sums"))
-            .collect();
+            .unzip();
+        if let Some((fingerprints, valid)) = wt_out {
+            *fingerprints = made;
+            *valid = true;
+        }
         (0..nl)
             .map(|l| sums.iter().fold(0.0, |acc, s| acc + s[l]))
             .collect()
@@ -1283,6 +1420,7 @@ impl EnsembleMlp {
         s: &mut S,
         head: &MemberHead<'_, S>,
         src: Weights,
+        wt: Option<&[&mut [f32]]>,
     ) {
         let nl = self.n_layers();
         let ys = v.ys.iter_mut().map(|y| &mut **y).collect();
@@ -1317,6 +1455,7 @@ impl EnsembleMlp {
                     &mut lo[l - 1][..],
                     Some((&v.ys[l - 1][..], &v.sig[l - 1][..])),
                     src,
+                    wt.map(|w| &w[l - 1][..]),
                 );
             }
         }
@@ -1358,7 +1497,9 @@ impl EnsembleMlp {
 
     /// dLoss/d(input of layer l) of member e's rows whose dLoss/d(output) is `de`, into `dx`;
     /// through the activation of layer l − 1 when `below` gives that layer's outputs and
-    /// kept σ (empty for ReLU) for the same rows.
+    /// kept σ (empty for ReLU) for the same rows. `wt`: Wᵀ where the caller has it, else W
+    /// is transposed into a scratch of this thread's.
+    #[allow(clippy::too_many_arguments)]
     fn input_grads(
         &self,
         l: usize,
@@ -1367,17 +1508,16 @@ impl EnsembleMlp {
         dx: &mut [f32],
         below: Option<(&[f32], &[f32])>,
         src: Weights,
+        wt: Option<&[f32]>,
     ) {
         let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
         let act = self.activation;
-        // W is transposed into a scratch of this thread's (L2-resident; a buffer of every
-        // member's W^T was measured slower).
         matmul_epi(
             dx,
             de,
             false,
-            self.weights_of(src, l, e, false),
-            true,
+            wt.unwrap_or_else(|| self.weights_of(src, l, e, false)),
+            wt.is_none(),
             de.len() / dout,
             din,
             dout,
@@ -1704,7 +1844,8 @@ mod tests {
 
     /// The optimiser step inside the pass gives the bits of the pass followed by Adam's own
     /// update (with each layer's decay), on any thread count; a member that fails `step_if`
-    /// keeps its parameters and moments; the sums of squares are each member's in order.
+    /// keeps its parameters and moments; the sums of squares are each member's in order. Three
+    /// steps in a row, so that the later ones read the transposes the one before left.
     #[test]
     fn the_step_in_the_pass_is_the_pass_then_adam() {
         let mut rng = Rng::new(9);
@@ -1730,65 +1871,137 @@ mod tests {
                 .enumerate()
                 .for_each(|(i, v)| *v = (i % 5) as f32 * 1e-6);
             let skip = e_n / 2;
-            // The reference: the pass, then Adam on the members that step.
+            // The reference: the pass, then Adam on the members that step, three times (the
+            // second and third steps' input gradients read the transposes the step before
+            // left).
             let mut want = net.clone();
             let mut opt_w = opt0.clone();
-            let mut g = vec![0.0; net.params.len()];
-            let mut states = vec![0usize; e_n];
-            want.train_members(
-                &x,
-                batch,
-                &mut Cache::with_threads(1),
-                &mut g,
-                &mut states,
-                &head,
-            );
-            let coef = opt_w.next_coef();
-            let mut sums = [0.0f64; 3];
-            for l in 0..3 {
-                for e in 0..e_n {
-                    let (rw, rb) = (want.w_member(l, e), want.b_member(l, e));
-                    for (r, c, is_w) in [(rw, decay[l], true), (rb, 0.0, false)] {
-                        let c = simd::AdamCoef { decay: c, ..coef };
-                        let p = &mut want.params[r.clone()];
-                        let (m, v) = (&mut opt_w.m[r.clone()], &mut opt_w.v[r.clone()]);
-                        if e == skip {
-                            if is_w {
-                                sums[l] += simd::sum_squares_f64(p);
+            let mut wants = Vec::new();
+            for _ in 0..3 {
+                let mut g = vec![0.0; net.params.len()];
+                let mut states = vec![0usize; e_n];
+                want.train_members(
+                    &x,
+                    batch,
+                    &mut Cache::with_threads(1),
+                    &mut g,
+                    &mut states,
+                    &head,
+                );
+                let coef = opt_w.next_coef();
+                let mut sums = [0.0f64; 3];
+                for l in 0..3 {
+                    for e in 0..e_n {
+                        let (rw, rb) = (want.w_member(l, e), want.b_member(l, e));
+                        for (r, c, is_w) in [(rw, decay[l], true), (rb, 0.0, false)] {
+                            let c = simd::AdamCoef { decay: c, ..coef };
+                            let p = &mut want.params[r.clone()];
+                            let (m, v) = (&mut opt_w.m[r.clone()], &mut opt_w.v[r.clone()]);
+                            if e == skip {
+                                if is_w {
+                                    sums[l] += simd::sum_squares_f64(p);
+                                }
+                            } else if is_w {
+                                sums[l] += simd::adam_step_sumsq(p, &g[r], m, v, c).0;
+                            } else {
+                                simd::adam_step(p, &g[r], m, v, c);
                             }
-                        } else if is_w {
-                            sums[l] += simd::adam_step_sumsq(p, &g[r], m, v, c);
-                        } else {
-                            simd::adam_step(p, &g[r], m, v, c);
                         }
                     }
                 }
+                wants.push((g, want.params.clone(), opt_w.clone(), sums));
             }
             for threads in [1, 2, 3] {
                 let mut got = net.clone();
                 let mut opt = opt0.clone();
-                let mut g1 = vec![f32::NAN; net.params.len()];
-                let mut states: Vec<usize> = (0..e_n).collect();
-                let step = MembersStep {
-                    opt: &mut opt,
-                    decay: &decay,
-                    step_if: &|&e: &usize| e != skip,
-                };
                 let mut c = Cache::with_threads(threads);
-                let s =
-                    got.train_members_step(&x, batch, &mut c, &mut g1, &mut states, &head, step);
-                let at = format!("E = {e_n}, {threads} thread(s)");
-                assert!(g1 == g, "gradients, {at}");
-                assert!(got.params == want.params, "parameters, {at}");
-                assert!(opt.m == opt_w.m && opt.v == opt_w.v, "moments, {at}");
-                assert_eq!(opt.step, 1, "{at}");
-                assert_eq!(
-                    s.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                    sums.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                    "sums of squares, {at}"
-                );
+                for (i, (g, params, opt_w, sums)) in wants.iter().enumerate() {
+                    let mut g1 = vec![f32::NAN; net.params.len()];
+                    let mut states: Vec<usize> = (0..e_n).collect();
+                    let step = MembersStep {
+                        opt: &mut opt,
+                        decay: &decay,
+                        step_if: &|&e: &usize| e != skip,
+                    };
+                    let s = got.train_members_step(
+                        &x,
+                        batch,
+                        &mut c,
+                        &mut g1,
+                        &mut states,
+                        &head,
+                        step,
+                    );
+                    let at = format!("E = {e_n}, {threads} thread(s), step {}", i + 1);
+                    assert!(g1 == *g, "gradients, {at}");
+                    assert!(got.params == *params, "parameters, {at}");
+                    assert!(opt.m == opt_w.m && opt.v == opt_w.v, "moments, {at}");
+                    assert_eq!(opt.step, i as u64 + 1, "{at}");
+                    assert_eq!(
+                        s.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                        sums.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                        "sums of squares, {at}"
+                    );
+                    assert!(got.transposes.valid, "transposes kept, {at}");
+                }
             }
         }
+    }
+
+    /// Weights changed between two train steps: through the network's methods (or with
+    /// `forget_transposes`) the next step reads them, with the bits of a fresh network's
+    /// step; by hand, without it, the step fails instead of training on stale transposes.
+    #[test]
+    fn weights_changed_between_steps_are_not_trained_on_stale_transposes() {
+        let mut rng = Rng::new(11);
+        let (e_n, batch) = (3, 32);
+        let mut net = EnsembleMlp::new(e_n, &[5, 24, 24, 4], Activation::Swish);
+        net.init_truncated_normal(&mut rng);
+        let mut other = net.clone();
+        other.init_truncated_normal(&mut rng);
+        let x: Vec<f32> = (0..e_n * batch * 5).map(|_| rng.normal() as f32).collect();
+        let head = |_: usize, y: &[f32], d_out: &mut [f32], _: &mut ()| {
+            d_out.iter_mut().zip(y).for_each(|(d, y)| *d = y - 0.5);
+        };
+        let decay = [1e-4f32; 3];
+        let step = |net: &mut EnsembleMlp, opt: &mut super::super::Adam| {
+            let mut g = vec![0.0; net.params.len()];
+            let step = MembersStep {
+                opt,
+                decay: &decay,
+                step_if: &|_: &()| true,
+            };
+            let mut c = Cache::with_threads(2);
+            net.train_members_step(&x, batch, &mut c, &mut g, &mut [(); 3], &head, step);
+        };
+        let opt0 = super::super::Adam::new(net.params.len(), 1e-3);
+        type Change = fn(&mut EnsembleMlp, &EnsembleMlp);
+        let changes: [(&str, Change); 3] = [
+            ("copy_member_from", |n, o| n.copy_member_from(o, 1)),
+            ("forget_transposes", |n, o| {
+                n.params.copy_from_slice(&o.params);
+                n.forget_transposes();
+            }),
+            ("init", |n, _| n.init_glorot_uniform(&mut Rng::new(3))),
+        ];
+        for (name, change) in changes {
+            let (mut a, mut opt_a) = (net.clone(), opt0.clone());
+            step(&mut a, &mut opt_a);
+            change(&mut a, &other);
+            // The same weights and moments in a network without transposes.
+            let (mut b, mut opt_b) = (a.clone(), opt_a.clone());
+            step(&mut a, &mut opt_a);
+            step(&mut b, &mut opt_b);
+            assert!(a.params == b.params, "{name}");
+        }
+        let (mut a, mut opt_a) = (net.clone(), opt0.clone());
+        step(&mut a, &mut opt_a);
+        let at = a.w_member(1, 2).start + 3;
+        a.params[at] += 0.25;
+        let stale = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            step(&mut a, &mut opt_a);
+        }));
+        assert!(stale.is_err(), "a step on stale transposes");
     }
 
     /// A head that panics, in a whole member or in the one cut on 2 threads, makes the pass

@@ -755,6 +755,16 @@ pub fn adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Adam
     );
 }
 
+by_isa!(
+    /// The XOR of the bits of every element: a fingerprint of a vector's exact contents.
+    pub fn bits_xor(x: &[f32]) -> u32 => bits_xor_body
+);
+
+#[inline(always)]
+fn bits_xor_body(x: &[f32]) -> u32 {
+    x.iter().fold(0, |acc, v| acc ^ v.to_bits())
+}
+
 /// The loop of [`adam_step`] and [`adam_step_sumsq`]: one expression for both, so the same
 /// bits.
 #[inline(always)]
@@ -778,18 +788,24 @@ fn adam_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef
 by_isa!(
     /// [`adam_step`] that also returns Σ p² of the parameters before the step, the bits of
     /// [`sum_squares_f64`] on them: the weight-decay term's value without a pass of its own
-    /// over p (which comes from L3 in a train step).
+    /// over p (which comes from L3 in a train step); and their [`bits_xor`].
     pub fn adam_step_sumsq(
         p: &mut [f32],
         g: &[f32],
         m: &mut [f32],
         v: &mut [f32],
         c: AdamCoef,
-    ) -> f64 => adam_sumsq_body
+    ) -> (f64, u32) => adam_sumsq_body
 );
 
 #[inline(always)]
-fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) -> f64 {
+fn adam_sumsq_body(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    c: AdamCoef,
+) -> (f64, u32) {
     let n = p.len();
     assert!(
         g.len() == n && m.len() == n && v.len() == n,
@@ -798,6 +814,7 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
     // sum_squares_body's order: lane j of every chunk of 8 into partial sum j, the tail's
     // element j into sum j. Chunks of 16 are two chunks of 8 in turn.
     let mut acc = [0.0f64; 8];
+    let mut bits = [0u32; 16];
     let full = n / 16 * 16;
     {
         let (p16, g16, m16, v16) = (&mut p[..full], &g[..full], &mut m[..full], &mut v[..full]);
@@ -825,6 +842,9 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
                     *a += x as f64 * x as f64;
                 }
             }
+            for (b, &x) in bits.iter_mut().zip(p.iter()) {
+                *b ^= x.to_bits();
+            }
             adam_body(p, g, m, v, c);
         }
     }
@@ -838,6 +858,7 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
     for (a, &x) in acc.iter_mut().zip(&p[rest..]) {
         *a += x as f64 * x as f64;
     }
+    let bits = bits.iter().fold(bits_xor_body(&p[full..]), |a, &b| a ^ b);
     adam_body(
         &mut p[full..],
         &g[full..],
@@ -845,7 +866,7 @@ fn adam_sumsq_body(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: Ad
         &mut v[full..],
         c,
     );
-    fold8(acc)
+    (fold8(acc), bits)
 }
 
 #[cfg(test)]
@@ -875,8 +896,9 @@ mod tests {
                 };
                 adam_step(&mut p, &g, &mut m, &mut v, coef);
                 let (mut p2, mut m2, mut v2) = (p0.clone(), m0.clone(), v0.clone());
-                let sum = adam_step_sumsq(&mut p2, &g, &mut m2, &mut v2, coef);
+                let (sum, bits) = adam_step_sumsq(&mut p2, &g, &mut m2, &mut v2, coef);
                 assert_eq!(sum.to_bits(), want_sum.to_bits(), "n = {n}");
+                assert_eq!(bits, bits_xor(&p0), "n = {n}");
                 assert_eq!((p2, m2, v2), (p, m, v), "n = {n}");
             }
         }
