@@ -925,8 +925,9 @@ impl EnsembleMlp {
         sums
     }
 
-    /// [`train_members_step`](Self::train_members_step) on parameters taken out of this
-    /// network (`self.params` empty), for a caller whose heads borrow the network's owner.
+    /// [`train_members_step`](Self::train_members_step) on parameters (and transposes) taken
+    /// out of this network (`self.params` empty), for a caller whose heads borrow the
+    /// network's owner.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn train_members_taken<S: Send>(
         &self,
