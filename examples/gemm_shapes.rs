@@ -3,6 +3,7 @@
 //!
 //!     cargo run --release --example gemm_shapes -- 1
 //!     cargo run --release --example gemm_shapes -- 16
+//!     cargo run --release --example gemm_shapes -- 16 0   # the first shape only
 //!
 //! Compare with the SGEMM peak that `mopo-rex bench ensemble` prints.
 use std::time::Instant;
@@ -13,7 +14,7 @@ mod common;
 use common::arg;
 
 fn main() {
-    let sets = arg(1, 1);
+    let (sets, only) = (arg(1, 1), arg(2, usize::MAX));
     // (m, n, k, A transposed): forward 256×200×200, weight gradient 200×200×256 (Aᵀ), the
     // first and last layers' products.
     let shapes = [
@@ -27,7 +28,10 @@ fn main() {
         // One block of 14 rows × one 32-column tile, all in L1: the kernel's own ceiling.
         (14, 32, 200, false),
     ];
-    for (m, n, k, tr) in shapes {
+    for (i, (m, n, k, tr)) in shapes.into_iter().enumerate() {
+        if only != usize::MAX && i != only {
+            continue;
+        }
         let fill = |len: usize, s: usize, q: usize| -> Vec<f32> {
             (0..len).map(|i| ((i + s) % q) as f32 * 0.1).collect()
         };
