@@ -239,3 +239,124 @@ fn minari_export_and_import_give_back_the_same_arrays() {
         .failure()
         .stderr(contains("not a Minari dataset"));
 }
+
+#[test]
+fn collect_and_combine_keep_an_existing_out_unless_told_to_move_it_aside() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 1, 20, 1);
+    let before = std::fs::read(&a).unwrap();
+    let collect = |extra: &[&str]| {
+        let mut c = bin();
+        c.args(["collect", "--policy", "random", "--episodes", "2"])
+            .args(["--steps-per-episode", "20", "--seed", "2", "--out"])
+            .arg(&a)
+            .args(extra);
+        c.assert()
+    };
+    collect(&[])
+        .failure()
+        .stderr(contains("exists; pass --overwrite"));
+    assert_eq!(std::fs::read(&a).unwrap(), before);
+    collect(&["--overwrite"]).success();
+    let aside: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("a.h5.replaced-")
+        })
+        .collect();
+    assert_eq!(aside.len(), 1);
+    assert_eq!(std::fs::read(aside[0].path()).unwrap(), before);
+    assert_eq!(hdf5_io::read(&a).unwrap().len(), 40);
+
+    let mix = dir.path().join("mix.h5");
+    let combine = |extra: &[&str]| {
+        let mut c = bin();
+        c.args(["data", "combine", "--out"])
+            .arg(&mix)
+            .arg(&a)
+            .args(extra);
+        c.assert()
+    };
+    combine(&[]).success();
+    let first = std::fs::read(&mix).unwrap();
+    combine(&[])
+        .failure()
+        .stderr(contains("exists; pass --overwrite"));
+    assert_eq!(std::fs::read(&mix).unwrap(), first);
+    combine(&["--overwrite"]).success();
+}
+
+#[test]
+fn domain_ids_are_whole_numbers_from_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    bin()
+        .args([
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "1",
+            "--domain",
+            "-3",
+        ])
+        .arg("--out")
+        .arg(dir.path().join("n.h5"))
+        .assert()
+        .code(2)
+        .stderr(contains("-3 is not in 0.."));
+    let a = random_dataset(dir.path(), "a.h5", 1, 20, 1);
+    bin()
+        .args(["data", "combine", "--out"])
+        .arg(dir.path().join("m.h5"))
+        .arg(format!("{}:domain=-1", a.display()))
+        .assert()
+        .failure()
+        .stderr(contains("`domain` wants a whole number ≥ 0"));
+    // In a file, too.
+    let f = hdf5::File::open_rw(&a).unwrap();
+    f.unlink("domains").unwrap();
+    f.new_dataset_builder()
+        .with_data(&Array1::from(vec![-3i32; 20]))
+        .create("domains")
+        .unwrap();
+    drop(f);
+    bin()
+        .args(["data", "info"])
+        .arg(&a)
+        .assert()
+        .failure()
+        .stderr(contains("`domains`: row 0: domain id -3"));
+}
+
+/// A file without `timeouts` (nor `terminals`): episodes end where the domain changes and where
+/// a row's next observation is not the next row's observation, and `data info` says so.
+#[test]
+fn episode_ends_are_inferred_where_a_file_has_no_timeouts() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 2, 30, 1);
+    let b = random_dataset(dir.path(), "b.h5", 2, 30, 2);
+    let mix = dir.path().join("mix.h5");
+    bin()
+        .args(["data", "combine", "--out"])
+        .arg(&mix)
+        .arg(format!("{}:domain=0,name=alpha", a.display()))
+        .arg(format!("{}:domain=1,name=beta", b.display()))
+        .assert()
+        .success();
+    let f = hdf5::File::open_rw(&mix).unwrap();
+    f.unlink("timeouts").unwrap();
+    f.unlink("terminals").unwrap();
+    drop(f);
+    bin()
+        .args(["data", "info"])
+        .arg(&mix)
+        .assert()
+        .success()
+        .stdout(contains("rows 120  episodes 4  domains 2"))
+        .stdout(contains("| 0 | alpha | 60 | 2 |"))
+        .stdout(contains("| 1 | beta | 60 | 2 |"))
+        .stderr(contains("no `timeouts`"));
+}

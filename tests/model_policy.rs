@@ -183,7 +183,25 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     run(&a, "600");
     run(&b, "400");
+    // The run records its inputs as absolute paths with their fingerprints, and a resume on
+    // data replaced since is refused, naming the file; with the file restored it goes on.
+    let inputs = mopo_rex::run::PolicyInputs::read(&b).unwrap();
+    assert!(inputs.model.is_absolute() && inputs.data.is_absolute());
+    assert_eq!(inputs.fingerprints.len(), 3);
+    let kept = dir.path().join("d.kept");
+    std::fs::copy(&data, &kept).unwrap();
+    random_dataset(dir.path(), "other.h5", 2, 100, 9);
+    std::fs::copy(dir.path().join("other.h5"), &data).unwrap();
     bin()
+        .args(["train-policy", "--updates", "600", "--resume"])
+        .arg(&b)
+        .assert()
+        .failure()
+        .stderr(contains("d.h5 changed since the run started"));
+    std::fs::copy(&kept, &data).unwrap();
+    // From another working directory: the recorded paths are absolute.
+    bin()
+        .current_dir(std::env::temp_dir())
         .args(["train-policy", "--steps", "600", "--resume"])
         .arg(&b)
         .assert()
@@ -390,6 +408,23 @@ fn a_killed_train_model_resumes_to_the_uninterrupted_result() {
         "the run ended before it was killed"
     );
     assert_eq!(info.observed().to_string(), "interrupted");
+    // Training data replaced since the run started: the resume is refused and names the file.
+    let kept = dir.path().join("b.kept");
+    std::fs::rename(&b, &kept).unwrap();
+    bin()
+        .args(["collect", "--policy", "random", "--episodes", "5"])
+        .args(["--steps-per-episode", "1000", "--seed", "9"])
+        .args(["--domain", "3", "--name", "other", "--out"])
+        .arg(&b)
+        .assert()
+        .success();
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&cut)
+        .assert()
+        .failure()
+        .stderr(contains("b.h5 changed since the run started"));
+    std::fs::rename(&kept, &b).unwrap();
     // A fresh start into it is refused and points at --resume.
     bin()
         .args(args(&cut))
@@ -473,4 +508,74 @@ fn train_model_and_train_policy_do_not_depend_on_the_thread_count() {
             }
         }
     }
+}
+
+#[test]
+fn eval_leaves_the_own_model_columns_empty_when_the_model_was_replaced() {
+    let (dir, pol, assert) = tiny_policy_run(&[]);
+    assert.success();
+    let eval = |out: &str| {
+        bin()
+            .args([
+                "eval",
+                "policies",
+                "--episodes",
+                "1",
+                "--steps-per-episode",
+                "20",
+            ])
+            .arg("--policies")
+            .arg(&pol)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .assert()
+            .success()
+    };
+    let before = eval("e1");
+    assert!(!String::from_utf8_lossy(&before.get_output().stderr).contains("changed since"));
+    // A later train-model --overwrite replaces the model the policy was trained on.
+    let data = dir.path().join("d.h5");
+    let m = dir.path().join("m");
+    train_model(
+        &[&data],
+        &m,
+        &["--objective", "erm", "--seed", "5", "--overwrite"],
+    );
+    eval("e2").stderr(contains("changed since the run started"));
+    let csv = std::fs::read_to_string(dir.path().join("e2/policies.csv")).unwrap();
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = header
+        .iter()
+        .position(|h| *h == "own_model_learned_return")
+        .unwrap();
+    assert_eq!(row[col], "", "{csv}");
+}
+
+#[test]
+fn eval_policies_refuses_a_folder_that_is_not_a_policy_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 100, 5);
+    let m = dir.path().join("m");
+    train_model(&[&data], &m, &["--objective", "erm"]);
+    bin()
+        .args(["eval", "policies", "--episodes", "1", "--policies"])
+        .arg(&m)
+        .arg("--out")
+        .arg(dir.path().join("e"))
+        .assert()
+        .failure()
+        .stderr(contains("a train-model run, not a policy"));
+    assert!(!dir.path().join("e").exists());
+    // A dataset given as the model is named as such.
+    bin()
+        .args(["train-policy", "--model"])
+        .arg(&data)
+        .arg("--data")
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.path().join("p"))
+        .assert()
+        .failure()
+        .stderr(contains("a dataset, not a model"));
 }

@@ -50,11 +50,15 @@ pub struct CollectArgs {
     /// Seed; episode i draws from streams derived from (seed, i).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output HDF5 file (written atomically).
+    /// Output HDF5 file (written atomically; an existing one is refused without --overwrite).
     #[arg(long)]
     pub out: PathBuf,
-    /// Domain id written on every row.
-    #[arg(long, default_value_t = 0)]
+    /// Replace an existing --out: the old file is moved aside to OUT.replaced-<unix time>,
+    /// never deleted.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Domain id written on every row (a whole number ≥ 0).
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = clap::value_parser!(i32).range(0..))]
     pub domain: i32,
     /// Demonstrator name stored in the metadata (default: the policy's name).
     #[arg(long)]
@@ -70,6 +74,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     }
     if a.steps_per_episode == 0 || a.steps_per_episode > 1000 {
         bail!("--steps-per-episode must be in 1..=1000 (HalfCheetah truncates at 1000)");
+    }
+    if a.out.exists() && !a.overwrite {
+        super::claim_out_file(&a.out, false)?;
     }
     let snapshot = if a.policy == "random" {
         None
@@ -133,6 +140,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     }
     .context("collecting episodes")?;
     bar.finish_and_clear();
+    // Checked again now that the episodes are in: moved aside only once there is a file to
+    // take its place.
+    super::claim_out_file(&a.out, a.overwrite)?;
     hdf5_io::write(&a.out, &ds).with_context(|| format!("writing {}", a.out.display()))?;
     println!(
         "wrote {} ({} rows, {} episodes)",

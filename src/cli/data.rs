@@ -31,9 +31,13 @@ pub enum DataCommand {
     },
     /// Combine parts of datasets into one multi-domain file.
     Combine {
-        /// Output file (written atomically).
+        /// Output file (written atomically; an existing one is refused without --overwrite).
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing --out: the old file is moved aside to OUT.replaced-<unix time>,
+        /// never deleted.
+        #[arg(long)]
+        overwrite: bool,
         /// Name stored as the combined set's demonstrator (default: the output's file stem).
         #[arg(long)]
         name: Option<String>,
@@ -60,9 +64,13 @@ pub enum DataCommand {
         /// Minari dataset directory (the one holding `data/`, or `data/` itself).
         #[arg(long, value_name = "DIR")]
         minari: PathBuf,
-        /// Output file (written atomically).
+        /// Output file (written atomically; an existing one is refused without --overwrite).
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing --out: the old file is moved aside to OUT.replaced-<unix time>,
+        /// never deleted.
+        #[arg(long)]
+        overwrite: bool,
     },
 }
 
@@ -171,12 +179,20 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        DataCommand::Import { minari: dir, out } => {
+        DataCommand::Import {
+            minari: dir,
+            out,
+            overwrite,
+        } => {
+            if !overwrite {
+                super::claim_out_file(&out, false)?;
+            }
             let ds =
                 minari::import(&dir).with_context(|| format!("importing {}", dir.display()))?;
             if let Some(w) = ds.empty_warning(&out) {
                 eprintln!("{w}");
             }
+            super::claim_out_file(&out, overwrite)?;
             hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "wrote {} ({} rows, {} episodes) from {}",
@@ -187,7 +203,15 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        DataCommand::Combine { out, name, specs } => {
+        DataCommand::Combine {
+            out,
+            overwrite,
+            name,
+            specs,
+        } => {
+            if !overwrite {
+                super::claim_out_file(&out, false)?;
+            }
             let specs: Vec<CombineSpec> =
                 specs.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
             let name = name.unwrap_or_else(|| {
@@ -199,6 +223,7 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             if let Some(w) = ds.empty_warning(&out) {
                 eprintln!("{w}");
             }
+            super::claim_out_file(&out, overwrite)?;
             hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
             println!(
                 "wrote {} ({} rows, {} episodes)",

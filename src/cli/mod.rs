@@ -112,6 +112,35 @@ fn thread_count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// Refuses an output file that exists, unless `overwrite`, which moves it aside to
+/// `FILE.replaced-<unix time>` (never deletes it) and says so: as the training commands treat
+/// their run folders.
+fn claim_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    if !overwrite {
+        anyhow::bail!(
+            "{} exists; pass --overwrite to replace it (the old file is moved aside to {}.replaced-<unix time>)",
+            path.display(),
+            path.display()
+        );
+    }
+    let aside = std::path::PathBuf::from(format!(
+        "{}.replaced-{}",
+        path.display(),
+        crate::run::now_unix()
+    ));
+    std::fs::rename(path, &aside)
+        .map_err(|e| anyhow::anyhow!("moving {} aside: {e}", path.display()))?;
+    eprintln!(
+        "note: moved the previous {} to {}",
+        path.display(),
+        aside.display()
+    );
+    Ok(())
+}
+
 fn renamed_notice(used_old: bool, old: &str, new: &str) -> Option<String> {
     used_old.then(|| format!("{old} is now {new}; the old name goes in the next release"))
 }

@@ -14,6 +14,18 @@ pub struct ReportArgs {
 }
 
 pub fn run(a: ReportArgs) -> anyhow::Result<()> {
+    if !a.runs_dir.is_dir() {
+        anyhow::bail!(
+            "{}: no such directory (the folder that holds the run directories)",
+            a.runs_dir.display()
+        );
+    }
+    if a.out.exists() && !a.out.is_dir() {
+        anyhow::bail!(
+            "--out {}: exists and is not a directory (the report is a folder of files)",
+            a.out.display()
+        );
+    }
     let r = crate::eval::report::write(&a.runs_dir, &a.out)
         .with_context(|| format!("building the report of {}", a.runs_dir.display()))?;
     println!("{}", r.markdown);

@@ -33,19 +33,19 @@ pub struct TrainModelArgs {
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
     /// V-REx penalty weight β (rex.beta) [default: 0].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub beta: Option<f64>,
     /// Scale τ of the phase-2 loss (rex.tau) [default: 1].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub tau: Option<f64>,
     /// Phase-2 epochs as a multiple k of the phase-1 epochs (rex.rex_epochs_multiplier) [default: 1].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub rex_epochs_multiplier: Option<f64>,
     /// MM-REx λ_min (rex.lambda_min) [default: -1].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub lambda_min: Option<f64>,
     /// Group DRO step size η (rex.eta) [default: 0.01].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub eta: Option<f64>,
     /// Equal rows per domain in every minibatch (rex.stratified).
     #[arg(long)]

@@ -36,7 +36,7 @@ pub struct TrainPolicyArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Penalty coefficient λ (mopo.lambda; 0 = MBPO) [default: 1].
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub lambda: Option<f32>,
     /// Rollout length h (mopo.horizon) [default: 5].
     #[arg(long)]
@@ -153,6 +153,8 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
                         .context("--model is required without --resume")?,
                     start_data: a.start_data.clone().unwrap_or_else(|| data.clone()),
                     data,
+                    // Recorded by the run once it has read the files.
+                    fingerprints: Default::default(),
                 },
             }
         }

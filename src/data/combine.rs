@@ -52,10 +52,10 @@ impl FromStr for CombineSpec {
                 "episodes" => out.episodes = Some(num(v)?),
                 "steps" => out.steps = Some(num(v)?),
                 "domain" => {
-                    out.domain = Some(
-                        v.parse()
-                            .map_err(|_| bad(format!("`domain` wants an integer, got `{v}`")))?,
-                    )
+                    out.domain =
+                        Some(v.parse::<i32>().ok().filter(|d| *d >= 0).ok_or_else(|| {
+                            bad(format!("`domain` wants a whole number ≥ 0, got `{v}`"))
+                        })?)
                 }
                 "name" => out.name = Some(v.to_string()),
                 other => {

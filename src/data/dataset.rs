@@ -152,13 +152,19 @@ impl Dataset {
         out.push(self.rewards[i]);
     }
 
-    /// Row ranges of the episodes, in order. An episode ends at a terminal or timeout row, or
-    /// at the end of the file (an incomplete last episode still counts).
+    /// Row ranges of the episodes, in order. An episode ends at a terminal or timeout row, the
+    /// last row of a domain, or the end of the file (an incomplete last episode still counts).
     pub fn episodes(&self) -> Vec<Range<usize>> {
         let mut out = Vec::new();
         let mut start = 0;
         for i in 0..self.len() {
-            if self.terminals[i] || self.timeouts[i] {
+            // An episode has one demonstrator: a change of domain ends one even where a file's
+            // flags do not say so.
+            let domain_ends = self
+                .domains
+                .get(i + 1)
+                .is_some_and(|&d| d != self.domains[i]);
+            if self.terminals[i] || self.timeouts[i] || domain_ends {
                 out.push(start..i + 1);
                 start = i + 1;
             }

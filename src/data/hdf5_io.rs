@@ -223,14 +223,16 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
     let observations = read_floats(&src, "observations", Some((n, OBS_DIM)))?;
     let actions = read_floats(&src, "actions", Some((n, ACT_DIM)))?;
     let terminals = read_flags(&src, "terminals", n)?.unwrap_or_else(|| vec![false; n]);
-    let timeouts = match read_flags(&src, "timeouts", n)? {
-        Some(t) => t,
-        None => default_timeouts(&terminals),
-    };
     let domains = if src.exists("domains") {
         read_domains(&src, "domains", Some(n))?
     } else {
         vec![0; n]
+    };
+    let given_timeouts = read_flags(&src, "timeouts", n)?;
+    let inferred = given_timeouts.is_none() && n > 0;
+    let timeouts = match given_timeouts {
+        Some(t) => t,
+        None => default_timeouts(&terminals, &domains),
     };
     let mut qpos = None;
     let mut qvel = None;
@@ -271,6 +273,30 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
         qvel,
         metadata,
     };
+    if inferred {
+        // Without `timeouts`, a row whose next_observations is not the next row's observation
+        // ends an episode too (D4RL's own rule where its files carry no timeouts).
+        if has_next {
+            for i in 0..n.saturating_sub(1) {
+                let next = &ds.next_observations[i * OBS_DIM..(i + 1) * OBS_DIM];
+                let following = &ds.observations[(i + 1) * OBS_DIM..(i + 2) * OBS_DIM];
+                if !ds.terminals[i] && next != following {
+                    ds.timeouts[i] = true;
+                }
+            }
+        }
+        eprintln!(
+            "warning: {}: no `timeouts`: episode ends inferred from `terminals`, every {} steps, at changes of domain{} ({} episodes)",
+            path.display(),
+            MAX_EPISODE_STEPS,
+            if has_next {
+                " and where next_observations is not the next row's observation"
+            } else {
+                ""
+            },
+            ds.episodes().len()
+        );
+    }
     if !has_next {
         // Validate the columns that exist first so NaN is reported against its real key.
         ds.next_observations = ds.observations.clone();
@@ -372,8 +398,9 @@ fn read_f64(src: &Source, key: &str, (n, cols): (usize, usize)) -> Result<Vec<f6
     d.read_raw::<f64>().map_err(|e| h5err(src.path, key, e))
 }
 
-/// Domain ids: integers, or floats that hold integers (as numpy writes them by default); a
-/// fractional or out-of-range id is an error rather than silently truncated. `n = None`: any
+/// Domain ids: whole numbers ≥ 0, stored as integers or as floats that hold them (as numpy
+/// writes them by default); a negative, fractional or out-of-range id is an error rather than
+/// silently truncated. `n = None`: any
 /// length (the ids of `metadata/domain_ids`).
 fn read_domains(src: &Source, key: &str, n: Option<usize>) -> Result<Vec<i32>, DataError> {
     let (d, desc) = src.open(key)?;
@@ -403,12 +430,12 @@ fn read_domains(src: &Source, key: &str, n: Option<usize>) -> Result<Vec<i32>, D
         .iter()
         .enumerate()
         .map(|(row, &x)| {
-            if x.fract() == 0.0 && x >= i32::MIN as f64 && x <= i32::MAX as f64 {
+            if x.fract() == 0.0 && x >= 0.0 && x <= i32::MAX as f64 {
                 Ok(x as i32)
             } else {
                 Err(src.err(
                     key,
-                    format!("row {row}: domain id {x} is not an integer in the i32 range"),
+                    format!("row {row}: domain id {x} is not a whole number in 0..=2147483647"),
                 ))
             }
         })
@@ -451,13 +478,15 @@ fn read_flags(src: &Source, key: &str, n: usize) -> Result<Option<Vec<bool>>, Da
 }
 
 /// Without `timeouts`, an episode is cut after every 1000 consecutive non-terminal steps.
-fn default_timeouts(terminals: &[bool]) -> Vec<bool> {
+fn default_timeouts(terminals: &[bool], domains: &[i32]) -> Vec<bool> {
     let mut t = 0;
     terminals
         .iter()
-        .map(|&term| {
+        .enumerate()
+        .map(|(i, &term)| {
             t += 1;
-            let out = !term && t == MAX_EPISODE_STEPS;
+            let domain_ends = domains.get(i + 1).is_some_and(|&d| d != domains[i]);
+            let out = !term && (t == MAX_EPISODE_STEPS || domain_ends);
             if term || out {
                 t = 0;
             }

@@ -12,7 +12,20 @@ pub fn load_training_sets(
 ) -> Result<(Vec<Dataset>, BTreeMap<i32, String>), DataError> {
     let mut names: BTreeMap<i32, String> = BTreeMap::new();
     let mut sets = Vec::new();
+    // The same file twice would train on every row twice and put copies of rows on both sides
+    // of the holdout split.
+    let mut seen = Vec::new();
     for p in paths {
+        let key = std::fs::canonicalize(p).unwrap_or_else(|_| p.clone());
+        if seen.contains(&key) {
+            return Err(DataError::File {
+                file: p.clone(),
+                problem: "given twice as training data (each row would count twice, on both \
+                          sides of the holdout split)"
+                    .into(),
+            });
+        }
+        seen.push(key);
         let mut ds = hdf5_io::read_nonempty(p)?;
         let mut remap: BTreeMap<i32, i32> = BTreeMap::new();
         for id in ds.domain_ids() {

@@ -755,11 +755,47 @@ impl GaussianEnsemble {
 /// dimensions.
 pub fn load_model(dir_or_file: &std::path::Path) -> Result<GaussianEnsemble, StoreError> {
     let p = if dir_or_file.is_dir() {
-        dir_or_file.join(crate::run::MODEL_FILE)
+        let p = dir_or_file.join(crate::run::MODEL_FILE);
+        // A run that ended without a model says why, rather than "no such file".
+        if !p.exists()
+            && let Ok(info) = crate::run::RunInfo::read(dir_or_file)
+        {
+            return Err(StoreError::File {
+                file: dir_or_file.to_path_buf(),
+                problem: format!(
+                    "a {} run ({}) with no {}: it holds no model",
+                    info.kind,
+                    info.status,
+                    crate::run::MODEL_FILE
+                ),
+            });
+        }
+        p
     } else {
         dir_or_file.to_path_buf()
     };
-    let m = GaussianEnsemble::load(&p)?;
+    let m = GaussianEnsemble::load(&p).map_err(|e| {
+        // A dataset or policy file given as the model: say what it is.
+        let r = StoreReader::open(&p).ok();
+        let has = |k: &str| r.as_ref().is_some_and(|r| r.has(k));
+        if !has("ensemble_config") && has("observations") && has("rewards") {
+            StoreError::File {
+                file: p.clone(),
+                problem: "a dataset, not a model (pass a train-model run folder or its model.h5)"
+                    .into(),
+            }
+        } else if !has("ensemble_config") && r.is_some() {
+            StoreError::File {
+                file: p.clone(),
+                problem: format!(
+                    "not a model file (no `ensemble_config`; pass a train-model run folder or \
+                     its model.h5): {e}"
+                ),
+            }
+        } else {
+            e
+        }
+    })?;
     if (m.obs_dim, m.act_dim) != (crate::env::OBS_DIM, crate::env::ACT_DIM) {
         return Err(StoreError::Key {
             file: p,

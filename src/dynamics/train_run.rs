@@ -14,8 +14,8 @@ use crate::io::store::{StoreReader, StoreWriter};
 use crate::io::tensorboard::Scalars;
 use crate::io::write_text;
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo,
-    claim_run_dir, refuse_if_live,
+    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo, absolute,
+    check_resumable, claim_run_dir, file_fingerprint, refuse_if_live,
 };
 
 /// One `metrics.csv` row: fixed columns, one risk column per domain, one holdout-MSE column per
@@ -171,10 +171,27 @@ pub fn train_model(
             })?;
             let data: Vec<PathBuf> = r.json("run/data")?;
             let cfg: ModelConfig = r.json("run/config")?;
+            // Checkpoints of older versions hold no fingerprints (and the paths as typed).
+            if r.has("run/data_fingerprints") {
+                let was: Vec<String> = r.json("run/data_fingerprints")?;
+                let recorded: Vec<(String, PathBuf, String)> = data
+                    .iter()
+                    .zip(was)
+                    .map(|(p, f)| ("training data".to_string(), p.clone(), f))
+                    .collect();
+                check_resumable(&dir, &recorded).map_err(anyhow::Error::msg)?;
+            }
             (data, dir, cfg, Some(r))
         }
     };
     let (sets, names) = load_training_sets(&data)?;
+    // Absolute paths and the files' fingerprints, taken once they have been read: a resume
+    // from any directory finds them and checks that they are the files the run started with.
+    let data: Vec<PathBuf> = data.iter().map(|p| absolute(p)).collect();
+    let fingerprints = data
+        .iter()
+        .map(|p| file_fingerprint(p).with_context(|| format!("fingerprinting {}", p.display())))
+        .collect::<anyhow::Result<Vec<String>>>()?;
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
     let cfg = &resolve_objective(&cfg, names.len());
@@ -240,7 +257,9 @@ pub fn train_model(
     let info_cell = std::cell::RefCell::new(&mut info);
     let mut save = |t: &Trainer| -> Result<(), String> {
         let mut w = StoreWriter::new();
-        w.json("run/config", cfg).json("run/data", &data);
+        w.json("run/config", cfg)
+            .json("run/data", &data)
+            .json("run/data_fingerprints", &fingerprints);
         t.save_state(&mut w);
         w.write(&ck_path).map_err(|e| e.to_string())?;
         info_cell

@@ -113,6 +113,18 @@ fn own_model(policy_run: &Path) -> Option<PathBuf> {
     PolicyInputs::read(policy_run).ok().map(|i| i.model)
 }
 
+/// Why the model a train-policy run recorded is not the one it was trained on (replaced by a
+/// later run in its folder, say), where the run recorded its fingerprint.
+fn own_model_changed(policy_run: &Path) -> Option<String> {
+    let inputs = PolicyInputs::read(policy_run).ok()?;
+    let recorded: Vec<_> = inputs
+        .fingerprinted()
+        .into_iter()
+        .filter(|(what, ..)| what == "model")
+        .collect();
+    crate::run::check_unchanged(policy_run, &recorded).err()
+}
+
 /// `eval policies`: policies.csv/.md (real, own-model and D4RL returns) and, with `models`,
 /// the cross-model matrix and its heatmap in `out`.
 pub fn eval_policies(
@@ -125,6 +137,32 @@ pub fn eval_policies(
 ) -> anyhow::Result<()> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    // A folder that is no policy run is a mistake in the command line, not a row of "—".
+    let mut evaluable = 0;
+    for p in policies {
+        if p.is_dir() && !p.join(POLICY_FILE).exists() {
+            match RunInfo::read(p) {
+                Ok(i) if i.kind == "train-policy" || i.kind == "train-demo" => {}
+                Ok(i) => bail!(
+                    "{}: a {} run, not a policy (pass train-policy run folders, policy.h5 files \
+                     or snapshot folders)",
+                    p.display(),
+                    i.kind
+                ),
+                Err(_) => bail!(
+                    "{}: neither a policy.h5 nor a run.json: not a policy run",
+                    p.display()
+                ),
+            }
+        } else {
+            evaluable += 1;
+        }
+    }
+    if evaluable == 0 {
+        bail!(
+            "none of --policies has a policy.h5 (each run ended without one): nothing to evaluate"
+        );
     }
     let sim = Arc::new(HalfCheetah::load_model()?);
     let cross: Vec<(String, GaussianEnsemble)> = models
@@ -171,7 +209,11 @@ pub fn eval_policies(
             PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
         let name = run_name(p);
         let real = evaluate(&snap.actor, &sim, episodes, steps, seed);
-        let (own_l, own_t, ended) = match own_model(p) {
+        let changed = own_model_changed(p);
+        if let Some(why) = &changed {
+            eprintln!("warning: {why}; its own-model columns are left empty");
+        }
+        let (own_l, own_t, ended) = match own_model(p).filter(|_| changed.is_none()) {
             Some(mp) => {
                 let m = load_model(&mp)?;
                 let r = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);

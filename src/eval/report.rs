@@ -140,6 +140,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             model: PathBuf::new(),
             data: PathBuf::new(),
             start_data: PathBuf::new(),
+            fingerprints: Default::default(),
         });
         let model_dir = inputs.model.clone();
         let model_dir = if model_dir.is_file() {

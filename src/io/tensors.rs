@@ -101,7 +101,7 @@ impl NamedTensors {
             })
             .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
         let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        safetensors::serialize(views, Some(meta))
+        safetensors::serialize(views, Some(meta)).map(sorted_header)
     }
 
     /// Writes the file atomically.
@@ -155,6 +155,30 @@ pub fn beside(h5: &Path) -> std::path::PathBuf {
     h5.with_extension("safetensors")
 }
 
+/// The file with its JSON header's keys in sorted order: safetensors writes the metadata from a
+/// `HashMap`, whose order changes from process to process, and the same weights should be the
+/// same bytes. The data offsets are relative to the data, so they stay valid.
+fn sorted_header(bytes: Vec<u8>) -> Vec<u8> {
+    let parsed = bytes.get(..8).and_then(|n| {
+        let n = u64::from_le_bytes(n.try_into().ok()?) as usize;
+        let header = bytes.get(8..8 + n)?;
+        let v: serde_json::Value = serde_json::from_slice(header).ok()?;
+        Some((n, serde_json::to_string(&v).ok()?))
+    });
+    let Some((n, mut header)) = parsed else {
+        return bytes;
+    };
+    // The data starts 8-byte aligned, as safetensors pads it.
+    while header.len() % 8 != 0 {
+        header.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + header.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -183,5 +207,29 @@ mod tests {
             transposed(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 2, 3),
             vec![1.0, 4.0, 2.0, 5.0, 3.0, 6.0]
         );
+    }
+
+    /// The same tensors and metadata are the same bytes, whatever order the metadata's map
+    /// iterates in, and the file still reads.
+    #[test]
+    fn the_same_weights_are_the_same_bytes() {
+        let bytes = || {
+            let mut t = NamedTensors::new();
+            t.f32("w", &[1, 3], &[1.0, 2.0, 3.0]);
+            for k in [
+                "zeta", "alpha", "mid", "beta", "omega", "gamma", "kappa", "delta",
+            ] {
+                t.meta(k, k);
+            }
+            t.to_bytes().unwrap()
+        };
+        let first = bytes();
+        for _ in 0..8 {
+            assert_eq!(bytes(), first);
+        }
+        let st = safetensors::SafeTensors::deserialize(&first).unwrap();
+        assert_eq!(st.tensor("w").unwrap().data(), &first[first.len() - 12..]);
+        let (_, m) = safetensors::SafeTensors::read_metadata(&first).unwrap();
+        assert_eq!(m.metadata().clone().unwrap()["kappa"], "kappa");
     }
 }

@@ -499,6 +499,9 @@ pub fn dataset_jobs(
             s(ds.domain),
             s("--out"),
             p(&file),
+            // A job runs only where its file is missing or incomplete; one that is there is
+            // moved aside, not refused.
+            s("--overwrite"),
         ];
         if files.contains_key(&ds.name) {
             return Err(ExpandError(format!(
@@ -553,6 +556,7 @@ fn mix_jobs(
             s("combine"),
             s("--out"),
             p(&file),
+            s("--overwrite"),
             s("--name"),
             m.name.clone(),
         ];

@@ -112,7 +112,13 @@ impl Validate for MopoConfig {
         // Above 1 the batch's model share underflows (a multi-GB allocation, then an abort).
         in_range("mopo.real_ratio", self.real_ratio, 0.0, 1.0)?;
         at_least("mopo.eval_episodes", self.eval_episodes, 1)?;
-        at_least("mopo.max_episode_steps", self.max_episode_steps, 1)?;
+        // HalfCheetah truncates at 1000 steps; a longer episode is not the benchmark's.
+        in_range(
+            "mopo.max_episode_steps",
+            self.max_episode_steps,
+            1,
+            crate::env::half_cheetah::MAX_EPISODE_STEPS,
+        )?;
         // Infinity is allowed: it never records a blow-up.
         check(
             self.max_abs_q > 0.0,

@@ -14,7 +14,7 @@ use super::evaluate::{EvalResult, evaluate};
 use super::replay::{Batch, Replay};
 use super::sac::{Flavour, Sac, SacConfig, SacStats};
 use super::snapshot::{PolicyMeta, PolicySnapshot};
-use crate::config::{ConfigError, Validate, at_least, check};
+use crate::config::{ConfigError, Validate, at_least, check, in_range};
 use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
@@ -118,7 +118,13 @@ impl Validate for OnlineConfig {
         at_least("train.replay_size", self.replay_size, 1)?;
         at_least("train.log_every", self.log_every, 1)?;
         at_least("train.eval_episodes", self.eval_episodes, 1)?;
-        at_least("train.max_episode_steps", self.max_episode_steps, 1)?;
+        // HalfCheetah truncates at 1000 steps; a longer episode is not the benchmark's.
+        in_range(
+            "train.max_episode_steps",
+            self.max_episode_steps,
+            1,
+            crate::env::half_cheetah::MAX_EPISODE_STEPS,
+        )?;
         // A snapshot outside the run would be skipped without a word, and the datasets
         // collected from it would have no policy to load.
         for (i, &s) in self.snapshots.iter().enumerate() {

@@ -18,8 +18,8 @@ use crate::io::progress::{Progress, ProgressSpec};
 use crate::io::tensorboard::Scalars;
 use crate::io::{CsvLog, write_text};
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, METRICS_CSV, PolicyInputs, RunInfo, claim_run_dir,
-    refuse_if_live,
+    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, INPUTS_JSON, METRICS_CSV, PolicyInputs, RunInfo,
+    check_resumable, claim_run_dir, refuse_if_live,
 };
 
 /// A new run or the continuation of an interrupted one.
@@ -122,6 +122,18 @@ pub fn train_policy_run(
             }
             state.cfg = cfg;
             let inputs = PolicyInputs::read(&dir).map_err(anyhow::Error::msg)?;
+            for p in [&inputs.model, &inputs.data, &inputs.start_data] {
+                if p.is_relative() && !p.exists() {
+                    bail!(
+                        "resuming {}: its {INPUTS_JSON} names `{}`, a path relative to the \
+                         directory the run was started from (runs of older versions kept \
+                         paths as typed): resume it from there",
+                        dir.display(),
+                        p.display()
+                    );
+                }
+            }
+            check_resumable(&dir, &inputs.fingerprinted()).map_err(anyhow::Error::msg)?;
             (dir, state, inputs, false)
         }
         PolicyStart::Fresh {
@@ -145,6 +157,10 @@ pub fn train_policy_run(
     let starts = hdf5_io::read_nonempty(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
     if fresh {
+        // Absolute paths and the files' fingerprints, taken once they have been read: a
+        // resume checks them, an evaluation finds the model from any directory.
+        let inputs = PolicyInputs::recorded(&inputs.model, &inputs.data, &inputs.start_data)
+            .context("fingerprinting the inputs")?;
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         for f in [METRICS_CSV, ERRORS_CSV] {
             let _ = std::fs::remove_file(dir.join(f));

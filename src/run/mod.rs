@@ -316,7 +316,9 @@ impl ModelRunSummary {
     }
 }
 
-/// The files a train-policy run was given.
+/// The files a train-policy run was given, as absolute paths (runs of older versions may hold
+/// them as typed), and the fingerprint of each when the run started ([`file_fingerprint`]; empty
+/// in runs of older versions).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyInputs {
     pub model: PathBuf,
@@ -324,9 +326,122 @@ pub struct PolicyInputs {
     pub data: PathBuf,
     /// Rollout start states.
     pub start_data: PathBuf,
+    /// `model` (its model.h5), `data`, `start_data` → fingerprint.
+    #[serde(default)]
+    pub fingerprints: BTreeMap<String, String>,
+}
+
+/// The size and a 64-bit hash of a file's bytes, `"<bytes> bytes, <hash>"`: what a resumed run
+/// or an evaluation compares to tell whether an input was replaced since a run started.
+pub fn file_fingerprint(path: &Path) -> std::io::Result<String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)?;
+    let mut buf = vec![0u8; 1 << 20];
+    let (mut h, mut len) = (0x243f_6a88_85a3_08d3u64, 0u64);
+    loop {
+        // Whole buffers whatever the reads return, so that the words are the same.
+        let mut n = 0;
+        while n < buf.len() {
+            match f.read(&mut buf[n..])? {
+                0 => break,
+                k => n += k,
+            }
+        }
+        let mut words = buf[..n].chunks_exact(8);
+        for w in &mut words {
+            h = (h ^ u64::from_le_bytes(w.try_into().expect("8 bytes")))
+                .wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            h ^= h >> 29;
+        }
+        for &b in words.remainder() {
+            h = (h ^ b as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        }
+        len += n as u64;
+        if n < buf.len() {
+            break;
+        }
+    }
+    Ok(format!("{len} bytes, {h:016x}"))
+}
+
+/// An input path as a run records it: absolute, so that a resume or an evaluation from another
+/// directory finds it (the path itself when the working directory cannot be read).
+pub fn absolute(p: &Path) -> PathBuf {
+    std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
+}
+
+/// The model file a model path names (a train-model run directory or its model.h5).
+pub fn model_file(p: &Path) -> PathBuf {
+    if p.is_dir() {
+        p.join(MODEL_FILE)
+    } else {
+        p.to_path_buf()
+    }
+}
+
+/// Checks that each input of a run is the file it was when the run started: `recorded` holds
+/// `(what, path, fingerprint)`; a missing or different file is an error that names the run,
+/// the input and what differs (the caller says what follows).
+pub fn check_unchanged(run: &Path, recorded: &[(String, PathBuf, String)]) -> Result<(), String> {
+    for (what, path, was) in recorded {
+        let now = file_fingerprint(path).map_err(|e| {
+            format!(
+                "{}: its {what} {} cannot be read ({e}); the run needs the file it started with",
+                run.display(),
+                path.display()
+            )
+        })?;
+        if &now != was {
+            return Err(format!(
+                "{}: its {what} {} changed since the run started ({was} then, {now} now)",
+                run.display(),
+                path.display()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// [`check_unchanged`] for a resume, whose error says what to do.
+pub fn check_resumable(run: &Path, recorded: &[(String, PathBuf, String)]) -> Result<(), String> {
+    check_unchanged(run, recorded).map_err(|e| {
+        format!(
+            "resuming {e}: a resumed run continues on the files it started with (restore the \
+             file, or start a new run)"
+        )
+    })
 }
 
 impl PolicyInputs {
+    /// The inputs with absolute paths and the fingerprints of the files as they are now.
+    pub fn recorded(model: &Path, data: &Path, start_data: &Path) -> std::io::Result<Self> {
+        let (model, data, start_data) = (absolute(model), absolute(data), absolute(start_data));
+        let mut fingerprints = BTreeMap::new();
+        fingerprints.insert("model".into(), file_fingerprint(&model_file(&model))?);
+        fingerprints.insert("data".into(), file_fingerprint(&data)?);
+        fingerprints.insert("start_data".into(), file_fingerprint(&start_data)?);
+        Ok(PolicyInputs {
+            model,
+            data,
+            start_data,
+            fingerprints,
+        })
+    }
+
+    /// `(what, file, fingerprint)` of each input with a recorded fingerprint.
+    pub fn fingerprinted(&self) -> Vec<(String, PathBuf, String)> {
+        let file = |k: &str| match k {
+            "model" => Some(model_file(&self.model)),
+            "data" => Some(self.data.clone()),
+            "start_data" => Some(self.start_data.clone()),
+            _ => None,
+        };
+        self.fingerprints
+            .iter()
+            .filter_map(|(k, v)| Some((k.replace('_', " "), file(k)?, v.clone())))
+            .collect()
+    }
+
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
         write_text(&dir.join(INPUTS_JSON), &text)
@@ -438,13 +553,16 @@ pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), Clai
                 dir: dir.to_path_buf(),
                 kind: info.kind.clone(),
                 status,
-                more: if dir.join(CHECKPOINT).exists() {
-                    format!(
-                        "; to train it further: --resume {} --steps N",
+                more: match (dir.join(CHECKPOINT).exists(), info.kind.as_str()) {
+                    (true, "train-demo") => format!(
+                        "; to train it further: --resume {} --env-steps N",
                         dir.display()
-                    )
-                } else {
-                    String::new()
+                    ),
+                    (true, "train-policy") => format!(
+                        "; to train it further: --resume {} --updates N",
+                        dir.display()
+                    ),
+                    _ => String::new(),
                 },
             }),
         },
