@@ -1,5 +1,6 @@
 //! Building multi-demonstrator datasets (the study's "Novice" and "Mixed") from parts of other
 //! files, each part labelled with its domain id.
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
@@ -143,6 +144,17 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
             episodes += 1;
         }
         sources.push(describe(spec));
+    }
+    // Two demonstrators of one name are one in every table (and in ID/OOD, which goes by name).
+    let mut by_name: BTreeMap<&str, Vec<i32>> = BTreeMap::new();
+    for (id, name) in &meta.domain_names {
+        by_name.entry(name.as_str()).or_default().push(*id);
+    }
+    for (name, ids) in by_name.iter().filter(|(_, ids)| ids.len() > 1) {
+        eprintln!(
+            "warning: domains {ids:?} are all named `{name}`: tables and the ID/OOD split go by \
+             name, so they will read as one demonstrator (give each part a name=NAME)"
+        );
     }
     meta.source = sources.join(" ");
     meta.episodes = episodes;
