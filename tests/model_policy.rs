@@ -323,14 +323,25 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
     assert!(csv.lines().next().unwrap().contains("held-out demo2"));
     assert!(out.join("final/model.h5").exists());
     assert_eq!(RunInfo::read(&out.join("final")).unwrap().threads, 2);
+    // Two domains: each fold would train on one, where β has no effect.
     bin()
         .args(["select-beta", "--data"])
         .arg(&parts[0])
+        .arg("--data")
+        .arg(&parts[1])
         .arg("--out")
         .arg(dir.path().join("x"))
         .assert()
         .failure()
-        .stderr(contains("at least two domains"));
+        .stderr(contains("at least three domains"));
+    bin()
+        .args(["select-beta", "--betas", "0,1,0", "--data"])
+        .arg(&parts[0])
+        .arg("--out")
+        .arg(dir.path().join("y"))
+        .assert()
+        .failure()
+        .stderr(contains("`--betas[2]` = 0"));
 }
 
 /// model.h5's arrays and metrics.csv without its timing column.

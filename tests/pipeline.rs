@@ -110,6 +110,63 @@ fn ci_study_runs_end_to_end_skips_what_is_done_and_resumes() {
         .assert()
         .success()
         .stdout(contains("1 ran"));
+    // The policies' evaluation is older than the resumed policy now: it runs again.
+    bin()
+        .current_dir(d)
+        .args(["pipeline", "--config", "ci.toml"])
+        .assert()
+        .success()
+        .stdout(contains("2 ran, 12 already complete"));
+    // A changed config reruns what it changes and everything after it; the old runs are moved
+    // aside and left out of the report.
+    let changed = CI.replace("\"train.max_epochs=2\"", "\"train.max_epochs=3\"");
+    assert_ne!(changed, CI);
+    std::fs::write(d.join("ci2.toml"), changed).unwrap();
+    bin()
+        .current_dir(d)
+        .args(["pipeline", "--config", "ci2.toml", "--dry-run"])
+        .assert()
+        .success()
+        .stdout(contains("[stale  ] model/mix-vrex-b0-s0"))
+        .stdout(contains("[done   ] mix/mix"));
+    bin()
+        .current_dir(d)
+        .args(["pipeline", "--config", "ci2.toml"])
+        .assert()
+        .success()
+        .stdout(contains("9 ran, 5 already complete"));
+    let model = d.join("runs/ci/model-mix-vrex-b0-s0");
+    let toml = std::fs::read_to_string(model.join("config.toml")).unwrap();
+    assert!(toml.contains("max_epochs = 3"), "{toml}");
+    let aside = std::fs::read_dir(d.join("runs/ci"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("model-mix-vrex-b0-s0.replaced-")
+        })
+        .count();
+    assert_eq!(aside, 1);
+    let report = std::fs::read_to_string(d.join("runs/ci/report/report.md")).unwrap();
+    assert!(
+        report.contains("| mix | vrex | 0 | 1 | 1 | 1 |"),
+        "moved-aside runs counted: {report}"
+    );
+}
+
+#[test]
+fn only_a_stage_whose_inputs_are_missing_is_blocked_not_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("ci.toml"), CI).unwrap();
+    bin()
+        .current_dir(d)
+        .args(["pipeline", "--config", "ci.toml", "--only", "model"])
+        .assert()
+        .failure()
+        .stderr(contains("its dependency mix/mix is not complete"))
+        .stdout(contains("0 ran, 0 already complete, 0 failed, 2 blocked"));
 }
 
 #[test]
@@ -220,13 +277,14 @@ fn slurm_scripts_chain_stages_and_their_commands_run_locally() {
     );
     assert!(String::from_utf8_lossy(&requeued.stdout).contains("--resume"));
     assert!(run.join("policy.h5").exists());
-    // The cluster-made runs are complete in the local runner's eyes.
+    // The cluster-made runs are complete in the local runner's eyes; the policies' evaluation
+    // is older than the policy the requeued task finished, so it runs again (with the report).
     bin()
         .current_dir(d)
         .args(["pipeline", "--config", "ci.toml"])
         .assert()
         .success()
-        .stdout(contains("13 already complete"));
+        .stdout(contains("2 ran, 12 already complete"));
 }
 
 /// Rewrites one of our dataset files the way D4RL ships HalfCheetah: float64 arrays, `(N, 1)`

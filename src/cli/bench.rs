@@ -151,10 +151,10 @@ pub enum BenchCommand {
     /// HalfCheetah env steps/s against the raw `mj_step` rate, in one process on one thread.
     Env {
         /// Env steps per repetition (raw loop: 5× as many `mj_step`s).
-        #[arg(long, default_value_t = 200_000)]
+        #[arg(long, default_value_t = 200_000, value_parser = super::positive)]
         steps: usize,
         /// Repetitions; the best rate of each loop is reported.
-        #[arg(long, default_value_t = 3)]
+        #[arg(long, default_value_t = 3, value_parser = super::positive)]
         repeats: usize,
         /// Print JSON.
         #[arg(long)]

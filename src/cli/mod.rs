@@ -141,6 +141,15 @@ fn claim_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<()>
     Ok(())
 }
 
+/// A count that must be at least 1 (a benchmark of 0 steps would report NaN rates).
+fn positive(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{e} (a whole number, at least 1)")),
+    }
+}
+
 fn renamed_notice(used_old: bool, old: &str, new: &str) -> Option<String> {
     used_old.then(|| format!("{old} is now {new}; the old name goes in the next release"))
 }

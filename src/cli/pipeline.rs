@@ -4,7 +4,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 
 use crate::config::{self, Validate};
-use crate::pipeline::jobs::{Job, JobState, SKIPPED_CSV, Skip};
+use crate::pipeline::jobs::{Job, JobState, SKIPPED_CSV, Skip, record_done, study_states};
 use crate::pipeline::lock::RunnerLock;
 use crate::pipeline::runner::run_jobs;
 use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, jobs::expand_with_skips, slurm};
@@ -15,7 +15,7 @@ pub struct PipelineArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Parallel jobs (default: the machine's cores).
-    #[arg(long, default_value_t = crate::config::default_threads())]
+    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = job_count)]
     pub jobs: usize,
     /// Worker threads of each training job (passed on as its `--threads`; results do not
     /// depend on it). Default: the cores shared among the `--jobs` workers (at least 1), so
@@ -39,6 +39,15 @@ pub struct PipelineArgs {
     /// Override a study key, e.g. `--set d4rl.dir=/data/d4rl` or `--set runs_dir=runs/x`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+}
+
+/// `--jobs N`: at least one (0 would run nothing and say it succeeded).
+fn job_count(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1 (it is the number of jobs run at once)".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{e} (a whole number of parallel jobs, at least 1)")),
+    }
 }
 
 pub fn load(path: &Option<PathBuf>, sets: &[String]) -> anyhow::Result<StudyConfig> {
@@ -146,23 +155,25 @@ fn print_plan(cfg: &StudyConfig, skips: &[Skip]) {
 }
 
 /// `--job ID`: one job, skipped when done, resumed when it can be.
-fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize) -> anyhow::Result<()> {
-    let Some(job) = jobs.iter().find(|j| j.id == id) else {
+fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize, logs: &Path) -> anyhow::Result<()> {
+    let Some(pos) = jobs.iter().position(|j| j.id == id) else {
         bail!("no job `{id}` in this study (`--dry-run` lists them)");
     };
+    let job = &jobs[pos];
+    let states = study_states(jobs, logs, true);
     for d in &job.deps {
-        if let Some(dep) = jobs.iter().find(|j| &j.id == d)
-            && dep.stage != Stage::Report
-            && dep.state() != JobState::Done
+        if let Some(k) = jobs.iter().position(|j| &j.id == d)
+            && jobs[k].stage != Stage::Report
+            && states[k] != JobState::Done
         {
-            bail!("job {id}: its dependency {d} is not complete");
+            bail!("job {id}: its dependency {d} is not complete (or runs again: --dry-run)");
         }
     }
-    if job.stage != Stage::Report && job.state() == JobState::Done {
+    if job.stage != Stage::Report && states[pos] == JobState::Done {
         println!("job {id}: already complete");
         return Ok(());
     }
-    let cmd = job.command_with_threads(threads);
+    let cmd = job.command_with_threads_in(states[pos], threads);
     println!("job {id}: {}", cmd.join(" "));
     let st = std::process::Command::new(exe)
         .args(&cmd)
@@ -171,6 +182,7 @@ fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize) -> anyhow::Result
     if !st.success() {
         bail!("job {id} failed ({st})");
     }
+    record_done(logs, job).with_context(|| format!("recording job {id} as done"))?;
     Ok(())
 }
 
@@ -202,8 +214,10 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         println!("submit with: bash {}", out.join("submit.sh").display());
         return Ok(());
     }
+    let logs = PathBuf::from(&cfg.runs_dir).join("logs");
     if a.dry_run {
-        for j in &jobs {
+        let states = study_states(&jobs, &logs, false);
+        for (j, state) in jobs.iter().zip(&states) {
             if a.only.is_some_and(|s| s != j.stage) {
                 continue;
             }
@@ -216,11 +230,12 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
                 }
                 _ => false,
             };
-            let st = match j.state() {
+            let st = match state {
                 _ if live => "running",
                 JobState::Done => "done",
                 JobState::Resumable => "resume",
                 JobState::Fresh => "todo",
+                JobState::Stale => "stale",
             };
             println!("[{st:<7}] {:<48} {}", j.id, slurm::job_line(j));
         }
@@ -243,10 +258,9 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
                 .filter(|&n: &usize| n > 0)
                 .unwrap_or_else(crate::config::default_threads)
         });
-        return run_one(&jobs, id, &exe, threads);
+        return run_one(&jobs, id, &exe, threads, &logs);
     }
     let _lock = RunnerLock::acquire(Path::new(&cfg.runs_dir))?;
-    let logs = PathBuf::from(&cfg.runs_dir).join("logs");
     let threads = a
         .threads
         .unwrap_or_else(|| (crate::config::default_threads() / a.jobs.max(1)).max(1));
@@ -277,7 +291,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         println!("  failed:  {j}: {why}");
     }
     for j in &sum.blocked {
-        println!("  blocked: {j} (a dependency failed)");
+        println!("  blocked: {j} (a dependency failed or is not complete)");
     }
     let report = PathBuf::from(&cfg.runs_dir).join("report/report.md");
     if report.exists() {

@@ -8,7 +8,7 @@ use crate::dynamics::select_beta::select_beta;
 
 #[derive(Debug, Args)]
 pub struct SelectBetaArgs {
-    /// Training dataset(s) with at least two domains.
+    /// Training dataset(s) with at least three domains (each held-out fold trains on two).
     #[arg(long = "data", required = true)]
     pub data: Vec<PathBuf>,
     /// Candidate β values, comma-separated.
@@ -47,6 +47,12 @@ pub(super) fn resolve(a: &SelectBetaArgs) -> anyhow::Result<ModelConfig> {
     config::check(!a.betas.is_empty(), "--betas", "[]", "a non-empty list")?;
     for (i, &b) in a.betas.iter().enumerate() {
         config::non_negative(&format!("--betas[{i}]"), b)?;
+        config::check(
+            !a.betas[..i].contains(&b),
+            &format!("--betas[{i}]"),
+            b,
+            "different from the β values before it",
+        )?;
     }
     Ok(cfg)
 }

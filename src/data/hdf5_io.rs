@@ -301,7 +301,14 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
         // Validate the columns that exist first so NaN is reported against its real key.
         ds.next_observations = ds.observations.clone();
         ds.validate(path)?;
+        let before = ds.len();
         ds = derive_next_observations(&ds);
+        eprintln!(
+            "note: {}: no `next_observations`: derived within episodes as the next row's \
+             observation, each episode's last row dropped ({before} → {} rows)",
+            path.display(),
+            ds.len()
+        );
     }
     ds.validate(path)?;
     Ok(ds)

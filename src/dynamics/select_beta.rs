@@ -33,9 +33,12 @@ pub fn select_beta(
         all.append(s);
     }
     let domains = all.domain_ids();
-    if domains.len() < 2 {
+    // Leaving one of two domains out trains each fold on one domain, whose risks have no
+    // variance: every β would score the same and the "choice" would mean nothing.
+    if domains.len() < 3 {
         bail!(
-            "leave-one-domain-out needs at least two domains; the data has {}",
+            "leave-one-domain-out over β needs at least three domains (each fold must train on \
+             two, or β has no effect); the data has {}",
             domains.len()
         );
     }

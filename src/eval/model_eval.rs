@@ -149,6 +149,27 @@ fn model_summary_table(scores: &[SetScore]) -> TypedTable {
 
 /// `eval models`: scores.csv (every model × set), models.csv/.md (the ID/OOD summary) and the
 /// per-set plots in `out`.
+/// Refuses two inputs that would share a row label (the same path twice, or two folders of
+/// one name).
+pub(crate) fn unique_names<'a>(
+    named: impl Iterator<Item = (String, &'a PathBuf)>,
+    flag: &str,
+    what: &str,
+) -> anyhow::Result<()> {
+    let mut seen: std::collections::BTreeMap<String, &PathBuf> = Default::default();
+    for (name, p) in named {
+        if let Some(first) = seen.insert(name.clone(), p) {
+            anyhow::bail!(
+                "{flag}: {} and {} are both named `{name}`, the label of a {what}'s rows \
+                 (give each its own name, or list it once)",
+                first.display(),
+                p.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     // Inputs first: a run folder is not refused, nor an output folder made, for bad inputs.
     if let Ok(i) = RunInfo::read(out)
@@ -160,6 +181,14 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
             i.kind
         );
     }
+    // Rows are labelled by name and averaged by label: two inputs of one name would be
+    // reported as one.
+    unique_names(models.iter().map(|p| (run_name(p), p)), "--models", "model")?;
+    unique_names(
+        datasets.iter().map(|p| (set_name(p), p)),
+        "--datasets",
+        "dataset",
+    )?;
     let loaded: Vec<(String, GaussianEnsemble)> = models
         .iter()
         .map(|p| Ok((run_name(p), load_model(p)?)))

@@ -138,6 +138,12 @@ pub fn eval_policies(
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    super::model_eval::unique_names(
+        policies.iter().map(|p| (run_name(p), p)),
+        "--policies",
+        "policy",
+    )?;
+    super::model_eval::unique_names(models.iter().map(|p| (run_name(p), p)), "--models", "model")?;
     // A folder that is no policy run is a mistake in the command line, not a row of "—".
     let mut evaluable = 0;
     for p in policies {

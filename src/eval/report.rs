@@ -61,7 +61,11 @@ pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
                 .collect();
             subs.sort();
             for s in subs.into_iter().rev() {
-                if s.file_name().is_some_and(|n| n == "snapshots") {
+                // Snapshots are a run's own; `DIR.replaced-<time>` is a run that `--overwrite`
+                // (or the pipeline, for a changed config) moved aside: no longer the study's.
+                if s.file_name()
+                    .is_some_and(|n| n == "snapshots" || n.to_string_lossy().contains(".replaced-"))
+                {
                     continue;
                 }
                 stack.push((s, depth + 1));
@@ -226,6 +230,36 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         rep.markdown.push_str(&format!(
             "**Interrupted runs** (status running, process gone; continue them with `--resume`): {}.\n\n",
             interrupted.join(", ")
+        ));
+    }
+    // Failed and diverged runs count in the tables' completed/attempted; here they are named.
+    let ended: Vec<String> = runs
+        .iter()
+        .filter(|r| {
+            matches!(
+                r.info.observed(),
+                crate::run::Observed::Recorded(
+                    crate::run::RunStatus::Failed | crate::run::RunStatus::Diverged
+                )
+            )
+        })
+        .map(|r| {
+            let why = r.info.message.trim();
+            format!(
+                "`{}` ({}{}{})",
+                r.dir.display(),
+                r.info.status,
+                if why.is_empty() { "" } else { ": " },
+                why
+            )
+        })
+        .collect();
+    if !ended.is_empty() {
+        rep.markdown.push_str(&format!(
+            "**Runs that ended without their result** (failed or diverged; counted as attempted in the tables): {}.
+
+",
+            ended.join("; ")
         ));
     }
     demonstrators(&runs, out, &mut rep)?;
@@ -435,10 +469,20 @@ fn model_training(
             continue;
         };
         let summary = ModelRunSummary::read(&r.dir).ok();
-        let data = summary
-            .as_ref()
-            .map(|s| s.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
-            .unwrap_or_default();
+        // A run without a summary (interrupted, failed) still names its data in its checkpoint.
+        let data_files: Vec<String> = match &summary {
+            Some(s) => s.data.clone(),
+            None => crate::io::store::StoreReader::open(&r.dir.join(crate::run::CHECKPOINT))
+                .ok()
+                .and_then(|ck| ck.json::<Vec<PathBuf>>("run/data").ok())
+                .map(|v| v.iter().map(|p| p.display().to_string()).collect())
+                .unwrap_or_default(),
+        };
+        let data = data_files
+            .iter()
+            .map(|x| stem(x))
+            .collect::<Vec<_>>()
+            .join("+");
         let (epochs, mse, phase1_members) =
             summary
                 .as_ref()

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use crate::io::progress::{Progress, ProgressSpec, fmt_duration};
 
-use super::jobs::{Job, JobState, Stage};
+use super::jobs::{Job, JobState, Stage, record_done, study_states};
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 enum St {
@@ -36,6 +36,11 @@ pub struct RunSummary {
     pub blocked: Vec<String>,
 }
 
+/// A line on stderr before the progress bar starts.
+fn bar_note(msg: &str) {
+    eprintln!("note: {msg}");
+}
+
 /// Runs `jobs` (in dependency order) with `workers` parallel children of `exe`, training jobs
 /// with `--threads threads`. With `only`,
 /// jobs of other stages are taken as done.
@@ -53,12 +58,22 @@ pub fn run_jobs(
         .enumerate()
         .map(|(i, j)| (j.id.as_str(), i))
         .collect();
+    let states = study_states(jobs, log_dir, true);
+    for (j, s) in jobs.iter().zip(&states) {
+        if *s == JobState::Stale && only.is_none_or(|o| o == j.stage) {
+            bar_note(&format!(
+                "job {} runs again: its command line changed or a job it depends on runs again \
+                 (the old output is moved aside)",
+                j.id
+            ));
+        }
+    }
     let mut init = Vec::with_capacity(jobs.len());
-    for j in jobs {
+    for (j, s) in jobs.iter().zip(&states) {
         let other_stage = only.is_some_and(|s| s != j.stage);
         // An existing report.md says nothing about whether the runs it summarises changed since,
         // so the report is always rebuilt.
-        let done = j.stage != Stage::Report && j.state() == JobState::Done;
+        let done = j.stage != Stage::Report && *s == JobState::Done;
         init.push(if other_stage {
             St::OtherStage
         } else if done {
@@ -66,6 +81,27 @@ pub fn run_jobs(
         } else {
             St::Pending
         });
+    }
+    // With --only, a job whose input another stage makes and has not completed cannot run.
+    if only.is_some() {
+        for i in 0..jobs.len() {
+            let missing = jobs[i].deps.iter().find(|d| {
+                index.get(d.as_str()).is_some_and(|&k| {
+                    init[k] == St::OtherStage
+                        && jobs[k].stage != Stage::Report
+                        && states[k] != JobState::Done
+                })
+            });
+            if init[i] == St::Pending
+                && let Some(d) = missing
+            {
+                bar_note(&format!(
+                    "job {} blocked: its dependency {d} is not complete (run its stage first)",
+                    jobs[i].id
+                ));
+                init[i] = St::Blocked;
+            }
+        }
     }
     let to_run = init.iter().filter(|s| **s == St::Pending).count();
     let init_done = init.iter().filter(|s| **s == St::Skipped).count();
@@ -160,14 +196,19 @@ pub fn run_jobs(
                     let result = std::fs::File::create(&log).and_then(|f| {
                         let f2 = f.try_clone()?;
                         Command::new(exe)
-                            .args(job.command_with_threads(threads))
+                            .args(job.command_with_threads_in(states[i], threads))
                             .stdin(Stdio::null())
                             .stdout(f)
                             .stderr(f2)
                             .status()
                     });
                     let outcome = match result {
-                        Ok(s) if s.success() => St::Ok,
+                        Ok(s) if s.success() => {
+                            if let Err(e) = record_done(log_dir, job) {
+                                bar.event(format!("job {}: recording it as done: {e}", job.id));
+                            }
+                            St::Ok
+                        }
                         Ok(s) => St::Failed(format!("exit status {s}; log {}", log.display())),
                         Err(e) => St::Failed(format!("could not start: {e}")),
                     };

@@ -49,6 +49,13 @@ pub fn emit(
     for x in sets {
         config_arg.push_str(&format!(" --set {}", quote(x)));
     }
+    // The scripts name their own folder absolutely: sbatch resolves `--output` from where it is
+    // called (submit.sh's folder), each task runs in `workdir`.
+    let out = &if out.is_absolute() {
+        out.to_path_buf()
+    } else {
+        workdir.join(out)
+    };
     std::fs::create_dir_all(out)?;
     let mut stages = Vec::new();
     let mut submit = String::from(
@@ -77,8 +84,8 @@ pub fn emit(
             sb.push_str(&format!("#SBATCH --partition={}\n", sl.partition));
         }
         sb.push_str(&format!(
-            "#SBATCH --output={}/slurm-{name}-%a.out\n",
-            out.display()
+            "#SBATCH --output={}\n",
+            out.join(format!("slurm-{name}-%a.out")).display()
         ));
         for l in &sl.extra_lines {
             sb.push_str(l);
