@@ -590,3 +590,47 @@ fn eval_policies_refuses_a_folder_that_is_not_a_policy_run() {
         .failure()
         .stderr(contains("a dataset, not a model"));
 }
+
+/// Rollouts that start from a mix of exactly the files the model was trained on start from
+/// the model's own data, whatever the mix is called; a set of other demonstrators is an
+/// out-of-distribution start.
+#[test]
+fn report_tells_own_data_starts_from_ood_starts_by_demonstrators_not_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = dir.path().join("runs");
+    let a = random_dataset(dir.path(), "a.h5", 2, 100, 1);
+    let b = dir.path().join("b.h5");
+    bin()
+        .args(["collect", "--policy", "random", "--episodes", "2"])
+        .args(["--steps-per-episode", "100", "--seed", "2", "--domain", "1"])
+        .args(["--name", "other", "--out"])
+        .arg(&b)
+        .assert()
+        .success();
+    let mix = dir.path().join("mixed.h5");
+    bin()
+        .args(["data", "combine", "--out"])
+        .arg(&mix)
+        .arg(&a)
+        .arg(&b)
+        .assert()
+        .success();
+    let m = runs.join("m");
+    train_model(&[&a, &b], &m, &[]);
+    train_policy(&m, &mix, &runs.join("p-own"), "200", &[]);
+    train_policy(&m, &a, &runs.join("p-ood"), "200", &[]);
+    bin()
+        .arg("report")
+        .arg(&runs)
+        .arg("--out")
+        .arg(dir.path().join("rep"))
+        .assert()
+        .success();
+    let md = std::fs::read_to_string(dir.path().join("rep/report.md")).unwrap();
+    let (main, ood) = md
+        .split_once("## Policies with out-of-distribution rollout starts")
+        .unwrap();
+    let main = main.rsplit_once("## Policies (MOPO").unwrap().1;
+    assert!(main.contains("| a+b |"), "{main}");
+    assert!(ood.contains("| a+b | a |"), "{ood}");
+}

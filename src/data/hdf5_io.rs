@@ -207,6 +207,25 @@ pub fn read_nonempty(path: &Path) -> Result<Dataset, DataError> {
     Ok(ds)
 }
 
+/// The names of a dataset file's domains, from its metadata where it records them (without
+/// reading the arrays), else from the whole file as [`read`] names them.
+pub fn domain_names(path: &Path) -> Result<std::collections::BTreeMap<i32, String>, DataError> {
+    let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
+        file: path.to_path_buf(),
+        problem,
+    })?;
+    let src = Source {
+        path,
+        f,
+        size: crate::io::h5::file_size(path),
+    };
+    let m = read_metadata(&src)?;
+    if !m.domain_names.is_empty() {
+        return Ok(m.domain_names);
+    }
+    Ok(read(path)?.metadata.domain_names)
+}
+
 /// Reads and validates a dataset file (ours or D4RL's).
 pub fn read(path: &Path) -> Result<Dataset, DataError> {
     let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {

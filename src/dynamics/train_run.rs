@@ -241,9 +241,10 @@ pub fn train_model(
     );
     let mut last_phase: Option<u8> = None;
     println!(
-        "train-model: {} rows, {} domains ({}), objective {:?}, β = {}",
+        "train-model: {} rows, {} domain{} ({}), objective {:?}, β = {}",
         rows.len(),
         names.len(),
+        if names.len() == 1 { "" } else { "s" },
         names.values().cloned().collect::<Vec<_>>().join(", "),
         cfg.rex.objective,
         cfg.rex.beta

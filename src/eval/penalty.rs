@@ -125,6 +125,7 @@ pub fn eval_penalty(run: &Path, out: &Path) -> anyhow::Result<()> {
         f.r2,
         f.correlation
     );
+    println!("wrote {}", out.display());
     Ok(())
 }
 

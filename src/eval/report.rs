@@ -2,7 +2,7 @@
 //! `config.toml`, `metrics.csv`, `summary.json`, `inputs.json`, snapshots and `eval` outputs,
 //! groups runs by their resolved configs, and writes `report.md`, one CSV per table and PNG/SVG
 //! plots. Nothing is retrained.
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use super::model_eval::{ModelSummary, SetScore, summarize};
@@ -157,10 +157,25 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
         };
         let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
         // The policy's dataset is its model's training data; its starts are D_env.
-        let model_data = ModelRunSummary::read(&model_dir)
-            .ok()
+        let model_summary = ModelRunSummary::read(&model_dir).ok();
+        let model_data = model_summary
+            .as_ref()
             .map(|m| m.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
             .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
+        // Rollouts start from the model's own data when the start set holds exactly the
+        // model's training demonstrators (a mix of the files the model was trained on, say),
+        // whatever the files are called; otherwise they are out-of-distribution starts.
+        let start_name = stem(&inputs.start_data.to_string_lossy());
+        let own_starts = model_summary.as_ref().is_some_and(|m| {
+            let trained: BTreeSet<&String> = m.domains.values().collect();
+            crate::data::hdf5_io::domain_names(&inputs.start_data)
+                .is_ok_and(|d| d.values().collect::<BTreeSet<_>>() == trained)
+        });
+        let start = if own_starts || start_name == model_data {
+            model_data.clone()
+        } else {
+            start_name
+        };
         let metrics = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
         let final_return = metrics
             .last()
@@ -171,7 +186,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             status: r.info.status,
             q_blowup: r.info.q_blowup.is_some(),
             dataset: model_data,
-            start: stem(&inputs.start_data.to_string_lossy()),
+            start,
             lambda: cfg.mopo.lambda,
             horizon: cfg.mopo.horizon,
             beta: mcfg.as_ref().map(|m| m.rex.beta).unwrap_or(f64::NAN),

@@ -43,6 +43,9 @@ struct FileSink {
     scalars: Scalars,
     info: RunInfo,
     started: std::time::Instant,
+    /// "†" where the evaluation episodes are shorter than 1000 steps: D4RL scores are defined
+    /// for full episodes.
+    score_mark: &'static str,
 }
 
 impl MopoSink for FileSink {
@@ -72,10 +75,11 @@ impl MopoSink for FileSink {
             ],
         );
         self.progress.set_message(format!(
-            "epoch {} eval {:.1} (d4rl {:.1}) q {:.2} penalty {:.4} model reward {:.3} rollout {:.1}s",
+            "epoch {} eval {:.1} (d4rl {:.1}{}) q {:.2} penalty {:.4} model reward {:.3} rollout {:.1}s",
             m.epoch,
             m.eval_return_mean,
             m.d4rl_score,
+            self.score_mark,
             m.q_mean,
             m.penalty_mean,
             m.model_reward_mean,
@@ -192,12 +196,15 @@ pub fn train_policy_run(
     );
     progress.log(format!(
         "train-policy: λ = {}, h = {}, updates {}..{total} ({} per epoch), seed {}, {threads} \
-         threads → {}{}",
+         thread{}, D_env {}, starts {} → {}{}",
         state.cfg.mopo.lambda,
         state.cfg.mopo.horizon,
         info.step,
         state.cfg.mopo.epoch_length,
         state.cfg.mopo.seed,
+        if threads == 1 { "" } else { "s" },
+        inputs.data.display(),
+        inputs.start_data.display(),
         dir.display(),
         scalars
             .path()
@@ -213,6 +220,13 @@ pub fn train_policy_run(
         scalars,
         info,
         started: t0,
+        score_mark: if state.cfg.mopo.max_episode_steps
+            < crate::env::half_cheetah::MAX_EPISODE_STEPS
+        {
+            "†: episodes shorter than 1000 steps"
+        } else {
+            ""
+        },
     };
     let outcome = train_mopo(
         &mut state,

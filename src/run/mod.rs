@@ -605,9 +605,21 @@ pub fn run_name(p: &Path) -> String {
     } else {
         p.parent().unwrap_or(p)
     };
-    dir.file_name()
+    let name = dir
+        .file_name()
         .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| p.display().to_string())
+        .unwrap_or_else(|| p.display().to_string());
+    // A snapshot (`RUN/snapshots/STEP`) is named after its run too: the step alone would give
+    // two demonstrators' snapshots of one step the same name.
+    match dir.parent() {
+        Some(snaps) if snaps.file_name().is_some_and(|n| n == "snapshots") => {
+            match snaps.parent().and_then(|r| r.file_name()) {
+                Some(run) => format!("{}@{name}", run.to_string_lossy()),
+                None => name,
+            }
+        }
+        _ => name,
+    }
 }
 
 #[cfg(test)]
