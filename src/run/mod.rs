@@ -280,7 +280,10 @@ impl RunInfo {
     /// Marks an `eval` output directory completed.
     pub fn complete_output(mut self, out: &Path) -> std::io::Result<()> {
         self.status = RunStatus::Completed;
-        self.finished_unix = Some(now_unix());
+        let now = now_unix();
+        self.finished_unix = Some(now);
+        // Whole seconds: what the start time was recorded in.
+        self.wall_s = now.saturating_sub(self.started_unix) as f64;
         self.write(out)
     }
 
