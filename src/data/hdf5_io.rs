@@ -174,7 +174,19 @@ struct Source<'a> {
     size: u64,
 }
 
-impl Source<'_> {
+impl<'a> Source<'a> {
+    fn of_file(path: &'a Path) -> Result<Source<'a>, DataError> {
+        let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
+            file: path.to_path_buf(),
+            problem,
+        })?;
+        Ok(Source {
+            path,
+            f,
+            size: crate::io::h5::file_size(path),
+        })
+    }
+
     fn err(&self, key: &str, problem: impl Into<String>) -> DataError {
         DataError::invalid(self.path, key, problem)
     }
@@ -210,15 +222,7 @@ pub fn read_nonempty(path: &Path) -> Result<Dataset, DataError> {
 /// The names of a dataset file's domains, from its metadata where it records them (without
 /// reading the arrays), else from the whole file as [`read`] names them.
 pub fn domain_names(path: &Path) -> Result<std::collections::BTreeMap<i32, String>, DataError> {
-    let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
-        file: path.to_path_buf(),
-        problem,
-    })?;
-    let src = Source {
-        path,
-        f,
-        size: crate::io::h5::file_size(path),
-    };
+    let src = Source::of_file(path)?;
     let m = read_metadata(&src)?;
     if !m.domain_names.is_empty() {
         return Ok(m.domain_names);
@@ -228,15 +232,7 @@ pub fn domain_names(path: &Path) -> Result<std::collections::BTreeMap<i32, Strin
 
 /// Reads and validates a dataset file (ours or D4RL's).
 pub fn read(path: &Path) -> Result<Dataset, DataError> {
-    let f = crate::io::h5::open_existing(path).map_err(|problem| DataError::File {
-        file: path.to_path_buf(),
-        problem,
-    })?;
-    let src = Source {
-        path,
-        f,
-        size: crate::io::h5::file_size(path),
-    };
+    let src = Source::of_file(path)?;
     let rewards = read_floats(&src, "rewards", None)?;
     let n = rewards.len();
     let observations = read_floats(&src, "observations", Some((n, OBS_DIM)))?;
