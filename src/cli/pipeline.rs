@@ -232,6 +232,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
             };
             let st = match state {
                 _ if live => "running",
+                _ if j.stage == Stage::Report => "always",
                 JobState::Done => "done",
                 JobState::Resumable => "resume",
                 JobState::Fresh => "todo",
