@@ -46,6 +46,8 @@ pub struct ModelReturns {
     pub truth: EvalResult,
     /// Episodes that ended early because the model blew up.
     pub ended: usize,
+    /// Steps the episodes lasted, mean over episodes: the returns are sums over these.
+    pub mean_steps: f64,
 }
 
 pub fn model_returns(
@@ -66,6 +68,7 @@ pub fn model_returns(
     let menv = ModelEnv::half_cheetah(model);
     let (mut learned, mut truth) = (vec![0.0f64; episodes], vec![0.0f64; episodes]);
     let mut alive = vec![true; episodes];
+    let mut lasted = vec![0usize; episodes];
     for _ in 0..steps {
         let act = actor.act_deterministic_batch(&obs, episodes);
         let s = menv.step(&obs, &act, episodes, &mut rng);
@@ -82,6 +85,7 @@ pub fn model_returns(
             }
             learned[i] += s.reward[i] as f64;
             truth[i] += s.true_reward[i];
+            lasted[i] += 1;
         }
         // Ended episodes keep stepping from a clamped state so the batch stays finite.
         obs = s
@@ -103,6 +107,7 @@ pub fn model_returns(
         learned: EvalResult::from_returns(learned),
         truth: EvalResult::from_returns(truth),
         ended: alive.iter().filter(|a| !**a).count(),
+        mean_steps: lasted.iter().sum::<usize>() as f64 / episodes.max(1) as f64,
     }
 }
 
@@ -190,6 +195,8 @@ pub fn eval_policies(
             title: "model episodes ended (state beyond ±100)".into(),
             csv: vec!["model_episodes_ended".into(), "episodes".into()],
         },
+        // The own-model returns are sums over these steps, the real ones over --steps.
+        Col::new("model episode steps (mean)", "model_episode_steps_mean"),
     ]);
     let mut matrix: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
@@ -219,7 +226,7 @@ pub fn eval_policies(
         if let Some(why) = &changed {
             eprintln!("warning: {why}; its own-model columns are left empty");
         }
-        let (own_l, own_t, ended) = match own_model(p).filter(|_| changed.is_none()) {
+        let (own_l, own_t, ended, lasted) = match own_model(p).filter(|_| changed.is_none()) {
             Some(mp) => {
                 let m = load_model(&mp)?;
                 let r = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);
@@ -230,9 +237,10 @@ pub fn eval_policies(
                         done: r.ended,
                         of: episodes,
                     },
+                    Cell::Fixed(r.mean_steps, 1),
                 )
             }
-            None => (f64::NAN, f64::NAN, Cell::missing()),
+            None => (f64::NAN, f64::NAN, Cell::missing(), Cell::missing()),
         };
         let ret = |x: f64| {
             if x.is_finite() {
@@ -259,6 +267,7 @@ pub fn eval_policies(
             true_score,
             Cell::num_or_missing(own_l - real.mean),
             ended,
+            lasted,
         ]);
         matrix.push(
             cross
