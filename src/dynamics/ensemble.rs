@@ -754,26 +754,22 @@ impl GaussianEnsemble {
 /// A train-model run directory's model (or a model file), checked against HalfCheetah's
 /// dimensions.
 pub fn load_model(dir_or_file: &std::path::Path) -> Result<GaussianEnsemble, StoreError> {
-    let p = if dir_or_file.is_dir() {
-        let p = dir_or_file.join(crate::run::MODEL_FILE);
-        // A run that ended without a model says why, rather than "no such file".
-        if !p.exists()
-            && let Ok(info) = crate::run::RunInfo::read(dir_or_file)
-        {
-            return Err(StoreError::File {
-                file: dir_or_file.to_path_buf(),
-                problem: format!(
-                    "a {} run ({}) with no {}: it holds no model",
-                    info.kind,
-                    info.status,
-                    crate::run::MODEL_FILE
-                ),
-            });
-        }
-        p
-    } else {
-        dir_or_file.to_path_buf()
-    };
+    let p = crate::run::model_file(dir_or_file);
+    // A run that ended without a model says why, rather than "no such file".
+    if dir_or_file.is_dir()
+        && !p.exists()
+        && let Ok(info) = crate::run::RunInfo::read(dir_or_file)
+    {
+        return Err(StoreError::File {
+            file: dir_or_file.to_path_buf(),
+            problem: format!(
+                "a {} run ({}) with no {}: it holds no model",
+                info.kind,
+                info.status,
+                crate::run::MODEL_FILE
+            ),
+        });
+    }
     let m = GaussianEnsemble::load(&p).map_err(|e| {
         // A dataset or policy file given as the model: say what it is.
         let r = StoreReader::open(&p).ok();

@@ -172,26 +172,37 @@ pub fn train_model(
             let data: Vec<PathBuf> = r.json("run/data")?;
             let cfg: ModelConfig = r.json("run/config")?;
             // Checkpoints of older versions hold no fingerprints (and the paths as typed).
-            if r.has("run/data_fingerprints") {
+            let checked = if r.has("run/data_fingerprints") {
                 let was: Vec<String> = r.json("run/data_fingerprints")?;
                 let recorded: Vec<(String, PathBuf, String)> = data
                     .iter()
-                    .zip(was)
+                    .zip(was.iter().cloned())
                     .map(|(p, f)| ("training data".to_string(), p.clone(), f))
                     .collect();
                 check_resumable(&dir, &recorded).map_err(anyhow::Error::msg)?;
-            }
-            (data, dir, cfg, Some(r))
+                Some(was)
+            } else {
+                None
+            };
+            (data, dir, cfg, Some((r, checked)))
         }
+    };
+    let (resume, checked) = match resume {
+        Some((r, c)) => (Some(r), c),
+        None => (None, None),
     };
     let (sets, names) = load_training_sets(&data)?;
     // Absolute paths and the files' fingerprints, taken once they have been read: a resume
     // from any directory finds them and checks that they are the files the run started with.
     let data: Vec<PathBuf> = data.iter().map(|p| absolute(p)).collect();
-    let fingerprints = data
-        .iter()
-        .map(|p| file_fingerprint(p).with_context(|| format!("fingerprinting {}", p.display())))
-        .collect::<anyhow::Result<Vec<String>>>()?;
+    // A resume has just checked them against the checkpoint's: not read twice.
+    let fingerprints = match checked {
+        Some(f) => f,
+        None => data
+            .iter()
+            .map(|p| file_fingerprint(p).with_context(|| format!("fingerprinting {}", p.display())))
+            .collect::<anyhow::Result<Vec<String>>>()?,
+    };
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
     let cfg = &resolve_objective(&cfg, names.len());

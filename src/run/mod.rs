@@ -386,14 +386,20 @@ pub fn model_file(p: &Path) -> PathBuf {
 /// `(what, path, fingerprint)`; a missing or different file is an error that names the run,
 /// the input and what differs (the caller says what follows).
 pub fn check_unchanged(run: &Path, recorded: &[(String, PathBuf, String)]) -> Result<(), String> {
+    // A file named twice (the data as the start set too) is read once.
+    let mut seen: Vec<(&Path, String)> = Vec::new();
     for (what, path, was) in recorded {
-        let now = file_fingerprint(path).map_err(|e| {
-            format!(
-                "{}: its {what} {} cannot be read ({e}); the run needs the file it started with",
-                run.display(),
-                path.display()
-            )
-        })?;
+        let now = match seen.iter().find(|(p, _)| p == path) {
+            Some((_, f)) => f.clone(),
+            None => file_fingerprint(path).map_err(|e| {
+                format!(
+                    "{}: its {what} {} cannot be read ({e}); the run needs the file it started with",
+                    run.display(),
+                    path.display()
+                )
+            })?,
+        };
+        seen.push((path, now.clone()));
         if &now != was {
             return Err(format!(
                 "{}: its {what} {} changed since the run started ({was} then, {now} now)",
@@ -421,8 +427,15 @@ impl PolicyInputs {
         let (model, data, start_data) = (absolute(model), absolute(data), absolute(start_data));
         let mut fingerprints = BTreeMap::new();
         fingerprints.insert("model".into(), file_fingerprint(&model_file(&model))?);
-        fingerprints.insert("data".into(), file_fingerprint(&data)?);
-        fingerprints.insert("start_data".into(), file_fingerprint(&start_data)?);
+        let data_print = file_fingerprint(&data)?;
+        // The start set is the data itself unless --start-data named another file.
+        let start_print = if start_data == data {
+            data_print.clone()
+        } else {
+            file_fingerprint(&start_data)?
+        };
+        fingerprints.insert("data".into(), data_print);
+        fingerprints.insert("start_data".into(), start_print);
         Ok(PolicyInputs {
             model,
             data,
