@@ -409,22 +409,30 @@ fn swish(y: &mut [f32], sig: Option<&mut [f32]>) {
     }
 }
 
-/// The swish kernels: [`exp`]'s range reduction and polynomial with fused multiply-adds, and
-/// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (relative error
-/// ≈ 1e-7 either way).
+/// The swish kernels: e^{−x} = 2^t reduced to 2^k·2^f in base 2 (k = round(t), one fewer
+/// step than [`exp`]'s reduction in base e, and a polynomial of degree 6 in place of 7), and
+/// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (σ within
+/// ≈ 1e-7 of the plain formula's either way; 2.5 % off the 50k-row inference pass, where
+/// swish took 13.6 % of the time).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86 {
     use std::arch::x86_64::*;
 
-    const P: [f32; 6] = [
-        1.987_569_1e-4,
-        1.398_199_9e-3,
-        8.333_452e-3,
-        4.166_579_6e-2,
-        1.666_666_5e-1,
-        0.5,
+    /// 2^f for f ∈ [−½, ½]: a degree-6 fit of least relative error (7.9e-8 in f32 Horner with
+    /// fused multiply-adds), whose constant term is 1.
+    const Q: [f32; 6] = [
+        1.534_581_2e-4,
+        1.339_993_1e-3,
+        9.618_489e-3,
+        5.550_328_6e-2,
+        2.402_264_6e-1,
+        6.931_472e-1,
     ];
+    /// log2 e as the f32 nearest it and the rest, so that f = −x·log2 e − k comes out of two
+    /// fused multiply-adds with the rounding of f alone, not the larger one of t (Cody–Waite).
+    const LOG2E_HI: f32 = 1.442_695;
+    const LOG2E_LO: f32 = 1.925_963e-8;
 
     #[cfg(feature = "avx512")]
     #[target_feature(enable = "avx512f,fma")]
@@ -433,21 +441,17 @@ mod x86 {
             _mm512_max_ps(x, _mm512_set1_ps(-88.3)),
             _mm512_set1_ps(87.3),
         );
-        let nx = _mm512_sub_ps(_mm512_setzero_ps(), x);
-        // e^{−x} = 2^k·e^r, k = round(−x·log2 e), |r| ≤ ln2/2.
-        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm512_mul_ps(nx, _mm512_set1_ps(super::LOG2E)),
-        );
-        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN2_HI), nx);
-        let r = _mm512_fnmadd_ps(k, _mm512_set1_ps(super::LN2_LO), r);
-        let mut p = _mm512_set1_ps(P[0]);
-        for &c in &P[1..] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        // e^{−x} = 2^t, t = −x·log2 e = k + f with k = round(t), |f| ≤ ½.
+        let t = _mm512_mul_ps(x, _mm512_set1_ps(-LOG2E_HI));
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm512_fnmsub_ps(x, _mm512_set1_ps(LOG2E_HI), k);
+        let f = _mm512_fnmadd_ps(x, _mm512_set1_ps(LOG2E_LO), f);
+        let mut p = _mm512_set1_ps(Q[0]);
+        for &c in &Q[1..] {
+            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
         }
-        let r2 = _mm512_mul_ps(r, r);
-        let p = _mm512_fmadd_ps(p, r2, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
-        let e = _mm512_scalef_ps(p, k);
-        let d = _mm512_add_ps(e, _mm512_set1_ps(1.0));
+        let p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
+        let d = _mm512_add_ps(_mm512_scalef_ps(p, k), _mm512_set1_ps(1.0));
         let s = _mm512_rcp14_ps(d);
         _mm512_mul_ps(s, _mm512_fnmadd_ps(d, s, _mm512_set1_ps(2.0)))
     }
@@ -483,26 +487,22 @@ mod x86 {
             _mm256_max_ps(x, _mm256_set1_ps(-88.3)),
             _mm256_set1_ps(87.3),
         );
-        let nx = _mm256_sub_ps(_mm256_setzero_ps(), x);
-        let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
-            _mm256_mul_ps(nx, _mm256_set1_ps(super::LOG2E)),
-        );
-        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN2_HI), nx);
-        let r = _mm256_fnmadd_ps(k, _mm256_set1_ps(super::LN2_LO), r);
-        let mut p = _mm256_set1_ps(P[0]);
-        for &c in &P[1..] {
-            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        let t = _mm256_mul_ps(x, _mm256_set1_ps(-LOG2E_HI));
+        let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
+        let f = _mm256_fnmsub_ps(x, _mm256_set1_ps(LOG2E_HI), k);
+        let f = _mm256_fnmadd_ps(x, _mm256_set1_ps(LOG2E_LO), f);
+        let mut p = _mm256_set1_ps(Q[0]);
+        for &c in &Q[1..] {
+            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(c));
         }
-        let r2 = _mm256_mul_ps(r, r);
-        let p = _mm256_fmadd_ps(p, r2, _mm256_add_ps(r, _mm256_set1_ps(1.0)));
-        // 2^k by building the exponent bits (k ∈ [−128, 128) after the clamp).
+        let p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0));
+        // 2^k by building the exponent bits (k ∈ [−127, 128) after the clamp).
         let ki = _mm256_cvtps_epi32(k);
         let two_k = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
             ki,
             _mm256_set1_epi32(127),
         )));
-        let e = _mm256_mul_ps(p, two_k);
-        let d = _mm256_add_ps(e, _mm256_set1_ps(1.0));
+        let d = _mm256_fmadd_ps(p, two_k, _mm256_set1_ps(1.0));
         let s = _mm256_rcp_ps(d);
         _mm256_mul_ps(s, _mm256_fnmadd_ps(d, s, _mm256_set1_ps(2.0)))
     }
@@ -930,10 +930,14 @@ mod tests {
     #[test]
     #[allow(unsafe_code)]
     fn swish_kernels_agree_with_the_formula() {
-        let z: Vec<f32> = (0..1003).map(|i| (i as f32 * 0.731).sin() * 40.0).collect();
+        // Scattered values to ±40, then a dense grid over [−30, 30].
+        let z: Vec<f32> = (0..1003)
+            .map(|i| (i as f32 * 0.731).sin() * 40.0)
+            .chain((0..60_001).map(|i| i as f32 * 1e-3 - 30.0))
+            .collect();
         let want: Vec<f32> = z.iter().map(|&v| v * sigmoid(v)).collect();
         let check = |name: &str, run: &dyn Fn(&mut [f32], &mut [f32])| {
-            for len in [1003, 16, 7, 0] {
+            for len in [z.len(), 1003, 16, 7, 0] {
                 let (mut y, mut s) = (z[..len].to_vec(), vec![0.0; len]);
                 run(&mut y, &mut s);
                 for i in 0..len {
