@@ -395,6 +395,13 @@ mod tests {
         );
     }
 
+    const FLOATS: [f64; 4] = [
+        0.496_865_017_164_146_44,
+        -3.562_036_622_953_279,
+        1e-300,
+        0.1,
+    ];
+
     #[test]
     fn round_trip_and_errors_name_keys() {
         let dir = tempfile::tempdir().unwrap();
@@ -405,10 +412,18 @@ mod tests {
             .f32_shaped("tensors/w", &[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
             .u64("opt/step", 1 << 40)
             .json("rng", &crate::rng::Rng::new(3))
+            .json("floats", &FLOATS)
             .text("note", "hello")
             .write(&p)
             .unwrap();
         let r = StoreReader::open(&p).unwrap();
+        // JSON values come back as the bits written (a policy's evaluation std read one ulp
+        // off with serde_json's default float parser).
+        let floats: Vec<f64> = r.json("floats").unwrap();
+        assert_eq!(
+            floats.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            FLOATS.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
         assert_eq!(
             r.f32("actor/params", Some(3)).unwrap(),
             vec![1.0, 2.5, -3.0]
