@@ -431,7 +431,7 @@ mod x86 {
     ];
     /// log2 e as the f32 nearest it and the rest, so that f = −x·log2 e − k comes out of two
     /// fused multiply-adds with the rounding of f alone, not the larger one of t (Cody–Waite).
-    const LOG2E_HI: f32 = 1.442_695;
+    const LOG2E_HI: f32 = std::f32::consts::LOG2_E;
     const LOG2E_LO: f32 = 1.925_963e-8;
 
     #[cfg(feature = "avx512")]
