@@ -642,6 +642,60 @@ impl EnsembleMlp {
         }
     }
 
+    /// A cache for a backward pass over some rows only: member e's rows `rows[e]` of the
+    /// forward in `src`, in that order, every member's list padded with zero rows to the
+    /// longest; returns that length, the batch of `dst`, whose input is per member (not
+    /// shared). A row whose dLoss/dOutput is zero adds exact zeros to every gradient below
+    /// it, so a backward through `dst` that leaves out such rows gives the other rows the
+    /// input gradients a backward through `src` would (the actor's step through the twin
+    /// critics: only the smaller Q of a row carries gradient).
+    pub fn gather_rows(&self, src: &Cache, rows: &[&[usize]], dst: &mut Cache) -> usize {
+        assert_eq!(
+            rows.len(),
+            self.members,
+            "gather_rows: one row list per member"
+        );
+        let b = rows.iter().map(|r| r.len()).max().unwrap_or(0);
+        let nl = self.n_layers();
+        assert_eq!(
+            src.acts.len(),
+            nl + 1,
+            "gather_rows: no forward in the cache"
+        );
+        dst.batch = b;
+        dst.shared = false;
+        dst.acts.resize_with(nl + 1, Vec::new);
+        dst.sig.resize_with(nl, Vec::new);
+        let gather = |from: &[f32], to: &mut Vec<f32>, w: usize, shared: bool| {
+            to.clear();
+            to.resize(self.members * b * w, 0.0);
+            for (e, r) in rows.iter().enumerate() {
+                let base = if shared { 0 } else { e * src.batch };
+                for (j, &i) in r.iter().enumerate() {
+                    assert!(i < src.batch, "gather_rows: row {i} of {}", src.batch);
+                    let at = (e * b + j) * w;
+                    to[at..at + w].copy_from_slice(&from[(base + i) * w..(base + i + 1) * w]);
+                }
+            }
+        };
+        for l in 0..=nl {
+            gather(
+                &src.acts[l],
+                &mut dst.acts[l],
+                self.sizes[l],
+                l == 0 && src.shared,
+            );
+        }
+        for l in 0..nl {
+            if src.sig[l].is_empty() {
+                dst.sig[l].clear();
+            } else {
+                gather(&src.sig[l], &mut dst.sig[l], self.sizes[l + 1], false);
+            }
+        }
+        b
+    }
+
     /// Backward pass through the last `forward`. `d_out` is dLoss/dOutput `[E, B, out]`.
     /// Parameter gradients are added into `grads` (same layout as `params`) when given;
     /// dLoss/dInput is added into `d_input` (`[B, in]` when the input was shared, summed over
@@ -1759,6 +1813,61 @@ mod tests {
         }
     }
 
+    /// The twin critics' shape and larger hidden layers (the products then take the `gemm`
+    /// crate's path), shared and per-member input, ReLU and swish.
+    #[test]
+    fn a_backward_over_gathered_rows_gives_those_rows_input_gradients() {
+        let mut rng = Rng::new(8);
+        for (act, sizes, shared) in [
+            (Activation::Relu, [23, 256, 256, 1], true),
+            (Activation::Swish, [9, 40, 40, 3], false),
+        ] {
+            let (e_n, batch, din, dout) = (2, 67, sizes[0], sizes[3]);
+            let mut net = EnsembleMlp::new(e_n, &sizes, act);
+            net.init_glorot_uniform(&mut rng);
+            let n_in = if shared { batch } else { e_n * batch } * din;
+            let x: Vec<f32> = (0..n_in).map(|_| rng.normal() as f32).collect();
+            let mut full = Cache::default();
+            net.forward(&x, shared, batch, &mut full);
+            // Each row's gradient through one member, picked at random.
+            let mut mine: [Vec<usize>; 2] = [Vec::new(), Vec::new()];
+            let mut d_out = vec![0.0f32; e_n * batch * dout];
+            for i in 0..batch {
+                let e = usize::from(rng.uniform() < 0.4);
+                mine[e].push(i);
+                for o in 0..dout {
+                    d_out[(e * batch + i) * dout + o] = rng.normal() as f32;
+                }
+            }
+            let mut d_full = vec![0.0f32; n_in];
+            net.backward(&mut full, &d_out, None, Some(&mut d_full));
+            let mut part = Cache::default();
+            let m = net.gather_rows(&full, &[&mine[0], &mine[1]], &mut part);
+            assert_eq!(m, mine[0].len().max(mine[1].len()));
+            let mut d_part = vec![0.0f32; e_n * m * dout];
+            for (e, r) in mine.iter().enumerate() {
+                for (j, &i) in r.iter().enumerate() {
+                    let (to, from) = ((e * m + j) * dout, (e * batch + i) * dout);
+                    d_part[to..to + dout].copy_from_slice(&d_out[from..from + dout]);
+                }
+            }
+            let mut d_in = vec![0.0f32; e_n * m * din];
+            net.backward(&mut part, &d_part, None, Some(&mut d_in));
+            for (e, r) in mine.iter().enumerate() {
+                for (j, &i) in r.iter().enumerate() {
+                    let got = &d_in[(e * m + j) * din..(e * m + j + 1) * din];
+                    let row = if shared { i } else { e * batch + i };
+                    let want = &d_full[row * din..(row + 1) * din];
+                    assert!(
+                        got.iter()
+                            .zip(want)
+                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{act:?}: member {e}, row {i}: {got:?} vs {want:?}"
+                    );
+                }
+            }
+        }
+    }
     #[test]
     fn thread_count_does_not_change_a_bit() {
         let mut rng = Rng::new(5);

@@ -250,6 +250,8 @@ struct CriticScratch {
 struct ActorScratch {
     actor_cache: Cache,
     critic_cache: Cache,
+    /// The critics' activations of the rows each one's backward takes.
+    min_cache: Cache,
     sample: ActorSample,
     input: Vec<f32>,
     grads: Vec<f32>,
@@ -271,6 +273,7 @@ impl Scratch {
             &mut self.critic.target_cache,
             &mut self.actor.actor_cache,
             &mut self.actor.critic_cache,
+            &mut self.actor.min_cache,
         ] {
             c.threads = threads;
         }
@@ -343,15 +346,19 @@ impl Sac {
     /// FLOPs of the matrix products of one update on `batch` rows, averaged over
     /// `policy_delay` updates (forward and backward; see [`crate::nn::gemm::mlp_flops`]).
     pub fn update_flops(&self, batch: usize) -> f64 {
-        let f = |n: &EnsembleMlp, fw: bool, bw: Option<(bool, bool)>| {
-            crate::nn::gemm::mlp_flops(&n.sizes, n.members, batch, fw, bw)
+        let on = |rows: usize, n: &EnsembleMlp, fw: bool, bw: Option<(bool, bool)>| {
+            crate::nn::gemm::mlp_flops(&n.sizes, n.members, rows, fw, bw)
         };
+        let f = |n: &EnsembleMlp, fw: bool, bw: Option<(bool, bool)>| on(batch, n, fw, bw);
         let (a, c) = (&self.actor.net, &self.critic.net);
         // 1–2: a' ~ π(s'), target critics, critics forward + weight gradients.
         let critics = f(a, true, None) + f(c, true, None) + f(c, true, Some((true, false)));
-        // 3: ã ~ π(s), critics forward + ∂/∂a, actor weight gradients.
-        let actor =
-            f(a, true, None) + f(c, true, Some((false, true))) + f(a, false, Some((true, false)));
+        // 3: ã ~ π(s), critics forward, ∂/∂a through each row's smaller Q (half the rows per
+        // critic, as the batch's rows divide evenly on average), actor weight gradients.
+        let actor = f(a, true, None)
+            + f(c, true, None)
+            + on(batch.div_ceil(2), c, false, Some((false, true)))
+            + f(a, false, Some((true, false)));
         let first = if self.cfg.temperature == TemperatureRule::FirstScaled {
             f(a, true, None)
         } else {
@@ -792,7 +799,8 @@ fn actor_grads_native(
     critic.input(&b.obs, &s.sample.actions, n, &mut s.input);
     critic.forward(&s.input, n, &mut s.critic_cache);
     let q = s.critic_cache.output();
-    let mut d_q = vec![0.0f32; 2 * n];
+    // ∂L/∂a flows through a row's smaller Q only: mine[e] are the rows where critic e's is.
+    let mut mine: [Vec<usize>; 2] = [Vec::with_capacity(n), Vec::with_capacity(n)];
     let mut loss = 0.0f64;
     let mut lp_sum = 0.0f64;
     for i in 0..n {
@@ -800,16 +808,29 @@ fn actor_grads_native(
         let lp = s.sample.log_probs[i];
         loss += (alpha * lp - q1.min(q2)) as f64 / n as f64;
         lp_sum += lp as f64;
-        d_q[if q1 <= q2 { i } else { n + i }] = -1.0 / n as f32;
+        mine[usize::from(q1 > q2)].push(i);
     }
-    // ∂L/∂a through the critics (their weights are not updated here).
-    let mut d_in = vec![0.0f32; n * (od + ad)];
+    // Through the critics (their weights are not updated here), each critic's backward on
+    // just its rows: half the work, and the same values (the other critic's part of a row is
+    // exact zeros).
+    let m = critic
+        .net
+        .gather_rows(&s.critic_cache, &[&mine[0], &mine[1]], &mut s.min_cache);
+    let mut d_min = vec![0.0f32; 2 * m];
+    for (e, r) in mine.iter().enumerate() {
+        d_min[e * m..e * m + r.len()].fill(-1.0 / n as f32);
+    }
+    let mut d_in = vec![0.0f32; 2 * m * (od + ad)];
     critic
         .net
-        .backward(&mut s.critic_cache, &d_q, None, Some(&mut d_in));
-    let d_act: Vec<f32> = (0..n)
-        .flat_map(|i| d_in[i * (od + ad) + od..(i + 1) * (od + ad)].to_vec())
-        .collect();
+        .backward(&mut s.min_cache, &d_min, None, Some(&mut d_in));
+    let mut d_act = vec![0.0f32; n * ad];
+    for (e, r) in mine.iter().enumerate() {
+        for (j, &i) in r.iter().enumerate() {
+            let at = (e * m + j) * (od + ad) + od;
+            d_act[i * ad..(i + 1) * ad].copy_from_slice(&d_in[at..at + ad]);
+        }
+    }
     let d_logp = vec![alpha / n as f32; n];
     s.grads.resize(actor.net.params.len(), 0.0);
     actor.backward(&mut s.actor_cache, &s.sample, &d_act, &d_logp, &mut s.grads);
