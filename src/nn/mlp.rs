@@ -1868,6 +1868,7 @@ mod tests {
             }
         }
     }
+
     #[test]
     fn thread_count_does_not_change_a_bit() {
         let mut rng = Rng::new(5);

@@ -808,7 +808,8 @@ fn actor_grads_native(
         let lp = s.sample.log_probs[i];
         loss += (alpha * lp - q1.min(q2)) as f64 / n as f64;
         lp_sum += lp as f64;
-        mine[usize::from(q1 > q2)].push(i);
+        // Ties go to the first critic, a pair with a NaN to the second.
+        mine[if q1 <= q2 { 0 } else { 1 }].push(i);
     }
     // Through the critics (their weights are not updated here), each critic's backward on
     // just its rows: half the work, and the same values (the other critic's part of a row is
