@@ -523,7 +523,15 @@ fn train_model_and_train_policy_do_not_depend_on_the_thread_count() {
 
 #[test]
 fn eval_leaves_the_own_model_columns_empty_when_the_model_was_replaced() {
-    let (dir, pol, assert) = tiny_policy_run(&[]);
+    // Without the preparation the run keeps no model of its own: eval reads the model file.
+    let (dir, pol, assert) = tiny_policy_run(&[
+        "--set",
+        "mopo.model_prep.refit_normaliser=false",
+        "--set",
+        "mopo.model_prep.reselect_elites=false",
+        "--set",
+        "mopo.model_prep.retrain_epochs=0",
+    ]);
     assert.success();
     let eval = |out: &str| {
         bin()
@@ -633,4 +641,89 @@ fn report_tells_own_data_starts_from_ood_starts_by_demonstrators_not_names() {
     let main = main.rsplit_once("## Policies (MOPO").unwrap().1;
     assert!(main.contains("| a+b |"), "{main}");
     assert!(ood.contains("| a+b | a |"), "{ood}");
+}
+
+#[test]
+fn a_policy_run_prepares_its_model_on_a_two_set_d_env_and_eval_uses_it() {
+    let out = bin()
+        .args(["train-policy", "--print-config"])
+        .assert()
+        .success();
+    let toml = String::from_utf8_lossy(&out.get_output().stdout).into_owned();
+    for key in [
+        "[mopo.model_prep]",
+        "refit_normaliser = true",
+        "reselect_elites = true",
+        "retrain_epochs = 1",
+        "rollout_batch_rule = \"fixed\"",
+    ] {
+        assert!(toml.contains(key), "{key} in {toml}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 2, 100, 1);
+    let b = random_dataset(dir.path(), "b.h5", 2, 100, 2);
+    let m = dir.path().join("m");
+    train_model(&[&a], &m, &["--objective", "erm"]);
+    // D_env: two sets, two domains, neither the model's training rows.
+    let env = dir.path().join("env.h5");
+    bin()
+        .args(["data", "combine", "--out"])
+        .arg(&env)
+        .arg(format!(
+            "{}:episodes=2,steps=60,domain=0,name=one",
+            b.display()
+        ))
+        .arg(format!(
+            "{}:episodes=2,steps=60,domain=3,name=two",
+            a.display()
+        ))
+        .assert()
+        .success();
+    let pol = dir.path().join("p");
+    let run = train_policy(&m, &env, &pol, "200", &[]);
+    let log = String::from_utf8_lossy(&run.get_output().stdout).into_owned();
+    assert!(log.contains("model preparation: normaliser D_env"), "{log}");
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pol.join("model_prep.json")).unwrap())
+            .unwrap();
+    assert_eq!(rec["normaliser"], "D_env");
+    assert_eq!(rec["domains"], serde_json::json!([0, 3]));
+    // min(20 % of 240 rows, 1000) held out.
+    assert_eq!(rec["holdout_rows"], 48);
+    assert_eq!(rec["retrain"].as_array().unwrap().len(), 1);
+    let metric: Vec<f64> = serde_json::from_value(rec["holdout_metric"].clone()).unwrap();
+    let after: Vec<usize> = serde_json::from_value(rec["elites_after"].clone()).unwrap();
+    let trained = GaussianEnsemble::load(&m.join("model.h5")).unwrap();
+    assert_eq!(
+        after,
+        mopo_rex::dynamics::select_elites(&metric, trained.cfg.elites)
+    );
+    let before: Vec<usize> = serde_json::from_value(rec["elites_before"].clone()).unwrap();
+    assert_eq!(before, trained.elites);
+    // The prepared model is kept beside the policy, with D_env's normaliser and elites.
+    let prepared = GaussianEnsemble::load(&pol.join("model.prepared.h5")).unwrap();
+    assert_ne!(prepared.norm, trained.norm);
+    assert_eq!(prepared.elites, after);
+    assert_eq!(RunInfo::read(&pol).unwrap().model_prep.unwrap(), rec);
+    // eval policies' own-model returns use it, and say so.
+    bin()
+        .args([
+            "eval",
+            "policies",
+            "--episodes",
+            "1",
+            "--steps-per-episode",
+            "20",
+        ])
+        .arg("--policies")
+        .arg(&pol)
+        .arg("--out")
+        .arg(dir.path().join("e"))
+        .assert()
+        .success();
+    let csv = std::fs::read_to_string(dir.path().join("e/policies.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "own_model_as").unwrap();
+    assert_eq!(row[col], "prepared on D_env", "{csv}");
 }

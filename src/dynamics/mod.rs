@@ -9,6 +9,7 @@ pub mod ensemble;
 pub mod model_env;
 pub mod normalizer;
 pub mod objective;
+pub mod prep;
 pub mod select_beta;
 pub mod train_run;
 pub mod trainer;

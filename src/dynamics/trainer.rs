@@ -549,6 +549,49 @@ impl<'a> Trainer<'a> {
                 "need at least 2 rows to train a model, got {n}"
             )));
         }
+        let mut rng = Rng::new(tc.seed);
+        let mut model =
+            GaussianEnsemble::new(cfg.ensemble.clone(), data.obs_dim, data.act_dim, &mut rng);
+        model.domain_names = domain_names;
+        Trainer::with_model(data, cfg, model, rng, true)
+    }
+
+    /// A trainer that goes on from an already trained `model` (its weights, bounds and elites;
+    /// a fresh optimiser), on new `data`: the holdout split and bootstrap are drawn from
+    /// `cfg.train.seed`, and with `refit_normaliser` the inputs are standardised to the new
+    /// training split (the thesis code's policy-time preparation) instead of the model's own
+    /// normaliser.
+    pub fn for_loaded(
+        data: &'a TrainData,
+        cfg: &ModelConfig,
+        model: GaussianEnsemble,
+        refit_normaliser: bool,
+    ) -> Result<Trainer<'a>, TrainError> {
+        if data.len() < 2 {
+            return Err(TrainError::Invalid(format!(
+                "need at least 2 rows to prepare a model, got {}",
+                data.len()
+            )));
+        }
+        if (model.obs_dim, model.act_dim) != (data.obs_dim, data.act_dim) {
+            return Err(TrainError::Invalid(format!(
+                "the model has obs/act dims {}/{}, the data {}/{}",
+                model.obs_dim, model.act_dim, data.obs_dim, data.act_dim
+            )));
+        }
+        let rng = Rng::new(cfg.train.seed);
+        Trainer::with_model(data, cfg, model, rng, refit_normaliser)
+    }
+
+    fn with_model(
+        data: &'a TrainData,
+        cfg: &ModelConfig,
+        mut model: GaussianEnsemble,
+        mut rng: Rng,
+        refit_normaliser: bool,
+    ) -> Result<Trainer<'a>, TrainError> {
+        let tc = &cfg.train;
+        let n = data.len();
         let domain_ids: Vec<i32> = {
             let mut v = data.domains.clone();
             v.sort_unstable();
@@ -556,10 +599,6 @@ impl<'a> Trainer<'a> {
             v
         };
         let objective = cfg.rex.objective.resolve(domain_ids.len());
-        let mut rng = Rng::new(tc.seed);
-        let mut model =
-            GaussianEnsemble::new(cfg.ensemble.clone(), data.obs_dim, data.act_dim, &mut rng);
-        model.domain_names = domain_names;
         let (din, dout, e_n) = (data.in_dim(), data.out_dim(), cfg.ensemble.members);
         let mut perm: Vec<usize> = (0..n).collect();
         rng.shuffle(&mut perm);
@@ -567,7 +606,9 @@ impl<'a> Trainer<'a> {
             .min(tc.max_holdout)
             .min(n - 1);
         let (holdout, train) = (perm[..n_hold].to_vec(), perm[n_hold..].to_vec());
-        model.norm = Normalizer::fit(&gather(&data.inputs, din, &train), din);
+        if refit_normaliser {
+            model.norm = Normalizer::fit(&gather(&data.inputs, din, &train), din);
+        }
         let mut x_all = data.inputs.clone();
         model.norm.apply(&mut x_all);
         let n_train = train.len();
@@ -876,6 +917,21 @@ impl<'a> Trainer<'a> {
             });
         }
         Ok(())
+    }
+
+    /// Every member's holdout MSE per domain and pooled, on its current weights.
+    pub fn holdout_errors(&self) -> (Vec<BTreeMap<i32, f64>>, Vec<f64>) {
+        holdout_errors(&self.model, &self.x_hold, &self.t_hold, &self.d_hold)
+    }
+
+    /// Rows of the training split and of the holdout.
+    pub fn split_rows(&self) -> (usize, usize) {
+        (self.n_train, self.holdout_rows)
+    }
+
+    /// The model as it is now (current weights, not the best snapshots).
+    pub fn into_model(self) -> GaussianEnsemble {
+        self.model
     }
 
     /// Snapshots every member whose metric improved by more than `improvement`; returns whether

@@ -21,7 +21,7 @@ use crate::io::table::{Cell, Col, TypedTable};
 use crate::io::write_text;
 use crate::policy::evaluate::evaluate;
 use crate::policy::snapshot::PolicySnapshot;
-use crate::run::{POLICY_FILE, PolicyInputs, RunInfo, run_name};
+use crate::run::{POLICY_FILE, PREPARED_MODEL_FILE, PolicyInputs, RunInfo, run_name};
 
 use crate::dynamics::{GaussianEnsemble, ModelEnv};
 use crate::env::mujoco::Model;
@@ -113,9 +113,16 @@ pub fn model_returns(
 
 // ---- `eval policies`: real, own-model and cross-model returns as tables and a heatmap.
 
-/// The model a train-policy run was trained on (from its inputs.json).
-fn own_model(policy_run: &Path) -> Option<PathBuf> {
-    PolicyInputs::read(policy_run).ok().map(|i| i.model)
+/// The model a train-policy run was trained on: the one it prepared on its D_env where it
+/// kept it (`true`), else the model its inputs.json names.
+fn own_model(policy_run: &Path) -> Option<(PathBuf, bool)> {
+    let prepared = policy_run.join(PREPARED_MODEL_FILE);
+    if policy_run.is_dir() && prepared.is_file() {
+        return Some((prepared, true));
+    }
+    PolicyInputs::read(policy_run)
+        .ok()
+        .map(|i| (i.model, false))
 }
 
 /// Why the model a train-policy run recorded is not the one it was trained on (replaced by a
@@ -186,6 +193,8 @@ pub fn eval_policies(
         Col::new("policy", "policy"),
         Col::mean_std("real return (mean ± std)", "real_return"),
         Col::new("D4RL score", "real_d4rl_score"),
+        // The policy's own model as it trained on it: prepared on its D_env or as trained.
+        Col::new("own model", "own_model_as"),
         Col::new("own model, learned reward", "own_model_learned_return"),
         Col::new("(D4RL)", "own_model_learned_d4rl_score"),
         Col::new("own model, true reward", "own_model_true_return"),
@@ -222,12 +231,23 @@ pub fn eval_policies(
             PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
         let name = run_name(p);
         let real = evaluate(&snap.actor, &sim, episodes, steps, seed);
-        let changed = own_model_changed(p);
+        let own = own_model(p);
+        // A prepared model kept in the run folder does not depend on the file it came from.
+        let changed = match own {
+            Some((_, true)) => None,
+            _ => own_model_changed(p),
+        };
         if let Some(why) = &changed {
             eprintln!("warning: {why}; its own-model columns are left empty");
         }
-        let (own_l, own_t, ended, lasted) = match own_model(p).filter(|_| changed.is_none()) {
-            Some(mp) => {
+        let own = own.filter(|_| changed.is_none());
+        let own_as = match &own {
+            Some((_, true)) => Cell::Text("prepared on D_env".into()),
+            Some((_, false)) => Cell::Text("as trained".into()),
+            None => Cell::missing(),
+        };
+        let (own_l, own_t, ended, lasted) = match own {
+            Some((mp, _)) => {
                 let m = load_model(&mp)?;
                 let r = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);
                 (
@@ -261,6 +281,7 @@ pub fn eval_policies(
                 decimals: Some(1),
             },
             real_score,
+            own_as,
             ret(own_l),
             learned_score,
             ret(own_t),

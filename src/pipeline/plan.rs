@@ -152,9 +152,19 @@ pub fn plan(cfg: &StudyConfig) -> Vec<PlanLine> {
         let epochs = p.steps as f64 / pc.mopo.epoch_length.max(1) as f64;
         let width = pc.sac.hidden.iter().map(|&h| h as f64).sum::<f64>() / 512.0;
         let update = rate::SAC_UPDATE_S * (pc.sac.batch_size as f64 / 256.0) * width * width;
-        let mean_h = p.horizons.iter().sum::<usize>() as f64 / p.horizons.len().max(1) as f64;
+        // Model rows per epoch (rollouts × h), averaged over the stage's horizons.
+        let mean_rows = p
+            .horizons
+            .iter()
+            .map(|&h| {
+                let mut m = pc.mopo.clone();
+                m.horizon = h;
+                (m.rollouts_per_epoch() * h) as f64
+            })
+            .sum::<f64>()
+            / p.horizons.len().max(1) as f64;
         let per_epoch = pc.mopo.epoch_length as f64 * update
-            + pc.mopo.rollout_batch as f64 * mean_h * rate::MODEL_ROW_S
+            + mean_rows * rate::MODEL_ROW_S
             + (pc.mopo.eval_episodes * pc.mopo.max_episode_steps) as f64 * rate::EVAL_STEP_S;
         out.push(PlanLine {
             stage: "policy",

@@ -16,6 +16,7 @@ use super::replay::{Batch, Replay};
 use super::sac::{Sac, SacConfig};
 use crate::config::{ConfigError, Validate, at_least, check, in_range, non_negative};
 use crate::data::Dataset;
+use crate::dynamics::prep::ModelPrepConfig;
 use crate::dynamics::{GaussianEnsemble, ModelEnv};
 use crate::env::mujoco::Model;
 use crate::env::{ACT_DIM, HalfCheetah, OBS_DIM};
@@ -28,7 +29,10 @@ pub struct MopoConfig {
     /// Total SAC updates (the study: 0.5M).
     pub steps: u64,
     pub epoch_length: u64,
+    /// Rollouts per epoch: at every h with `rollout_batch_rule = "fixed"`, at h = 5 with
+    /// `"constant_pool"`.
     pub rollout_batch: usize,
+    pub rollout_batch_rule: RolloutBatchRule,
     /// Rollout length h.
     pub horizon: usize,
     /// Penalty coefficient λ (0 = MBPO).
@@ -45,6 +49,42 @@ pub struct MopoConfig {
     pub error_samples: usize,
     pub checkpoint_every_epochs: u64,
     pub seed: u64,
+    /// What is done to the loaded model before the first rollout.
+    pub model_prep: ModelPrepConfig,
+}
+
+/// How the rollout batch follows the horizon.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutBatchRule {
+    /// `rollout_batch` rollouts at every h: official MOPO's configs, and the thesis's runs
+    /// (launched by hand with the config's 50,000).
+    Fixed,
+    /// The thesis code's later agent autorun (`run_agent_training.py`, after the thesis):
+    /// `rollout_batch` is the batch at h = 5 and another h scales it by 5/h (25,000 at
+    /// h = 10), so that the model buffer (batch × h × retain_epochs rows) keeps its size.
+    ConstantPool,
+}
+
+impl std::fmt::Display for RolloutBatchRule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RolloutBatchRule::Fixed => "fixed",
+            RolloutBatchRule::ConstantPool => "constant_pool",
+        })
+    }
+}
+
+impl MopoConfig {
+    /// Rollouts started every epoch at this config's horizon.
+    pub fn rollouts_per_epoch(&self) -> usize {
+        match self.rollout_batch_rule {
+            RolloutBatchRule::Fixed => self.rollout_batch,
+            RolloutBatchRule::ConstantPool => {
+                (self.rollout_batch.saturating_mul(5) / self.horizon.max(1)).max(1)
+            }
+        }
+    }
 }
 
 impl Default for MopoConfig {
@@ -53,6 +93,7 @@ impl Default for MopoConfig {
             steps: 500_000,
             epoch_length: 1000,
             rollout_batch: 50_000,
+            rollout_batch_rule: RolloutBatchRule::Fixed,
             horizon: 5,
             lambda: 1.0,
             retain_epochs: 5,
@@ -63,6 +104,7 @@ impl Default for MopoConfig {
             error_samples: 1000,
             checkpoint_every_epochs: 10,
             seed: 0,
+            model_prep: ModelPrepConfig::default(),
         }
     }
 }
@@ -125,7 +167,8 @@ impl Validate for MopoConfig {
             "mopo.max_abs_q",
             self.max_abs_q,
             "> 0",
-        )
+        )?;
+        self.model_prep.validate()
     }
 }
 
@@ -223,7 +266,8 @@ impl MopoState {
     pub fn new(cfg: PolicyConfig) -> MopoState {
         let mut rng = Rng::new(cfg.mopo.seed);
         let sac = Sac::new(cfg.sac.clone(), OBS_DIM, ACT_DIM, &mut rng);
-        let cap = (cfg.mopo.retain_epochs * cfg.mopo.horizon * cfg.mopo.rollout_batch).max(1);
+        let cap =
+            (cfg.mopo.retain_epochs * cfg.mopo.horizon * cfg.mopo.rollouts_per_epoch()).max(1);
         MopoState {
             model_buffer: Replay::new(OBS_DIM, ACT_DIM, cap),
             cfg,
@@ -439,8 +483,9 @@ pub fn train_mopo(
     let started = Instant::now();
     while state.epoch < epochs {
         let t0 = Instant::now();
-        let mut starts = Vec::with_capacity(mc.rollout_batch * OBS_DIM);
-        for _ in 0..mc.rollout_batch {
+        let rollouts = mc.rollouts_per_epoch();
+        let mut starts = Vec::with_capacity(rollouts * OBS_DIM);
+        for _ in 0..rollouts {
             let i = state.rng.below(n_starts);
             starts.extend_from_slice(&start_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
         }
@@ -795,6 +840,20 @@ mod validate_tests {
         assert!(e.contains("`mopo.max_abs_q` = 0"), "{e}");
         let e = err(|c| c.sac.gamma = 2.0);
         assert!(e.contains("`sac.gamma` = 2"), "{e}");
+    }
+
+    #[test]
+    fn the_constant_pool_rule_scales_the_batch_by_five_over_h() {
+        let mut m = MopoConfig {
+            rollout_batch_rule: RolloutBatchRule::ConstantPool,
+            ..MopoConfig::default()
+        };
+        for (h, n) in [(5, 50_000), (10, 25_000), (20, 12_500), (100, 2_500)] {
+            m.horizon = h;
+            assert_eq!(m.rollouts_per_epoch(), n, "h = {h}");
+        }
+        m.rollout_batch_rule = RolloutBatchRule::Fixed;
+        assert_eq!(m.rollouts_per_epoch(), 50_000);
     }
 
     #[test]

@@ -13,13 +13,15 @@ use super::mopo::{
 use super::snapshot::{PolicyMeta, PolicySnapshot};
 use crate::data::hdf5_io;
 use crate::dynamics::load_model;
+use crate::dynamics::prep::prepare;
+use crate::dynamics::trainer::TrainData;
 use crate::env::HalfCheetah;
 use crate::io::progress::{Progress, ProgressSpec};
 use crate::io::tensorboard::Scalars;
 use crate::io::{CsvLog, write_text};
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, INPUTS_JSON, METRICS_CSV, PolicyInputs, RunInfo,
-    check_resumable, claim_run_dir, refuse_if_live,
+    CHECKPOINT, CONFIG_TOML, ERRORS_CSV, INPUTS_JSON, METRICS_CSV, MODEL_PREP_JSON,
+    PREPARED_MODEL_FILE, PolicyInputs, RunInfo, check_resumable, claim_run_dir, refuse_if_live,
 };
 
 /// A new run or the continuation of an interrupted one.
@@ -175,8 +177,30 @@ pub fn train_policy_run(
         truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
     }
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
+    // The same preparation on a resume: its holdout and bootstrap come from the policy's seed
+    // and the fingerprinted inputs, so the model is the one the run started with.
+    let (model, prep) = prepare(
+        model,
+        &TrainData::from_datasets(&[&real]),
+        &state.cfg.mopo.model_prep,
+        state.cfg.mopo.seed,
+        threads,
+    )
+    .with_context(|| format!("preparing the model on D_env {}", inputs.data.display()))?;
+    let prep_json = serde_json::to_value(&prep)?;
+    write_text(
+        &dir.join(MODEL_PREP_JSON),
+        &serde_json::to_string_pretty(&prep_json)?,
+    )?;
+    if prep.config.active() {
+        model.save(
+            &dir.join(PREPARED_MODEL_FILE),
+            &serde_json::json!({ "prepared_for": "train-policy", "model_prep": prep_json }),
+        )?;
+    }
     let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
     info.step = state.epoch * state.cfg.mopo.epoch_length;
+    info.model_prep = Some(prep_json);
     info.write(&dir)?;
 
     let sim = Arc::new(HalfCheetah::load_model()?);
@@ -195,12 +219,14 @@ pub fn train_policy_run(
         info.step,
     );
     progress.log(format!(
-        "train-policy: λ = {}, h = {}, updates {}..{total} ({} per epoch), seed {}, {threads} \
-         thread{}, D_env {}, starts {} → {}{}",
+        "train-policy: λ = {}, h = {}, updates {}..{total} ({} per epoch), {} rollouts per epoch \
+         ({}), seed {}, {threads} thread{}, D_env {}, starts {} → {}{}",
         state.cfg.mopo.lambda,
         state.cfg.mopo.horizon,
         info.step,
         state.cfg.mopo.epoch_length,
+        state.cfg.mopo.rollouts_per_epoch(),
+        state.cfg.mopo.rollout_batch_rule,
         state.cfg.mopo.seed,
         if threads == 1 { "" } else { "s" },
         inputs.data.display(),
@@ -210,6 +236,10 @@ pub fn train_policy_run(
             .path()
             .map(|p| format!(", TensorBoard {}", p.display()))
             .unwrap_or_default()
+    ));
+    progress.log(format!(
+        "train-policy: model preparation: {}",
+        prep.describe()
     ));
     let t0 = std::time::Instant::now();
     let mut sink = FileSink {

@@ -23,6 +23,10 @@ pub const INPUTS_JSON: &str = "inputs.json";
 pub const ERRORS_CSV: &str = "penalty_error.csv";
 /// A policy snapshot's actor (train-demo and train-policy).
 pub const POLICY_FILE: &str = "policy.h5";
+/// A train-policy run's model as prepared on its D_env (the model the policy was trained on).
+pub const PREPARED_MODEL_FILE: &str = "model.prepared.h5";
+/// What a train-policy run did to its model before the first rollout.
+pub const MODEL_PREP_JSON: &str = "model_prep.json";
 
 /// Where a run stands. Serialised lowercase in run.json.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -122,6 +126,9 @@ pub struct RunInfo {
     /// Peak resident memory of the process (MiB), recorded when the run ends.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub peak_rss_mib: Option<f64>,
+    /// A policy run's model preparation (as in its model_prep.json).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_prep: Option<serde_json::Value>,
 }
 
 /// This machine's name (for run.json and lock files).
