@@ -1,5 +1,5 @@
 //! Summaries of timed loops for the `bench` commands: the median the ratios use, with the
-//! spread beside it, as the peers' scripts report theirs (`../shared/peers/torch_bench.py`).
+//! spread beside it, as the peers' scripts report theirs (the PyTorch peer script of the README's Benchmarks).
 
 /// Median, mean and 10th/90th percentiles of a set of timings (in the caller's unit); NaN
 /// throughout when nothing was timed.

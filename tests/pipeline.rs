@@ -219,6 +219,9 @@ fn slurm_scripts_chain_stages_and_their_commands_run_locally() {
             && demo.contains("#SBATCH --time=0:10:00")
             && demo.contains("#SBATCH --mem=4G")
     );
+    // A warning signal before the time limit, handed to the job, then a requeue.
+    assert!(demo.contains("#SBATCH --signal=B:USR1@300") && demo.contains("#SBATCH --requeue"));
+    assert!(demo.contains("trap 'kill -USR1") && demo.contains("scontrol requeue"));
     let data = std::fs::read_to_string(d.join("slurm/data.sbatch")).unwrap();
     assert!(data.contains("#SBATCH --array=0-2"));
     let policy = std::fs::read_to_string(d.join("slurm/policy.jobs")).unwrap();

@@ -9,6 +9,7 @@ mod logs;
 mod model_policy;
 mod pipeline;
 mod report;
+mod signals;
 mod train_demo;
 mod validate;
 mod weights;

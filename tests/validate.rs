@@ -163,3 +163,35 @@ fn train_policy_rounds_steps_up_to_whole_epochs_with_a_notice() {
              mopo.epoch_length = 100",
         ));
 }
+
+#[test]
+fn seeds_past_2_63_and_tolerances_that_compare_false_are_refused_up_front() {
+    for cmd in [
+        vec!["train-policy", "--print-config", "--set", "mopo.lambda=2"],
+        vec!["train-model", "--print-config"],
+        vec!["train-demo", "--print-config"],
+    ] {
+        bin()
+            .args(&cmd)
+            .args(["--seed", "9223372036854775808"])
+            .assert()
+            .code(2)
+            .stderr(predicates::str::contains("at most 9223372036854775807"));
+        bin()
+            .args(&cmd)
+            .args(["--seed", "9223372036854775807"])
+            .assert()
+            .success();
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let f = crate::util::random_dataset(dir.path(), "d.h5", 1, 20, 1);
+    for tol in ["NaN", "-1", "inf"] {
+        bin()
+            .args(["data", "verify"])
+            .arg(&f)
+            .args(["--tol", tol])
+            .assert()
+            .code(2)
+            .stderr(predicates::str::contains("a finite number ≥ 0"));
+    }
+}

@@ -48,7 +48,7 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 1000)]
     pub steps_per_episode: usize,
     /// Seed; episode i draws from streams derived from (seed, i).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = super::seed)]
     pub seed: u64,
     /// Output HDF5 file (written atomically; an existing one is refused without --overwrite).
     #[arg(long)]

@@ -23,7 +23,7 @@ pub enum DataCommand {
         /// Dataset file with `infos/qpos` and `infos/qvel`.
         file: PathBuf,
         /// Largest allowed deviation |recorded − simulated| / max(1, |simulated|).
-        #[arg(long, default_value_t = 1e-6)]
+        #[arg(long, default_value_t = 1e-6, value_parser = tolerance, allow_negative_numbers = true)]
         tol: f64,
         /// Worker threads.
         #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
@@ -239,5 +239,16 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+/// `--tol`: a finite deviation ≥ 0 (NaN would pass every comparison's negation).
+fn tolerance(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(t) if t.is_finite() && t >= 0.0 => Ok(t),
+        Ok(t) => Err(format!(
+            "{t} is not a tolerance (a finite number ≥ 0, e.g. 1e-6)"
+        )),
+        Err(e) => Err(format!("{e} (a finite number ≥ 0, e.g. 1e-6)")),
     }
 }

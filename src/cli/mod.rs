@@ -57,9 +57,19 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::backend::check_burn_device().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Collect(a) => collect::run(a),
-        Command::TrainDemo(a) => train_demo::run(a),
-        Command::TrainModel(a) => train_model::run(a),
-        Command::TrainPolicy(a) => train_policy::run(a),
+        // The trainers checkpoint and stop on SIGTERM/SIGINT/SIGUSR1 (run::signals).
+        Command::TrainDemo(a) => {
+            crate::run::signals::install();
+            train_demo::run(a)
+        }
+        Command::TrainModel(a) => {
+            crate::run::signals::install();
+            train_model::run(a)
+        }
+        Command::TrainPolicy(a) => {
+            crate::run::signals::install();
+            train_policy::run(a)
+        }
         Command::Eval(c) => eval::run(c),
         Command::Report(a) => report::run(a),
         Command::Pipeline(a) => pipeline::run(a),
@@ -102,6 +112,16 @@ pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
 
 /// The notice for a flag given by its old name, which goes in the next release.
 /// `--threads N`: a whole number of at least one (0 would silently mean one thread).
+/// A seed: any whole number up to 2^63 − 1, the largest a TOML config (config.toml, the
+/// checkpoints' metadata) and an HDF5 integer attribute hold exactly.
+fn seed(s: &str) -> Result<u64, String> {
+    match s.parse::<u64>() {
+        Ok(n) if n <= i64::MAX as u64 => Ok(n),
+        Ok(_) => Err(format!("must be at most {} (2^63 − 1)", i64::MAX)),
+        Err(e) => Err(format!("{e} (a whole number from 0 to {})", i64::MAX)),
+    }
+}
+
 fn thread_count(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1 (it is the number of worker threads)".into()),
@@ -168,7 +188,11 @@ pub fn main() -> ExitCode {
     }));
     let cli = Cli::parse();
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
-        Ok(Ok(())) => ExitCode::SUCCESS,
+        // A run stopped by a signal has checkpointed; it exits as the signal would have.
+        Ok(Ok(())) => match crate::run::signals::requested() {
+            Some(sig) => ExitCode::from(crate::run::signals::exit_code(sig)),
+            None => ExitCode::SUCCESS,
+        },
         Ok(Err(e)) => {
             eprintln!("error: {e:#}");
             ExitCode::from(1)

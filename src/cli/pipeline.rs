@@ -175,10 +175,18 @@ fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize, logs: &Path) -> a
     }
     let cmd = job.command_with_threads_in(states[pos], threads);
     println!("job {id}: {}", cmd.join(" "));
-    let st = std::process::Command::new(exe)
-        .args(&cmd)
-        .status()
+    crate::run::signals::install();
+    let st = crate::pipeline::runner::run_child(exe, &cmd, None)
         .with_context(|| format!("starting job {id}"))?;
+    if let Some(sig) = crate::run::signals::requested()
+        && !st.success()
+    {
+        println!(
+            "job {id}: stopped by {} after its checkpoint; run it again to resume",
+            crate::run::signals::name(sig)
+        );
+        return Ok(());
+    }
     if !st.success() {
         bail!("job {id} failed ({st})");
     }
@@ -273,6 +281,8 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         logs.display()
     );
     let t0 = std::time::Instant::now();
+    // SIGTERM/SIGINT/SIGUSR1 go on to the running jobs, which checkpoint; then the runner stops.
+    crate::run::signals::install();
     let sum = run_jobs(&jobs, a.jobs, threads, &exe, &logs, a.only);
     println!(
         "pipeline {}: {} ran, {} already complete, {} failed, {} blocked{}, in {:.0} s",
@@ -293,6 +303,16 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     }
     for j in &sum.blocked {
         println!("  blocked: {j} (a dependency failed or is not complete)");
+    }
+    if let Some(sig) = crate::run::signals::requested() {
+        println!(
+            "pipeline {}: stopped by {}: {} job(s) interrupted or not started; run the same \
+             command again to resume them",
+            cfg.name,
+            crate::run::signals::name(sig),
+            sum.interrupted.len()
+        );
+        return Ok(());
     }
     let report = PathBuf::from(&cfg.runs_dir).join("report/report.md");
     if report.exists() {

@@ -44,7 +44,7 @@ pub struct TrainDemoArgs {
     #[arg(long)]
     pub warmup_steps: Option<u64>,
     /// Seed (train.seed) [default: 0].
-    #[arg(long)]
+    #[arg(long, value_parser = super::seed)]
     pub seed: Option<u64>,
     /// Worker threads of the SAC updates (the twin critics run concurrently); env steps and
     /// evaluation episodes run on one thread. Results never depend on it.

@@ -54,7 +54,7 @@ pub struct TrainModelArgs {
     #[arg(long)]
     pub max_epochs: Option<usize>,
     /// Seed (train.seed) [default: 0].
-    #[arg(long)]
+    #[arg(long, value_parser = super::seed)]
     pub seed: Option<u64>,
     /// Who computes the gradients (train.backend): native (src/nn, the fastest on CPU) or burn
     /// (autodiff; needs a build with `--features burn`). Both write the same model.h5

@@ -49,7 +49,7 @@ pub struct TrainPolicyArgs {
     #[arg(long, hide = true)]
     pub steps: Option<u64>,
     /// Seed (mopo.seed) [default: 0].
-    #[arg(long)]
+    #[arg(long, value_parser = super::seed)]
     pub seed: Option<u64>,
     /// Who computes the SAC gradients (sac.backend): native (src/nn, the fastest on CPU) or
     /// burn (autodiff; needs a build with `--features burn`). Both write the same policy.h5

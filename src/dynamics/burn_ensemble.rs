@@ -23,8 +23,8 @@ use super::ensemble::{EnsembleGrads, GaussianEnsemble};
 use super::objective::{Objective, RexConfig};
 use super::trainer::{EpochPlan, batch_objective};
 
-/// The CPU device training uses: Flex with autodiff (shared/BURN_NOTES.md: the recommended CPU
-/// backend of 0.22, single-threaded without rayon).
+/// The CPU device training uses: Flex with autodiff (burn 0.22's recommended CPU backend,
+/// single-threaded without rayon).
 pub fn train_device() -> Device {
     base_device().autodiff()
 }

@@ -394,6 +394,14 @@ pub fn train_model(
             info.finish(out, &ending, epoch as u64, t0)?;
             Ok(())
         }
+        Err(TrainError::Interrupted { epoch, signal }) => {
+            let ending = Ending::Interrupted {
+                step: epoch as u64,
+                signal,
+            };
+            info.finish(out, &ending, epoch as u64, t0)?;
+            Ok(())
+        }
         Err(e) => {
             info.record_failed(out, &e.to_string())?;
             Err(e.into())

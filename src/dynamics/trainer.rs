@@ -178,32 +178,7 @@ pub struct EpochMetrics {
     pub epoch_s: f64,
 }
 
-/// Where a member's final weights come from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct WeightSource {
-    pub phase: u8,
-    /// The epoch (counted from 0 over both phases) whose weights the member keeps.
-    pub epoch: usize,
-}
-
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct TrainSummary {
-    pub phase1_epochs: usize,
-    pub phase2_epochs: usize,
-    /// Pooled holdout MSE of every member's final weights.
-    pub holdout_mse: Vec<f64>,
-    /// The final selection metric of every member (what the elites were chosen on).
-    #[serde(default)]
-    pub holdout_metric: Vec<f64>,
-    pub elites: Vec<usize>,
-    /// Mean pooled holdout MSE of the elites.
-    pub elite_holdout_mse: f64,
-    /// Per member: the phase and epoch of its final weights.
-    #[serde(default)]
-    pub weight_source: Vec<WeightSource>,
-    pub train_rows: usize,
-    pub holdout_rows: usize,
-}
+pub use crate::run::{TrainSummary, WeightSource};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -217,6 +192,9 @@ pub enum TrainError {
     Invalid(String),
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// A signal asked the run to stop; the checkpoint after `epoch` epochs is written.
+    #[error("interrupted by signal {signal} after {epoch} epochs")]
+    Interrupted { epoch: usize, signal: i32 },
 }
 
 fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
@@ -1183,8 +1161,15 @@ pub fn train_ensemble_resumable(
         if !t.after_epoch(&m) {
             break;
         }
-        if every > 0 && (t.epoch.is_multiple_of(every) || t.phase != phase) {
+        let signal = crate::run::signals::requested();
+        if signal.is_some() || every > 0 && (t.epoch.is_multiple_of(every) || t.phase != phase) {
             checkpoint(&t).map_err(TrainError::Checkpoint)?;
+        }
+        if let Some(signal) = signal {
+            return Err(TrainError::Interrupted {
+                epoch: t.epoch,
+                signal,
+            });
         }
     }
     Ok(t.finish())

@@ -5,6 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use super::gather::{RunEntry, read_csv_maps, scan_with_problems};
 use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
 use crate::dynamics::ModelConfig;
@@ -13,7 +14,7 @@ use crate::io::table::{Cell, Col, TypedTable, mean_std};
 use crate::policy::mopo::PolicyConfig;
 use crate::policy::online::DemoConfig;
 use crate::policy::snapshot::PolicySnapshot;
-use crate::run::{ModelRunSummary, PolicyInputs, RunInfo, RunStatus};
+use crate::run::{ModelRunSummary, PolicyInputs, RunStatus};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -23,58 +24,6 @@ pub enum ReportError {
     Plot { name: String, problem: String },
     #[error(transparent)]
     Io(#[from] std::io::Error),
-}
-
-#[derive(Clone, Debug)]
-pub struct RunEntry {
-    pub dir: PathBuf,
-    pub info: RunInfo,
-}
-
-/// Every run directory under `root` (a directory with a run.json).
-pub fn scan(root: &Path) -> Vec<RunEntry> {
-    scan_with_problems(root).0
-}
-
-/// As [`scan`], plus the run.json files that could not be read (path: problem).
-pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
-    let mut out = Vec::new();
-    let mut problems = Vec::new();
-    let mut stack = vec![(root.to_path_buf(), 0usize)];
-    while let Some((d, depth)) = stack.pop() {
-        match RunInfo::read(&d) {
-            Ok(info) => out.push(RunEntry {
-                dir: d.clone(),
-                info,
-            }),
-            Err(e) if d.join(crate::run::RUN_JSON).exists() => problems.push(e),
-            Err(_) => {}
-        }
-        if depth >= 6 {
-            continue;
-        }
-        if let Ok(rd) = std::fs::read_dir(&d) {
-            let mut subs: Vec<PathBuf> = rd
-                .filter_map(|e| e.ok())
-                .map(|e| e.path())
-                .filter(|p| p.is_dir())
-                .collect();
-            subs.sort();
-            for s in subs.into_iter().rev() {
-                // Snapshots are a run's own; `DIR.replaced-<time>` is a run that `--overwrite`
-                // (or the pipeline, for a changed config) moved aside: no longer the study's.
-                if s.file_name()
-                    .is_some_and(|n| n == "snapshots" || n.to_string_lossy().contains(".replaced-"))
-                {
-                    continue;
-                }
-                stack.push((s, depth + 1));
-            }
-        }
-    }
-    out.sort_by(|a, b| a.dir.cmp(&b.dir));
-    problems.sort();
-    (out, problems)
 }
 
 fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, ReportError> {
@@ -89,25 +38,6 @@ fn stem(p: &str) -> String {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| p.to_string())
-}
-
-/// Rows of a CSV as maps (header → value); none for a missing file.
-pub(crate) fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
-    let Ok(mut r) = csv::Reader::from_path(path) else {
-        return Vec::new();
-    };
-    let Ok(h) = r.headers().cloned() else {
-        return Vec::new();
-    };
-    r.records()
-        .filter_map(|x| x.ok())
-        .map(|rec| {
-            h.iter()
-                .zip(rec.iter())
-                .map(|(a, b)| (a.to_string(), b.to_string()))
-                .collect()
-        })
-        .collect()
 }
 
 fn f(m: &BTreeMap<String, String>, k: &str) -> f64 {
@@ -877,15 +807,15 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
 }
 
 /// What `pipeline` recorded as not run (D4RL stages without the files).
-fn skipped(root: &Path) -> Vec<crate::pipeline::jobs::Skip> {
-    let path = root.join(crate::pipeline::jobs::SKIPPED_CSV);
+fn skipped(root: &Path) -> Vec<crate::run::Skip> {
+    let path = root.join(crate::run::SKIPPED_CSV);
     let Ok(mut r) = csv::Reader::from_path(&path) else {
         return Vec::new();
     };
     r.deserialize().filter_map(|x| x.ok()).collect()
 }
 
-fn not_run_here(skips: &[crate::pipeline::jobs::Skip], rep: &mut Report) {
+fn not_run_here(skips: &[crate::run::Skip], rep: &mut Report) {
     if skips.is_empty() {
         return;
     }
@@ -910,7 +840,7 @@ Parts of the study that `pipeline` skipped; the cells they feed are marked below
 }
 
 /// The thesis's published values beside this run's (Tables 3.1–6.4, B.1).
-fn beside_the_thesis(runs: &[RunEntry], skips: &[crate::pipeline::jobs::Skip], rep: &mut Report) {
+fn beside_the_thesis(runs: &[RunEntry], skips: &[crate::run::Skip], rep: &mut Report) {
     let tables: std::collections::BTreeSet<String> = skips
         .iter()
         .flat_map(|s| super::thesis::table_ids(&s.feeds))

@@ -223,7 +223,7 @@ pub fn beside_with_skips(
             Cell::Text(table.clone()),
             Cell::Text(row_text(keys)),
             Cell::Text(column.clone()),
-            Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()),
+            Cell::Missing(crate::run::NEEDS_D4RL.into()),
             published_mean(p),
             p.std.map_or(Cell::missing(), Cell::Num),
             Cell::missing(),
@@ -342,7 +342,7 @@ fn d4rl_set(data: &str) -> Option<String> {
 
 /// Every cell of Tables 3.1, 4.1, 5.1, 5.2, 6.1–6.4 and B.1 that the runs under a report's
 /// root fill.
-pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
+pub fn cells_from_runs(runs: &[super::gather::RunEntry]) -> Vec<RunCell> {
     use crate::dynamics::ModelConfig;
     use crate::policy::mopo::PolicyConfig;
     use crate::policy::online::DemoConfig;
@@ -426,7 +426,7 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
         match r.info.kind.as_str() {
             "eval-models" => {
                 let scores: Vec<super::model_eval::SetScore> =
-                    super::report::read_csv_maps(&r.dir.join("scores.csv"))
+                    super::gather::read_csv_maps(&r.dir.join("scores.csv"))
                         .into_iter()
                         .filter_map(|row| {
                             let f = |k: &str| row.get(k).and_then(|v| v.parse::<f64>().ok());
@@ -492,7 +492,7 @@ pub fn cells_from_runs(runs: &[super::report::RunEntry]) -> Vec<RunCell> {
                 let start = stem(&inputs.start_data.to_string_lossy());
                 let ret = (r.info.status == RunStatus::Completed)
                     .then(|| {
-                        super::report::read_csv_maps(&r.dir.join(METRICS_CSV))
+                        super::gather::read_csv_maps(&r.dir.join(METRICS_CSV))
                             .last()
                             .and_then(|m| m.get("eval_return_mean")?.parse::<f64>().ok())
                     })
@@ -625,7 +625,7 @@ mod tests {
         let marked: Vec<&Vec<Cell>> = t
             .rows
             .iter()
-            .filter(|r| r[3] == Cell::Missing(crate::pipeline::jobs::NEEDS_D4RL.into()))
+            .filter(|r| r[3] == Cell::Missing(crate::run::NEEDS_D4RL.into()))
             .collect();
         // Table 3.1: 4 sets × 3 columns; Table 6.4: the 4 medium-replay rows.
         assert_eq!(marked.len(), 12 + 4);

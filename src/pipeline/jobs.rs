@@ -283,11 +283,7 @@ pub const D4RL_SETS: [&str; 5] = [
     "medium-expert",
 ];
 
-/// The study's skipped parts, written by `pipeline` beside the runs for `report`.
-pub const SKIPPED_CSV: &str = "skipped.csv";
-
-/// Why the D4RL stages of a study without `[d4rl] dir` do not run.
-pub const NEEDS_D4RL: &str = "needs D4RL files";
+pub use crate::run::{NEEDS_D4RL, SKIPPED_CSV};
 
 /// What to do about [`NEEDS_D4RL`].
 pub const D4RL_HINT: &str = "set `[d4rl] dir` in the study config (or pass `--set d4rl.dir=DIR`) \
@@ -298,15 +294,7 @@ pub fn d4rl_file_name(set: &str) -> String {
     format!("halfcheetah-{set}-v2.hdf5")
 }
 
-/// A part of the study that does not run, and why: one line per stage spec (or per start set
-/// or evaluation set left out of a spec that runs).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Skip {
-    pub stage: String,
-    pub what: String,
-    pub feeds: String,
-    pub why: String,
-}
+pub use crate::run::Skip;
 
 /// Names that cannot be made (D4RL sets without files, and whatever is built from them), and
 /// the skips they caused.

@@ -21,6 +21,9 @@ enum St {
     OtherStage,
     Failed(String),
     Blocked,
+    /// Stopped by the signal the pipeline forwarded (its checkpoint written), or not started
+    /// after it.
+    Interrupted,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -34,6 +37,62 @@ pub struct RunSummary {
     pub failed: Vec<(String, String)>,
     /// Jobs not run because a dependency failed.
     pub blocked: Vec<String>,
+    /// Jobs a signal stopped (they resume on the next run) or kept from starting.
+    pub interrupted: Vec<String>,
+}
+
+/// Runs `exe args` with its output appended to `log` (a job's earlier logs are kept; `None`:
+/// this process's own stdout and stderr), forwarding a signal the pipeline receives to it and
+/// waiting for it to checkpoint and exit. The child also gets SIGTERM when the pipeline dies
+/// (kill -9 included), so no job outlives its runner.
+pub fn run_child(
+    exe: &Path,
+    args: &[String],
+    log: Option<&Path>,
+) -> std::io::Result<std::process::ExitStatus> {
+    use std::io::Write;
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null());
+    if let Some(log) = log {
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)?;
+        writeln!(
+            f,
+            "=== unix time {}: {} {}",
+            crate::run::now_unix(),
+            exe.display(),
+            args.join(" ")
+        )?;
+        let f2 = f.try_clone()?;
+        cmd.stdout(f).stderr(f2);
+    }
+    // SAFETY: prctl is async-signal-safe and the closure allocates nothing.
+    #[allow(unsafe_code)]
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn()?;
+    let mut forwarded = false;
+    loop {
+        if let Some(st) = child.try_wait()? {
+            return Ok(st);
+        }
+        if !forwarded && let Some(sig) = crate::run::signals::requested() {
+            // SAFETY: kill(2) on our own child's pid, which try_wait has not reaped.
+            #[allow(unsafe_code)]
+            unsafe {
+                libc::kill(child.id() as libc::pid_t, sig);
+            }
+            forwarded = true;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
 }
 
 /// A line on stderr before the progress bar starts.
@@ -174,6 +233,15 @@ pub fn run_jobs(
                                         })
                                     })
                             });
+                            // After a signal no job starts; the running ones checkpoint.
+                            if crate::run::signals::requested().is_some() {
+                                for s in st.iter_mut() {
+                                    if *s == St::Pending {
+                                        *s = St::Interrupted;
+                                    }
+                                }
+                                break None;
+                            }
                             if let Some(i) = ready {
                                 st[i] = St::Running;
                                 bar.set_message(running_msg(&st));
@@ -193,23 +261,23 @@ pub fn run_jobs(
                     let log = log_dir.join(format!("{}.log", job.id.replace('/', "__")));
                     bar.log(format!("job {} started (log {})", job.id, log.display()));
                     let started = Instant::now();
-                    let result = std::fs::File::create(&log).and_then(|f| {
-                        let f2 = f.try_clone()?;
-                        Command::new(exe)
-                            .args(job.command_with_threads_in(states[i], threads))
-                            .stdin(Stdio::null())
-                            .stdout(f)
-                            .stderr(f2)
-                            .status()
-                    });
+                    let result = run_child(
+                        exe,
+                        &job.command_with_threads_in(states[i], threads),
+                        Some(&log),
+                    );
                     let outcome = match result {
+                        // Stopped by the forwarded signal, after its checkpoint.
+                        Ok(s) if crate::run::signals::requested().is_some() && !s.success() => {
+                            St::Interrupted
+                        }
                         Ok(s) if s.success() => {
                             if let Err(e) = record_done(log_dir, job) {
                                 bar.event(format!("job {}: recording it as done: {e}", job.id));
                             }
                             St::Ok
                         }
-                        Ok(s) => St::Failed(format!("exit status {s}; log {}", log.display())),
+                        Ok(s) => St::Failed(format!("{s}; log {}", log.display())),
                         Err(e) => St::Failed(format!("could not start: {e}")),
                     };
                     let took = fmt_duration(started.elapsed().as_secs_f64());
@@ -217,6 +285,10 @@ pub fn run_jobs(
                         St::Failed(why) => {
                             bar.event(format!("job {} failed after {took}: {why}", job.id))
                         }
+                        St::Interrupted => bar.event(format!(
+                            "job {} interrupted after {took} (it resumes on the next run)",
+                            job.id
+                        )),
                         _ => bar.log(format!("job {} done in {took}", job.id)),
                     }
                     let mut st = state.lock().unwrap();
@@ -238,6 +310,7 @@ pub fn run_jobs(
             St::OtherStage => sum.other_stage.push(j.id.clone()),
             St::Failed(why) => sum.failed.push((j.id.clone(), why)),
             St::Blocked => sum.blocked.push(j.id.clone()),
+            St::Interrupted => sum.interrupted.push(j.id.clone()),
             St::Pending | St::Running => unreachable!("every job ends"),
         }
     }

@@ -87,6 +87,9 @@ pub fn emit(
             "#SBATCH --output={}\n",
             out.join(format!("slurm-{name}-%a.out")).display()
         ));
+        // Five minutes before the time limit Slurm sends USR1 to this script, which hands it to
+        // the job (it checkpoints) and requeues the task; a requeued task resumes.
+        sb.push_str("#SBATCH --signal=B:USR1@300\n#SBATCH --requeue\n");
         for l in &sl.extra_lines {
             sb.push_str(l);
             sb.push('\n');
@@ -98,7 +101,23 @@ pub fn emit(
             quote(&out.join(format!("{name}.jobs")).display().to_string())
         ));
         sb.push_str(&format!(
-            "\"${{MOPO_REX:-mopo-rex}}\" pipeline{config_arg} --job \"$job\"\n"
+            "\"${{MOPO_REX:-mopo-rex}}\" pipeline{config_arg} --job \"$job\" &\n"
+        ));
+        sb.push_str(concat!(
+            "pid=$!\n",
+            "requeue=0\n",
+            "trap 'kill -USR1 \"$pid\" 2>/dev/null || true; requeue=1' USR1\n",
+            "trap 'kill -TERM \"$pid\" 2>/dev/null || true' TERM\n",
+            "status=0\n",
+            "# A trapped signal ends `wait` early: wait again until the job has checkpointed and exited.\n",
+            "while true; do\n",
+            "  wait \"$pid\" && status=0 || status=$?\n",
+            "  kill -0 \"$pid\" 2>/dev/null || break\n",
+            "done\n",
+            "if [ \"$requeue\" = 1 ]; then\n",
+            "  scontrol requeue \"${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}\"\n",
+            "fi\n",
+            "exit \"$status\"\n",
         ));
         write_bytes(&out.join(format!("{name}.sbatch")), sb.as_bytes())?;
         submit.push_str(&format!(

@@ -1,5 +1,5 @@
 //! Time of one SAC update (critic + actor + α + Polyak, batch 256) on HalfCheetah-sized nets,
-//! the same workload as `../shared/peers/torch_bench.py`'s SAC case.
+//! the same workload as SAC case of the PyTorch peer script the benchmarks compare against (README, Benchmarks).
 use std::time::Instant;
 
 use super::replay::{Batch, Replay};

@@ -560,13 +560,21 @@ pub fn train_mopo(
             wall_s: started.elapsed().as_secs_f64(),
         };
         sink.epoch(&m, &errors)?;
-        if mc.checkpoint_every_epochs > 0
-            && (state.epoch.is_multiple_of(mc.checkpoint_every_epochs) || state.epoch == epochs)
-            && state.sac.params_finite()
-        {
+        let cadence = mc.checkpoint_every_epochs > 0
+            && (state.epoch.is_multiple_of(mc.checkpoint_every_epochs) || state.epoch == epochs);
+        let signal = crate::run::signals::requested();
+        if (cadence || signal.is_some()) && state.sac.params_finite() {
             sink.checkpoint(state)?;
         }
         sink.progress(m.step, eval.mean);
+        if let Some(signal) = signal
+            && state.epoch < epochs
+        {
+            return Ok(MopoOutcome::Interrupted {
+                step: m.step,
+                signal,
+            });
+        }
     }
     Ok(MopoOutcome::Completed)
 }
@@ -673,7 +681,7 @@ mod tests {
                 assert_eq!(step, 1);
                 assert!(reason.contains("non-finite"), "{reason}");
             }
-            MopoOutcome::Completed => panic!("a NaN critic went unnoticed"),
+            other => panic!("a NaN critic went unnoticed: {other:?}"),
         }
     }
 

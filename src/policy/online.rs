@@ -421,15 +421,23 @@ pub fn train(
             window_start = Instant::now();
             window_steps = 0;
         }
-        if tc.checkpoint_every > 0
-            && state.episode_step == 0
-            && t / tc.checkpoint_every > state.last_checkpoint / tc.checkpoint_every
+        // A signal waits for the episode's end: checkpoints are taken at episode boundaries.
+        let signal = crate::run::signals::requested().filter(|_| state.episode_step == 0);
+        if (signal.is_some()
+            || tc.checkpoint_every > 0
+                && state.episode_step == 0
+                && t / tc.checkpoint_every > state.last_checkpoint / tc.checkpoint_every)
             && state.sac.params_finite()
         {
             state.last_checkpoint = t;
             sink.checkpoint(state)?;
         }
         sink.progress(t, last_eval);
+        if let Some(signal) = signal
+            && state.step < tc.steps
+        {
+            return Ok(Outcome::Interrupted { step: t, signal });
+        }
     }
     Ok(Outcome::Completed)
 }

@@ -9,6 +9,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::io::atomic::write_text;
 
+pub mod signals;
+
 pub const RUN_JSON: &str = "run.json";
 pub const CONFIG_TOML: &str = "config.toml";
 pub const METRICS_CSV: &str = "metrics.csv";
@@ -38,6 +40,8 @@ pub enum RunStatus {
     /// Training became non-finite: a result of the run, not an error of the tool.
     Diverged,
     Failed,
+    /// Stopped by a signal after writing a checkpoint: `--resume` continues it.
+    Interrupted,
 }
 
 impl RunStatus {
@@ -47,6 +51,7 @@ impl RunStatus {
             RunStatus::Completed => "completed",
             RunStatus::Diverged => "diverged",
             RunStatus::Failed => "failed",
+            RunStatus::Interrupted => "interrupted",
         }
     }
 
@@ -179,7 +184,15 @@ pub fn now_unix() -> u64 {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Ending {
     Completed,
-    Diverged { step: u64, reason: String },
+    Diverged {
+        step: u64,
+        reason: String,
+    },
+    /// A signal asked the run to stop; the checkpoint at `step` has been written.
+    Interrupted {
+        step: u64,
+        signal: i32,
+    },
 }
 
 impl RunInfo {
@@ -219,7 +232,9 @@ impl RunInfo {
 
     /// The status as seen from outside (a dead `running` run is interrupted).
     pub fn observed(&self) -> Observed {
-        if self.status == RunStatus::Running && !process_alive(self.pid, &self.host) {
+        if self.status == RunStatus::Interrupted
+            || self.status == RunStatus::Running && !process_alive(self.pid, &self.host)
+        {
             Observed::Interrupted
         } else {
             Observed::Recorded(self.status)
@@ -246,8 +261,23 @@ impl RunInfo {
                 self.step = *step;
                 self.message = reason.clone();
             }
+            Ending::Interrupted { step, signal } => {
+                self.status = RunStatus::Interrupted;
+                self.step = *step;
+                self.finished_unix = None;
+                self.message = format!("interrupted by {} at step {step}", signals::name(*signal));
+            }
         }
         self.write(dir)?;
+        if let Ending::Interrupted { step, signal } = ending {
+            println!(
+                "{}: {} at step {step}: checkpoint written; continue with `mopo-rex {} --resume {}`",
+                self.kind,
+                signals::name(*signal),
+                self.kind,
+                dir.display()
+            );
+        }
         if let Ending::Diverged { step, reason } = ending {
             println!(
                 "{}: diverged at step {step}: {reason} (recorded in {})",
@@ -307,11 +337,54 @@ impl RunInfo {
     }
 }
 
+/// Where a member's final weights come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct WeightSource {
+    pub phase: u8,
+    /// The epoch (counted from 0 over both phases) whose weights the member keeps.
+    pub epoch: usize,
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub phase1_epochs: usize,
+    pub phase2_epochs: usize,
+    /// Pooled holdout MSE of every member's final weights.
+    pub holdout_mse: Vec<f64>,
+    /// The final selection metric of every member (what the elites were chosen on).
+    #[serde(default)]
+    pub holdout_metric: Vec<f64>,
+    pub elites: Vec<usize>,
+    /// Mean pooled holdout MSE of the elites.
+    pub elite_holdout_mse: f64,
+    /// Per member: the phase and epoch of its final weights.
+    #[serde(default)]
+    pub weight_source: Vec<WeightSource>,
+    pub train_rows: usize,
+    pub holdout_rows: usize,
+}
+
+/// The study's skipped parts, written by `pipeline` beside the runs for `report`.
+pub const SKIPPED_CSV: &str = "skipped.csv";
+
+/// Why the D4RL stages of a study without `[d4rl] dir` do not run.
+pub const NEEDS_D4RL: &str = "needs D4RL files";
+
+/// A part of the study that does not run, and why: one line per stage spec (or per start set
+/// or evaluation set left out of a spec that runs).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Skip {
+    pub stage: String,
+    pub what: String,
+    pub feeds: String,
+    pub why: String,
+}
+
 /// What a train-model run writes beside its model: the trainer's summary, the domain names
 /// of its training data and the data files.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ModelRunSummary {
-    pub summary: crate::dynamics::TrainSummary,
+    pub summary: TrainSummary,
     pub domains: BTreeMap<i32, String>,
     pub data: Vec<String>,
 }

@@ -1,0 +1,69 @@
+//! SIGTERM (Slurm's preemption and time limit), SIGINT (Ctrl-C) and SIGUSR1 (Slurm's
+//! `--signal` warning) ask a training run to stop: the trainer finishes its step (an epoch, or
+//! the episode for train-demo), writes a checkpoint, records the run as interrupted and exits
+//! with 128 + the signal's number. A second signal exits at once.
+use std::sync::atomic::{AtomicI32, Ordering};
+
+/// The first signal received, 0 before any.
+static RECEIVED: AtomicI32 = AtomicI32::new(0);
+
+// Signal handling is a C interface: the handler and its installation are the unsafe parts.
+#[allow(unsafe_code)]
+extern "C" fn on_signal(sig: libc::c_int) {
+    if RECEIVED.swap(sig, Ordering::SeqCst) != 0 {
+        // SAFETY: `_exit` is async-signal-safe; nothing else runs here.
+        unsafe { libc::_exit(128 + sig) }
+    }
+}
+
+/// Installs the handlers (for the training commands; other commands keep the default of
+/// dying on the signal).
+#[allow(unsafe_code)]
+pub fn install() {
+    for sig in [libc::SIGTERM, libc::SIGINT, libc::SIGUSR1] {
+        // SAFETY: a plain C handler that only touches an atomic (and `_exit`); the sigaction
+        // struct is zeroed and then filled as sigaction(2) describes.
+        unsafe {
+            let mut sa: libc::sigaction = std::mem::zeroed();
+            sa.sa_sigaction = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+            sa.sa_flags = libc::SA_RESTART;
+            libc::sigemptyset(&mut sa.sa_mask);
+            libc::sigaction(sig, &sa, std::ptr::null_mut());
+        }
+    }
+}
+
+/// The signal that asked the run to stop, if one did.
+pub fn requested() -> Option<i32> {
+    match RECEIVED.load(Ordering::SeqCst) {
+        0 => None,
+        s => Some(s),
+    }
+}
+
+/// The conventional exit status after `sig` (143 for SIGTERM, 130 for SIGINT).
+pub fn exit_code(sig: i32) -> u8 {
+    (128 + sig).clamp(0, 255) as u8
+}
+
+/// "SIGTERM", "SIGINT", "SIGUSR1" or "signal N".
+pub fn name(sig: i32) -> String {
+    match sig {
+        libc::SIGTERM => "SIGTERM".into(),
+        libc::SIGINT => "SIGINT".into(),
+        libc::SIGUSR1 => "SIGUSR1".into(),
+        s => format!("signal {s}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_exit_codes_follow_the_shell_convention() {
+        assert_eq!(exit_code(libc::SIGTERM), 143);
+        assert_eq!(exit_code(libc::SIGINT), 130);
+        assert_eq!(name(libc::SIGUSR1), "SIGUSR1");
+    }
+}
