@@ -705,6 +705,20 @@ fn a_policy_run_prepares_its_model_on_a_two_set_d_env_and_eval_uses_it() {
     assert_ne!(prepared.norm, trained.norm);
     assert_eq!(prepared.elites, after);
     assert_eq!(RunInfo::read(&pol).unwrap().model_prep.unwrap(), rec);
+    // A model whose elites are the members this D_env ranks worst gets the best ones instead.
+    let mut worst = trained.clone();
+    let negated: Vec<f64> = metric.iter().map(|x| -x).collect();
+    worst.elites = mopo_rex::dynamics::select_elites(&negated, trained.cfg.elites);
+    assert_ne!(worst.elites, after);
+    let m2 = dir.path().join("m2.h5");
+    worst.save(&m2, &serde_json::json!({})).unwrap();
+    let pol2 = dir.path().join("p2");
+    train_policy(&m2, &env, &pol2, "200", &[]);
+    let rec2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pol2.join("model_prep.json")).unwrap())
+            .unwrap();
+    assert_eq!(rec2["elites_before"], serde_json::json!(worst.elites));
+    assert_eq!(rec2["elites_after"], serde_json::json!(after));
     // eval policies' own-model returns use it, and say so.
     bin()
         .args([
