@@ -146,11 +146,7 @@ fn claim_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<()>
             path.display()
         );
     }
-    let aside = std::path::PathBuf::from(format!(
-        "{}.replaced-{}",
-        path.display(),
-        crate::run::now_unix()
-    ));
+    let aside = crate::run::aside_path(path);
     std::fs::rename(path, &aside)
         .map_err(|e| anyhow::anyhow!("moving {} aside: {e}", path.display()))?;
     eprintln!(

@@ -596,6 +596,19 @@ pub enum ClaimError {
     Io { dir: PathBuf, problem: String },
 }
 
+/// Where `--overwrite` moves `path` aside: `PATH.replaced-<unix time>`, with `-2`, `-3`, … added
+/// when an earlier move in the same second took that name, so nothing moved aside is replaced.
+pub fn aside_path(path: &Path) -> PathBuf {
+    let base = format!("{}.replaced-{}", path.display(), now_unix());
+    let mut aside = PathBuf::from(&base);
+    let mut n = 2;
+    while aside.symlink_metadata().is_ok() {
+        aside = PathBuf::from(format!("{base}-{n}"));
+        n += 1;
+    }
+    aside
+}
+
 /// Refuses to continue a run in `dir` while its process is alive (a resume would race it).
 pub fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
     match RunInfo::read(dir) {
@@ -682,7 +695,7 @@ pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), Clai
         }
         Some(e) if !overwrite => Err(e),
         Some(_) => {
-            let aside = PathBuf::from(format!("{}.replaced-{}", dir.display(), now_unix()));
+            let aside = aside_path(dir);
             std::fs::rename(dir, &aside).map_err(io)?;
             eprintln!(
                 "note: moved the previous contents of {} to {}",
@@ -766,5 +779,48 @@ mod tests {
         let back = RunInfo::read(dir.path()).unwrap();
         assert_eq!((back.status, back.step), (RunStatus::Diverged, 7));
         assert!(back.status.is_final());
+    }
+
+    #[test]
+    fn moves_aside_in_one_second_take_new_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("out.h5");
+        let mut taken = Vec::new();
+        for i in 0..3 {
+            std::fs::write(&f, format!("{i}")).unwrap();
+            let aside = aside_path(&f);
+            assert!(!aside.exists() && !taken.contains(&aside));
+            std::fs::rename(&f, &aside).unwrap();
+            taken.push(aside);
+        }
+        // Every earlier file is still there under its own name (unless the second turned).
+        for (i, p) in taken.iter().enumerate() {
+            assert_eq!(std::fs::read_to_string(p).unwrap(), format!("{i}"));
+        }
+    }
+
+    #[test]
+    fn an_interrupted_run_reads_as_interrupted_and_is_not_final() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut info = RunInfo::new("train-x", 3, 1);
+        info.finish(
+            dir.path(),
+            &Ending::Interrupted {
+                step: 40,
+                signal: libc::SIGTERM,
+            },
+            40,
+            std::time::Instant::now(),
+        )
+        .unwrap();
+        let back = RunInfo::read(dir.path()).unwrap();
+        assert_eq!(back.status, "interrupted");
+        assert_eq!(back.observed(), Observed::Interrupted);
+        assert!(!back.status.is_final());
+        assert!(
+            back.message.contains("SIGTERM at step 40"),
+            "{}",
+            back.message
+        );
     }
 }
