@@ -185,7 +185,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
         // A run stopped by a signal has checkpointed; it exits as the signal would have.
-        Ok(Ok(())) => match crate::run::signals::requested() {
+        Ok(Ok(())) => match crate::run::signals::stopped() {
             Some(sig) => ExitCode::from(crate::run::signals::exit_code(sig)),
             None => ExitCode::SUCCESS,
         },

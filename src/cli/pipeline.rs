@@ -181,6 +181,7 @@ fn run_one(jobs: &[Job], id: &str, exe: &Path, threads: usize, logs: &Path) -> a
     if let Some(sig) = crate::run::signals::requested()
         && !st.success()
     {
+        crate::run::signals::mark_stopped();
         println!(
             "job {id}: stopped by {} after its checkpoint; run it again to resume",
             crate::run::signals::name(sig)
@@ -305,6 +306,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         println!("  blocked: {j} (a dependency failed or is not complete)");
     }
     if let Some(sig) = crate::run::signals::requested() {
+        crate::run::signals::mark_stopped();
         println!(
             "pipeline {}: stopped by {}: {} job(s) interrupted or not started; run the same \
              command again to resume them",

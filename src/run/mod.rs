@@ -262,6 +262,7 @@ impl RunInfo {
                 self.message = reason.clone();
             }
             Ending::Interrupted { step, signal } => {
+                signals::mark_stopped();
                 self.status = RunStatus::Interrupted;
                 self.step = *step;
                 self.finished_unix = None;

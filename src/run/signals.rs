@@ -2,7 +2,7 @@
 //! `--signal` warning) ask a training run to stop: the trainer finishes its step (an epoch, or
 //! the episode for train-demo), writes a checkpoint, records the run as interrupted and exits
 //! with 128 + the signal's number. A second signal exits at once.
-use std::sync::atomic::{AtomicI32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 
 /// The first signal received, 0 before any.
 static RECEIVED: AtomicI32 = AtomicI32::new(0);
@@ -31,6 +31,20 @@ pub fn install() {
             libc::sigaction(sig, &sa, std::ptr::null_mut());
         }
     }
+}
+
+/// Whether a run stopped short because of the signal (not one that finished while it was
+/// pending).
+static STOPPED: AtomicBool = AtomicBool::new(false);
+
+/// Records that the command stopped because of the signal: it exits with 128 + the signal.
+pub fn mark_stopped() {
+    STOPPED.store(true, Ordering::SeqCst);
+}
+
+/// The signal the command stopped for, if it did.
+pub fn stopped() -> Option<i32> {
+    requested().filter(|_| STOPPED.load(Ordering::SeqCst))
 }
 
 /// The signal that asked the run to stop, if one did.
