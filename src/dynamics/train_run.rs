@@ -211,6 +211,7 @@ pub fn train_model(
     write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
     let mut info = RunInfo::new("train-model", cfg.train.seed, threads);
     info.write(out)?;
+    crate::run::start_heartbeat(out);
 
     let metrics_path = out.join(METRICS_CSV);
     let resume_epoch = match &resume {

@@ -139,6 +139,7 @@ pub fn train_demo_run(
     let mut info = RunInfo::new("train-demo", state.cfg.train.seed, threads);
     info.step = state.step;
     info.write(&dir)?;
+    crate::run::start_heartbeat(&dir);
 
     let model = Arc::new(HalfCheetah::load_model()?);
     let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;

@@ -202,6 +202,7 @@ pub fn train_policy_run(
     info.step = state.epoch * state.cfg.mopo.epoch_length;
     info.model_prep = Some(prep_json);
     info.write(&dir)?;
+    crate::run::start_heartbeat(&dir);
 
     let sim = Arc::new(HalfCheetah::load_model()?);
     let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;

@@ -134,6 +134,50 @@ pub struct RunInfo {
     /// A policy run's model preparation (as in its model_prep.json).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_prep: Option<serde_json::Value>,
+    /// The writing process's start time (clock ticks after boot): with `pid` it names one
+    /// process, where a pid alone may have been reused since.
+    #[serde(default)]
+    pub pid_start: u64,
+    /// The folder this was read from (for its heartbeat file); not saved.
+    #[serde(skip)]
+    pub dir: Option<PathBuf>,
+}
+
+/// A training run's heartbeat: rewritten every [`HEARTBEAT_EVERY_S`] seconds while its process
+/// lives, so that a host that cannot see the process (a cluster node) can tell it is gone.
+pub const HEARTBEAT_FILE: &str = "heartbeat";
+pub const HEARTBEAT_EVERY_S: u64 = 30;
+/// A `running` run on another host whose heartbeat is older than this is taken as interrupted.
+pub const HEARTBEAT_STALE_S: u64 = 600;
+
+/// Starts the thread that keeps `dir`'s heartbeat fresh for as long as this process lives.
+pub fn start_heartbeat(dir: &Path) {
+    let file = dir.join(HEARTBEAT_FILE);
+    let beat = move || write_text(&file, &format!("{}\n", now_unix()));
+    let _ = beat();
+    std::thread::spawn(move || {
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(HEARTBEAT_EVERY_S));
+            let _ = beat();
+        }
+    });
+}
+
+/// The last heartbeat of the run in `dir` (unix seconds), from its heartbeat file.
+fn heartbeat_of(dir: &Path) -> Option<u64> {
+    std::fs::read_to_string(dir.join(HEARTBEAT_FILE))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()
+}
+
+/// Process `pid`'s start time in clock ticks after boot (`/proc/PID/stat`, field 22).
+pub fn process_start(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // Field 2, the command name, may hold spaces and parentheses: count after the last ')'.
+    let rest = stat.get(stat.rfind(')')? + 1..)?;
+    rest.split_whitespace().nth(19)?.parse().ok()
 }
 
 /// This machine's name (for run.json and lock files).
@@ -207,6 +251,7 @@ impl RunInfo {
             started_unix: now_unix(),
             heartbeat_unix: now_unix(),
             pid: std::process::id(),
+            pid_start: process_start(std::process::id()).unwrap_or(0),
             host: host_name(),
             ..RunInfo::default()
         }
@@ -233,7 +278,7 @@ impl RunInfo {
     /// The status as seen from outside (a dead `running` run is interrupted).
     pub fn observed(&self) -> Observed {
         if self.status == RunStatus::Interrupted
-            || self.status == RunStatus::Running && !process_alive(self.pid, &self.host)
+            || self.status == RunStatus::Running && !self.writer_alive()
         {
             Observed::Interrupted
         } else {
@@ -303,6 +348,7 @@ impl RunInfo {
             }
             if info.observed() == Observed::Recorded(RunStatus::Running) {
                 return Err(std::io::Error::other(ClaimError::Live {
+                    heartbeat_age: info.heartbeat_age(),
                     dir: out.to_path_buf(),
                     pid: info.pid,
                     host: info.host,
@@ -334,7 +380,41 @@ impl RunInfo {
     }
 
     pub fn read(dir: &Path) -> Result<RunInfo, String> {
-        read_json(&dir.join(RUN_JSON))
+        let mut info: RunInfo = read_json(&dir.join(RUN_JSON))?;
+        info.dir = Some(dir.to_path_buf());
+        Ok(info)
+    }
+
+    /// Whether the process that writes this run still does. On this host: its pid is alive and
+    /// is the same process (its start time matches). On another host, where the process cannot
+    /// be seen: its heartbeat (the heartbeat file, or run.json's) is under
+    /// [`HEARTBEAT_STALE_S`] old.
+    pub fn writer_alive(&self) -> bool {
+        if self.pid == 0 {
+            return false;
+        }
+        if self.host.is_empty() || self.host == host_name() {
+            return crate::io::atomic::pid_alive(self.pid)
+                && (self.pid_start == 0 || process_start(self.pid) == Some(self.pid_start));
+        }
+        let beat = self
+            .dir
+            .as_deref()
+            .and_then(heartbeat_of)
+            .unwrap_or(0)
+            .max(self.heartbeat_unix);
+        now_unix().saturating_sub(beat) < HEARTBEAT_STALE_S
+    }
+
+    /// Seconds since the run's last heartbeat, where it has one.
+    pub fn heartbeat_age(&self) -> Option<u64> {
+        let beat = self
+            .dir
+            .as_deref()
+            .and_then(heartbeat_of)
+            .unwrap_or(0)
+            .max(self.heartbeat_unix);
+        (beat > 0).then(|| now_unix().saturating_sub(beat))
     }
 }
 
@@ -573,11 +653,17 @@ pub enum ClaimError {
         found: String,
         wanted: String,
     },
-    #[error("{dir} is in use by a live run (pid {pid} on {host})")]
+    #[error(
+        "{dir} is in use by a live run (pid {pid} on {host}{beat}); a run on another host counts \
+         as live until its heartbeat is {stale} s old, then it can be resumed",
+        beat = match heartbeat_age { Some(a) => format!(", heartbeat {a} s ago"), None => String::new() },
+        stale = HEARTBEAT_STALE_S
+    )]
     Live {
         dir: PathBuf,
         pid: u32,
         host: String,
+        heartbeat_age: Option<u64>,
     },
     #[error(
         "{dir} holds an interrupted {kind} run at step {step}; continue it with --resume {dir}, \
@@ -615,6 +701,7 @@ pub fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
     match RunInfo::read(dir) {
         Ok(info) if info.observed() == Observed::Recorded(RunStatus::Running) => {
             Err(ClaimError::Live {
+                heartbeat_age: info.heartbeat_age(),
                 dir: dir.to_path_buf(),
                 pid: info.pid,
                 host: info.host,
@@ -645,6 +732,7 @@ pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), Clai
             }),
             Observed::Recorded(RunStatus::Running) => {
                 return Err(ClaimError::Live {
+                    heartbeat_age: info.heartbeat_age(),
                     dir: dir.to_path_buf(),
                     pid: info.pid,
                     host: info.host,
@@ -823,5 +911,40 @@ mod tests {
             "{}",
             back.message
         );
+    }
+
+    #[test]
+    fn liveness_survives_pid_reuse_and_other_hosts() {
+        let dir = tempfile::tempdir().unwrap();
+        let me = RunInfo::new("train-x", 0, 1);
+        assert!(me.pid_start > 0);
+        assert!(me.writer_alive());
+        // The same pid, another process (a reused pid): not the run's writer.
+        let reused = RunInfo {
+            pid_start: me.pid_start + 1,
+            ..me.clone()
+        };
+        assert!(!reused.writer_alive());
+        assert_eq!(reused.observed(), Observed::Interrupted);
+        // Another host: live while its heartbeat is fresh, interrupted once it is stale.
+        let mut there = RunInfo {
+            host: "another-node".into(),
+            heartbeat_unix: now_unix() - HEARTBEAT_STALE_S - 5,
+            ..me.clone()
+        };
+        there.write(dir.path()).unwrap();
+        let back = RunInfo::read(dir.path()).unwrap();
+        assert_eq!(back.observed(), Observed::Interrupted);
+        write_text(
+            &dir.path().join(HEARTBEAT_FILE),
+            &format!("{}\n", now_unix() - 5),
+        )
+        .unwrap();
+        let back = RunInfo::read(dir.path()).unwrap();
+        assert_eq!(back.observed(), Observed::Recorded(RunStatus::Running));
+        let e = refuse_if_live(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("heartbeat") && e.contains("another-node"), "{e}");
+        there.heartbeat_unix = now_unix();
+        assert!(there.writer_alive());
     }
 }
