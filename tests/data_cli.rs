@@ -360,3 +360,53 @@ fn episode_ends_are_inferred_where_a_file_has_no_timeouts() {
         .stdout(contains("| 1 | beta | 60 | 2 |"))
         .stderr(contains("no `timeouts`"));
 }
+
+#[test]
+fn two_writers_of_one_output_the_second_is_refused_with_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.h5");
+    let args = |seed: &str| -> Vec<String> {
+        [
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "60",
+            "--steps-per-episode",
+            "1000",
+            "--threads",
+            "1",
+            "--seed",
+            seed,
+            "--out",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([out.display().to_string()])
+        .collect()
+    };
+    let mut first = std::process::Command::new(assert_cmd::cargo::cargo_bin("mopo-rex"))
+        .args(args("1"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let lock = dir.path().join(".x.h5.lock");
+    let t0 = std::time::Instant::now();
+    while !std::fs::read_to_string(&lock).is_ok_and(|s| s.contains("pid")) {
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "the first writer never took its lock"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let second = bin().args(args("2")).assert().failure();
+    let err = String::from_utf8_lossy(&second.get_output().stderr).into_owned();
+    assert!(
+        err.contains("x.h5 is being written by another mopo-rex (pid"),
+        "{err}"
+    );
+    assert!(first.wait().unwrap().success());
+    // The first writer finished its file whole.
+    assert_eq!(hdf5_io::read(&out).unwrap().len(), 60_000);
+}

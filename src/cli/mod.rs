@@ -55,6 +55,11 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::nn::simd::requested_isa().map_err(anyhow::Error::msg)?;
     crate::backend::check_burn_device().map_err(anyhow::Error::msg)?;
+    // One writer per output, for the whole command (io::out_lock).
+    let _lock = match output_of(&cli.command) {
+        Some(out) => crate::io::out_lock::lock_output(&out)?,
+        None => None,
+    };
     match cli.command {
         Command::Collect(a) => collect::run(a),
         // The trainers checkpoint and stop on SIGTERM/SIGINT/SIGUSR1 (run::signals).
@@ -76,6 +81,33 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::SelectBeta(a) => select_beta::run(a),
         Command::Data(c) => data::run(c),
         Command::Bench(c) => bench::run(c),
+    }
+}
+
+/// The output a command writes, which no second command may write at the same time.
+fn output_of(c: &Command) -> Option<std::path::PathBuf> {
+    match c {
+        Command::Collect(a) => Some(a.out.clone()),
+        Command::TrainDemo(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
+        Command::TrainModel(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
+        Command::TrainPolicy(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
+        Command::Eval(eval::EvalCommand::Models { out, .. }) => Some(out.clone()),
+        Command::Eval(eval::EvalCommand::Policies { out, .. }) => Some(out.clone()),
+        Command::Eval(eval::EvalCommand::Penalty { out, policy_run }) => Some(
+            out.clone()
+                .unwrap_or_else(|| policy_run.join("penalty_fit")),
+        ),
+        Command::Report(a) => Some(a.out.clone()),
+        Command::SelectBeta(a) => Some(a.out.clone()),
+        Command::Data(data::DataCommand::Combine { out, .. }) => Some(out.clone()),
+        Command::Data(data::DataCommand::Import { out, .. }) => Some(out.clone()),
+        Command::Data(data::DataCommand::Export { minari, .. }) => Some(minari.clone()),
+        Command::Pipeline(a) => a
+            .emit
+            .as_ref()
+            .and_then(|e| e.get(1))
+            .map(std::path::PathBuf::from),
+        _ => None,
     }
 }
 

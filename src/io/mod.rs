@@ -6,6 +6,7 @@ pub mod atomic;
 pub mod csv_log;
 pub mod h5;
 pub mod memory;
+pub mod out_lock;
 pub mod progress;
 pub mod store;
 pub mod table;

@@ -1,5 +1,5 @@
 //! Time of one SAC update (critic + actor + α + Polyak, batch 256) on HalfCheetah-sized nets,
-//! the same workload as SAC case of the PyTorch peer script the benchmarks compare against (README, Benchmarks).
+//! the same workload as the SAC case of the PyTorch peer script the README's benchmarks use.
 use std::time::Instant;
 
 use super::replay::{Batch, Replay};
