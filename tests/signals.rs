@@ -304,3 +304,36 @@ set = ["sac.hidden=[16, 16]", "sac.batch_size=32", "train.warmup_steps=300", "tr
     assert_eq!(text.matches("=== unix time").count(), 2, "{text}");
     assert!(text.contains("SIGTERM at step"), "{text}");
 }
+
+#[test]
+fn a_training_run_whose_stdout_reader_goes_away_finishes_its_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 2, 100, 3);
+    let m = dir.path().join("m");
+    bin()
+        .args(["train-model", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&m)
+        .args(["--max-epochs", "2", "--objective", "erm"])
+        .args(["--set", "ensemble.hidden=[16, 16]"])
+        .args(["--set", "ensemble.weight_decay=[0.0, 0.0, 0.0]"])
+        .assert()
+        .success();
+    let p = dir.path().join("p");
+    // As `train-policy … | head -1`: the reader takes one line and closes the pipe.
+    let mut child = exe()
+        .args(policy_args(&m, &data, &p, "4000"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = child.stdout.take().unwrap();
+    let mut first = [0u8; 1];
+    std::io::Read::read_exact(&mut out, &mut first).unwrap();
+    drop(out);
+    let st = child.wait().unwrap();
+    assert!(st.success(), "{st}");
+    assert!(p.join("policy.h5").exists());
+    assert_eq!(RunInfo::read(&p).unwrap().status, "completed");
+}

@@ -195,3 +195,24 @@ fn seeds_past_2_63_and_tolerances_that_compare_false_are_refused_up_front() {
             .stderr(predicates::str::contains("a finite number ≥ 0"));
     }
 }
+
+#[test]
+fn an_output_path_that_is_not_utf8_is_refused_before_anything_is_made() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join(std::ffi::OsStr::from_bytes(b"bad\xff"));
+    for cmd in [
+        vec!["train-demo", "--env-steps", "10", "--snapshots", "10"],
+        vec!["train-model", "--data", "no-such.h5"],
+        vec!["collect", "--policy", "random", "--episodes", "1"],
+    ] {
+        bin()
+            .args(&cmd)
+            .arg("--out")
+            .arg(&bad)
+            .assert()
+            .code(1)
+            .stderr(contains("is not valid UTF-8"));
+        assert!(!bad.exists(), "{cmd:?}");
+    }
+}

@@ -56,7 +56,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::nn::simd::requested_isa().map_err(anyhow::Error::msg)?;
     crate::backend::check_burn_device().map_err(anyhow::Error::msg)?;
     // One writer per output, for the whole command (io::out_lock).
-    let _lock = match output_of(&cli.command) {
+    let out = output_of(&cli.command);
+    // HDF5 takes UTF-8 file names only: refused before any work, not after it.
+    if let Some(o) = &out
+        && o.to_str().is_none()
+    {
+        anyhow::bail!(
+            "output path {} is not valid UTF-8 (HDF5 file names must be): choose another --out",
+            o.display()
+        );
+    }
+    let _lock = match out {
         Some(out) => crate::io::out_lock::lock_output(&out)?,
         None => None,
     };

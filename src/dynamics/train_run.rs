@@ -252,7 +252,7 @@ pub fn train_model(
         resume_epoch as u64,
     );
     let mut last_phase: Option<u8> = None;
-    println!(
+    crate::io::progress::say(format_args!(
         "train-model: {} rows, {} domain{} ({}), objective {:?}, β = {}",
         rows.len(),
         names.len(),
@@ -260,7 +260,7 @@ pub fn train_model(
         names.values().cloned().collect::<Vec<_>>().join(", "),
         cfg.rex.objective,
         cfg.rex.beta
-    );
+    ));
     if let Some(p) = scalars.path() {
         progress.log(format!("train-model: TensorBoard {}", p.display()));
     }
@@ -370,7 +370,7 @@ pub fn train_model(
                 .iter()
                 .filter(|s| s.phase == 1)
                 .count();
-            println!(
+            crate::io::progress::say(format_args!(
                 "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5}; \
                  {kept_phase1} of {} members end on phase-1 weights → {}",
                 summary.phase1_epochs,
@@ -380,7 +380,7 @@ pub fn train_model(
                 summary.elite_holdout_mse,
                 summary.weight_source.len(),
                 out.display()
-            );
+            ));
             Ok(())
         }
         Err(TrainError::Diverged {

@@ -69,6 +69,14 @@ pub struct Progress {
     state: Mutex<(Plain, Out)>,
 }
 
+/// Prints a line to stdout and ignores a failure: a training run whose reader went away (`… |
+/// head -1`, a closed terminal) goes on to its end, its progress lines going nowhere.
+pub fn say(line: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = out.write_fmt(line).and_then(|_| out.write_all(b"\n"));
+}
+
 /// Whether progress is drawn as a bar: stdout and stderr are both terminals (indicatif draws on
 /// stderr, the plain lines go to stdout).
 pub fn interactive() -> bool {
@@ -234,7 +242,7 @@ impl Progress {
 fn emit(out: &mut Out, line: &str) {
     match out {
         Out::Capture(v) => v.push(line.to_string()),
-        _ => println!("{line}"),
+        _ => say(format_args!("{line}")),
     }
 }
 

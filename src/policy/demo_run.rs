@@ -189,12 +189,12 @@ pub fn train_demo_run(
             if ending != Outcome::Completed {
                 return Ok(());
             }
-            println!(
+            crate::io::progress::say(format_args!(
                 "train-demo: completed {} steps in {:.0} s → {}",
                 state.step,
                 info.wall_s,
                 dir.display()
-            );
+            ));
             Ok(())
         }
         Err(e) => {

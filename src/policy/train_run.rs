@@ -272,11 +272,11 @@ pub fn train_policy_run(
     let step = state.epoch * state.cfg.mopo.epoch_length;
     info.q_blowup = state.q_blowup;
     if let Some(b) = state.q_blowup {
-        println!(
+        crate::io::progress::say(format_args!(
             "train-policy: Q blew up (|mean Q| > {:.0e}) first at update {}, extreme {:.3e}; \
              the run went on (recorded in run.json)",
             state.cfg.mopo.max_abs_q, b.first_step, b.extreme_q
-        );
+        ));
     }
     match outcome {
         Ok(MopoOutcome::Completed) => {
@@ -304,12 +304,12 @@ pub fn train_policy_run(
             };
             snap.save(&dir)?;
             info.finish(&dir, &MopoOutcome::Completed, step, t0)?;
-            println!(
+            crate::io::progress::say(format_args!(
                 "train-policy: completed {} updates in {:.0} s → {}",
                 info.step,
                 info.wall_s,
                 dir.display()
-            );
+            ));
             Ok(())
         }
         Ok(ending) => {

@@ -243,7 +243,9 @@ impl RunInfo {
     pub fn new(kind: &str, seed: u64, threads: usize) -> RunInfo {
         RunInfo {
             kind: kind.into(),
-            argv: std::env::args().collect(),
+            argv: std::env::args_os()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect(),
             version: env!("CARGO_PKG_VERSION").into(),
             seed,
             threads,
@@ -316,20 +318,20 @@ impl RunInfo {
         }
         self.write(dir)?;
         if let Ending::Interrupted { step, signal } = ending {
-            println!(
+            crate::io::progress::say(format_args!(
                 "{}: {} at step {step}: checkpoint written; continue with `mopo-rex {} --resume {}`",
                 self.kind,
                 signals::name(*signal),
                 self.kind,
                 dir.display()
-            );
+            ));
         }
         if let Ending::Diverged { step, reason } = ending {
-            println!(
+            crate::io::progress::say(format_args!(
                 "{}: diverged at step {step}: {reason} (recorded in {})",
                 self.kind,
                 dir.join(RUN_JSON).display()
-            );
+            ));
         }
         Ok(())
     }
