@@ -102,7 +102,8 @@ pub fn plan(cfg: &StudyConfig) -> Vec<PlanLine> {
         .datasets
         .iter()
         .map(|d| (d.episodes * d.steps_per_episode) as f64 * rate::COLLECT_ROW_S)
-        .sum();
+        // From +0: f64's `sum` of nothing is −0.0, which the plan printed as "-0.00".
+        .fold(0.0, |a, b| a + b);
     out.push(PlanLine {
         stage: "data",
         name: "datasets and mixes".into(),
