@@ -305,7 +305,9 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     for j in &sum.blocked {
         println!("  blocked: {j} (a dependency failed or is not complete)");
     }
-    if let Some(sig) = crate::run::signals::requested() {
+    if let Some(sig) = crate::run::signals::requested()
+        && !sum.interrupted.is_empty()
+    {
         crate::run::signals::mark_stopped();
         println!(
             "pipeline {}: stopped by {}: {} job(s) interrupted or not started; run the same \

@@ -225,7 +225,8 @@ pub fn prepare(
             .map(|((m0, s0), m1)| ((m1 - m0) / s0).abs() as f64)
             .fold(0.0, f64::max);
     }
-    if cfg.reselect_elites {
+    // Without holdout rows every member scores 0: the trained elites stay.
+    if cfg.reselect_elites && record.holdout_rows > 0 {
         model.elites = select_elites(&record.holdout_metric, model.cfg.elites);
     }
     record.elites_after = model.elites.clone();
@@ -323,5 +324,19 @@ mod tests {
         assert!(rec.retrain.iter().all(|e| e.loss.is_finite()));
         assert_ne!(p.net.params, m.net.params);
         assert_eq!(rec.holdout_metric.len(), 3);
+    }
+
+    #[test]
+    fn a_d_env_too_small_for_a_holdout_keeps_the_trained_elites() {
+        let mut m = tiny_for_tests(4, 2);
+        m.elites = vec![1, 3];
+        let data = two_domain_data(3, &mut Rng::new(2));
+        let cfg = ModelPrepConfig {
+            retrain_epochs: 0,
+            ..ModelPrepConfig::default()
+        };
+        let (p, rec) = prepare(m, &data, &cfg, 0, 1).unwrap();
+        assert_eq!(rec.holdout_rows, 0);
+        assert_eq!(p.elites, vec![1, 3]);
     }
 }

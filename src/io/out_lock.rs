@@ -58,7 +58,21 @@ pub fn lock_output(out: &Path) -> Result<Option<OutLock>, OutLockError> {
     let got = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0;
     if !got {
         let err = std::io::Error::last_os_error();
-        if err.raw_os_error() != Some(libc::EWOULDBLOCK) {
+        let code = err.raw_os_error();
+        // A file system without locks (Lustre `noflock`, NFS `nolock`): go on unlocked.
+        if [libc::ENOSYS, libc::ENOLCK, libc::EOPNOTSUPP, libc::EINVAL]
+            .iter()
+            .any(|&c| code == Some(c))
+        {
+            eprintln!(
+                "warning: {} cannot be locked ({err}); a second writer of {} would not be \
+                 refused",
+                path.display(),
+                out.display()
+            );
+            return Ok(None);
+        }
+        if code != Some(libc::EWOULDBLOCK) {
             return Err(io(err));
         }
         let mut holder = String::new();

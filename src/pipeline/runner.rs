@@ -53,7 +53,8 @@ pub fn run_child(
     use std::io::Write;
     use std::os::unix::process::CommandExt;
     let mut cmd = Command::new(exe);
-    cmd.args(args).stdin(Stdio::null());
+    // Its own process group: a terminal's Ctrl-C reaches the runner, which forwards it once.
+    cmd.args(args).stdin(Stdio::null()).process_group(0);
     if let Some(log) = log {
         let mut f = std::fs::OpenOptions::new()
             .create(true)

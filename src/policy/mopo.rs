@@ -292,8 +292,14 @@ impl MopoState {
     pub fn load(path: &std::path::Path) -> Result<MopoState, StoreError> {
         let r = StoreReader::open(path)?;
         let b = Replay::load_from(&r, "buffer", OBS_DIM, ACT_DIM)?;
+        let mut cfg: PolicyConfig = r.json("config")?;
+        // A checkpoint from before the policy-time preparation ran on the model as trained.
+        let raw: serde_json::Value = r.json("config")?;
+        if raw.pointer("/mopo/model_prep").is_none() {
+            cfg.mopo.model_prep = ModelPrepConfig::none();
+        }
         Ok(MopoState {
-            cfg: r.json("config")?,
+            cfg,
             epoch: r.json("epoch")?,
             sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
             model_buffer: b,

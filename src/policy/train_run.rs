@@ -168,7 +168,12 @@ pub fn train_policy_run(
         let inputs = PolicyInputs::recorded(&inputs.model, &inputs.data, &inputs.start_data)
             .context("fingerprinting the inputs")?;
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        for f in [METRICS_CSV, ERRORS_CSV] {
+        for f in [
+            METRICS_CSV,
+            ERRORS_CSV,
+            MODEL_PREP_JSON,
+            PREPARED_MODEL_FILE,
+        ] {
             let _ = std::fs::remove_file(dir.join(f));
         }
         inputs.write(&dir)?;
@@ -177,6 +182,12 @@ pub fn train_policy_run(
         truncate_errors(&dir.join(ERRORS_CSV), state.epoch)?;
     }
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
+    // run.json and the heartbeat before the preparation, which may train: a run stopped during
+    // it is a resumable one, not a folder nothing claims.
+    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
+    info.step = state.epoch * state.cfg.mopo.epoch_length;
+    info.write(&dir)?;
+    crate::run::start_heartbeat(&dir);
     // The same preparation on a resume: its holdout and bootstrap come from the policy's seed
     // and the fingerprinted inputs, so the model is the one the run started with.
     let (model, prep) = prepare(
@@ -198,11 +209,8 @@ pub fn train_policy_run(
             &serde_json::json!({ "prepared_for": "train-policy", "model_prep": prep_json }),
         )?;
     }
-    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
-    info.step = state.epoch * state.cfg.mopo.epoch_length;
     info.model_prep = Some(prep_json);
     info.write(&dir)?;
-    crate::run::start_heartbeat(&dir);
 
     let sim = Arc::new(HalfCheetah::load_model()?);
     let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;

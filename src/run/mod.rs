@@ -148,7 +148,7 @@ pub struct RunInfo {
 pub const HEARTBEAT_FILE: &str = "heartbeat";
 pub const HEARTBEAT_EVERY_S: u64 = 30;
 /// A `running` run on another host whose heartbeat is older than this is taken as interrupted.
-pub const HEARTBEAT_STALE_S: u64 = 600;
+pub const HEARTBEAT_STALE_S: u64 = 120;
 
 /// Starts the thread that keeps `dir`'s heartbeat fresh for as long as this process lives.
 pub fn start_heartbeat(dir: &Path) {

@@ -1,16 +1,38 @@
 //! SIGTERM (Slurm's preemption and time limit), SIGINT (Ctrl-C) and SIGUSR1 (Slurm's
 //! `--signal` warning) ask a training run to stop: the trainer finishes its step (an epoch, or
 //! the episode for train-demo), writes a checkpoint, records the run as interrupted and exits
-//! with 128 + the signal's number. A second signal exits at once.
-use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
+//! with 128 + the signal's number. A second signal, more than two seconds after the first,
+//! exits at once.
+use std::sync::atomic::{AtomicBool, AtomicI32, AtomicU64, Ordering};
 
 /// The first signal received, 0 before any.
 static RECEIVED: AtomicI32 = AtomicI32::new(0);
+/// When it came (monotonic milliseconds).
+static RECEIVED_MS: AtomicU64 = AtomicU64::new(0);
+
+/// A repeat within this long is the same request reaching the process twice (Slurm signals
+/// every process of a step, and the pipeline forwards to its jobs): it does not force an exit.
+const REPEAT_MS: u64 = 2000;
+
+/// Monotonic milliseconds (clock_gettime is async-signal-safe).
+#[allow(unsafe_code)]
+fn now_ms() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the struct it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1000 + ts.tv_nsec as u64 / 1_000_000
+}
 
 // Signal handling is a C interface: the handler and its installation are the unsafe parts.
 #[allow(unsafe_code)]
 extern "C" fn on_signal(sig: libc::c_int) {
-    if RECEIVED.swap(sig, Ordering::SeqCst) != 0 {
+    let now = now_ms();
+    if RECEIVED.swap(sig, Ordering::SeqCst) == 0 {
+        RECEIVED_MS.store(now, Ordering::SeqCst);
+    } else if now.saturating_sub(RECEIVED_MS.load(Ordering::SeqCst)) > REPEAT_MS {
         // SAFETY: `_exit` is async-signal-safe; nothing else runs here.
         unsafe { libc::_exit(128 + sig) }
     }
