@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Speed, side by side on this machine: mopo-rex's benchmarks, then the peers' scripts in
-# ../shared/peers (PyTorch, Stable-Baselines3, Gymnasium) when their virtual environment exists
+# Speed, side by side on this machine: mopo-rex's benchmarks, then the peer comparison scripts
+# in the folder $PEERS names (PyTorch, Stable-Baselines3, Gymnasium) when their virtual environment exists
 # (python3 -m venv /tmp/peers && /tmp/peers/bin/pip install "gymnasium[mujoco]" torch
 # stable-baselines3). Run it on an otherwise idle machine; results go to $OUT (default
 # bench-out/). Ratios are printed at the end. MEMORY=1 adds the memory figures (a 1M-row set).
@@ -14,7 +14,7 @@ mkdir -p "$OUT"
 # B: the binary (a build with --no-default-features has no AVX-512 GEMM; MOPO_REX_ISA=avx2
 # caps the element-wise kernels, and is passed on from the environment).
 B=${B:-./target/release/mopo-rex}
-PEERS=${PEERS:-../shared/peers}
+PEERS=${PEERS:-}
 PY=${PY:-/tmp/peers/bin/python}
 REPS=${REPS:-1}
 ROUNDS=${ROUNDS:-1}

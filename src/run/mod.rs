@@ -399,16 +399,12 @@ impl RunInfo {
             return crate::io::atomic::pid_alive(self.pid)
                 && (self.pid_start == 0 || process_start(self.pid) == Some(self.pid_start));
         }
-        let beat = self
-            .dir
-            .as_deref()
-            .and_then(heartbeat_of)
-            .unwrap_or(0)
-            .max(self.heartbeat_unix);
-        now_unix().saturating_sub(beat) < HEARTBEAT_STALE_S
+        self.heartbeat_age()
+            .is_some_and(|age| age < HEARTBEAT_STALE_S)
     }
 
-    /// Seconds since the run's last heartbeat, where it has one.
+    /// Seconds since the run's last heartbeat (its heartbeat file, or run.json's), where it
+    /// has one.
     pub fn heartbeat_age(&self) -> Option<u64> {
         let beat = self
             .dir
