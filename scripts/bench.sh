@@ -1,36 +1,115 @@
 #!/usr/bin/env bash
-# Speed, side by side on this machine: mopo-rex's benchmarks, then the peer comparison scripts
-# in the folder $PEERS names (PyTorch, Stable-Baselines3, Gymnasium) when their virtual environment exists
-# (python3 -m venv /tmp/peers && /tmp/peers/bin/pip install "gymnasium[mujoco]" torch
-# stable-baselines3). Run it on an otherwise idle machine; results go to $OUT (default
-# bench-out/). Ratios are printed at the end. MEMORY=1 adds the memory figures (a 1M-row set).
+# Speed, side by side on this machine: mopo-rex's benchmarks, each followed by its peer's
+# measurement in PyTorch or Stable-Baselines3 (the scripts in benches/peers/, whose README.md
+# says what each measures), then every ratio of the speed targets at 1 and 2 threads.
+# Run it on an otherwise idle machine:
+#   bash scripts/bench.sh                        # results in bench-out/ (OUT names another)
+#   OUT=bench-out-3 ROUNDS=3 bash scripts/bench.sh
+#   PEERS=0 bash scripts/bench.sh                # mopo-rex's figures alone
+#   bash scripts/bench.sh setup                  # only make the peers' environment ready
+# The peers run in a virtual environment in target/peers-venv (PEERS_VENV names another
+# folder), which the script creates on first use (python3 -m venv, then pip install -r
+# benches/peers/requirements.txt, with torch first from PyTorch's CPU wheel index, TORCH_INDEX,
+# or from PyPI where that cannot be reached) and brings up to date when requirements.txt
+# changes. Where python3 lacks venv's pip it installs python3-venv with apt-get as root, and
+# otherwise says what to install.
 # ROUNDS=N repeats the timed part N times (into $OUT/round1..N) and prints each ratio's median
 # over the rounds beside every round's value: on a noisy host, figures taken minutes apart move
-# by 10-20 %. Within a round each mopo-rex figure is taken right before its peer's.
+# by 10-20 %. Within a round each mopo-rex figure is taken right before its peer's. REPS=N
+# repeats each peer measurement N times within a round (their median). MEMORY=1 adds the memory
+# figures (a 1M-row set). BENCH_NO_WAIT=1 skips every wait for an idle machine; QUICK=1 runs
+# every part with a few iterations, to check the script and the peers' environment (its figures
+# mean nothing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+ROOT=$PWD
 OUT=${OUT:-bench-out}
-mkdir -p "$OUT"
 # B: the binary (a build with --no-default-features has no AVX-512 GEMM; MOPO_REX_ISA=avx2
 # caps the element-wise kernels, and is passed on from the environment).
 B=${B:-./target/release/mopo-rex}
-PEERS=${PEERS:-}
-PY=${PY:-/tmp/peers/bin/python}
+PEERS=${PEERS:-1}
+PEERS_DIR=$ROOT/benches/peers
+PEERS_VENV=${PEERS_VENV:-target/peers-venv}
+case $PEERS_VENV in /*) ;; *) PEERS_VENV=$ROOT/$PEERS_VENV ;; esac
+PY=$PEERS_VENV/bin/python
+TORCH_INDEX=${TORCH_INDEX:-https://download.pytorch.org/whl/cpu}
 REPS=${REPS:-1}
 ROUNDS=${ROUNDS:-1}
+QUICK=${QUICK:-0}
+
+# The counts of each part: the peers' (torch_bench.py, sb3_bench.py), or a few under QUICK=1.
+# E2E_*: train-demo's env steps, warm-up steps and the logged steps its rate is read between.
+if [ "$QUICK" = 1 ]; then
+  ENV_ARGS=(--steps 2000 --repeats 1)
+  SAC_ARGS=(--updates 20 --warmup 2)
+  ENS_ARGS=(--steps 20 --warmup 2 --reps 2 --warmup-reps 1 --rows 5000)
+  EPOCH_ARGS=(--rollout-batch 2000 --updates 20)
+  E2E_STEPS=600 E2E_WARMUP=100 E2E_LOG=100 E2E_FROM=100 E2E_TO=500
+  MEM_EPISODES=5 MEM_SET=random-quick.h5 MEM_UPDATES=50 MEM_LABEL="quick dataset (5 episodes)"
+  PEER_ARGS=(--quick)
+else
+  ENV_ARGS=() SAC_ARGS=() ENS_ARGS=() EPOCH_ARGS=()
+  E2E_STEPS=6000 E2E_WARMUP=1000 E2E_LOG=1000 E2E_FROM=1000 E2E_TO=5000
+  MEM_EPISODES=1000 MEM_SET=random-1M.h5 MEM_UPDATES=5000 MEM_LABEL="1M-row dataset"
+  PEER_ARGS=()
+fi
+
+# setup_peers: the peers' virtual environment, made (or brought up to date) from requirements.txt.
+setup_peers() {
+  local req=$PEERS_DIR/requirements.txt
+  if [ -x "$PY" ] && cmp -s "$req" "$PEERS_VENV/requirements.txt"; then return 0; fi
+  echo "peers: preparing $PEERS_VENV from benches/peers/requirements.txt"
+  if ! "$PY" -m pip --version > /dev/null 2>&1; then
+    if ! python3 -m venv "$PEERS_VENV"; then
+      # Debian and Ubuntu ship venv's pip (ensurepip) apart, in python3-venv.
+      if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
+        echo "peers: installing python3-venv"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-venv
+        python3 -m venv "$PEERS_VENV"
+      else
+        echo "bench: python3 cannot make a virtual environment here; install python3-venv" \
+          "(sudo apt-get install python3-venv), or run with PEERS=0 for mopo-rex's figures alone" >&2
+        exit 1
+      fi
+    fi
+  fi
+  local pip=("$PY" -m pip install --no-cache-dir --disable-pip-version-check)
+  local torch_req
+  torch_req=$(grep -E '^torch[=<>~!]' "$req")
+  # torch's CPU-only build where the index answers; otherwise requirements.txt takes PyPI's.
+  if ! "${pip[@]}" --retries 1 --index-url "$TORCH_INDEX" "$torch_req"; then
+    echo "peers: no $torch_req from $TORCH_INDEX; taking PyPI's build (with CUDA libraries, several GB)"
+  fi
+  "${pip[@]}" -r "$req"
+  cp "$req" "$PEERS_VENV/requirements.txt"
+}
+have_peers() { [ "$PEERS" != 0 ]; }
+if [ $# -gt 0 ] && [ "$1" != setup ]; then
+  echo "usage: bash scripts/bench.sh [setup]   (settings in the environment: see the top of this script)" >&2
+  exit 2
+fi
+if [ "${1:-}" = setup ]; then
+  setup_peers
+  "$PY" -c "import torch, stable_baselines3, gymnasium, mujoco; print('peers: torch', torch.__version__, '| stable-baselines3', stable_baselines3.__version__, '| gymnasium', gymnasium.__version__, '| mujoco', mujoco.__version__)"
+  exit 0
+fi
+mkdir -p "$OUT"
+have_peers && setup_peers
 
 echo "machine: $(lscpu | sed -n 's/^Model name: *//p'), $(nproc) cores, $(uname -sr); MOPO_REX_ISA=${MOPO_REX_ISA:-unset}"
-$B bench env --json | tee "$OUT/env.json"
+$B bench env "${ENV_ARGS[@]}" --json | tee "$OUT/env.json"
 # Each measurement of mopo-rex waits for an idle machine as the peers' scripts do before each of
-# theirs (benchutil.wait_idle: 1-min load < 1.2, 5-s CPU busy < 25 %), and each is followed by its
-# peer: a ratio's two sides minutes apart would carry the host's drift (10-20 % here).
-idle() { python3 -c "import sys; sys.path.insert(0, '$PEERS'); from benchutil import wait_idle; wait_idle()" 2>/dev/null || sleep 5; }
-have_peers() { [ -x "$PY" ] && [ -d "$PEERS" ]; }
-# peer NAME SCRIPT ARGS...: runs a peer script with its results in $R/NAME/.
+# theirs (benches/peers/hostload.py: 1-min load < 1.2, 5-s CPU busy < 25 %), and each is
+# followed by its peer: a ratio's two sides minutes apart would carry the host's drift (10-20 %
+# here).
+idle() { python3 "$PEERS_DIR/hostload.py" wait 2>/dev/null || sleep 5; }
+# peer NAME SCRIPT ARGS...: runs a peer script in $R/NAME/, its results there (and MuJoCo's
+# MUJOCO_LOG.TXT, which lands in the working folder).
 peer() {
-  local name=$1; shift
+  local name=$1 script=$2; shift 2
   mkdir -p "$R/$name"
-  (cd "$PEERS" && OUT="$(cd - >/dev/null; cd "$R/$name"; pwd)" "$PY" "$@" > /dev/null)
+  (cd "$R/$name" && OUT=. "$PY" "$PEERS_DIR/$script" "$@" "${PEER_ARGS[@]}" > /dev/null)
 }
 dirs=()
 for r in $(seq "$ROUNDS"); do
@@ -39,37 +118,38 @@ for r in $(seq "$ROUNDS"); do
   mkdir -p "$R"
   dirs+=("$R")
   # 1 thread: the SAC update, then the ensemble step and inference, each beside its peer.
-  idle; $B bench sac --threads 1 --json | tee "$R/sac_t1.json"
+  idle; $B bench sac "${SAC_ARGS[@]}" --threads 1 --json | tee "$R/sac_t1.json"
   have_peers && peer torch-sac-t1 torch_bench.py --threads 1 --which sac --reps "$REPS"
-  idle; $B bench ensemble --threads 1 --json | tee "$R/ensemble_t1.json"
+  idle; $B bench ensemble "${ENS_ARGS[@]}" --threads 1 --json | tee "$R/ensemble_t1.json"
   have_peers && peer torch-dyn-t1 torch_bench.py --threads 1 --which dyn,inf --reps "$REPS"
   # The MOPO epoch on 2 threads, right after the PyTorch 1-thread figures its peer loop is
   # made of; on 1 thread for reference.
-  idle; $B bench mopo-epoch --threads 2 --json | tee "$R/mopo_epoch_t2.json"
-  idle; $B bench mopo-epoch --threads 1 --json | tee "$R/mopo_epoch_t1.json"
+  idle; $B bench mopo-epoch "${EPOCH_ARGS[@]}" --threads 2 --json | tee "$R/mopo_epoch_t2.json"
+  idle; $B bench mopo-epoch "${EPOCH_ARGS[@]}" --threads 1 --json | tee "$R/mopo_epoch_t1.json"
   # 2 threads: SAC, ensemble step and inference, then PyTorch's on 2 threads.
-  idle; $B bench sac --threads 2 --json | tee "$R/sac_t2.json"
-  idle; $B bench ensemble --threads 2 --json | tee "$R/ensemble_t2.json"
+  idle; $B bench sac "${SAC_ARGS[@]}" --threads 2 --json | tee "$R/sac_t2.json"
+  idle; $B bench ensemble "${ENS_ARGS[@]}" --threads 2 --json | tee "$R/ensemble_t2.json"
   have_peers && peer torch-t2 torch_bench.py --threads 2 --reps "$REPS"
   # Whether the two threads still had two physical cores after PyTorch's run (each mopo-rex
   # 2-thread figure reads this before and after itself): a VM's two virtual CPUs are at times
   # two hardware threads of one core, and then two threads have one core's FMA units.
   $B bench fma --threads 2 --json > "$R/fma_t2_after_peer.json"
-  # End to end: 5000 env steps + 5000 updates after 1000 warm-up steps, as sb3_bench.py measures.
+  # End to end: 5000 env steps + 5000 updates after 1000 warm-up steps, as sb3_bench.py measures
+  # (the rate is read between the logged steps 1000 and 5000).
   for t in 1 2; do
     rm -rf "$R/demo-e2e-t$t"
     idle
-    $B train-demo --out "$R/demo-e2e-t$t" --threads $t --env-steps 6000 --snapshots 6000 \
-      --set train.warmup_steps=1000 --set train.eval_every=0 --set train.log_every=1000 > /dev/null
+    $B train-demo --out "$R/demo-e2e-t$t" --threads $t --env-steps $E2E_STEPS --snapshots $E2E_STEPS \
+      --set train.warmup_steps=$E2E_WARMUP --set train.eval_every=0 --set train.log_every=$E2E_LOG > /dev/null
   done
   have_peers && peer sb3-t1 sb3_bench.py --threads 1 --reps "$REPS"
-  python3 - "$R" <<'PY'
+  python3 - "$R" "$E2E_FROM" "$E2E_TO" <<'PY'
 import csv, json, os, sys
-r = sys.argv[1]
+r, a, b = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 for t in (1, 2):
     rows = list(csv.DictReader(open(f"{r}/demo-e2e-t{t}/metrics.csv")))
     w = {int(x["step"]): float(x["wall_s"]) for x in rows}
-    sps = 4000 / (w[5000] - w[1000])
+    sps = (b - a) / (w[b] - w[a])
     json.dump({"env_steps_per_s_after_warmup": sps}, open(f"{r}/train_demo_e2e_t{t}.json", "w"))
     print(f"train-demo end to end: {sps:.1f} env steps/s after warm-up ({t} thread(s))")
 # The peers' pieces, merged into the files of one run of each script.
@@ -86,26 +166,26 @@ done
 # Memory (MEMORY=1): a 1M-row dataset in memory against its arrays, and the peak resident set
 # of train-model on it (one epoch) and of a train-policy run (5 epochs: the model pool full).
 if [ "${MEMORY:-0}" = 1 ]; then
-  [ -f "$OUT/random-1M.h5" ] || $B collect --policy random --episodes 1000 --seed 5 --out "$OUT/random-1M.h5" > /dev/null
-  $B bench memory --data "$OUT/random-1M.h5" --json | tee "$OUT/memory.json"
+  [ -f "$OUT/$MEM_SET" ] || $B collect --policy random --episodes $MEM_EPISODES --seed 5 --out "$OUT/$MEM_SET" > /dev/null
+  $B bench memory --data "$OUT/$MEM_SET" --json | tee "$OUT/memory.json"
   rm -rf "$OUT/model-1M" "$OUT/policy-mem"
-  $B train-model --data "$OUT/random-1M.h5" --out "$OUT/model-1M" --threads 1 --set train.max_epochs=1 > /dev/null
-  $B train-policy --model "$OUT/model-1M" --data "$OUT/random-1M.h5" --out "$OUT/policy-mem" --threads 1 \
-    --updates 5000 --set mopo.eval_episodes=1 > /dev/null
-  python3 - "$OUT" <<'PY'
+  $B train-model --data "$OUT/$MEM_SET" --out "$OUT/model-1M" --threads 1 --set train.max_epochs=1 > /dev/null
+  $B train-policy --model "$OUT/model-1M" --data "$OUT/$MEM_SET" --out "$OUT/policy-mem" --threads 1 \
+    --updates $MEM_UPDATES --set mopo.eval_episodes=1 > /dev/null
+  python3 - "$OUT" "$MEM_LABEL" <<'PY'
 import json, sys
-o = sys.argv[1]
+o, label = sys.argv[1], sys.argv[2]
 m = json.load(open(f"{o}/memory.json"))
-print(f"1M-row dataset: arrays {m['array_mib']:.0f} MiB, resident {m['resident_mib']:.0f} MiB ({m['resident_over_arrays']:.2f}x, target <= 1.2)")
+print(f"{label}: arrays {m['array_mib']:.0f} MiB, resident {m['resident_mib']:.0f} MiB ({m['resident_over_arrays']:.2f}x, target <= 1.2)")
 for d in ("model-1M", "policy-mem"):
     r = json.load(open(f"{o}/{d}/run.json"))
     print(f"peak RSS {r['kind']:<12} {r['peak_rss_mib']:.0f} MiB ({d})")
 PY
 fi
 
-python3 - "$PY" "${dirs[@]}" <<'PY'
+python3 - "$PEERS" "${dirs[@]}" <<'PY'
 import json, os, statistics, sys
-py, dirs = sys.argv[1], sys.argv[2:]
+peers, dirs = sys.argv[1], sys.argv[2:]
 j = lambda o, n: json.load(open(f"{o}/{n}"))
 m = j(dirs[0], "sac_t1.json")["machine"]
 print(f"\nmachine: {m['cpu']} ({m['cores']} cores); kernels: element-wise {m['elementwise_isa']}, "
@@ -172,7 +252,7 @@ for o in dirs:
         ("MOPO epoch, 2 threads vs PyTorch 2 loop", mopo[2]["epoch_s"], tepoch[2], "s", None, ""),
     ])
 if not rounds:
-    print(f"peers not installed ({py}); mopo-rex figures only")
+    print("no peer figures" + (" (PEERS=0)" if peers == "0" else "") + "; mopo-rex figures only")
     sys.exit(0)
 print(f"\nratios (each round's figures from one sitting; {len(rounds)} round(s), the median of their ratios):")
 for i, (what, ours, peer, unit, target, better) in enumerate(rounds[0]):

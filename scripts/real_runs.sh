@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The real (not CI-sized) runs behind the closing notes, in order. Long: run it in the
-# background, e.g. `nohup bash scripts/real_runs.sh runs/real > real.log 2>&1 &`.
+# The real (not CI-sized) runs behind the documentation's real-run results, in order. Long: run
+# it in the background, e.g. `nohup bash scripts/real_runs.sh runs/real > real.log 2>&1 &`.
 #   1. SAC demonstrators: softlearning to 150k steps, delayed to 100k (learning curves).
 #   2. Datasets: random 100×1000, SAC-0.1M snapshot 100×1000 (+ 10-episode evaluation sets).
 #   3. Ensembles with MOPO's recipe (ERM) on each 100k-row set; V-REx β = 0 / 10 on a mix.

@@ -1,5 +1,5 @@
 //! What a batch job shows: plain progress lines when stdout is not a terminal, TensorBoard
-//! event files, `--print-config`, and the old `--steps` names with their notice.
+//! event files, `--print-config`, and the deprecated `--steps` names with their notice.
 use std::path::{Path, PathBuf};
 
 use mopo_rex::io::tensorboard::read_events;
@@ -316,7 +316,7 @@ fn the_old_steps_flags_still_work_with_a_notice() {
         .stderr(contains(
             "note: --steps is now --updates; the old name goes in the next release",
         ));
-    // Old and new together are a usage error.
+    // The deprecated and the current name together are a usage error.
     bin()
         .args([
             "train-policy",
@@ -328,7 +328,7 @@ fn the_old_steps_flags_still_work_with_a_notice() {
         ])
         .assert()
         .code(2);
-    // The old names stay out of --help; the defaults are in it.
+    // The deprecated names stay out of --help; the defaults are in it.
     bin()
         .args(["train-policy", "--help"])
         .assert()

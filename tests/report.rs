@@ -238,7 +238,7 @@ fn report_and_eval_never_touch_other_files_or_runs() {
         .unwrap();
     std::fs::write(run.join("model.h5"), b"not read here").unwrap();
     std::fs::write(runs.join("notes.txt"), b"mine").unwrap();
-    // `report runs --out runs` once deleted every run folder; now it only adds its files.
+    // `report runs --out runs` only adds its files: the run folders and other files stay.
     ok(&["report", "runs", "--out", "runs"], d);
     assert!(run.join("model.h5").exists() && runs.join("notes.txt").exists());
     assert!(runs.join("report.md").exists() && runs.join("plots").is_dir());

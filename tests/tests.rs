@@ -4,6 +4,7 @@ mod util;
 mod backend;
 mod data_cli;
 mod dataset_files;
+mod docs;
 mod fuzz;
 mod logs;
 mod model_policy;

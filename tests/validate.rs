@@ -60,8 +60,8 @@ fn train_commands_reject_bad_values_before_creating_their_run_directory() {
     }
 }
 
-/// `--threads 0` used to run on one thread without a word; every command that takes the flag
-/// now refuses it (a usage error, exit 2) before it writes anything.
+/// Every command that takes `--threads` refuses 0 (a usage error, exit 2) before it writes
+/// anything, rather than running on one thread without a word.
 #[test]
 fn every_threads_flag_refuses_zero() {
     let dir = tempfile::tempdir().unwrap();

@@ -171,7 +171,8 @@ fn policy_tensors_rebuild_the_actor_as_a_torch_sequential() {
         .collect();
     close(&native_ls, &want_log_std, "log_std");
 
-    // The HDF5 file carries the same tensors, shaped, under tensors/; the old keys are intact.
+    // The HDF5 file carries the same tensors, shaped, under tensors/; the flat parameter
+    // arrays that loading reads are intact.
     let r = StoreReader::open(&dir.path().join("policy.h5")).unwrap();
     assert_eq!(
         r.f32("tensors/actor.2.weight", Some(24 * 32)).unwrap(),

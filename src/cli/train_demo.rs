@@ -63,12 +63,12 @@ pub struct TrainDemoArgs {
 }
 
 impl TrainDemoArgs {
-    /// --env-steps, or its old name.
+    /// --env-steps, or its deprecated name `--steps`.
     fn env_steps(&self) -> Option<u64> {
         self.env_steps.or(self.steps)
     }
 
-    /// The notices of the command line (old flag names).
+    /// The notices of the command line (deprecated flag names).
     pub(super) fn notices(&self) -> Vec<String> {
         super::renamed_notice(self.steps.is_some(), "--steps", "--env-steps")
             .into_iter()

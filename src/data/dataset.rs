@@ -58,13 +58,13 @@ pub struct Metadata {
     /// Name of each domain id present in `domains`.
     pub domain_names: BTreeMap<i32, String>,
     /// Gymnasium id of the environment the data comes from (e.g. "HalfCheetah-v5"); empty
-    /// when unknown (files written before it was recorded, foreign files).
+    /// when unknown (files of versions that do not record it, foreign files).
     #[serde(default)]
     pub env_id: String,
 }
 
 /// The Gymnasium id of the environment this tool simulates: HalfCheetah with v5's observation,
-/// reward, reset and truncation (the same as v4's; REFERENCE §3.1) and v5's info keys.
+/// reward, reset and truncation (the same as v4's; docs/METHOD.md §1) and v5's info keys.
 pub const HALF_CHEETAH_ENV_ID: &str = "HalfCheetah-v5";
 
 /// Columns are row-major: `observations[i * OBS_DIM + j]`.

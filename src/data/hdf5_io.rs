@@ -1,4 +1,4 @@
-//! Datasets as HDF5 files in the D4RL layout (REFERENCE §4.2).
+//! Datasets as HDF5 files in the D4RL layout (docs/METHOD.md §2).
 //!
 //! Written: `observations` (N×17), `actions` (N×6), `rewards` (N), `next_observations` (N×17),
 //! `terminals`, `timeouts` (N, bool) as float32 / bool; `domains` (N, int32); `infos/qpos`,
@@ -598,7 +598,7 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
     m.flavour = text("flavour")?.unwrap_or_default();
     m.tool_version = text("tool_version")?.unwrap_or_default();
     m.source = text("source")?.unwrap_or_default();
-    // Absent in files written before it was recorded.
+    // Absent in files of versions that do not record it.
     m.env_id = text("env_id")?.unwrap_or_default();
     m.training_steps = int("training_steps").unwrap_or(0).max(0) as u64;
     m.seed = int("seed").unwrap_or(0).max(0) as u64;

@@ -1,4 +1,4 @@
-//! The probabilistic dynamics ensemble (MOPO, REFERENCE §1.2): E members, each a Gaussian over
+//! The probabilistic dynamics ensemble (MOPO, docs/METHOD.md §3): E members, each a Gaussian over
 //! the target t = (Δobs, reward) given standardised (obs, action), with learned soft bounds on
 //! the log-variance shared by all members.
 //!
@@ -586,8 +586,8 @@ impl GaussianEnsemble {
         };
         drop(heads);
         // The bounds' gradients, one sum over every row in order (a row's d outputs side by
-        // side, which vectorises: 43 µs of a 2-thread step on one thread indexed in place;
-        // the kernel's slices are its own arguments, so the compiler knows they are apart).
+        // side, which vectorises where indexing in place does not: the kernel's slices are
+        // its own arguments, so the compiler knows they are apart).
         let (gx, gn) = (&mut g.max_logvar[..d], &mut g.min_logvar[..d]);
         crate::nn::simd::bound_grads(gx, gn, &row_w, &keep.d_lv, &keep.g_max, &keep.g_min);
         (ell, sums)

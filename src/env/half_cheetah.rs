@@ -1,4 +1,4 @@
-//! HalfCheetah with Gymnasium v4/v5 semantics on MuJoCo 2.2 (REFERENCE §3.1).
+//! HalfCheetah with Gymnasium v4/v5 semantics on MuJoCo 2.2 (docs/METHOD.md §1).
 //!
 //! Observation (17) = qpos[1..9] ++ qvel[0..9]; action (6) clipped to [−1, 1] before stepping
 //! (as D4RL's wrapper does); 5 `mj_step`s per env step then `mj_rnePostConstraint`, as

@@ -1,7 +1,9 @@
 //! Dynamics accuracy on evaluation sets.
 //!
-//! For every row the target is t = (Δobs, reward) (18 values). **MSE** is the mean over rows and
-//! the 18 outputs of (μ̄ − t)², μ̄ the mean prediction of the elites. **Log-likelihood** is, per
+//! For every row the target is t = (Δobs, reward) (18 values). **MSE** is, for each elite e, the
+//! mean over rows and the 18 outputs of (μ_e − t)², then the mean over the elites (the thesis's
+//! `score_model.py`; `mse_of_elite_mean` beside it is that of the elites' mean prediction μ̄,
+//! see docs/METHOD.md §6). **Log-likelihood** is, per
 //! row, Σ over the 18 outputs of log N(t; μ_e, σ_e²) (constant included), averaged over the
 //! elites and the rows. **Mean variance** is the mean of σ_e² over elites, rows and outputs.
 //! A set is in-distribution (ID) when every demonstrator in it is among the model's training

@@ -77,9 +77,9 @@ impl Adam {
             ..
         } = self.next_coef();
         // Segments: the sum-of-squares blocks of the decay ranges, and the rest cut into each
-        // thread's share. The threads take segments one at a time: a fixed split at a segment
-        // end left the thread holding the ensemble's later layers 150–250 µs behind the other
-        // in every 2-thread step (of a ~450 µs pass; swapping the halves swapped the delay).
+        // thread's share. The threads take segments one at a time: with a fixed split at a
+        // segment end, the thread holding the ensemble's later layers lags far behind the
+        // other in every 2-thread step.
         let mut cuts = Vec::new();
         for (r, _) in decay {
             assert!(r.end <= params.len(), "decay range out of bounds");

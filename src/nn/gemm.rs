@@ -7,7 +7,7 @@
 //! Every output element is one fused multiply-add chain over the inner index in order, starting
 //! from its initial value, on every path; so results are the same bits on AVX-512, AVX2 and
 //! the scalar code, and do not depend on how work is split over threads. The `gemm` crate
-//! takes the shapes where its packed panels measured faster (see [`gemm_into`]), and the large
+//! takes the shapes where its packed panels measure faster (see [`gemm_into`]), and the large
 //! SGEMM that measures the core's practical peak.
 #![allow(unsafe_code)]
 
@@ -194,7 +194,7 @@ pub fn gemm_into(
     gemm_with(isa(), dst, a, a_rs, a_cs, b, m, n, k, init, epi)
 }
 
-/// Shapes where the `gemm` crate's packed panels measured faster than [`gemm_with`]'s kernels
+/// Shapes where the `gemm` crate's packed panels measure faster than [`gemm_with`]'s kernels
 /// (SAC's 256 × 256 layers, whose right operand no longer fits L1 in a column tile, and
 /// outputs narrower than a vector, such as a critic's Q). Its results are deterministic too,
 /// though not the bits of the scalar chain.
@@ -410,7 +410,7 @@ mod x86 {
     }
 
     /// [`run_tile`] for the AVX-512 tile, which also takes whether the tile's columns are all
-    /// valid (`full`: plain loads of B, measured 1 % faster in the train step than masked
+    /// valid (`full`: plain loads of B, which measure faster in the train step than masked
     /// loads with every lane set).
     macro_rules! run_tile512 {
         ($rows:expr, $wide:expr, $unit:expr, $full:expr, $($arg:expr),*) => {
@@ -514,7 +514,7 @@ mod x86 {
     /// transposed operand, as in the weight gradients): the rows go across one vector and each
     /// column has an accumulator, so a k step is one load of A and NC broadcasts of B for NC
     /// FMAs on whole rows, where the row-wise tile spends 14 broadcasts on FMAs of NC of 16
-    /// lanes (200 × 200 × 256 with Aᵀ: 134 µs against 138–140, 200 × 36 × 256: 27 against 33).
+    /// lanes (measured faster on the weight gradients' shapes).
     /// Each element is still one chain of FMAs over k in order: the same bits.
     #[target_feature(enable = "avx512f,fma")]
     #[allow(clippy::too_many_arguments)]
@@ -695,7 +695,7 @@ mod x86 {
     /// through eight AVX registers (unpack, shuffle, lane permute); the strips left over are
     /// the caller's. Returns the XOR of the bits of the elements it moved. A column strip of
     /// blocks at a time, so that each row of dst is written in order (a row of blocks at a
-    /// time was 25-30 % slower on 200 × 200).
+    /// time measures slower).
     #[target_feature(enable = "avx")]
     pub unsafe fn transpose_blocks8(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) -> u32 {
         let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());

@@ -41,14 +41,13 @@ pub struct EnsembleMlp {
 /// Each member's Wᵀ (`[out, in]`) of the layers above the first, as the last
 /// [`EnsembleMlp::train_members_step`] left the weights: its updates write them while the
 /// new weights are still in cache, and the next step's input gradients read them instead of
-/// transposing W into a scratch of their own (with no transposes at all a step measured 4 %
-/// faster; these measured 2.4 % off a 2-thread step, nothing on one thread). A cache, not
-/// state: a clone starts without one, equality ignores it, and the methods that change the
-/// weights drop it. Each member's update compares a fingerprint of the bits of the weights
-/// it steps from with that of the ones the transposes were made of, and a mismatch fails
-/// the step (the pass panics; nothing is written): weights changed by hand in between
-/// without [`EnsembleMlp::forget_transposes`] stop the run instead of training it on stale
-/// transposes.
+/// transposing W into a scratch of their own (which makes a 2-thread step measurably faster;
+/// one thread gains nothing). A cache, not state: a clone starts without one, equality
+/// ignores it, and the methods that change the weights drop it. Each member's update compares
+/// a fingerprint of the bits of the weights it steps from with that of the ones the
+/// transposes were made of, and a mismatch fails the step (the pass panics; nothing is
+/// written): weights changed by hand in between without [`EnsembleMlp::forget_transposes`]
+/// stop the run instead of training it on stale transposes.
 #[derive(Default)]
 pub(crate) struct Transposes {
     data: Vec<f32>,
@@ -480,7 +479,7 @@ impl EnsembleMlp {
         }
         // Units: whole members, and the members left over from an even share (E mod threads)
         // cut into one block of rows per thread (rows are independent through every layer).
-        // Cutting every member was measured slower: both cores then stream every member's
+        // Cutting every member measures slower: both cores then stream every member's
         // weights.
         let threads = self.threads_for(batch, cache.threads);
         let split_from = e_n - e_n % threads;
@@ -854,11 +853,10 @@ impl EnsembleMlp {
         // One thread takes a member's layers one after another (a stable sort keeps each
         // member's units top down, the order its gradients need): the gradient a unit writes,
         // and the activations a member's weight and input units share, are then still in L2
-        // (−3 % of a 1-thread step, alternated step by step in one process). More threads keep
-        // the layer-major order: taking that many members side by side measured 1 % faster on
-        // a quiet host, but a thread whose core is taken away for a while then soon stalls the
-        // other on its member's next unit, where layer-major leaves the other members' units
-        // to go on with.
+        // (measured faster on one thread). More threads keep the layer-major order: taking that
+        // many members side by side gains little even on a quiet host, and a thread whose core
+        // is taken away for a while then soon stalls the other on its member's next unit, where
+        // layer-major leaves the other members' units to go on with.
         if threads <= 1 {
             jobs.sort_by_key(|(e, _)| *e);
         }
@@ -946,8 +944,7 @@ impl EnsembleMlp {
     ///
     /// The updates are jobs of the same queue as the members: on 2 threads they fill the
     /// time one thread would wait for the other's last member, which a pass of its own after
-    /// the step could not use (the bench's 2-thread step: 6.18 ms against 6.45, the median of
-    /// six runs' p10s each, alternated).
+    /// the step could not use (a 2-thread step measures faster so).
     #[allow(clippy::too_many_arguments)]
     pub fn train_members_step<S: Send>(
         &mut self,
@@ -1022,9 +1019,9 @@ impl EnsembleMlp {
     ///
     /// Each thread takes whole members from one queue, a member's backward right after its
     /// forward while its activations are still in L2 (forwards of all members first have the
-    /// others evict them: −3.5 % of a 1-thread step, alternated), in buffers of the thread's
-    /// own that the next member it takes writes again while they are still in L2 (−5 % of a
-    /// 1-thread step against a block of the cache per member, 1500-step runs alternated).
+    /// others evict them), in buffers of the thread's own that the next member it takes writes
+    /// again while they are still in L2 (rather than a block of the cache per member). Both
+    /// choices measure faster on one thread.
     /// The members left over from an even share (E mod threads) are cut in two jobs: one runs
     /// the member's forward, head and input gradients down the layers, first in the queue;
     /// the other its weight gradients, after every whole member, each layer as soon as the

@@ -208,8 +208,8 @@ mod pool {
     }
 }
 
-/// Below this much work per call a second thread costs more than it saves (a worker's
-/// wake-up is microseconds; a 2-core AVX2 core does ~60 GFLOP/s).
+/// Below this much work per call a second thread costs more than it saves: one core gets
+/// through it in little more time than a worker takes to wake and join.
 pub const MIN_FLOPS: usize = 4 << 20;
 
 /// Element-wise work over `len` items in at most `threads` contiguous blocks (one block when

@@ -80,9 +80,9 @@ pub fn isa() -> Isa {
 
 /// Defines `fn $name(args) -> ret` running `$body(args)` compiled for the level [`isa`] found
 /// (AVX-512, AVX2 + FMA, or baseline). Used instead of pulp's dispatch for bodies with `exp` or
-/// `ln`: pulp calls a closure through its `FnOnce` shim, which LLVM left out of line, compiled
-/// for baseline SSE2, once the body grew (the profile showed the NLL, the soft bounds and the
-/// sum of squares scalar that way).
+/// `ln`: pulp calls a closure through its `FnOnce` shim, which LLVM leaves out of line,
+/// compiled for baseline SSE2, once the body is large (the NLL, the soft bounds and the sum of
+/// squares would run scalar that way).
 macro_rules! by_isa {
     ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $body:ident) => {
         $(#[$m])*
@@ -243,7 +243,7 @@ by_isa!(fn nll_isa(b: NllBlock, scale: f32) => nll_body);
 fn nll_body(b: NllBlock, scale: f32) {
     // Each slice its own argument: a reference argument is `noalias` to the compiler, fields
     // of a struct are not, and with eleven streams to check against each other at run time
-    // the loop was left scalar (1.6 % of a 2-thread train step).
+    // it would leave the loop scalar.
     nll_slices(
         [b.mu, b.raw, b.target, b.max, b.min],
         b.term,
@@ -259,7 +259,7 @@ fn nll_body(b: NllBlock, scale: f32) {
 /// Elements per chunk of [`nll_slices`]: each step of the formula runs over a whole chunk
 /// before the next, so the chunk's vectors are independent chains side by side. One element
 /// after another, a vector's chain through two softplus and an exponential (~220
-/// instructions) is longer than the core's reorder window holds twice, and the loop ran at
+/// instructions) is longer than the core's reorder window holds twice, and such a loop runs at
 /// about one instruction a cycle: no faster than the scalar loop.
 const NLL_LANES: usize = 96;
 
@@ -412,8 +412,8 @@ fn swish(y: &mut [f32], sig: Option<&mut [f32]>) {
 /// The swish kernels: e^{−x} = 2^t reduced to 2^k·2^f in base 2 (k = round(t), one fewer
 /// step than [`exp`]'s reduction in base e, and a polynomial of degree 6 in place of 7), and
 /// σ = 1/(1 + e^{−x}) from the reciprocal estimate refined by one Newton step (σ within
-/// ≈ 1e-7 of the plain formula's either way; 2.5 % off the 50k-row inference pass, where
-/// swish took 13.6 % of the time).
+/// ≈ 1e-7 of the plain formula's either way; swish is a large share of the inference pass,
+/// which measures faster so).
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86 {
@@ -826,7 +826,7 @@ fn adam_sumsq_body(
         {
             // p, g, m and v come from L3 in a train step (the kernels' operands pushed them
             // out of L2), where the hardware prefetchers keep too few of four streams in
-            // flight: fetching 2 KiB ahead measured 2-3 % off a 1-thread ensemble step.
+            // flight: fetching 2 KiB ahead makes a 1-thread ensemble step measurably faster.
             #[cfg(target_arch = "x86_64")]
             #[allow(unsafe_code)]
             // SAFETY: a prefetch does not fault, whatever the address.

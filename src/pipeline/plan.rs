@@ -1,7 +1,7 @@
 //! `pipeline --dry-run`'s plan: per stage spec, how many jobs, which thesis table or figure it
 //! feeds, and an estimate of its CPU-hours, so a user can size a cluster allocation before
 //! submitting. The estimate multiplies each job's work by this project's own benchmark rates
-//! (`mopo-rex bench …`, one thread; see README "Benchmarks"); it is a planning figure, good to
+//! (`mopo-rex bench …`, one thread; see docs/BENCHMARKS.md); it is a planning figure, good to
 //! a factor of about two, not a promise.
 use std::collections::BTreeMap;
 
@@ -11,16 +11,18 @@ use crate::dynamics::ModelConfig;
 use crate::policy::mopo::PolicyConfig;
 
 /// Seconds of one core per unit of work, measured with `mopo-rex bench` on a 2-core Intel Xeon
-/// (AVX-512) of this project's machine kind (closing note of the first session). An AVX2-only
-/// core measured about 2.9× slower on the network-bound rates.
+/// (AVX-512) of this project's machine kind. An AVX2-only core is slower on the network-bound
+/// rates by more than the estimate's factor of two.
 pub mod rate {
-    /// One env step of train-demo, SAC update included (183 steps/s end to end).
+    /// One env step of train-demo, SAC update included (the end-to-end rate).
     pub const DEMO_STEP_S: f64 = 1.0 / 183.0;
     /// One SAC update, batch 256, 256×256 networks.
     pub const SAC_UPDATE_S: f64 = 5.58e-3;
-    /// One row × 7 members of ensemble inference + sampling + penalty (1.151 s per 50k rows).
+    /// One row × 7 members of ensemble inference + sampling + penalty (a 50k-row pass's time
+    /// over its rows).
     pub const MODEL_ROW_S: f64 = 1.151 / 50_000.0;
-    /// One ensemble training row (17.85 ms per 7 × 256 minibatch).
+    /// One ensemble training row (a train step's time, 7 members × minibatch 256, over its 256
+    /// rows).
     pub const MODEL_TRAIN_ROW_S: f64 = 17.85e-3 / 256.0;
     /// One collected row (env step + actor forward).
     pub const COLLECT_ROW_S: f64 = 1.0 / 20_000.0;
@@ -189,8 +191,8 @@ mod tests {
         let p = plan(&cfg);
         let by = |s: &str| -> f64 { p.iter().filter(|l| l.stage == s).map(|l| l.cpu_hours).sum() };
         assert!(by("policy") > by("model") && by("model") > by("data"));
-        // 450 policies of 0.5M updates at ≈ 6 ms: hundreds of CPU-hours. The plan counts the
-        // whole grid, D4RL's stages included (the CLI zeroes what it skips).
+        // 450 policies of 0.5M updates at `SAC_UPDATE_S` each: hundreds of CPU-hours. The plan
+        // counts the whole grid, D4RL's stages included (the CLI zeroes what it skips).
         assert!(
             by("policy") > 100.0 && by("policy") < 5000.0,
             "{}",

@@ -1,4 +1,4 @@
-//! MOPO (Yu et al. 2020, REFERENCE §1.3–1.4): SAC on short rollouts of a learned ensemble with
+//! MOPO (Yu et al. 2020, docs/METHOD.md §5): SAC on short rollouts of a learned ensemble with
 //! the reward penalised by λ·u(s, a), u = max over all members of ‖σ‖₂. λ = 0 is MBPO.
 //!
 //! Every epoch (`epoch_length` SAC updates): start `rollout_batch` rollouts from states drawn
@@ -304,7 +304,7 @@ impl MopoState {
             sac: Sac::load_from(&r, "sac", OBS_DIM, ACT_DIM)?,
             model_buffer: b,
             rng: r.json("rng")?,
-            // Checkpoints written before Q blow-ups were recorded have none.
+            // Checkpoints of versions that do not record Q blow-ups have none.
             q_blowup: if r.has("q_blowup") {
                 r.json("q_blowup")?
             } else {
