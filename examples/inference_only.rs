@@ -5,8 +5,8 @@
 //!     perf record -g target/release/examples/inference_only 10 1
 //!
 //! Arguments: passes (default 10), threads (default 1).
-use mopo_rex::backend::Backend;
-use mopo_rex::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
+use mopo_rex::bench::dynamics::{EnsembleBenchPlan, bench_ensemble};
+use mopo_rex::nn::backend::Backend;
 
 mod common;
 use common::arg;

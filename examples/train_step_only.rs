@@ -5,8 +5,8 @@
 //!     perf record -g target/release/examples/train_step_only 600 1
 //!
 //! Arguments: steps (default 600), threads (default 1).
-use mopo_rex::backend::Backend;
-use mopo_rex::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
+use mopo_rex::bench::dynamics::{EnsembleBenchPlan, bench_ensemble};
+use mopo_rex::nn::backend::Backend;
 
 mod common;
 use common::arg;

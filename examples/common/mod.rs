@@ -10,4 +10,4 @@ pub fn arg(i: usize, default: usize) -> usize {
 
 /// The binary's allocator, so that the probes see the memory the commands see.
 #[global_allocator]
-static ALLOC: mopo_rex::huge_pages::HugePages = mopo_rex::huge_pages::HugePages;
+static ALLOC: mopo_rex::nn::huge_pages::HugePages = mopo_rex::nn::huge_pages::HugePages;

@@ -1,9 +1,9 @@
 use clap::Subcommand;
 
-use crate::backend::Backend;
-use crate::dynamics::bench::{EnsembleBenchPlan, bench_ensemble};
-use crate::env::bench::bench_env;
-use crate::policy::bench::{bench_mopo_epoch, bench_sac_update};
+use crate::bench::dynamics::{EnsembleBenchPlan, bench_ensemble};
+use crate::bench::env::bench_env;
+use crate::bench::policy::{bench_mopo_epoch, bench_sac_update};
+use crate::nn::backend::Backend;
 
 /// What a benchmark ran on: the CPU, the kernel levels dispatched to, and the core's practical
 /// peak (a large single-thread SGEMM, measured in the same run).
@@ -374,7 +374,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
         }
         BenchCommand::Memory { data, json } => {
             // The error names the file.
-            let r = crate::data::bench::bench_memory(&data)?;
+            let r = crate::bench::data::bench_memory(&data)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {

@@ -54,7 +54,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     crate::nn::simd::requested_isa().map_err(anyhow::Error::msg)?;
-    crate::backend::check_burn_device().map_err(anyhow::Error::msg)?;
+    crate::nn::backend::check_burn_device().map_err(anyhow::Error::msg)?;
     // One writer per output, for the whole command (io::out_lock).
     let out = output_of(&cli.command);
     // HDF5 takes UTF-8 file names only: refused before any work, not after it.
@@ -152,8 +152,6 @@ pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
     })
 }
 
-/// The notice for a flag given by its old name, which goes in the next release.
-/// `--threads N`: a whole number of at least one (0 would silently mean one thread).
 /// A seed: any whole number up to 2^63 − 1, the largest a TOML config (config.toml, the
 /// checkpoints' metadata) and an HDF5 integer attribute hold exactly.
 fn seed(s: &str) -> Result<u64, String> {
@@ -164,6 +162,7 @@ fn seed(s: &str) -> Result<u64, String> {
     }
 }
 
+/// `--threads N`: a whole number of at least one (0 would silently mean one thread).
 fn thread_count(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1 (it is the number of worker threads)".into()),
@@ -208,6 +207,8 @@ fn positive(s: &str) -> Result<usize, String> {
     }
 }
 
+/// The notice for a flag given by its deprecated name, which still works and goes in the next
+/// release.
 fn renamed_notice(used_old: bool, old: &str, new: &str) -> Option<String> {
     used_old.then(|| format!("{old} is now {new}; the old name goes in the next release"))
 }

@@ -3,10 +3,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use crate::backend::Backend;
 use crate::config::{self, Validate};
 use crate::dynamics::train_run::{ModelStart, train_model};
 use crate::dynamics::{ModelConfig, Objective};
+use crate::nn::backend::Backend;
 
 #[derive(Debug, Args)]
 pub struct TrainModelArgs {

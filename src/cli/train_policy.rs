@@ -55,7 +55,7 @@ pub struct TrainPolicyArgs {
     /// burn (autodiff; needs a build with `--features burn`). Both write the same policy.h5
     /// [default: native].
     #[arg(long, value_enum)]
-    pub backend: Option<crate::backend::Backend>,
+    pub backend: Option<crate::nn::backend::Backend>,
     /// Worker threads of the model rollouts and the SAC updates (ensemble members, rows and the
     /// twin critics are split across them; results do not depend on it).
     #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
@@ -73,12 +73,12 @@ pub struct TrainPolicyArgs {
 }
 
 impl TrainPolicyArgs {
-    /// --updates, or its old name.
+    /// --updates, or its deprecated name `--steps`.
     fn updates(&self) -> Option<u64> {
         self.updates.or(self.steps)
     }
 
-    /// The notices of the command line (old flag names).
+    /// The notices of the command line (deprecated flag names).
     pub(super) fn notices(&self) -> Vec<String> {
         super::renamed_notice(self.steps.is_some(), "--steps", "--updates")
             .into_iter()

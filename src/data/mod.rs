@@ -2,7 +2,6 @@
 //! export to and import from Minari datasets,
 //! collection with a behaviour policy, combination into multi-demonstrator sets, and
 //! re-simulation checks. Uses `env`; knows nothing of learning.
-pub mod bench;
 pub mod collect;
 pub mod combine;
 pub mod dataset;

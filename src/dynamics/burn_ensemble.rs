@@ -20,8 +20,7 @@ use burn::tensor::activation::{silu, softplus};
 use burn::tensor::{Device, Gradients, Tensor, TensorData};
 
 use super::ensemble::{EnsembleGrads, GaussianEnsemble};
-use super::objective::{Objective, RexConfig};
-use super::trainer::{EpochPlan, batch_objective};
+use super::objective::{EpochPlan, Objective, RexConfig, batch_objective};
 
 /// The CPU device training uses: Flex with autodiff (burn 0.22's recommended CPU backend,
 /// single-threaded without rayon).
@@ -37,12 +36,12 @@ pub fn infer_device() -> Device {
 /// burn's device: Flex on the CPU by default; `MOPO_REX_BURN_DEVICE=wgpu` picks a GPU in a
 /// binary built with `--features burn-wgpu`.
 fn base_device() -> Device {
-    match crate::backend::burn_device() {
-        crate::backend::BurnDevice::Flex => Device::flex(),
+    match crate::nn::backend::burn_device() {
+        crate::nn::backend::BurnDevice::Flex => Device::flex(),
         #[cfg(feature = "burn-wgpu")]
-        crate::backend::BurnDevice::Wgpu => Device::wgpu(Default::default()),
+        crate::nn::backend::BurnDevice::Wgpu => Device::wgpu(Default::default()),
         #[allow(unreachable_patterns)]
-        other => panic!("{}", crate::backend::DeviceUnavailable(other)),
+        other => panic!("{}", crate::nn::backend::DeviceUnavailable(other)),
     }
 }
 
@@ -593,8 +592,8 @@ mod tests {
             (tr.model.clone(), m)
         };
         for phase2 in [false, true] {
-            let (mn, metn) = run(crate::backend::Backend::Native, phase2);
-            let (mb, metb) = run(crate::backend::Backend::Burn, phase2);
+            let (mn, metn) = run(crate::nn::backend::Backend::Native, phase2);
+            let (mb, metb) = run(crate::nn::backend::Backend::Burn, phase2);
             let scale = mn.net.params.iter().fold(0.0f32, |a, p| a.max(p.abs())) as f64;
             let worst = mn
                 .net

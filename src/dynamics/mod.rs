@@ -2,7 +2,6 @@
 //! V-REx, MM-REx, Group DRO), trainer, the train-model run directory and β selection by
 //! cross-validation. Uses `data`, `nn`; knows nothing of policies.
 pub mod accuracy;
-pub mod bench;
 #[cfg(feature = "burn")]
 pub mod burn_ensemble;
 pub mod ensemble;

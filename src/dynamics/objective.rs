@@ -1,5 +1,5 @@
 //! How per-domain risks become one loss: ERM (MOPO), V-REx, MM-REx and Group DRO
-//! (REFERENCE §5). Each returns the loss value and ∂loss/∂R_e for every domain present. The
+//! (docs/METHOD.md §4). Each returns the loss value and ∂loss/∂R_e for every domain present. The
 //! trainer applies them per ensemble member, to that member's own risks (as the thesis's code,
 //! `bnn.py` `_compile_losses`, does).
 use std::collections::BTreeMap;
@@ -55,7 +55,7 @@ pub enum Selection {
     /// member ends on its best snapshot. A member whose phase-2 metric never beats its phase-1
     /// best keeps its phase-1 weights.
     Best,
-    /// Phase 1's best weights, then the last weights of phase 2 (this tool's earlier rule).
+    /// Phase 1's best weights, then the last weights of phase 2 whatever their metric.
     Last,
 }
 
@@ -170,6 +170,90 @@ pub fn group_dro(
     let loss = risks.iter().map(|(e, r)| q[e] * r).sum();
     let w = risks.keys().map(|e| (*e, q[e])).collect();
     (loss, w)
+}
+
+/// What one epoch trains with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpochPlan {
+    pub phase: u8,
+    pub objective: Objective,
+    pub strength: f64,
+    pub tau: f64,
+}
+
+/// Loss and ∂loss/∂R_e of one member under `obj` at `strength`.
+fn member_objective(
+    obj: Objective,
+    risks: &BTreeMap<i32, f64>,
+    strength: f64,
+    rex: &RexConfig,
+    q_dro: &mut BTreeMap<i32, f64>,
+) -> (f64, BTreeMap<i32, f64>) {
+    match obj {
+        Objective::Mmrex => {
+            // Ramp from the mean of the risks (λ_min = 1/M) to the configured λ_min.
+            let mm = risks.len() as f64;
+            let lam = 1.0 / mm + strength * (rex.lambda_min - 1.0 / mm);
+            mmrex(risks, lam)
+        }
+        Objective::Groupdro => group_dro(risks, q_dro, rex.eta * strength),
+        _ => vrex(risks, strength),
+    }
+}
+
+/// One minibatch's objective Σ_m L_m from every member's per-row losses `ell` (`[E, B]`) and
+/// the rows' domains, with ∂(τ·Σ_m L_m)/∂ℓ for every (member, row) and each member's risks.
+pub fn batch_objective(
+    ell: &[f32],
+    row_domains: &[Vec<i32>],
+    plan: EpochPlan,
+    rex: &RexConfig,
+    q_dro: &mut [BTreeMap<i32, f64>],
+) -> (f64, Vec<f32>, Vec<BTreeMap<i32, f64>>) {
+    let b = row_domains.first().map_or(0, |r| r.len());
+    let mut obj_loss = 0.0f64;
+    let mut row_w = Vec::with_capacity(ell.len());
+    let mut risks = Vec::with_capacity(row_domains.len());
+    for (e, doms) in row_domains.iter().enumerate() {
+        let (l, w, r) =
+            member_rows_objective(&ell[e * b..(e + 1) * b], doms, plan, rex, &mut q_dro[e]);
+        obj_loss += l;
+        row_w.extend(w);
+        risks.push(r);
+    }
+    (obj_loss, row_w, risks)
+}
+
+/// One member's part of [`batch_objective`]: its L_m, ∂(τ·L_m)/∂ℓ of its rows, and its risks
+/// R_e^m (the mean ℓ of domain e's rows in its minibatch).
+pub(super) fn member_rows_objective(
+    ell: &[f32],
+    doms: &[i32],
+    plan: EpochPlan,
+    rex: &RexConfig,
+    q_dro: &mut BTreeMap<i32, f64>,
+) -> (f64, Vec<f32>, BTreeMap<i32, f64>) {
+    let b = doms.len();
+    let tau = plan.tau;
+    let mut counts: BTreeMap<i32, usize> = BTreeMap::new();
+    let mut risks: BTreeMap<i32, f64> = BTreeMap::new();
+    for (i, &d) in doms.iter().enumerate() {
+        *risks.entry(d).or_insert(0.0) += ell[i] as f64;
+        *counts.entry(d).or_insert(0) += 1;
+    }
+    for (d, v) in risks.iter_mut() {
+        *v /= counts[d] as f64;
+    }
+    if plan.objective == Objective::Erm {
+        let l = ell.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
+        return (l, vec![(tau / b as f64) as f32; b], risks);
+    }
+    let (l, w) = member_objective(plan.objective, &risks, plan.strength, rex, q_dro);
+    let row_w = doms
+        .iter()
+        .map(|d| (tau * w[d] / counts[d] as f64) as f32)
+        .collect();
+    (l, row_w, risks)
 }
 
 #[cfg(test)]

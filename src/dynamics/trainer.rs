@@ -1,5 +1,5 @@
-//! Training the ensemble (MOPO's recipe, REFERENCE §1.2) and, after it, the REx phase, as the
-//! thesis's code (`thatscotdatasci/mopo`, `bnn.py`) does.
+//! Training the ensemble (MOPO's recipe, docs/METHOD.md §3) and, after it, the REx phase (§4),
+//! as the thesis's code (`thatscotdatasci/mopo`, `bnn.py`) does.
 //!
 //! Holdout = min(20 %, 1000) rows; inputs standardised on the training split; each member
 //! trains on its own bootstrap resample; one Adam. Every minibatch, member m's risks R_e^m are
@@ -9,7 +9,7 @@
 //! when that improves by more than 1 % on its best; phase 1 stops once no member has improved
 //! for more than `patience` epochs; phase 2 runs k × the phase-1 epoch count with no early stop.
 //! Each member ends on its best snapshot, and the elites are the members with the lowest final
-//! metric. [`Selection::Last`] keeps this tool's earlier rule instead.
+//! metric. [`Selection::Last`] instead keeps phase 1's best weights, then phase 2's last.
 //!
 //! One epoch is a handful of named steps: [`Trainer::plan`], [`Trainer::train_epoch`],
 //! [`Trainer::evaluate`], [`Trainer::keep_best`] / the phase switch, and [`Trainer::finish`].
@@ -20,11 +20,13 @@ use serde::{Deserialize, Serialize};
 
 use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache, select_elites};
 use super::normalizer::Normalizer;
-use super::objective::{Objective, RexConfig, Selection, group_dro, mean_var, mmrex, vrex};
-use crate::backend::Backend;
+use super::objective::{
+    EpochPlan, Objective, RexConfig, Selection, mean_var, member_rows_objective,
+};
 use crate::config::{ConfigError, Validate, at_least, check, non_negative, positive};
 use crate::data::Dataset;
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
+use crate::nn::backend::Backend;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
 
@@ -260,81 +262,6 @@ pub fn selection_metric(per_domain: &BTreeMap<i32, f64>, beta: f64) -> f64 {
     }
 }
 
-/// Loss and ∂loss/∂R_e of one member under `obj` at `strength`.
-fn member_objective(
-    obj: Objective,
-    risks: &BTreeMap<i32, f64>,
-    strength: f64,
-    rex: &RexConfig,
-    q_dro: &mut BTreeMap<i32, f64>,
-) -> (f64, BTreeMap<i32, f64>) {
-    match obj {
-        Objective::Mmrex => {
-            // Ramp from the mean of the risks (λ_min = 1/M) to the configured λ_min.
-            let mm = risks.len() as f64;
-            let lam = 1.0 / mm + strength * (rex.lambda_min - 1.0 / mm);
-            mmrex(risks, lam)
-        }
-        Objective::Groupdro => group_dro(risks, q_dro, rex.eta * strength),
-        _ => vrex(risks, strength),
-    }
-}
-
-/// One minibatch's objective Σ_m L_m from every member's per-row losses `ell` (`[E, B]`) and
-/// the rows' domains, with ∂(τ·Σ_m L_m)/∂ℓ for every (member, row) and each member's risks.
-pub fn batch_objective(
-    ell: &[f32],
-    row_domains: &[Vec<i32>],
-    plan: EpochPlan,
-    rex: &RexConfig,
-    q_dro: &mut [BTreeMap<i32, f64>],
-) -> (f64, Vec<f32>, Vec<BTreeMap<i32, f64>>) {
-    let b = row_domains.first().map_or(0, |r| r.len());
-    let mut obj_loss = 0.0f64;
-    let mut row_w = Vec::with_capacity(ell.len());
-    let mut risks = Vec::with_capacity(row_domains.len());
-    for (e, doms) in row_domains.iter().enumerate() {
-        let (l, w, r) =
-            member_rows_objective(&ell[e * b..(e + 1) * b], doms, plan, rex, &mut q_dro[e]);
-        obj_loss += l;
-        row_w.extend(w);
-        risks.push(r);
-    }
-    (obj_loss, row_w, risks)
-}
-
-/// One member's part of [`batch_objective`]: its L_m, ∂(τ·L_m)/∂ℓ of its rows, and its risks
-/// R_e^m (the mean ℓ of domain e's rows in its minibatch).
-fn member_rows_objective(
-    ell: &[f32],
-    doms: &[i32],
-    plan: EpochPlan,
-    rex: &RexConfig,
-    q_dro: &mut BTreeMap<i32, f64>,
-) -> (f64, Vec<f32>, BTreeMap<i32, f64>) {
-    let b = doms.len();
-    let tau = plan.tau;
-    let mut counts: BTreeMap<i32, usize> = BTreeMap::new();
-    let mut risks: BTreeMap<i32, f64> = BTreeMap::new();
-    for (i, &d) in doms.iter().enumerate() {
-        *risks.entry(d).or_insert(0.0) += ell[i] as f64;
-        *counts.entry(d).or_insert(0) += 1;
-    }
-    for (d, v) in risks.iter_mut() {
-        *v /= counts[d] as f64;
-    }
-    if plan.objective == Objective::Erm {
-        let l = ell.iter().map(|&x| x as f64).sum::<f64>() / b as f64;
-        return (l, vec![(tau / b as f64) as f32; b], risks);
-    }
-    let (l, w) = member_objective(plan.objective, &risks, plan.strength, rex, q_dro);
-    let row_w = doms
-        .iter()
-        .map(|d| (tau * w[d] / counts[d] as f64) as f32)
-        .collect();
-    (l, row_w, risks)
-}
-
 /// The loss terms of one minibatch (before τ), either backend.
 #[derive(Clone, Debug, Default)]
 pub struct MinibatchTerms {
@@ -467,15 +394,6 @@ fn native_minibatch_with(
         bound,
         risks,
     }
-}
-
-/// What one epoch trains with.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct EpochPlan {
-    pub phase: u8,
-    pub objective: Objective,
-    pub strength: f64,
-    pub tau: f64,
 }
 
 /// The state of one ensemble training, between epochs.
@@ -1178,6 +1096,7 @@ pub fn train_ensemble_resumable(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dynamics::objective::{batch_objective, vrex};
 
     fn small_cfg(seed: u64) -> ModelConfig {
         ModelConfig {
@@ -1392,7 +1311,7 @@ mod tests {
             let (l2, ..) = batch_objective(&up, &doms, plan, &rex, &mut q);
             assert!(((l2 - loss) / 1e-3 - w[k] as f64).abs() < 1e-2);
         }
-        // The earlier form — risks summed over members, one variance — is another loss.
+        // Risks summed over members, with one variance over them, make a different loss.
         let summed: BTreeMap<i32, f64> = [(0, 2.0 + 5.0), (1, 4.0 + 2.0)].into();
         let (old, _) = vrex(&summed, 10.0);
         assert!((old - 15.5).abs() < 1e-12);

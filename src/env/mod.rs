@@ -1,6 +1,5 @@
 //! Stage 1 — simulation. MuJoCo 2.2 over FFI and the HalfCheetah task on top of it.
 //! Tensor-free; uses only `std` and `rng`.
-pub mod bench;
 pub mod half_cheetah;
 pub mod mujoco;
 

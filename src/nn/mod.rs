@@ -2,7 +2,9 @@
 //! GEMM, and Adam. Used by the SAC agents (actor E=1, twin critics E=2) and by the dynamics
 //! ensemble (E=7). Gradients are checked against finite differences in the tests.
 pub mod adam;
+pub mod backend;
 pub mod gemm;
+pub mod huge_pages;
 pub mod mlp;
 pub mod par;
 pub mod simd;

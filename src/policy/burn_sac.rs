@@ -15,8 +15,10 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::{relu, softplus};
 use burn::tensor::{Device, Gradients, Tensor};
 
+use super::actor::Actor;
+use super::critic::TwinCritic;
 use super::replay::Batch;
-use super::sac::{Sac, TemperatureRule};
+use super::sac_config::{SacView, TemperatureRule};
 use crate::dynamics::burn_ensemble::{tensor, train_device, values};
 use crate::nn::EnsembleMlp;
 
@@ -104,7 +106,7 @@ pub struct BurnSac {
 
 impl BurnSac {
     /// `sac`'s current networks (the weights move every update because Adam is native).
-    pub fn from_native(sac: &Sac) -> BurnSac {
+    pub fn from_native(sac: &SacView) -> BurnSac {
         let device = train_device();
         BurnSac {
             actor: BurnMlp::from_native(&sac.actor.net, &device),
@@ -114,13 +116,18 @@ impl BurnSac {
         }
     }
 
-    /// Writes every network and log α into `sac`: the inverse of
+    /// Writes every network into the native ones and returns log α: the inverse of
     /// [`from_native`](Self::from_native).
-    pub fn write_native(&self, sac: &mut Sac) {
-        self.actor.write_native(&mut sac.actor.net);
-        self.critic.write_native(&mut sac.critic.net);
-        self.target.write_native(&mut sac.target);
-        sac.log_alpha = values(self.log_alpha.val())[0];
+    pub fn write_native(
+        &self,
+        actor: &mut Actor,
+        critic: &mut TwinCritic,
+        target: &mut EnsembleMlp,
+    ) -> f32 {
+        self.actor.write_native(&mut actor.net);
+        self.critic.write_native(&mut critic.net);
+        self.target.write_native(target);
+        values(self.log_alpha.val())[0]
     }
 
     fn device(&self) -> Device {
@@ -134,7 +141,7 @@ impl BurnSac {
     pub fn sample(
         &self,
         actor: &BurnMlp,
-        sac: &Sac,
+        sac: &SacView,
         obs: Tensor<2>,
         eps: &[f32],
     ) -> (Tensor<2>, Tensor<2>) {
@@ -170,7 +177,7 @@ impl BurnSac {
     }
 
     /// Steps 1–2: (critic loss, mean Q, ∂loss/∂critic parameters) with next-state noise `eps`.
-    pub fn critic_step(&self, sac: &Sac, b: &Batch, eps: &[f32]) -> (f32, f32, Vec<f32>) {
+    pub fn critic_step(&self, sac: &SacView, b: &Batch, eps: &[f32]) -> (f32, f32, Vec<f32>) {
         let (n, cfg) = (b.len, &sac.cfg);
         let device = self.device();
         let next = self.states(&b.next_obs, n);
@@ -200,7 +207,7 @@ impl BurnSac {
 
     /// Step 3: (actor loss, mean log π, ∂loss/∂actor parameters) of mean(α log π − min Q)
     /// with noise `eps`; the critics are held constant.
-    pub fn actor_step(&self, sac: &Sac, b: &Batch, eps: &[f32]) -> (f32, f32, Vec<f32>) {
+    pub fn actor_step(&self, sac: &SacView, b: &Batch, eps: &[f32]) -> (f32, f32, Vec<f32>) {
         let n = b.len;
         let obs = self.states(&b.obs, n);
         let (act, log_prob) = self.sample(&self.actor, sac, obs.clone(), eps);
@@ -212,14 +219,14 @@ impl BurnSac {
     }
 
     /// Mean log π(ã|s) of the batch states with noise `eps` (d3rlpy's temperature sample).
-    pub fn mean_log_prob(&self, sac: &Sac, b: &Batch, eps: &[f32]) -> f32 {
+    pub fn mean_log_prob(&self, sac: &SacView, b: &Batch, eps: &[f32]) -> f32 {
         let (_, log_prob) = self.sample(&self.actor.valid(), sac, self.states(&b.obs, b.len), eps);
         values(log_prob.mean())[0]
     }
 
     /// Step 4: (α loss, ∂/∂log α) from a mean log π `lp`: −log α·(lp + H̄), or under
     /// [`TemperatureRule::FirstScaled`] (`first`) −α·(lp + H̄).
-    pub fn temperature(&self, sac: &Sac, lp: f32, first: bool) -> (f32, f32) {
+    pub fn temperature(&self, sac: &SacView, lp: f32, first: bool) -> (f32, f32) {
         debug_assert_eq!(first, sac.cfg.temperature == TemperatureRule::FirstScaled);
         let h = lp + sac.cfg.target_entropy;
         let la = self.log_alpha.val();
@@ -236,8 +243,8 @@ impl BurnSac {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::Backend;
-    use crate::policy::sac::{Flavour, SacConfig, SacStats};
+    use crate::nn::backend::Backend;
+    use crate::policy::sac::{Flavour, Sac, SacConfig, SacStats};
     use crate::rng::Rng;
 
     /// f32 tolerance of one value against the native one, as the ensemble's tests:
@@ -298,7 +305,7 @@ mod tests {
     fn weights_map_to_burn_and_back_exactly() {
         let mut s = sac(Flavour::Softlearning, false);
         s.log_alpha = -0.3;
-        let burn = BurnSac::from_native(&s);
+        let burn = BurnSac::from_native(&s.view());
         let mut back = sac(Flavour::Softlearning, false);
         for p in [
             &mut back.actor.net.params,
@@ -307,7 +314,7 @@ mod tests {
         ] {
             p.iter_mut().for_each(|x| *x = f32::NAN);
         }
-        burn.write_native(&mut back);
+        back.log_alpha = burn.write_native(&mut back.actor, &mut back.critic, &mut back.target);
         assert_eq!(back.actor, s.actor);
         assert_eq!(back.critic, s.critic);
         assert_eq!(back.target, s.target);

@@ -2,7 +2,6 @@
 //! buffer, online training on the real env (the demonstrators), and policy snapshots. Uses
 //! `nn`, `env`, `data`.
 pub mod actor;
-pub mod bench;
 #[cfg(feature = "burn")]
 pub mod burn_sac;
 pub mod critic;
@@ -12,6 +11,7 @@ pub mod mopo;
 pub mod online;
 pub mod replay;
 pub mod sac;
+pub mod sac_config;
 pub mod snapshot;
 pub mod train_run;
 

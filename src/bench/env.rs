@@ -3,8 +3,8 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use super::half_cheetah::{ACT_DIM, FRAME_SKIP, HalfCheetah, MAX_EPISODE_STEPS};
-use super::mujoco::{Data, MujocoError};
+use crate::env::half_cheetah::{ACT_DIM, FRAME_SKIP, HalfCheetah, MAX_EPISODE_STEPS};
+use crate::env::mujoco::{Data, MujocoError};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, serde::Serialize)]

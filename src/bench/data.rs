@@ -1,7 +1,7 @@
 //! `bench memory`: what a dataset costs in memory once loaded, against its arrays' own size.
 use std::path::Path;
 
-use super::{DataError, hdf5_io};
+use crate::data::{DataError, hdf5_io};
 use crate::io::memory::{mib, peak_rss_bytes, rss_bytes};
 
 #[derive(Clone, Debug, serde::Serialize)]

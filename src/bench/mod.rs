@@ -1,5 +1,12 @@
-//! Summaries of timed loops for the `bench` commands: the median the ratios use, with the
-//! spread beside it, as the peers' scripts report theirs (the PyTorch peer script of the README's Benchmarks).
+//! The benchmarks behind `mopo-rex bench`: each stage's timed loop (the environment, a dataset
+//! in memory, the ensemble's train step and inference, SAC's update and a MOPO epoch), built on
+//! the stages' public API so that no stage carries benchmark code, and [`Spread`], the summary
+//! of timed loops: the median the ratios use, with the spread beside it, as the peer scripts
+//! (benches/peers/) report theirs.
+pub mod data;
+pub mod dynamics;
+pub mod env;
+pub mod policy;
 
 /// Median, mean and 10th/90th percentiles of a set of timings (in the caller's unit); NaN
 /// throughout when nothing was timed.

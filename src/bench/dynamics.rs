@@ -2,12 +2,12 @@
 //! through all members with MOPO sampling and penalty — the workloads of the PyTorch peer.
 use std::time::Instant;
 
-use super::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
-use crate::backend::{Backend, Unavailable};
+use crate::bench::Spread;
+use crate::dynamics::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use crate::nn::backend::{Backend, Unavailable};
 use crate::nn::gemm::mlp_flops;
 use crate::nn::{Adam, Cache};
 use crate::rng::Rng;
-use crate::timing::Spread;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EnsembleBench {
@@ -126,7 +126,7 @@ pub fn bench_ensemble(
             Backend::Native => model.step(&obs, &act, rows, &mut rng),
             #[cfg(feature = "burn")]
             Backend::Burn => {
-                use super::burn_ensemble::{BurnEnsemble, infer_device};
+                use crate::dynamics::burn_ensemble::{BurnEnsemble, infer_device};
                 let be = BurnEnsemble::from_native(&model, &infer_device());
                 let (mean, logvar) = be.predict(&model, &obs, &act, rows, BURN_CHUNK);
                 model.step_from(&obs, &mean, &logvar, rows, &mut rng)
@@ -171,9 +171,8 @@ const BURN_CHUNK: usize = 8192;
 /// One ERM step's gradients on burn (row weights 1/B, as the native arm).
 #[cfg(feature = "burn")]
 fn burn_train_step(model: &GaussianEnsemble, x: &[f32], t: &[f32], bs: usize) -> EnsembleGrads {
-    use super::burn_ensemble::{BurnEnsemble, train_device};
-    use super::objective::{Objective, RexConfig};
-    use super::trainer::EpochPlan;
+    use crate::dynamics::burn_ensemble::{BurnEnsemble, train_device};
+    use crate::dynamics::objective::{EpochPlan, Objective, RexConfig};
     let plan = EpochPlan {
         phase: 1,
         objective: Objective::Erm,

@@ -1,12 +1,12 @@
 //! Time of one SAC update (critic + actor + α + Polyak, batch 256) on HalfCheetah-sized nets,
-//! the same workload as the SAC case of the PyTorch peer script the README's benchmarks use.
+//! the same workload as the SAC case of the PyTorch peer script (benches/peers/).
 use std::time::Instant;
 
-use super::replay::{Batch, Replay};
-use super::sac::{Sac, SacConfig};
-use crate::backend::{Backend, Unavailable};
+use crate::bench::Spread;
+use crate::nn::backend::{Backend, Unavailable};
+use crate::policy::replay::{Batch, Replay};
+use crate::policy::sac::{Sac, SacConfig};
 use crate::rng::Rng;
-use crate::timing::Spread;
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct SacBench {
@@ -96,8 +96,8 @@ pub fn bench_mopo_epoch(
     updates: usize,
     threads: usize,
 ) -> MopoEpochBench {
-    use super::mopo::{mixed_batch, mopo_sac, rollout};
     use crate::dynamics::{EnsembleConfig, GaussianEnsemble};
+    use crate::policy::mopo::{mixed_batch, mopo_sac, rollout};
     let (od, ad) = (17, 6);
     let mut rng = Rng::new(0);
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
