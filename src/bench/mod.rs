@@ -6,6 +6,7 @@
 pub mod data;
 pub mod dynamics;
 pub mod env;
+pub mod peak;
 pub mod policy;
 
 /// Median, mean and 10th/90th percentiles of a set of timings (in the caller's unit); NaN

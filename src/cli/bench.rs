@@ -18,12 +18,12 @@ struct Machine {
     isa_cap: Option<String>,
     sgemm_n: usize,
     sgemm_peak_gflops: f64,
-    /// The FMA ceiling of the GEMM's kernel level (`nn::gemm::fma_peak_gflops`).
+    /// The FMA ceiling of the GEMM's kernel level (`bench::peak::fma_peak_gflops`).
     fma_peak_gflops: f64,
     /// Threads of the benchmark.
     threads: usize,
     /// With more than one thread: the FMA ceiling of that many threads at once, right before
-    /// and right after the timed part (`nn::gemm::fma_peak_gflops_on`).
+    /// and right after the timed part (`bench::peak::fma_peak_gflops_on`).
     fma_together_gflops: Vec<f64>,
     /// Whether either of those read less than 3/4 of `threads` × the 1-thread ceiling: some of
     /// the threads were hardware threads of one physical core (a VM's virtual CPUs can be,
@@ -54,8 +54,8 @@ impl Machine {
             gemm_isa: crate::nn::gemm::isa().name(),
             isa_cap: std::env::var(crate::nn::simd::ISA_ENV).ok(),
             sgemm_n: n,
-            sgemm_peak_gflops: crate::nn::gemm::sgemm_peak_gflops(n, 5),
-            fma_peak_gflops: crate::nn::gemm::fma_peak_gflops(),
+            sgemm_peak_gflops: crate::bench::peak::sgemm_peak_gflops(n, 5),
+            fma_peak_gflops: crate::bench::peak::fma_peak_gflops(),
             threads,
             fma_together_gflops: Vec::new(),
             shared_cores: None,
@@ -70,7 +70,7 @@ impl Machine {
         if self.threads < 2 {
             return;
         }
-        let g = crate::nn::gemm::fma_peak_gflops_on(self.threads);
+        let g = crate::bench::peak::fma_peak_gflops_on(self.threads);
         self.fma_together_gflops.push(g);
         let floor = 0.75 * self.threads as f64 * self.fma_peak_gflops;
         self.shared_cores = Some(self.fma_together_gflops.iter().any(|&g| g < floor));

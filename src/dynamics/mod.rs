@@ -5,11 +5,13 @@ pub mod accuracy;
 #[cfg(feature = "burn")]
 pub mod burn_ensemble;
 pub mod ensemble;
+pub mod minibatch;
 pub mod model_env;
 pub mod normalizer;
 pub mod objective;
 pub mod prep;
 pub mod select_beta;
+pub mod train_config;
 pub mod train_run;
 pub mod trainer;
 
