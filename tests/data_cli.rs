@@ -410,3 +410,141 @@ fn two_writers_of_one_output_the_second_is_refused_with_the_holder() {
     // The first writer finished its file whole.
     assert_eq!(hdf5_io::read(&out).unwrap().len(), 60_000);
 }
+
+#[test]
+fn overwrite_keeps_the_old_file_until_the_new_one_is_written_and_replaces_only_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 1, 20, 1);
+    let before = std::fs::read(&a).unwrap();
+    let aside = || -> Vec<std::path::PathBuf> {
+        std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| p.to_string_lossy().contains("a.h5.replaced-"))
+            .collect()
+    };
+    // A combine that fails after the check (a part that does not exist) leaves the old file
+    // where it was and no copy beside it.
+    bin()
+        .args(["data", "combine", "--overwrite", "--out"])
+        .arg(&a)
+        .arg(dir.path().join("missing.h5"))
+        .assert()
+        .failure();
+    assert_eq!(std::fs::read(&a).unwrap(), before);
+    assert!(aside().is_empty());
+    // Two overwrites in the same second keep both earlier files under two names.
+    for seed in ["2", "3"] {
+        bin()
+            .args(["collect", "--policy", "random", "--episodes", "1"])
+            .args([
+                "--steps-per-episode",
+                "20",
+                "--seed",
+                seed,
+                "--overwrite",
+                "--out",
+            ])
+            .arg(&a)
+            .assert()
+            .success()
+            .stderr(contains("is kept as"));
+    }
+    let kept = aside();
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    assert!(kept.iter().any(|p| std::fs::read(p).unwrap() == before));
+    // A folder at --out is never moved aside as "the old file".
+    let folder = dir.path().join("folder.h5");
+    std::fs::create_dir(&folder).unwrap();
+    bin()
+        .args([
+            "collect",
+            "--policy",
+            "random",
+            "--episodes",
+            "1",
+            "--overwrite",
+            "--out",
+        ])
+        .arg(&folder)
+        .assert()
+        .code(1)
+        .stderr(contains("not a regular file"));
+    assert!(folder.is_dir());
+}
+
+#[test]
+fn a_fifo_or_a_folder_as_a_dataset_is_refused_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("pipe.h5");
+    let ok = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok);
+    bin()
+        .args(["data", "info"])
+        .arg(&fifo)
+        .timeout(std::time::Duration::from_secs(20))
+        .assert()
+        .code(1)
+        .stderr(contains("pipe.h5"))
+        .stderr(contains("not a regular file"));
+    bin()
+        .args(["data", "info"])
+        .arg(dir.path())
+        .assert()
+        .code(1)
+        .stderr(contains("a directory, not an HDF5 file"));
+}
+
+#[test]
+fn actions_outside_the_action_space_are_reported_on_reading() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = random_dataset(dir.path(), "a.h5", 1, 20, 1);
+    let mut ds = hdf5_io::read(&a).unwrap();
+    ds.actions[3] = 1.5;
+    ds.actions[7] = -2.0;
+    let b = dir.path().join("b.h5");
+    hdf5_io::write(&b, &ds).unwrap();
+    bin()
+        .args(["data", "info"])
+        .arg(&b)
+        .assert()
+        .success()
+        .stderr(contains(
+            "b.h5: `actions`: 2 of 120 values lie outside [-1, 1]",
+        ))
+        .stderr(contains("largest |a| = 2"));
+}
+
+#[test]
+fn an_output_name_at_the_file_systems_limit_is_written_and_replaced() {
+    let dir = tempfile::tempdir().unwrap();
+    // 255 bytes, the most a name may have: its temporary, lock and moved-aside names still fit.
+    let out = dir.path().join(format!("{}.h5", "n".repeat(252)));
+    for extra in [&[][..], &["--overwrite"][..]] {
+        bin()
+            .args(["collect", "--policy", "random", "--episodes", "1"])
+            .args(["--steps-per-episode", "10", "--out"])
+            .arg(&out)
+            .args(extra)
+            .assert()
+            .success();
+    }
+    assert_eq!(hdf5_io::read(&out).unwrap().len(), 10);
+    assert_eq!(
+        std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter(|e| e
+                .as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .contains(".replaced-"))
+            .count(),
+        1
+    );
+}

@@ -526,3 +526,219 @@ fn closed_stdout_ends_quietly() {
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
+
+/// A leaf subcommand: its words, its flags (`(name, takes a value)`), whether it takes a
+/// positional argument, and the flags its usage line requires.
+type Subcommand = (Vec<String>, Vec<(String, bool)>, bool, Vec<String>);
+
+/// The leaf subcommands of `mopo-rex`, read from its own `--help`.
+fn subcommands() -> Vec<Subcommand> {
+    let help = |path: &[String]| -> String {
+        let out = bin().args(path).arg("--help").output().unwrap();
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let commands = |text: &str| -> Vec<String> {
+        text.lines()
+            .skip_while(|l| !l.starts_with("Commands:"))
+            .skip(1)
+            .take_while(|l| l.starts_with("  "))
+            .filter_map(|l| l.split_whitespace().next().map(str::to_string))
+            .filter(|c| c != "help")
+            .collect()
+    };
+    let mut out = Vec::new();
+    let mut todo: Vec<Vec<String>> = commands(&help(&[])).into_iter().map(|c| vec![c]).collect();
+    while let Some(path) = todo.pop() {
+        let text = help(&path);
+        let subs = commands(&text);
+        if !subs.is_empty() {
+            for s in subs {
+                let mut p = path.clone();
+                p.push(s);
+                todo.push(p);
+            }
+            continue;
+        }
+        let usage = text.lines().find(|l| l.starts_with("Usage:")).unwrap_or("");
+        let words: Vec<&str> = usage.split_whitespace().collect();
+        // A `<NAME>` that follows no `--flag` is a positional argument.
+        let positional = words
+            .windows(2)
+            .any(|w| w[1].starts_with('<') && !w[0].starts_with("--") && w[1] != "<COMMAND>");
+        // Flags the usage line requires (outside `[OPTIONS]`), given a plain value below so
+        // that the generated one is what the command meets.
+        let required: Vec<String> = words
+            .windows(2)
+            .filter(|w| w[0].starts_with("--") && w[1].starts_with('<'))
+            .map(|w| w[0].trim_start_matches("--").to_string())
+            .collect();
+        let flags = text
+            .lines()
+            .filter_map(|l| {
+                let t = l.trim_start();
+                let t = t.strip_prefix("-h, ").unwrap_or(t);
+                let t = if t.len() > 4 && t.as_bytes()[0] == b'-' && t.as_bytes()[2] == b',' {
+                    t[4..].trim_start()
+                } else {
+                    t
+                };
+                let rest = t.strip_prefix("--")?;
+                let name: String = rest
+                    .chars()
+                    .take_while(|c| c.is_ascii_alphanumeric() || *c == '-')
+                    .collect();
+                let after = &rest[name.len()..];
+                (!name.is_empty() && name != "help" && name != "version")
+                    .then(|| (name, after.trim_start().starts_with('<')))
+            })
+            .collect();
+        out.push((path, flags, positional, required));
+    }
+    out
+}
+
+/// Every subcommand with generated arguments — each flag given values at type limits, NaN,
+/// infinities, negatives, huge numbers, empty strings, odd paths and bytes that are not UTF-8 —
+/// ends with exit 0, 1 or 2 and no panic: never exit 101, an abort or a signal.
+#[test]
+fn no_subcommand_panics_on_generated_arguments() {
+    use std::ffi::OsString;
+    use std::os::unix::ffi::OsStringExt;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let fifo = d.join("fifo.h5");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap()
+            .success()
+    );
+    let long = "x".repeat(4000);
+    let values: Vec<OsString> = [
+        "0",
+        "-1",
+        "1",
+        "18446744073709551615",
+        "18446744073709551616",
+        "9223372036854775808",
+        "-9223372036854775809",
+        "NaN",
+        "inf",
+        "-inf",
+        "1e309",
+        "1e-320",
+        "",
+        " ",
+        "0x10",
+        "1,2,,3",
+        "a=b=c",
+        "/dev/null",
+        "/nonexistent/dir/x",
+        "..",
+        &long,
+    ]
+    .iter()
+    .map(OsString::from)
+    .chain([
+        OsString::from_vec(b"bad\xff".to_vec()),
+        fifo.clone().into_os_string(),
+    ])
+    .collect();
+    let commands = subcommands();
+    assert!(commands.len() >= 15, "{} subcommands", commands.len());
+    let mut rng = XorShift(0x9e37_79b9_7f4a_7c15);
+    let mut bad = Vec::new();
+    let mut cases = 0;
+    for (path, flags, positional, required) in &commands {
+        for (flag, takes_value) in flags {
+            // Every flag with a few values (all of them for a handful), and the flag alone.
+            let picks: Vec<usize> = if rng.below(4) == 0 {
+                (0..values.len()).collect()
+            } else {
+                (0..3).map(|_| rng.below(values.len())).collect()
+            };
+            let tries: Vec<Option<&OsString>> = if *takes_value {
+                picks.iter().map(|&i| Some(&values[i])).collect()
+            } else {
+                vec![None]
+            };
+            for v in tries {
+                cases += 1;
+                let mut c = std::process::Command::new(assert_cmd::cargo::cargo_bin("mopo-rex"));
+                c.current_dir(d).args(path);
+                // Long-running forms are kept to their checks: a plan, a printed config.
+                match path[0].as_str() {
+                    "pipeline" => {
+                        c.arg("--dry-run");
+                    }
+                    "train-demo" | "train-model" | "train-policy" => {
+                        c.arg("--print-config");
+                    }
+                    _ => {}
+                }
+                c.arg(format!("--{flag}"));
+                if let Some(v) = v {
+                    c.arg(v);
+                }
+                if *positional {
+                    c.arg(d.join("missing-input"));
+                }
+                for r in required.iter().filter(|r| *r != flag) {
+                    c.arg(format!("--{r}"));
+                    match r.as_str() {
+                        "policy" => c.arg("random"),
+                        "episodes" => c.arg("1"),
+                        "out" => c.arg(d.join(format!("out{cases}"))),
+                        _ => c.arg(d.join(format!("missing-{r}"))),
+                    };
+                }
+                let what = format!("{} --{flag} {:?}", path.join(" "), v);
+                let child = c
+                    .stdin(Stdio::null())
+                    .stdout(Stdio::null())
+                    .stderr(Stdio::piped())
+                    .spawn()
+                    .unwrap();
+                // A benchmark given a large valid count is measuring, not failing: cut it short.
+                let limit = if path[0] == "bench" { 3 } else { 10 };
+                let out = wait_or_kill(child, std::time::Duration::from_secs(limit));
+                // `None`: still working at the limit, a long run and not a crash.
+                if let Some((code, stderr)) = out
+                    && (!matches!(code, Some(0..=2)) || stderr.contains("panicked"))
+                {
+                    bad.push(format!("{what}: exit {code:?}: {stderr}"));
+                }
+            }
+        }
+    }
+    assert!(cases >= 300, "only {cases} cases");
+    assert!(
+        bad.is_empty(),
+        "{} of {cases} cases:\n{}",
+        bad.len(),
+        bad.join("\n")
+    );
+}
+
+/// The exit code and stderr of `child`, or `None` (and the child killed) after `limit`.
+fn wait_or_kill(
+    mut child: std::process::Child,
+    limit: std::time::Duration,
+) -> Option<(Option<i32>, String)> {
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            let mut err = String::new();
+            use std::io::Read;
+            child.stderr.take().unwrap().read_to_string(&mut err).ok();
+            return Some((st.code(), err));
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            return None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}

@@ -298,6 +298,8 @@ fn the_old_steps_flags_still_work_with_a_notice() {
             "2000",
             "--snapshots",
             "10",
+            "--warmup-steps",
+            "500",
         ])
         .assert()
         .success()

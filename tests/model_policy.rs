@@ -218,7 +218,29 @@ fn train_policy_resumes_exactly_and_records_penalty_errors() {
             .count(),
         errors.lines().count()
     );
-    assert_eq!(RunInfo::read(&b).unwrap().status, "completed");
+    let info = RunInfo::read(&b).unwrap();
+    assert_eq!(info.status, "completed");
+    // run.json keeps the command that started the run and lists each resume after it.
+    assert!(info.argv.iter().any(|a| a == "--out"), "{:?}", info.argv);
+    assert_eq!(info.resumes.len(), 1);
+    assert!(info.resumes[0].argv.iter().any(|a| a == "--resume"));
+    assert_eq!(info.resumes[0].from_step, 400);
+    assert!(info.wall_s >= info.resumes[0].wall_s);
+    // A resume of the wrong kind of run says which kind it is and how to resume that.
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&b)
+        .assert()
+        .code(1)
+        .stderr(contains("holds a train-policy run, not a train-model run"))
+        .stderr(contains("mopo-rex train-policy --resume"));
+    // A finished model has nothing to resume, and says so.
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&m)
+        .assert()
+        .code(1)
+        .stderr(contains("already completed, so there is nothing to resume"));
 }
 
 /// A tiny train-policy run (400 updates) on a one-domain ERM model with `extra` flags: the
@@ -242,6 +264,14 @@ fn a_policy_that_can_no_longer_act_ends_the_run_as_diverged_with_exit_0() {
     let info = RunInfo::read(&out).unwrap();
     assert_eq!((info.status.as_str(), info.step), ("diverged", 2));
     assert!(info.message.contains("non-finite"), "{}", info.message);
+    // A resume would diverge the same way: refused, with what to do instead.
+    bin()
+        .args(["train-policy", "--resume"])
+        .arg(&out)
+        .assert()
+        .code(1)
+        .stderr(contains("diverged at step 2"))
+        .stderr(contains("--overwrite"));
 }
 
 #[test]
@@ -323,6 +353,35 @@ fn select_beta_cross_validates_over_held_out_domains_and_retrains() {
     assert!(csv.lines().next().unwrap().contains("held-out demo2"));
     assert!(out.join("final/model.h5").exists());
     assert_eq!(RunInfo::read(&out.join("final")).unwrap().threads, 2);
+    // A second selection into the same folder would mix two runs' files: refused, and with
+    // --overwrite the first is kept aside whole.
+    let again = |extra: &[&str]| {
+        let mut c = bin();
+        c.arg("select-beta");
+        for p in &parts {
+            c.arg("--data").arg(p);
+        }
+        c.args(["--betas", "0,10", "--set", "train.max_epochs=1"])
+            .args(["--set", "ensemble.hidden=[16]"])
+            .args(["--set", "ensemble.weight_decay=[0.0, 0.0]", "--out"])
+            .arg(&out)
+            .args(extra);
+        c.assert()
+    };
+    again(&[])
+        .code(1)
+        .stderr(contains("holds an earlier selection; pass --overwrite"));
+    again(&["--overwrite"]).success();
+    let kept: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("sel.replaced-"))
+        .collect();
+    assert_eq!(kept.len(), 1);
+    assert_eq!(
+        std::fs::read_to_string(kept[0].path().join("selection.csv")).unwrap(),
+        csv
+    );
     // Two domains: each fold would train on one, where β has no effect.
     bin()
         .args(["select-beta", "--data"])

@@ -381,3 +381,45 @@ fn d4rl_stages_run_on_a_d4rl_layout_file_and_are_marked_without_one() {
         );
     }
 }
+
+#[test]
+fn a_second_emission_keeps_the_first_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("ci.toml"), CI).unwrap();
+    let emit = || {
+        bin()
+            .current_dir(d)
+            .args([
+                "pipeline", "--config", "ci.toml", "--emit", "slurm", "slurm",
+            ])
+            .assert()
+            .success()
+    };
+    emit();
+    std::fs::write(
+        d.join("slurm/submit.sh"),
+        "# the first emission's, edited\n",
+    )
+    .unwrap();
+    emit().stderr(contains("held an earlier emission"));
+    let kept: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("slurm.replaced-")
+        })
+        .collect();
+    assert_eq!(kept.len(), 1);
+    assert_eq!(
+        std::fs::read_to_string(kept[0].path().join("submit.sh")).unwrap(),
+        "# the first emission's, edited\n"
+    );
+    assert!(
+        std::fs::read_to_string(d.join("slurm/submit.sh"))
+            .unwrap()
+            .contains("sbatch")
+    );
+}

@@ -272,3 +272,60 @@ fn report_and_eval_never_touch_other_files_or_runs() {
         ("train-model", "completed")
     );
 }
+
+#[test]
+fn the_report_checks_what_it_reads_and_replaces_only_its_own_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let runs = d.join("runs");
+    // A model run recorded as completed whose files do not read.
+    let broken = runs.join("model-broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    mopo_rex::run::RunInfo::new("train-model", 0, 1)
+        .finish(
+            &broken,
+            &mopo_rex::run::Ending::Completed,
+            3,
+            std::time::Instant::now(),
+        )
+        .unwrap();
+    std::fs::write(broken.join("model.h5"), b"cut short").unwrap();
+    // A policy run still being written by a live process (this test's).
+    let live = runs.join("policy-live");
+    std::fs::create_dir_all(&live).unwrap();
+    mopo_rex::run::RunInfo::new("train-policy", 0, 1)
+        .write(&live)
+        .unwrap();
+    let report = d.join("report");
+    std::fs::create_dir_all(report.join("plots")).unwrap();
+    std::fs::write(report.join("plots/mine.png"), b"mine").unwrap();
+    ok(&["report", "runs", "--out", "report"], d);
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(
+        md.contains("**Problems**") && md.contains("model.h5"),
+        "{md}"
+    );
+    assert!(
+        md.contains("**Still running**") && md.contains("policy-live"),
+        "{md}"
+    );
+    let first: Vec<String> = std::fs::read_to_string(report.join("manifest.txt"))
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect();
+    assert!(first.iter().any(|f| f == "report.md"));
+    // A file the last report wrote and this one does not is removed; the user's is not.
+    std::fs::write(report.join("stale_table.csv"), b"a\n1\n").unwrap();
+    let mut listed = first.clone();
+    listed.push("stale_table.csv".into());
+    listed.push("../outside.txt".into());
+    std::fs::write(d.join("outside.txt"), b"keep").unwrap();
+    std::fs::write(report.join("manifest.txt"), listed.join("\n")).unwrap();
+    ok(&["report", "runs", "--out", "report"], d);
+    assert!(!report.join("stale_table.csv").exists());
+    assert!(report.join("plots/mine.png").exists() && d.join("outside.txt").exists());
+    for f in &first {
+        assert!(report.join(f).exists(), "{f}");
+    }
+}

@@ -103,7 +103,8 @@ fn resumed_run_ends_with_the_weights_of_an_uninterrupted_one() {
     assert_eq!((info.status.as_str(), info.step), ("completed", 1500));
     // A second start into the same directory is refused rather than overwriting it.
     bin()
-        .args(["train-demo", "--steps", "10", "--snapshots", "10", "--out"])
+        .args(["train-demo", "--steps", "10", "--snapshots", "10"])
+        .args(["--set", "train.warmup_steps=5", "--out"])
         .arg(&a)
         .assert()
         .failure()

@@ -216,3 +216,53 @@ fn an_output_path_that_is_not_utf8_is_refused_before_anything_is_made() {
         assert!(!bad.exists(), "{cmd:?}");
     }
 }
+
+/// Values that would run for hours before failing, or finish having done nothing, are refused
+/// up front with the key, the value and the rule.
+#[test]
+fn runs_that_could_not_do_what_they_say_are_refused_before_they_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cases: [(&[&str], &str); 3] = [
+        (
+            &["train-demo", "--env-steps", "1000", "--snapshots", "1000"],
+            "`train.steps` = 1000: must be more than train.warmup_steps = 10000",
+        ),
+        (
+            &[
+                "train-policy",
+                "--model",
+                "m",
+                "--data",
+                "d.h5",
+                "--horizon",
+                "1000000",
+            ],
+            "`mopo.horizon` = 1000000: must be in [1, 1000]",
+        ),
+        (
+            &[
+                "train-policy",
+                "--model",
+                "m",
+                "--data",
+                "d.h5",
+                "--horizon",
+                "1000",
+            ],
+            "= 250000000 rows",
+        ),
+    ];
+    for (i, (args, want)) in cases.iter().enumerate() {
+        let out = d.join(format!("run{i}"));
+        bin()
+            .current_dir(d)
+            .args(*args)
+            .arg("--out")
+            .arg(&out)
+            .assert()
+            .code(1)
+            .stderr(contains(*want));
+        assert!(!out.exists(), "{args:?} created {}", out.display());
+    }
+}

@@ -151,10 +151,10 @@ pub enum BenchCommand {
     /// HalfCheetah env steps/s against the raw `mj_step` rate, in one process on one thread.
     Env {
         /// Env steps per repetition (raw loop: 5× as many `mj_step`s).
-        #[arg(long, default_value_t = 200_000, value_parser = super::positive)]
+        #[arg(long, default_value_t = 200_000, value_parser = super::count_in::<1, 100_000_000>)]
         steps: usize,
         /// Repetitions; the best rate of each loop is reported.
-        #[arg(long, default_value_t = 3, value_parser = super::positive)]
+        #[arg(long, default_value_t = 3, value_parser = super::count_in::<1, 1000>)]
         repeats: usize,
         /// Print JSON.
         #[arg(long)]
@@ -164,19 +164,19 @@ pub enum BenchCommand {
     /// MOPO sampling and penalty.
     Ensemble {
         /// Timed training steps (the PyTorch peer times 2000).
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, default_value_t = 2000, value_parser = super::count_in::<1, 100_000_000>)]
         steps: usize,
         /// Untimed training steps before them (the peer's 200).
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 200, value_parser = super::count_in::<0, 100_000_000>)]
         warmup: usize,
         /// Timed inference passes (the peer's 10; at least one runs).
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = super::count_in::<1, 100_000>)]
         reps: usize,
         /// Untimed inference passes before them (the peer's 2).
-        #[arg(long, default_value_t = 2)]
+        #[arg(long, default_value_t = 2, value_parser = super::count_in::<0, 100_000>)]
         warmup_reps: usize,
         /// Rows per inference pass.
-        #[arg(long, default_value_t = 50_000)]
+        #[arg(long, default_value_t = 50_000, value_parser = super::count_in::<1, 10_000_000>)]
         rows: usize,
         /// Threads of the train step and of inference (the burn backend uses one).
         #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
@@ -191,13 +191,13 @@ pub enum BenchCommand {
     /// One MOPO epoch: a 50,000 × 5 rollout through the ensemble plus 1000 SAC updates.
     MopoEpoch {
         /// Rollouts started per epoch.
-        #[arg(long, default_value_t = 50_000)]
+        #[arg(long, default_value_t = 50_000, value_parser = super::count_in::<1, 10_000_000>)]
         rollout_batch: usize,
         /// Rollout length h.
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, default_value_t = 5, value_parser = super::count_in::<1, 1000>)]
         horizon: usize,
         /// SAC updates per epoch.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 1000, value_parser = super::count_in::<1, 100_000_000>)]
         updates: usize,
         /// Threads of the rollout (ensemble inference) and of the SAC updates.
         #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
@@ -228,10 +228,10 @@ pub enum BenchCommand {
     /// One SAC update (critic + actor + α + Polyak, batch 256, 256×256 nets), median ms.
     Sac {
         /// Timed updates.
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, default_value_t = 2000, value_parser = super::count_in::<1, 100_000_000>)]
         updates: usize,
         /// Untimed warm-up updates.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 200, value_parser = super::count_in::<0, 100_000_000>)]
         warmup: usize,
         /// Threads of an update (the twin critics run concurrently; the burn backend uses one).
         #[arg(long, default_value_t = 1, value_parser = super::thread_count)]

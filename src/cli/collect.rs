@@ -68,16 +68,26 @@ pub struct CollectArgs {
     pub threads: usize,
 }
 
+/// The most rows one `collect` makes (≈ 7 GB in memory with the simulator states).
+const MAX_ROWS: usize = 20_000_000;
+
 pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    // Every row is held in memory until the file is written.
+    if a.episodes.saturating_mul(a.steps_per_episode) > MAX_ROWS {
+        bail!(
+            "--episodes {} × --steps-per-episode {} is more than the {MAX_ROWS} rows one file \
+             may hold in memory; collect it in parts and `data combine` them",
+            a.episodes,
+            a.steps_per_episode
+        );
+    }
     if a.steps_per_episode == 0 || a.steps_per_episode > 1000 {
         bail!("--steps-per-episode must be in 1..=1000 (HalfCheetah truncates at 1000)");
     }
-    if a.out.exists() && !a.overwrite {
-        super::claim_out_file(&a.out, false)?;
-    }
+    super::check_out_file(&a.out, a.overwrite)?;
     let snapshot = if a.policy == "random" {
         None
     } else {
@@ -142,8 +152,9 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     // Checked again now that the episodes are in: moved aside only once there is a file to
     // take its place.
-    super::claim_out_file(&a.out, a.overwrite)?;
+    let replacing = super::claim_out_file(&a.out, a.overwrite)?;
     hdf5_io::write(&a.out, &ds).with_context(|| format!("writing {}", a.out.display()))?;
+    replacing.done(&a.out);
     println!(
         "wrote {} ({} rows, {} episodes)",
         a.out.display(),

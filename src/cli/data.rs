@@ -184,16 +184,15 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             out,
             overwrite,
         } => {
-            if !overwrite {
-                super::claim_out_file(&out, false)?;
-            }
+            super::check_out_file(&out, overwrite)?;
             let ds =
                 minari::import(&dir).with_context(|| format!("importing {}", dir.display()))?;
             if let Some(w) = ds.empty_warning(&out) {
                 eprintln!("{w}");
             }
-            super::claim_out_file(&out, overwrite)?;
+            let replacing = super::claim_out_file(&out, overwrite)?;
             hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
+            replacing.done(&out);
             println!(
                 "wrote {} ({} rows, {} episodes) from {}",
                 out.display(),
@@ -209,9 +208,7 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             name,
             specs,
         } => {
-            if !overwrite {
-                super::claim_out_file(&out, false)?;
-            }
+            super::check_out_file(&out, overwrite)?;
             let specs: Vec<CombineSpec> =
                 specs.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
             let name = name.unwrap_or_else(|| {
@@ -223,8 +220,9 @@ pub fn run(c: DataCommand) -> anyhow::Result<()> {
             if let Some(w) = ds.empty_warning(&out) {
                 eprintln!("{w}");
             }
-            super::claim_out_file(&out, overwrite)?;
+            let replacing = super::claim_out_file(&out, overwrite)?;
             hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
+            replacing.done(&out);
             println!(
                 "wrote {} ({} rows, {} episodes)",
                 out.display(),

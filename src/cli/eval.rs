@@ -34,7 +34,7 @@ pub enum EvalCommand {
         #[arg(long, num_args = 1..)]
         models: Vec<PathBuf>,
         /// Episodes per evaluation.
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, value_parser = super::count_in::<1, 100_000>)]
         episodes: usize,
         /// Steps per episode (at most 1000, HalfCheetah's time limit).
         #[arg(long, default_value_t = 1000, conflicts_with = "steps")]

@@ -162,48 +162,98 @@ fn seed(s: &str) -> Result<u64, String> {
     }
 }
 
-/// `--threads N`: a whole number of at least one (0 would silently mean one thread).
+/// The most worker threads a command takes: far above any machine's cores, and below what
+/// would exhaust memory just for their stacks.
+pub const MAX_THREADS: usize = 1024;
+
+/// `--threads N`: a whole number of at least one (0 would silently mean one thread), at most
+/// [`MAX_THREADS`].
 fn thread_count(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1 (it is the number of worker threads)".into()),
+        Ok(n) if n > MAX_THREADS => Err(format!("{n} is more than {MAX_THREADS} worker threads")),
         Ok(n) => Ok(n),
         Err(e) => Err(format!(
-            "{e} (a whole number of worker threads, at least 1)"
+            "{e} (a whole number of worker threads, at least 1 and at most {MAX_THREADS})"
         )),
     }
 }
 
-/// Refuses an output file that exists, unless `overwrite`, which moves it aside to
-/// `FILE.replaced-<unix time>` (never deletes it) and says so: as the training commands treat
-/// their run folders.
-fn claim_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<()> {
-    if !path.exists() {
-        return Ok(());
+/// A count from `MIN` to `MAX`: a size the command would otherwise try to allocate or loop
+/// over before noticing it cannot.
+fn count_in<const MIN: usize, const MAX: usize>(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (MIN..=MAX).contains(&n) => Ok(n),
+        Ok(n) => Err(format!("{n} is not in [{MIN}, {MAX}]")),
+        Err(e) => Err(format!("{e} (a whole number from {MIN} to {MAX})")),
+    }
+}
+
+/// Refuses an output file that exists, unless `overwrite`. With `overwrite` the old file is
+/// kept as `FILE.replaced-<unix time>` (never deleted) once the new one is written: call
+/// [`Replacing::done`] after the write, which renames the new file over the old. If the write
+/// fails, the old file stays where it was. Only a regular file is replaced: a folder, a device
+/// or a FIFO at the path is refused.
+fn claim_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<Replacing> {
+    if !check_out_file(path, overwrite)? {
+        return Ok(Replacing { aside: None });
+    }
+    // A second name for the old file: the new one's rename into place then leaves it there.
+    let aside = crate::run::aside_path(path);
+    std::fs::hard_link(path, &aside)
+        .or_else(|_| std::fs::copy(path, &aside).map(|_| ()))
+        .map_err(|e| anyhow::anyhow!("keeping {} as {}: {e}", path.display(), aside.display()))?;
+    Ok(Replacing { aside: Some(aside) })
+}
+
+/// Checks an output file before any work: whether it exists (then it must be a regular file,
+/// and `overwrite` given).
+fn check_out_file(path: &std::path::Path, overwrite: bool) -> anyhow::Result<bool> {
+    let Ok(meta) = path.symlink_metadata() else {
+        return Ok(false);
+    };
+    if !meta.is_file() {
+        anyhow::bail!(
+            "{} exists and is not a regular file; --out names the file to write, and only a \
+             file is replaced (with --overwrite)",
+            path.display()
+        );
     }
     if !overwrite {
         anyhow::bail!(
-            "{} exists; pass --overwrite to replace it (the old file is moved aside to {}.replaced-<unix time>)",
+            "{} exists; pass --overwrite to replace it (the old file is kept as {}.replaced-<unix time>)",
             path.display(),
             path.display()
         );
     }
-    let aside = crate::run::aside_path(path);
-    std::fs::rename(path, &aside)
-        .map_err(|e| anyhow::anyhow!("moving {} aside: {e}", path.display()))?;
-    eprintln!(
-        "note: moved the previous {} to {}",
-        path.display(),
-        aside.display()
-    );
-    Ok(())
+    Ok(true)
 }
 
-/// A count that must be at least 1 (a benchmark of 0 steps would report NaN rates).
-fn positive(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(0) => Err("must be at least 1".into()),
-        Ok(n) => Ok(n),
-        Err(e) => Err(format!("{e} (a whole number, at least 1)")),
+/// An `--overwrite` of an output file in progress: the old file's second name, removed again
+/// if the new file is never written.
+#[must_use]
+struct Replacing {
+    aside: Option<std::path::PathBuf>,
+}
+
+impl Replacing {
+    /// The new file is in place: the old one stays under its moved-aside name.
+    fn done(mut self, path: &std::path::Path) {
+        if let Some(aside) = self.aside.take() {
+            eprintln!(
+                "note: the previous {} is kept as {}",
+                path.display(),
+                aside.display()
+            );
+        }
+    }
+}
+
+impl Drop for Replacing {
+    fn drop(&mut self) {
+        if let Some(aside) = self.aside.take() {
+            let _ = std::fs::remove_file(aside);
+        }
     }
 }
 

@@ -45,6 +45,10 @@ pub struct PipelineArgs {
 fn job_count(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1 (it is the number of jobs run at once)".into()),
+        Ok(n) if n > super::MAX_THREADS => Err(format!(
+            "{n} is more than {} jobs at once",
+            super::MAX_THREADS
+        )),
         Ok(n) => Ok(n),
         Err(e) => Err(format!("{e} (a whole number of parallel jobs, at least 1)")),
     }
@@ -211,6 +215,17 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         }
         let out = PathBuf::from(&e[1]);
         let cwd = std::env::current_dir()?;
+        // An earlier emission is kept whole, never written over: its scripts may be queued.
+        if out.join("submit.sh").exists() {
+            let aside = crate::run::aside_path(&out);
+            std::fs::rename(&out, &aside)
+                .with_context(|| format!("moving the earlier {} aside", out.display()))?;
+            eprintln!(
+                "note: {} held an earlier emission (submit.sh); it is now {}",
+                out.display(),
+                aside.display()
+            );
+        }
         let stages = slurm::emit(&cfg, a.config.as_deref(), &a.set, &jobs, &out, &cwd)
             .with_context(|| format!("writing {}", out.display()))?;
         for (s, n) in stages {

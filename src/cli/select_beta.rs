@@ -23,6 +23,10 @@ pub struct SelectBetaArgs {
     /// Output directory: selection.csv/.md, and final/ (the model retrained on all domains).
     #[arg(long)]
     pub out: PathBuf,
+    /// Run again on an --out that holds an earlier selection: the old folder is kept as
+    /// OUT.replaced-<unix time>, never deleted.
+    #[arg(long)]
+    pub overwrite: bool,
     /// Worker threads of every model's train step, as train-model's (the models are the same
     /// for any count).
     #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
@@ -33,7 +37,7 @@ pub struct SelectBetaArgs {
 /// [`crate::dynamics::select_beta`]).
 pub fn run(a: SelectBetaArgs) -> anyhow::Result<()> {
     let cfg = resolve(&a)?;
-    select_beta(&a.data, &a.betas, &cfg, &a.out, a.threads)
+    select_beta(&a.data, &a.betas, &cfg, &a.out, a.threads, a.overwrite)
 }
 
 /// The validated model config, every candidate β checked as `rex.beta` would be.

@@ -288,6 +288,19 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
         qvel,
         metadata,
     };
+    // The env clips actions to [-1, 1] before stepping, so a stored action outside it is not
+    // the action that produced its row's next state: models trained on it learn from inputs
+    // the env never saw. Said once per file; `data verify` re-simulates with the clip.
+    let outside = ds.actions.iter().filter(|a| a.abs() > 1.0 + 1e-6).count();
+    if outside > 0 {
+        let worst = ds.actions.iter().fold(0.0f32, |m, a| m.max(a.abs()));
+        eprintln!(
+            "warning: {}: `actions`: {outside} of {} values lie outside [-1, 1] (largest |a| = \
+             {worst}); HalfCheetah clips actions to [-1, 1] before each step",
+            path.display(),
+            ds.actions.len()
+        );
+    }
     if inferred {
         // Without `timeouts`, a row whose next_observations is not the next row's observation
         // ends an episode too (D4RL's own rule where its files carry no timeouts).

@@ -12,15 +12,49 @@ use crate::data::{Dataset, load_training_sets};
 use crate::io::table::{Table, num};
 use crate::io::write_text;
 
+/// Refuses an `out` that is not an empty folder (its selection.md and final/ would come from
+/// two runs), unless `overwrite`: then it is moved aside to `OUT.replaced-<unix time>`.
+fn claim_selection_dir(out: &Path, overwrite: bool) -> anyhow::Result<()> {
+    let Ok(mut entries) = std::fs::read_dir(out) else {
+        if out.exists() {
+            bail!("{} exists and is not a folder", out.display());
+        }
+        return Ok(());
+    };
+    if entries.next().is_none() {
+        return Ok(());
+    }
+    if !overwrite {
+        bail!(
+            "{} holds an earlier selection; pass --overwrite to keep it as {}.replaced-<unix \
+             time> and select again",
+            out.display(),
+            out.display()
+        );
+    }
+    // A selection still training its final model is not moved from under it.
+    crate::run::refuse_if_live(&out.join("final"))?;
+    let aside = crate::run::aside_path(out);
+    std::fs::rename(out, &aside).with_context(|| format!("moving {} aside", out.display()))?;
+    eprintln!(
+        "note: moved the earlier {} to {}",
+        out.display(),
+        aside.display()
+    );
+    Ok(())
+}
+
 /// Writes `out/selection.csv` and `.md`, and the retrained model as the run directory
 /// `out/final`. A config without a REx objective is run as V-REx. Every model trains on
-/// `threads` workers (the results do not depend on it).
+/// `threads` workers (the results do not depend on it). An `out` that holds anything (an
+/// earlier selection) is refused, unless `overwrite`, which moves it aside first.
 pub fn select_beta(
     data: &[PathBuf],
     betas: &[f64],
     cfg: &ModelConfig,
     out: &Path,
     threads: usize,
+    overwrite: bool,
 ) -> anyhow::Result<()> {
     let mut cfg = cfg.clone();
     if matches!(cfg.rex.objective, Objective::Erm | Objective::Auto) {
@@ -42,6 +76,7 @@ pub fn select_beta(
             domains.len()
         );
     }
+    claim_selection_dir(out, overwrite)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut hdr: Vec<String> = vec!["β".into()];
     hdr.extend(domains.iter().map(|d| {

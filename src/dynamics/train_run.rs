@@ -160,6 +160,7 @@ pub fn train_model(
             (data, out, *cfg, None)
         }
         ModelStart::Resume { dir } => {
+            crate::run::check_resume(&dir, "train-model", false).map_err(anyhow::Error::msg)?;
             refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let r = StoreReader::open(&ck).with_context(|| {
@@ -209,7 +210,11 @@ pub fn train_model(
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let out = out.as_path();
     write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
-    let mut info = RunInfo::new("train-model", cfg.train.seed, threads);
+    let mut info = if resume.is_some() {
+        RunInfo::resumed(out, "train-model", cfg.train.seed, threads)
+    } else {
+        RunInfo::new("train-model", cfg.train.seed, threads)
+    };
     info.write(out)?;
     crate::run::start_heartbeat(out);
 

@@ -75,3 +75,44 @@ pub fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
         })
         .collect()
 }
+
+/// What is wrong with the files of a run that says it completed: its weights file that does not
+/// open, a summary that does not parse, a metrics file cut short or malformed. `None` when they
+/// all read (or the run does not claim to be complete).
+pub fn output_problem(r: &RunEntry) -> Option<String> {
+    use crate::run::{METRICS_CSV, MODEL_FILE, POLICY_FILE, RunStatus};
+    if r.info.status != RunStatus::Completed {
+        return None;
+    }
+    let file = match r.info.kind.as_str() {
+        "train-model" => MODEL_FILE,
+        "train-policy" | "train-demo" => POLICY_FILE,
+        _ => return None,
+    };
+    if let Err(e) = crate::io::h5::open_existing(&r.dir.join(file)) {
+        return Some(format!("{file}: {e}"));
+    }
+    if r.info.kind == "train-model"
+        && let Err(e) = crate::run::ModelRunSummary::read(&r.dir)
+    {
+        return Some(e);
+    }
+    csv_problem(&r.dir.join(METRICS_CSV)).map(|e| format!("{METRICS_CSV}: {e}"))
+}
+
+/// Why a CSV file does not read to its end: missing, a row of the wrong width (a file cut off
+/// mid-row), or no rows at all.
+fn csv_problem(path: &Path) -> Option<String> {
+    let mut r = match csv::Reader::from_path(path) {
+        Ok(r) => r,
+        Err(e) => return Some(e.to_string()),
+    };
+    let mut rows = 0usize;
+    for rec in r.records() {
+        if let Err(e) = rec {
+            return Some(format!("unreadable after row {rows} ({e})"));
+        }
+        rows += 1;
+    }
+    (rows == 0).then(|| "no rows".to_string())
+}

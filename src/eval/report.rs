@@ -148,9 +148,20 @@ fn plot_err(name: &str) -> impl Fn(Box<dyn std::error::Error + Send + Sync>) -> 
 /// Builds every table and plot into `out` (a fresh directory): one section after another.
 pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     std::fs::create_dir_all(out.join("plots"))?;
-    let (runs, unreadable) = scan_with_problems(root);
+    let (mut runs, unreadable) = scan_with_problems(root);
     for p in &unreadable {
         eprintln!("warning: skipping a run with an unreadable run.json: {p}");
+    }
+    // A run counts as completed only when its files read: one whose weights, summary or
+    // metrics are broken is counted as failed, and named.
+    let mut problems = Vec::new();
+    for r in runs.iter_mut() {
+        if let Some(p) = crate::eval::gather::output_problem(r) {
+            eprintln!("warning: {}: {p}; counted as failed", r.dir.display());
+            problems.push(format!("`{}`: {p}", r.dir.display()));
+            r.info.status = crate::run::RunStatus::Failed;
+            r.info.message = format!("its files do not read: {p}");
+        }
     }
     let mut rep = Report {
         markdown: format!(
@@ -164,6 +175,25 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         rep.markdown.push_str(&format!(
             "**Skipped, unreadable run.json**: {}.\n\n",
             unreadable.join("; ")
+        ));
+    }
+    if !problems.is_empty() {
+        rep.markdown.push_str(&format!(
+            "**Problems** (runs recorded as completed whose files do not read; counted as failed in the tables): {}.\n\n",
+            problems.join("; ")
+        ));
+    }
+    let live: Vec<String> = runs
+        .iter()
+        .filter(|r| {
+            r.info.observed() == crate::run::Observed::Recorded(crate::run::RunStatus::Running)
+        })
+        .map(|r| format!("`{}` (step {})", r.dir.display(), r.info.step))
+        .collect();
+    if !live.is_empty() {
+        rep.markdown.push_str(&format!(
+            "**Still running** (counted as attempted, not completed, until they end): {}.\n\n",
+            live.join(", ")
         ));
     }
     let interrupted: Vec<String> = runs
@@ -870,9 +900,14 @@ fn policy_evaluations(runs: &[RunEntry], rep: &mut Report) {
     }
 }
 
+/// The list of files the last report wrote into its folder, one relative path a line.
+pub const MANIFEST: &str = "manifest.txt";
+
 /// Builds the report in a temporary sibling directory, then moves each of its files into
-/// `out` (one rename each). Files of `out` that the report does not write are left alone, and
-/// nothing is deleted; a run's own folder is refused.
+/// `out` (one rename each) and lists them in [`MANIFEST`]. A file an earlier report wrote
+/// (its manifest lists it) that this one does not is removed, so no table or plot of an
+/// earlier study is left beside the new report; every other file of `out` is left alone. A
+/// run's own folder is refused.
 pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
     if out.join(crate::run::RUN_JSON).exists() {
         return Err(ReportError::Run {
@@ -894,14 +929,32 @@ pub fn write(root: &Path, out: &Path) -> Result<Report, ReportError> {
         }
         crate::io::atomic::write_bytes(&tmp.join("report.md"), report.markdown.as_bytes())?;
         std::fs::create_dir_all(out.join("plots"))?;
+        let mut written = std::collections::BTreeSet::new();
         for sub in ["", "plots"] {
             for e in std::fs::read_dir(tmp.join(sub))? {
                 let e = e?;
                 if e.file_type()?.is_file() {
                     std::fs::rename(e.path(), out.join(sub).join(e.file_name()))?;
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    written.insert(if sub.is_empty() {
+                        name
+                    } else {
+                        format!("{sub}/{name}")
+                    });
                 }
             }
         }
+        let earlier = std::fs::read_to_string(out.join(MANIFEST)).unwrap_or_default();
+        for old in earlier.lines().map(str::trim).filter(|l| !l.is_empty()) {
+            // Only plain names of the two folders a report writes: a hand-edited manifest
+            // cannot reach outside `out`.
+            let safe = !old.starts_with('/') && !old.split('/').any(|c| c == ".." || c.is_empty());
+            if safe && !written.contains(old) {
+                let _ = std::fs::remove_file(out.join(old));
+            }
+        }
+        let list: String = written.iter().map(|w| format!("{w}\n")).collect();
+        crate::io::atomic::write_bytes(&out.join(MANIFEST), list.as_bytes())?;
         Ok(())
     })();
     // Only the temporary directory, which this call made, is removed.

@@ -7,6 +7,32 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
+/// `name` as the first part of a sibling file's name that adds `room` bytes to it: all of it
+/// when the whole fits the file system's 255-byte limit, else a prefix and a 64-bit hash of the
+/// whole name (FNV-1a, so every build and every process derives the same one), which keeps
+/// siblings of two long names apart.
+pub fn sibling_stem(name: &str, room: usize) -> std::borrow::Cow<'_, str> {
+    const MAX: usize = 255;
+    if name.len() + room <= MAX {
+        return name.into();
+    }
+    let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    });
+    let mut end = MAX.saturating_sub(room + 17);
+    while !name.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}~{hash:016x}", &name[..end]).into()
+}
+
+/// The most a temporary name adds: `.`, `.tmp.`, a pid and a counter.
+const TEMP_ROOM: usize = 1 + 5 + 10 + 1 + 20;
+
+fn temp_stem(name: &str) -> std::borrow::Cow<'_, str> {
+    sibling_stem(name, TEMP_ROOM)
+}
+
 /// A temporary path beside `path` (same directory, so the rename stays on one file system).
 pub fn temp_path_for(path: &Path) -> PathBuf {
     let name = path
@@ -14,7 +40,11 @@ pub fn temp_path_for(path: &Path) -> PathBuf {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(".{name}.tmp.{}.{n}", std::process::id()))
+    path.with_file_name(format!(
+        ".{}.tmp.{}.{n}",
+        temp_stem(&name),
+        std::process::id()
+    ))
 }
 
 /// Whether process `pid` of this machine is alive.
@@ -42,7 +72,7 @@ pub fn remove_stale_temps(dir: &Path, only: Option<&str>) {
         let Some((target, pid)) = temp_owner(&name) else {
             continue;
         };
-        if only.is_some_and(|o| o != target) || pid_alive(pid) {
+        if only.is_some_and(|o| *temp_stem(o) != *target) || pid_alive(pid) {
             continue;
         }
         let p = e.path();
@@ -63,7 +93,7 @@ where
     F: FnOnce(&Path) -> Result<(), E>,
 {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
+        std::fs::create_dir_all(dir).map_err(|e| naming(e, dir))?;
         if let Some(name) = path.file_name() {
             remove_stale_temps(dir, Some(&name.to_string_lossy()));
         }
@@ -71,9 +101,11 @@ where
     let tmp = temp_path_for(path);
     match write(&tmp) {
         Ok(()) => {
-            std::fs::rename(&tmp, path).inspect_err(|_| {
-                let _ = std::fs::remove_file(&tmp);
-            })?;
+            std::fs::rename(&tmp, path)
+                .inspect_err(|_| {
+                    let _ = std::fs::remove_file(&tmp);
+                })
+                .map_err(|e| naming(e, path))?;
             Ok(())
         }
         Err(e) => {
@@ -83,9 +115,17 @@ where
     }
 }
 
-/// Writes bytes atomically.
+/// `e` with the path it happened on in its message (a full disk, say, then names the file);
+/// the kind is kept.
+pub fn naming(e: io::Error, path: &Path) -> io::Error {
+    io::Error::new(e.kind(), format!("{}: {e}", path.display()))
+}
+
+/// Writes bytes atomically; an error names `path`.
 pub fn write_bytes(path: &Path, bytes: &[u8]) -> io::Result<()> {
-    write_atomically(path, |tmp| std::fs::write(tmp, bytes))
+    write_atomically(path, |tmp| {
+        std::fs::write(tmp, bytes).map_err(|e| naming(e, path))
+    })
 }
 
 /// Writes text atomically.
@@ -108,6 +148,19 @@ mod tests {
         });
         assert!(r.is_err());
         assert_eq!(std::fs::read(&p).unwrap(), b"good");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn a_name_at_the_file_systems_limit_still_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        // 255 bytes is the most a Linux file name may have; é is two bytes, cut mid-way.
+        let name = format!("{}é{}.h5", "a".repeat(200), "b".repeat(50));
+        assert_eq!(name.len(), 255);
+        let p = dir.path().join(&name);
+        write_bytes(&p, b"one").unwrap();
+        write_bytes(&p, b"two").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"two");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 

@@ -24,8 +24,17 @@ pub fn open_rw(path: &Path) -> hdf5::Result<hdf5::File> {
 
 /// Opens a file that must exist and be HDF5; the error says which of the two it is not.
 pub fn open_existing(path: &Path) -> Result<hdf5::File, String> {
-    if !path.exists() {
-        return Err("no such file".into());
+    match std::fs::metadata(path) {
+        Err(_) => return Err("no such file".into()),
+        // A FIFO or a device would block HDF5's read, or feed it bytes that are not a file.
+        Ok(m) if !m.is_file() => {
+            return Err(if m.is_dir() {
+                "a directory, not an HDF5 file".into()
+            } else {
+                "not a regular file (a FIFO, socket or device), so not read as HDF5".into()
+            });
+        }
+        Ok(_) => {}
     }
     open(path).map_err(|e| format!("not a readable HDF5 file ({e})"))
 }

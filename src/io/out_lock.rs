@@ -30,7 +30,10 @@ pub fn lock_path(out: &Path) -> Option<PathBuf> {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    Some(dir.join(format!(".{name}.lock")))
+    Some(dir.join(format!(
+        ".{}.lock",
+        crate::io::atomic::sibling_stem(&name, 6)
+    )))
 }
 
 /// Takes the lock of `out`. `Ok(None)` where there is nothing to lock beside (no file name, or

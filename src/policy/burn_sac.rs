@@ -111,7 +111,7 @@ impl BurnSac {
         BurnSac {
             actor: BurnMlp::from_native(&sac.actor.net, &device),
             critic: BurnMlp::from_native(&sac.critic.net, &device),
-            target: BurnMlp::from_native(&sac.target, &device),
+            target: BurnMlp::from_native(sac.target, &device),
             log_alpha: Param::from_tensor(tensor(&[sac.log_alpha], [1], &device)),
         }
     }

@@ -110,8 +110,10 @@ pub fn train_demo_run(
     threads: usize,
     tensorboard: Option<&Path>,
 ) -> anyhow::Result<()> {
+    let resuming = matches!(start, DemoStart::Resume { .. });
     let (dir, mut state) = match start {
         DemoStart::Resume { dir, steps } => {
+            crate::run::check_resume(&dir, "train-demo", true).map_err(anyhow::Error::msg)?;
             refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let mut state = OnlineState::load(&ck)
@@ -136,7 +138,11 @@ pub fn train_demo_run(
     };
     state.sac.threads = threads;
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
-    let mut info = RunInfo::new("train-demo", state.cfg.train.seed, threads);
+    let mut info = if resuming {
+        RunInfo::resumed(&dir, "train-demo", state.cfg.train.seed, threads)
+    } else {
+        RunInfo::new("train-demo", state.cfg.train.seed, threads)
+    };
     info.step = state.step;
     info.write(&dir)?;
     crate::run::start_heartbeat(&dir);

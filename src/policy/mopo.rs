@@ -136,6 +136,12 @@ impl Default for PolicyConfig {
     }
 }
 
+/// The most rows the model buffer may be sized for: 100M rows of ≈ 165 bytes, ≈ 15 GiB.
+pub const MAX_MODEL_BUFFER_ROWS: u64 = 100_000_000;
+
+/// Bytes of one model-buffer row: obs, action, reward and next obs as f32, and a done flag.
+const MODEL_ROW_BYTES: u64 = (2 * OBS_DIM as u64 + ACT_DIM as u64 + 1) * 4 + 1;
+
 impl Validate for MopoConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         at_least("mopo.steps", self.steps, 1)?;
@@ -148,9 +154,32 @@ impl Validate for MopoConfig {
             format!("a multiple of mopo.epoch_length = {}", self.epoch_length),
         )?;
         at_least("mopo.rollout_batch", self.rollout_batch, 1)?;
-        at_least("mopo.horizon", self.horizon, 1)?;
+        // A model rollout longer than a real episode has no meaning for this benchmark.
+        in_range(
+            "mopo.horizon",
+            self.horizon,
+            1,
+            crate::env::half_cheetah::MAX_EPISODE_STEPS,
+        )?;
         non_negative("mopo.lambda", self.lambda)?;
         at_least("mopo.retain_epochs", self.retain_epochs, 1)?;
+        // The model buffer fills to this many rows over the run; refused here rather than when
+        // its memory runs out hours in.
+        let rows = (self.retain_epochs as u128)
+            * (self.horizon as u128)
+            * (self.rollouts_per_epoch() as u128);
+        check(
+            rows <= MAX_MODEL_BUFFER_ROWS as u128,
+            "mopo.horizon",
+            self.horizon,
+            format!(
+                "small enough that the model buffer (rollouts per epoch {} × horizon × \
+                 mopo.retain_epochs {} = {rows} rows, {:.1} GiB) stays within {MAX_MODEL_BUFFER_ROWS} rows",
+                self.rollouts_per_epoch(),
+                self.retain_epochs,
+                rows as f64 * MODEL_ROW_BYTES as f64 / (1u64 << 30) as f64
+            ),
+        )?;
         // Above 1 the batch's model share underflows (a multi-GB allocation, then an abort).
         in_range("mopo.real_ratio", self.real_ratio, 0.0, 1.0)?;
         at_least("mopo.eval_episodes", self.eval_episodes, 1)?;

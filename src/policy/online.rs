@@ -140,6 +140,17 @@ impl Validate for OnlineConfig {
             "train.max_abs_q",
             self.max_abs_q,
             "> 0",
+        )?;
+        // A run that ends within its warm-up would "complete" without one SAC update.
+        check(
+            self.steps > self.warmup_steps,
+            "train.steps",
+            self.steps,
+            format!(
+                "more than train.warmup_steps = {} (no SAC update runs before then; lower \
+                 --set train.warmup_steps=N for a short run)",
+                self.warmup_steps
+            ),
         )
     }
 }

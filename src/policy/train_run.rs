@@ -115,6 +115,7 @@ pub fn train_policy_run(
     // Everything is read and checked before a run directory is created or touched.
     let (dir, mut state, inputs, fresh) = match start {
         PolicyStart::Resume { dir, steps } => {
+            crate::run::check_resume(&dir, "train-policy", true).map_err(anyhow::Error::msg)?;
             refuse_if_live(&dir)?;
             let ck = dir.join(CHECKPOINT);
             let mut state =
@@ -184,7 +185,11 @@ pub fn train_policy_run(
     write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
     // run.json and the heartbeat before the preparation, which may train: a run stopped during
     // it is a resumable one, not a folder nothing claims.
-    let mut info = RunInfo::new("train-policy", state.cfg.mopo.seed, threads);
+    let mut info = if fresh {
+        RunInfo::new("train-policy", state.cfg.mopo.seed, threads)
+    } else {
+        RunInfo::resumed(&dir, "train-policy", state.cfg.mopo.seed, threads)
+    };
     info.step = state.epoch * state.cfg.mopo.epoch_length;
     info.write(&dir)?;
     crate::run::start_heartbeat(&dir);

@@ -138,9 +138,28 @@ pub struct RunInfo {
     /// process, where a pid alone may have been reused since.
     #[serde(default)]
     pub pid_start: u64,
+    /// Each `--resume` of this run, oldest first. `argv` and `started_unix` above stay those of
+    /// the command that started the run, and `wall_s` is the wall time of every attempt
+    /// together.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub resumes: Vec<Resumed>,
     /// The folder this was read from (for its heartbeat file); not saved.
     #[serde(skip)]
     pub dir: Option<PathBuf>,
+    /// Wall time of the attempts before this one; not saved (it is `wall_s` when read).
+    #[serde(skip)]
+    wall_before: f64,
+}
+
+/// One `--resume` of a training run.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Resumed {
+    pub argv: Vec<String>,
+    pub started_unix: u64,
+    /// The step (or epoch) the resume continued from.
+    pub from_step: u64,
+    /// Wall time of this attempt.
+    pub wall_s: f64,
 }
 
 /// A training run's heartbeat: rewritten every [`HEARTBEAT_EVERY_S`] seconds while its process
@@ -259,6 +278,39 @@ impl RunInfo {
         }
     }
 
+    /// The record of a resumed run in `dir`: [`RunInfo::new`] for this process, keeping the
+    /// first command's argv and start, the earlier resumes and their wall time, with this
+    /// attempt added to `resumes`. A folder whose run.json cannot be read starts afresh.
+    pub fn resumed(dir: &Path, kind: &str, seed: u64, threads: usize) -> RunInfo {
+        let mut info = RunInfo::new(kind, seed, threads);
+        let Ok(old) = RunInfo::read(dir) else {
+            return info;
+        };
+        if old.kind != kind {
+            return info;
+        }
+        info.resumes = old.resumes;
+        info.resumes.push(Resumed {
+            argv: std::mem::take(&mut info.argv),
+            started_unix: info.started_unix,
+            from_step: old.step,
+            wall_s: 0.0,
+        });
+        info.argv = old.argv;
+        info.started_unix = old.started_unix;
+        info.wall_before = old.wall_s;
+        info.wall_s = old.wall_s;
+        info
+    }
+
+    /// Sets the wall times from this attempt's `elapsed` seconds.
+    fn set_wall(&mut self, elapsed: f64) {
+        self.wall_s = self.wall_before + elapsed;
+        if let Some(r) = self.resumes.last_mut() {
+            r.wall_s = elapsed;
+        }
+    }
+
     pub fn write(&self, dir: &Path) -> std::io::Result<()> {
         let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
         write_text(&dir.join(RUN_JSON), &text)
@@ -272,7 +324,7 @@ impl RunInfo {
         started: std::time::Instant,
     ) -> std::io::Result<()> {
         self.step = step;
-        self.wall_s = started.elapsed().as_secs_f64();
+        self.set_wall(started.elapsed().as_secs_f64());
         self.heartbeat_unix = now_unix();
         self.write(dir)
     }
@@ -298,7 +350,7 @@ impl RunInfo {
         started: std::time::Instant,
     ) -> std::io::Result<()> {
         self.finished_unix = Some(now_unix());
-        self.wall_s = started.elapsed().as_secs_f64();
+        self.set_wall(started.elapsed().as_secs_f64());
         self.step = step;
         self.peak_rss_mib = crate::io::memory::peak_rss_bytes().map(crate::io::memory::mib);
         match ending {
@@ -683,15 +735,60 @@ pub enum ClaimError {
 
 /// Where `--overwrite` moves `path` aside: `PATH.replaced-<unix time>`, with `-2`, `-3`, … added
 /// when an earlier move in the same second took that name, so nothing moved aside is replaced.
+/// A name near the file system's limit keeps a prefix and a hash of itself
+/// ([`crate::io::atomic::sibling_stem`]).
 pub fn aside_path(path: &Path) -> PathBuf {
-    let base = format!("{}.replaced-{}", path.display(), now_unix());
-    let mut aside = PathBuf::from(&base);
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    // `.replaced-`, ten digits of unix time and room for a `-N` counter.
+    let stem = crate::io::atomic::sibling_stem(&name, 10 + 10 + 6);
+    let base = format!("{stem}.replaced-{}", now_unix());
+    let mut aside = path.with_file_name(&base);
     let mut n = 2;
     while aside.symlink_metadata().is_ok() {
-        aside = PathBuf::from(format!("{base}-{n}"));
+        aside = path.with_file_name(format!("{base}-{n}"));
         n += 1;
     }
     aside
+}
+
+/// Checks, before anything else is read, that `dir` holds a run of `kind` that `--resume` can
+/// continue: a folder with no run, a run of another kind and a diverged run (a resume would
+/// diverge the same way) are refused with what to do instead; so is a finished run unless
+/// `extends` (train-demo and train-policy can be resumed with more steps; a model cannot).
+pub fn check_resume(dir: &Path, kind: &str, extends: bool) -> Result<(), String> {
+    let d = dir.display();
+    let info = match RunInfo::read(dir) {
+        Ok(i) => i,
+        Err(_) if !dir.exists() => return Err(format!("{d}: no such folder to resume")),
+        Err(e) => return Err(format!("{d} holds no run to resume ({e})")),
+    };
+    if info.kind != kind {
+        let how = if info.kind.starts_with("train-") {
+            format!(": resume it with `mopo-rex {} --resume {d}`", info.kind)
+        } else {
+            String::new()
+        };
+        return Err(format!(
+            "{d} holds a {} run, not a {kind} run{how}",
+            info.kind
+        ));
+    }
+    match info.status {
+        RunStatus::Diverged => Err(format!(
+            "{d}: this {kind} run diverged at step {} (run.json); a resume would diverge the \
+             same way. Start a new run instead (the same --out with --overwrite keeps this one \
+             aside)",
+            info.step
+        )),
+        RunStatus::Completed if !extends => Err(format!(
+            "{d}: this {kind} run is already completed, so there is nothing to resume. Start a \
+             new run instead (the same --out with --overwrite keeps this one aside)"
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// Refuses to continue a run in `dir` while its process is alive (a resume would race it).
