@@ -423,3 +423,29 @@ fn a_second_emission_keeps_the_first_whole() {
             .contains("sbatch")
     );
 }
+
+/// Every training job gets `--threads N`, accepted by its command (fresh or resumed);
+/// no other job does.
+#[test]
+fn training_jobs_get_the_thread_count() {
+    let jobs = expand(&config::parse::<StudyConfig>(CI, "ci.toml").unwrap()).unwrap();
+    for j in &jobs {
+        let c = j.command_with_threads(3);
+        let training = ["train-demo", "train-model", "train-policy"].contains(&c[0].as_str());
+        assert_eq!(
+            c.ends_with(&["--threads".into(), "3".into()]),
+            training,
+            "{}",
+            j.id
+        );
+        mopo_rex::cli::check_command(&c).unwrap();
+        if let Some(r) = &j.resume_args {
+            let mut r = r.clone();
+            r.extend(["--threads".into(), "3".into()]);
+            if training {
+                mopo_rex::cli::check_command(&r).unwrap();
+            }
+        }
+    }
+    assert!(jobs.iter().any(|j| j.args[0] == "train-model"));
+}

@@ -124,7 +124,7 @@ fn output_of(c: &Command) -> Option<std::path::PathBuf> {
 /// Resolves and validates a command line (without the binary name) exactly as the command would
 /// before its first write, and runs nothing. Returns the notices the command would print. Only
 /// the training commands have configs; every other command line is checked by clap alone.
-pub(crate) fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
+pub fn check_command(args: &[String]) -> anyhow::Result<Vec<String>> {
     let cli =
         Cli::try_parse_from(std::iter::once("mopo-rex").chain(args.iter().map(|s| s.as_str())))
             .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim()))?;

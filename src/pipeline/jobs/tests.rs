@@ -6,32 +6,6 @@ fn ci() -> StudyConfig {
     crate::config::parse(include_str!("../../../configs/ci.toml"), "ci.toml").unwrap()
 }
 
-/// Every training job gets `--threads N`, accepted by its command (fresh or resumed);
-/// no other job does.
-#[test]
-fn training_jobs_get_the_thread_count() {
-    let jobs = expand(&ci()).unwrap();
-    for j in &jobs {
-        let c = j.command_with_threads(3);
-        let training = ["train-demo", "train-model", "train-policy"].contains(&c[0].as_str());
-        assert_eq!(
-            c.ends_with(&["--threads".into(), "3".into()]),
-            training,
-            "{}",
-            j.id
-        );
-        crate::cli::check_command(&c).unwrap();
-        if let Some(r) = &j.resume_args {
-            let mut r = r.clone();
-            r.extend(["--threads".into(), "3".into()]);
-            if training {
-                crate::cli::check_command(&r).unwrap();
-            }
-        }
-    }
-    assert!(jobs.iter().any(|j| j.args[0] == "train-model"));
-}
-
 fn arg_after<'a>(j: &'a Job, flag: &str) -> &'a str {
     let i = j.args.iter().position(|a| a == flag).unwrap();
     &j.args[i + 1]
