@@ -800,3 +800,22 @@ fn a_policy_run_prepares_its_model_on_a_two_set_d_env_and_eval_uses_it() {
     let col = header.iter().position(|h| *h == "own_model_as").unwrap();
     assert_eq!(row[col], "prepared on D_env", "{csv}");
 }
+
+#[test]
+fn a_dataset_too_small_to_split_is_refused_before_the_run_folder_exists() {
+    let dir = tempfile::tempdir().unwrap();
+    let one = random_dataset(dir.path(), "one.h5", 1, 1, 0);
+    let out = dir.path().join("m");
+    bin()
+        .arg("train-model")
+        .arg("--data")
+        .arg(&one)
+        .arg("--out")
+        .arg(&out)
+        .assert()
+        .code(1)
+        .stderr(contains(
+            "one.h5: need at least 2 rows to train a model, got 1",
+        ));
+    assert!(!out.exists());
+}

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 
 use super::ensemble::select_elites;
 use super::trainer::{EpochMetrics, TrainError, Trainer, train_ensemble_resumable};
@@ -206,6 +206,17 @@ pub fn train_model(
     };
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
+    // The holdout and the training split need a row each; said before the folder exists.
+    if rows.len() < 2 {
+        bail!(
+            "{}: need at least 2 rows to train a model, got {}",
+            data.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            rows.len()
+        );
+    }
     let cfg = &resolve_objective(&cfg, names.len());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let out = out.as_path();

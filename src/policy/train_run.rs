@@ -163,6 +163,15 @@ pub fn train_policy_run(
         .with_context(|| format!("reading {}", inputs.data.display()))?;
     let starts = hdf5_io::read_nonempty(&inputs.start_data)
         .with_context(|| format!("reading {}", inputs.start_data.display()))?;
+    // The model's preparation splits D_env into a holdout and the rest, a row each at least;
+    // said before the run folder exists.
+    if state.cfg.mopo.model_prep.active() && real.len() < 2 {
+        bail!(
+            "{}: need at least 2 rows to prepare the model on D_env (mopo.model_prep), got {}",
+            inputs.data.display(),
+            real.len()
+        );
+    }
     if fresh {
         // Absolute paths and the files' fingerprints, taken once they have been read: a
         // resume checks them, an evaluation finds the model from any directory.
