@@ -120,6 +120,10 @@ pub fn train_demo_run(
                 .with_context(|| format!("resuming from {}", ck.display()))?;
             if let Some(s) = steps {
                 state.cfg.train.steps = s;
+                // A buffer of the whole run holds the extension's steps too.
+                if state.cfg.train.replay_whole_run {
+                    state.replay.grow(state.cfg.train.replay_capacity());
+                }
             }
             crate::config::Validate::validate(&state.cfg)?;
             CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.step)?;

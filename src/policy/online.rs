@@ -35,7 +35,11 @@ pub struct OnlineConfig {
     /// Whether the last transition of an episode cut by the time limit is stored (d3rlpy's
     /// buffer skips it: "skip the timeout state").
     pub store_timeout_transition: bool,
+    /// Rows the replay buffer keeps (unless `replay_whole_run`).
     pub replay_size: usize,
+    /// The buffer keeps every step of the run, as the d3rlpy fork's (`maxlen` = the run's
+    /// steps, `dogo/sac_trainer/sac_trainer.py`); the d3rlpy flavour's default.
+    pub replay_whole_run: bool,
     pub log_every: u64,
     pub eval_every: u64,
     pub eval_episodes: usize,
@@ -57,6 +61,7 @@ impl Default for OnlineConfig {
             warmup_policy: WarmupPolicy::Uniform,
             store_timeout_transition: true,
             replay_size: 1_000_000,
+            replay_whole_run: false,
             log_every: 1000,
             eval_every: 10_000,
             eval_episodes: 10,
@@ -105,10 +110,26 @@ impl DemoConfig {
         (
             self.train.warmup_policy,
             self.train.store_timeout_transition,
+            self.train.replay_whole_run,
         ) = match flavour {
-            Flavour::D3rlpy => (WarmupPolicy::Policy, false),
-            _ => (d.warmup_policy, d.store_timeout_transition),
+            Flavour::D3rlpy => (WarmupPolicy::Policy, false, true),
+            _ => (
+                d.warmup_policy,
+                d.store_timeout_transition,
+                d.replay_whole_run,
+            ),
         };
+    }
+}
+
+impl OnlineConfig {
+    /// The replay buffer's capacity: `replay_size`, or the whole run.
+    pub fn replay_capacity(&self) -> usize {
+        if self.replay_whole_run {
+            usize::try_from(self.steps).unwrap_or(usize::MAX).max(1)
+        } else {
+            self.replay_size
+        }
     }
 }
 
@@ -227,7 +248,7 @@ impl OnlineState {
         let mut rng = Rng::new(cfg.train.seed);
         let sac = Sac::new(cfg.sac.clone(), OBS_DIM, ACT_DIM, &mut rng);
         OnlineState {
-            replay: Replay::new(OBS_DIM, ACT_DIM, cfg.train.replay_size),
+            replay: Replay::new(OBS_DIM, ACT_DIM, cfg.train.replay_capacity()),
             cfg,
             step: 0,
             episodes: 0,
@@ -514,6 +535,15 @@ mod validate_tests {
         let mut c = DemoConfig::default();
         f(&mut c);
         c.validate().unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_d3rlpy_flavour_keeps_every_step_of_the_run() {
+        let mut c = DemoConfig::for_flavour(Flavour::D3rlpy);
+        c.train.steps = 2_000_000;
+        assert_eq!(c.train.replay_capacity(), 2_000_000);
+        let s = DemoConfig::for_flavour(Flavour::Softlearning);
+        assert_eq!(s.train.replay_capacity(), s.train.replay_size);
     }
 
     #[test]

@@ -108,6 +108,15 @@ impl Replay {
         }
     }
 
+    /// Raises the capacity of a buffer that has never dropped a row (its rows are still in the
+    /// order they came) to `capacity`; a buffer that has wrapped keeps its own.
+    pub fn grow(&mut self, capacity: usize) {
+        if capacity > self.capacity && (self.len < self.capacity || self.ptr == 0) {
+            self.ptr = self.len;
+            self.capacity = capacity;
+        }
+    }
+
     pub fn push(&mut self, obs: &[f32], act: &[f32], rew: f32, next_obs: &[f32], done: bool) {
         let (o, a) = (self.obs_dim, self.act_dim);
         if self.len < self.capacity {
@@ -149,6 +158,28 @@ impl Replay {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_buffer_that_never_dropped_a_row_grows_and_keeps_every_row() {
+        let mut b = Replay::new(1, 1, 3);
+        for i in 0..3 {
+            b.push(&[i as f32], &[0.0], 0.0, &[0.0], false);
+        }
+        b.grow(5);
+        for i in 3..5 {
+            b.push(&[i as f32], &[0.0], 0.0, &[0.0], false);
+        }
+        assert_eq!((b.len, b.capacity), (5, 5));
+        assert_eq!(b.obs, [0.0, 1.0, 2.0, 3.0, 4.0]);
+        // One that wrapped keeps its capacity: its rows are no longer in order.
+        b.push(&[5.0], &[0.0], 0.0, &[0.0], false);
+        let mut w = Replay::new(1, 1, 2);
+        for i in 0..3 {
+            w.push(&[i as f32], &[0.0], 0.0, &[0.0], false);
+        }
+        w.grow(10);
+        assert_eq!(w.capacity, 2);
+    }
 
     #[test]
     fn wraps_around_overwriting_the_oldest() {
