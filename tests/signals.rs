@@ -337,3 +337,67 @@ fn a_training_run_whose_stdout_reader_goes_away_finishes_its_work() {
     assert!(p.join("policy.h5").exists());
     assert_eq!(RunInfo::read(&p).unwrap().status, "completed");
 }
+
+/// What a preempted Slurm task leaves: a run recorded as running by a process on another node.
+/// It counts as live while that node's heartbeat is fresh, and resumes once it is stale.
+#[test]
+fn a_run_left_running_on_another_host_resumes_once_its_heartbeat_is_stale() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = random_dataset(dir.path(), "d.h5", 4, 100, 4);
+    let out = dir.path().join("m");
+    let mut cmd = exe();
+    cmd.args(["train-model", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--objective",
+            "erm",
+            "--threads",
+            "1",
+            "--max-epochs",
+            "400",
+        ])
+        .args([
+            "--set",
+            "train.patience=1000",
+            "--set",
+            "train.checkpoint_every=1",
+        ])
+        .args(["--set", "ensemble.hidden=[16, 16]"])
+        .args(["--set", "ensemble.weight_decay=[0.0, 0.0, 0.0]"]);
+    let ck = out.join("checkpoint.h5");
+    let (st, log) = signal_when(cmd, "KILL", || ck.exists());
+    assert_eq!(st.code(), None, "{log}");
+    let rj = out.join("run.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rj).unwrap()).unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs();
+    let left_by = |v: &mut serde_json::Value, beat: u64| {
+        v["status"] = "running".into();
+        v["host"] = "node-17".into();
+        // A pid alive here means nothing for a process on another node.
+        v["pid"] = std::process::id().into();
+        v["heartbeat_unix"] = beat.into();
+        std::fs::write(&rj, v.to_string()).unwrap();
+        std::fs::write(out.join("heartbeat"), format!("{beat}\n")).unwrap();
+    };
+    left_by(&mut v, now);
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&out)
+        .assert()
+        .code(1)
+        .stderr(predicates::str::contains("live run"))
+        .stderr(predicates::str::contains("node-17"));
+    left_by(&mut v, now - 600);
+    bin()
+        .args(["train-model", "--resume"])
+        .arg(&out)
+        .assert()
+        .success();
+    assert_eq!(RunInfo::read(&out).unwrap().status, "completed");
+}
