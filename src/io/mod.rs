@@ -5,6 +5,7 @@
 pub mod atomic;
 pub mod csv_log;
 pub mod h5;
+pub mod host;
 pub mod memory;
 pub mod out_lock;
 pub mod progress;

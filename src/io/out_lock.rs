@@ -96,8 +96,8 @@ pub fn lock_output(out: &Path) -> Result<Option<OutLock>, OutLockError> {
         f,
         "pid {} on {}, since unix time {}",
         std::process::id(),
-        crate::run::host_name(),
-        crate::run::now_unix()
+        super::host::host_name(),
+        super::host::now_unix()
     )
     .map_err(io)?;
     Ok(Some(OutLock { _file: f }))

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::io::atomic::write_text;
+pub use crate::io::host::{host_name, now_unix};
 
 pub mod signals;
 
@@ -199,14 +200,6 @@ pub fn process_start(pid: u32) -> Option<u64> {
     rest.split_whitespace().nth(19)?.parse().ok()
 }
 
-/// This machine's name (for run.json and lock files).
-pub fn host_name() -> String {
-    std::fs::read_to_string("/proc/sys/kernel/hostname")
-        .or_else(|_| std::fs::read_to_string("/etc/hostname"))
-        .map(|s| s.trim().to_string())
-        .unwrap_or_default()
-}
-
 /// Whether process `pid` on `host` is alive, as far as this machine can tell: on another host
 /// it is assumed alive (a cluster job may be running there).
 pub fn process_alive(pid: u32, host: &str) -> bool {
@@ -234,13 +227,6 @@ impl std::fmt::Display for Observed {
             Observed::Interrupted => f.write_str("interrupted"),
         }
     }
-}
-
-pub fn now_unix() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0)
 }
 
 /// How a training run ended, as every `train-*` command reports it.
