@@ -8,7 +8,7 @@
 //! Compare with the SGEMM peak that `mopo-rex bench ensemble` prints.
 use std::time::Instant;
 
-use mopo_rex::nn::gemm::{Init, gemm_into};
+use mopo_rex::nn::gemm::{Init, Operands, gemm_into};
 
 mod common;
 use common::arg;
@@ -45,18 +45,17 @@ fn main() {
             let t = Instant::now();
             for r in 0..reps {
                 let s = r % sets;
-                gemm_into(
-                    &mut c[s],
-                    &a[s],
-                    rs,
-                    cs,
-                    &b[s],
+                let op = Operands {
+                    a: &a[s],
+                    a_rs: rs,
+                    a_cs: cs,
+                    b: &b[s],
                     m,
                     n,
                     k,
-                    Init::Zero,
-                    &mut |_, _| {},
-                );
+                    init: Init::Zero,
+                };
+                gemm_into(&mut c[s], &op, &mut |_, _| {});
             }
             best = best.min(t.elapsed().as_secs_f64() / reps as f64);
         }

@@ -15,7 +15,7 @@
 //! member-by-member training schedule with its Adam steps.
 use serde::{Deserialize, Serialize};
 
-use super::gemm::{self, Init, gemm_into, matmul_epi};
+use super::gemm::{self, Init, MatMul, Operands, gemm_into, matmul_epi};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{RwLock, RwLockReadGuard};
 

@@ -52,38 +52,24 @@ fn kernels_match_the_scalar_chain_bit_for_bit() {
             let (rs, cs) = if a_t { (1, m) } else { (k, 1) };
             for init in [Init::Zero, Init::Dst, Init::Bias(&bias)] {
                 let mut want = start.clone();
-                gemm_with(
-                    Isa::Scalar,
-                    &mut want,
-                    &a,
-                    rs,
-                    cs,
-                    &b,
+                let op = Operands {
+                    a: &a,
+                    a_rs: rs,
+                    a_cs: cs,
+                    b: &b,
                     m,
                     n,
                     k,
                     init,
-                    &mut |_, _| {},
-                );
+                };
+                gemm_with(Isa::Scalar, &mut want, &op, &mut |_, _| {});
                 for &isa in &levels {
                     let mut got = start.clone();
                     let mut seen = 0;
-                    gemm_with(
-                        isa,
-                        &mut got,
-                        &a,
-                        rs,
-                        cs,
-                        &b,
-                        m,
-                        n,
-                        k,
-                        init,
-                        &mut |i0, rows| {
-                            assert_eq!(i0 * n, seen);
-                            seen += rows.len();
-                        },
-                    );
+                    gemm_with(isa, &mut got, &op, &mut |i0, rows| {
+                        assert_eq!(i0 * n, seen);
+                        seen += rows.len();
+                    });
                     assert_eq!(seen, m * n);
                     assert!(
                         got.iter()

@@ -241,18 +241,17 @@ impl EnsembleMlp {
     ) {
         let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
         let rows = de.len() / dout;
-        gemm_into(
-            dw,
-            x,
-            1,
-            din,
-            de,
-            din,
-            dout,
-            rows,
-            if overwrite { Init::Zero } else { Init::Dst },
-            &mut |_, _| {},
-        );
+        let op = Operands {
+            a: x,
+            a_rs: 1,
+            a_cs: din,
+            b: de,
+            m: din,
+            n: dout,
+            k: rows,
+            init: if overwrite { Init::Zero } else { Init::Dst },
+        };
+        gemm_into(dw, &op, &mut |_, _| {});
         if let Some(db) = db {
             if overwrite {
                 db.fill(0.0);
@@ -278,24 +277,23 @@ impl EnsembleMlp {
     ) {
         let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
         let act = self.activation;
-        matmul_epi(
-            dx,
-            de,
-            false,
-            wt.unwrap_or_else(|| self.weights_of(src, l, e, false)),
-            wt.is_none(),
-            de.len() / dout,
-            din,
-            dout,
-            false,
-            &mut |i0, rows| {
-                let Some((y, sig)) = below else { return };
-                let r = i0 * din..i0 * din + rows.len();
-                match act {
-                    Activation::Relu => simd::relu_backward(rows, &y[r]),
-                    Activation::Swish => simd::swish_backward_kept(rows, &y[r.clone()], &sig[r]),
-                }
-            },
-        );
+        let op = MatMul {
+            a: de,
+            a_t: false,
+            b: wt.unwrap_or_else(|| self.weights_of(src, l, e, false)),
+            b_t: wt.is_none(),
+            m: de.len() / dout,
+            n: din,
+            k: dout,
+            accumulate: false,
+        };
+        matmul_epi(dx, &op, &mut |i0, rows| {
+            let Some((y, sig)) = below else { return };
+            let r = i0 * din..i0 * din + rows.len();
+            match act {
+                Activation::Relu => simd::relu_backward(rows, &y[r]),
+                Activation::Swish => simd::swish_backward_kept(rows, &y[r.clone()], &sig[r]),
+            }
+        });
     }
 }

@@ -203,29 +203,28 @@ impl EnsembleMlp {
             let hidden = l + 1 < nl;
             let act = self.activation;
             let mut kept = sigs[l].as_deref_mut();
-            gemm_into(
-                y,
-                x,
-                din,
-                1,
-                self.weights_of(src, l, e, false),
-                rows,
-                dout,
-                din,
-                Init::Bias(self.weights_of(src, l, e, true)),
-                &mut |i0, blk| {
-                    if !hidden {
-                        return;
+            let op = Operands {
+                a: x,
+                a_rs: din,
+                a_cs: 1,
+                b: self.weights_of(src, l, e, false),
+                m: rows,
+                n: dout,
+                k: din,
+                init: Init::Bias(self.weights_of(src, l, e, true)),
+            };
+            gemm_into(y, &op, &mut |i0, blk| {
+                if !hidden {
+                    return;
+                }
+                match (act, kept.as_deref_mut()) {
+                    (Activation::Relu, _) => simd::relu_forward(blk),
+                    (Activation::Swish, Some(s)) => {
+                        simd::swish_forward_keep(blk, &mut s[i0 * dout..i0 * dout + blk.len()])
                     }
-                    match (act, kept.as_deref_mut()) {
-                        (Activation::Relu, _) => simd::relu_forward(blk),
-                        (Activation::Swish, Some(s)) => {
-                            simd::swish_forward_keep(blk, &mut s[i0 * dout..i0 * dout + blk.len()])
-                        }
-                        (Activation::Swish, None) => simd::swish_forward(blk),
-                    }
-                },
-            );
+                    (Activation::Swish, None) => simd::swish_forward(blk),
+                }
+            });
         }
     }
 
