@@ -3,7 +3,9 @@
 use std::time::Instant;
 
 use crate::bench::Spread;
-use crate::dynamics::ensemble::{EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache};
+use crate::dynamics::ensemble::{
+    EnsembleConfig, EnsembleGrads, GaussianEnsemble, RowCache, RowsPass, RowsStep,
+};
 use crate::nn::backend::{Backend, Unavailable};
 use crate::nn::gemm::mlp_flops;
 use crate::nn::{Adam, Cache};
@@ -87,19 +89,18 @@ pub fn bench_ensemble(
                 let mut states = vec![(); e_n];
                 let weights = |_: usize, _: &[f32], _: &mut ()| w.clone();
                 let (c, k) = (&mut cache, &mut keep);
-                let (ell, decay) = model.train_rows_step(
-                    &x,
-                    &t,
-                    bs,
-                    c,
-                    k,
-                    &mut grads,
-                    &mut states,
+                let pass = RowsPass {
+                    x: &x,
+                    t: &t,
+                    batch: bs,
                     weights,
-                    &mut opt,
-                    1.0,
-                    &|_| true,
-                );
+                };
+                let step = RowsStep {
+                    opt: &mut opt,
+                    decay_scale: 1.0,
+                    step_if: &|_| true,
+                };
+                let (ell, decay) = model.train_rows_step(pass, c, k, &mut grads, &mut states, step);
                 std::hint::black_box((&ell, decay));
             }
             #[cfg(feature = "burn")]
@@ -182,6 +183,12 @@ fn burn_train_step(model: &GaussianEnsemble, x: &[f32], t: &[f32], bs: usize) ->
     let doms = vec![vec![0; bs]; model.cfg.members];
     let mut q = vec![Default::default(); model.cfg.members];
     let be = BurnEnsemble::from_native(model, &train_device());
-    be.minibatch(model, x, t, bs, &doms, plan, &RexConfig::default(), &mut q)
+    let rows = crate::dynamics::minibatch::Batch {
+        x,
+        t,
+        b: bs,
+        row_domains: &doms,
+    };
+    be.minibatch(model, rows, plan, &RexConfig::default(), &mut q)
         .1
 }

@@ -20,6 +20,7 @@ use burn::tensor::activation::{silu, softplus};
 use burn::tensor::{Device, Gradients, Tensor, TensorData};
 
 use super::ensemble::{EnsembleGrads, GaussianEnsemble};
+use super::minibatch::Batch;
 use super::objective::{EpochPlan, Objective, RexConfig, batch_objective};
 
 /// The CPU device training uses: Flex with autodiff (burn 0.22's recommended CPU backend,
@@ -232,18 +233,20 @@ impl BurnEnsemble {
     /// computes them. MM-REx and Group DRO differentiate the surrogate Σ w·ℓ with the native
     /// per-row weights w = ∂loss/∂ℓ (a max's subgradient and Group DRO's q held constant have
     /// no smooth form to write twice); ERM and V-REx go through autodiff end to end.
-    #[allow(clippy::too_many_arguments)]
     pub fn minibatch(
         &self,
         model: &GaussianEnsemble,
-        x: &[f32],
-        t: &[f32],
-        batch: usize,
-        row_domains: &[Vec<i32>],
+        batch: Batch,
         plan: EpochPlan,
         rex: &RexConfig,
         q_dro: &mut [BTreeMap<i32, f64>],
     ) -> (BurnLosses, EnsembleGrads) {
+        let Batch {
+            x,
+            t,
+            b: batch,
+            row_domains,
+        } = batch;
         let device = self.max_logvar.val().device();
         let (e_n, din, d) = (model.cfg.members, model.in_dim(), model.out_dim());
         let xt = tensor(x, [e_n, batch, din], &device);
@@ -485,20 +488,16 @@ mod tests {
             let mut q_n = vec![BTreeMap::new(); m.cfg.members];
             let mut q_b = q_n.clone();
             let mut g_n = EnsembleGrads::default();
-            let n = native_minibatch(
-                &m,
-                &x,
-                &t,
+            let rows = Batch {
+                x: &x,
+                t: &t,
                 b,
-                &doms,
-                plan,
-                &rex,
-                &mut q_n,
-                &mut NativeScratch::default(),
-                &mut g_n,
-            );
+                row_domains: &doms,
+            };
+            let mut scratch = NativeScratch::default();
+            let n = native_minibatch(&m, rows, plan, &rex, &mut q_n, &mut scratch, &mut g_n);
             let be = BurnEnsemble::from_native(&m, &train_device());
-            let (l, g_b) = be.minibatch(&m, &x, &t, b, &doms, plan, &rex, &mut q_b);
+            let (l, g_b) = be.minibatch(&m, rows, plan, &rex, &mut q_b);
 
             let (obj_n, decay_n, bound_n, risks_n) = (n.objective, n.decay, n.bound, n.risks);
             let mut keep = Default::default();

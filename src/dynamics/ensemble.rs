@@ -13,6 +13,7 @@ use super::normalizer::Normalizer;
 use crate::config::{self, ConfigError, Validate, at_least, check, finite, in_range, non_negative};
 use crate::io::store::{StoreError, StoreReader, StoreWriter};
 use crate::io::tensors::NamedTensors;
+use crate::nn::mlp::{MembersStep, TakenStep, TrainPass};
 use crate::nn::{Activation, Cache, EnsembleMlp, softplus};
 use crate::rng::Rng;
 
@@ -449,20 +450,15 @@ impl GaussianEnsemble {
     /// (see [`EnsembleMlp::train_members`]), the same bits on any count. Sets `g.net`; adds
     /// the bounds' terms into `g` row by row in order, after every member is done. Returns ℓ
     /// `[E, B]`.
-    #[allow(clippy::too_many_arguments)]
     pub fn train_rows<S: Send>(
         &self,
-        x: &[f32],
-        t: &[f32],
-        batch: usize,
+        pass: RowsPass<impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync>,
         cache: &mut Cache,
         keep: &mut RowCache,
         g: &mut EnsembleGrads,
         states: &mut [S],
-        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
     ) -> Vec<f32> {
-        self.train_rows_impl(x, t, batch, cache, keep, g, states, weights, None)
-            .0
+        self.train_rows_impl(pass, cache, keep, g, states, None).0
     }
 
     /// [`train_rows`](Self::train_rows) with the network's Adam step in the same pass
@@ -470,21 +466,20 @@ impl GaussianEnsemble {
     /// its head; the weights' decay gradient is `decay_scale`·c_l·W (c_l the layer's
     /// coefficient). The bounds are not stepped (their gradients are in `g`). Returns ℓ and
     /// the decay term of the weights before the step.
-    #[allow(clippy::too_many_arguments)]
     pub fn train_rows_step<S: Send>(
         &mut self,
-        x: &[f32],
-        t: &[f32],
-        batch: usize,
+        pass: RowsPass<impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync>,
         cache: &mut Cache,
         keep: &mut RowCache,
         g: &mut EnsembleGrads,
         states: &mut [S],
-        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
-        opt: &mut crate::nn::Adam,
-        decay_scale: f32,
-        step_if: &(dyn Fn(&S) -> bool + Sync),
+        step: RowsStep<'_, S>,
     ) -> (Vec<f32>, f64) {
+        let RowsStep {
+            opt,
+            decay_scale,
+            step_if,
+        } = step;
         let decay: Vec<f32> = self
             .cfg
             .weight_decay
@@ -494,57 +489,34 @@ impl GaussianEnsemble {
         let mut params = std::mem::take(&mut self.net.params);
         let mut wt = std::mem::take(&mut self.net.transposes);
         let step = (&mut params[..], opt, &decay[..], step_if, &mut wt);
-        let (ell, sums) =
-            self.train_rows_impl(x, t, batch, cache, keep, g, states, weights, Some(step));
+        let (ell, sums) = self.train_rows_impl(pass, cache, keep, g, states, Some(step));
         self.net.params = params;
         self.net.transposes = wt;
         (ell, self.decay_value(&sums))
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn train_rows_impl<S: Send>(
         &self,
-        x: &[f32],
-        t: &[f32],
-        batch: usize,
+        pass: RowsPass<impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync>,
         cache: &mut Cache,
         keep: &mut RowCache,
         g: &mut EnsembleGrads,
         states: &mut [S],
-        weights: impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync,
         step: Option<NetStep<'_, S>>,
     ) -> (Vec<f32>, Vec<f64>) {
+        let RowsPass {
+            x,
+            t,
+            batch,
+            weights,
+        } = pass;
         let (d, e_n) = (self.out_dim(), self.cfg.members);
         let rows = e_n * batch;
         keep.size(rows * d);
         let mut ell = vec![0.0f32; rows];
         let mut row_w = vec![0.0f32; rows];
         let bounds = self.tiled_bounds();
-        /// Member e's rows of ℓ, of the kept derivatives and of the row weights, and the
-        /// caller's state.
-        struct Head<'a, S> {
-            ell: &'a mut [f32],
-            kept: [&'a mut [f32]; 5],
-            w: &'a mut [f32],
-            state: &'a mut S,
-        }
-        let n = batch.max(1);
-        let mut heads: Vec<Head<S>> = ell
-            .chunks_mut(n)
-            .zip(row_w.chunks_mut(n))
-            .zip(keep.d_mu.chunks_mut(n * d))
-            .zip(keep.d_lv.chunks_mut(n * d))
-            .zip(keep.g_raw.chunks_mut(n * d))
-            .zip(keep.g_max.chunks_mut(n * d))
-            .zip(keep.g_min.chunks_mut(n * d))
-            .zip(states.iter_mut())
-            .map(|(((((((ell, w), m), l), gr), gx), gn), state)| Head {
-                ell,
-                kept: [m, l, gr, gx, gn],
-                w,
-                state,
-            })
-            .collect();
+        let mut heads = member_heads(&mut ell, &mut row_w, keep, states, batch, d);
         let head = |e: usize, y: &[f32], d_out: &mut [f32], h: &mut Head<S>| {
             let t_e = &t[e * batch * d..(e + 1) * batch * d];
             self.nll_rows(
@@ -562,25 +534,28 @@ impl GaussianEnsemble {
             // ∂L/∂(network output) of the member's rows.
             crate::nn::simd::head_grads(d_out, &w, d_mu, d_lv, g_raw);
         };
+        let pass = TrainPass {
+            input: x,
+            batch,
+            head: &head,
+        };
         let sums = match step {
-            Some((params, opt, decay, step_if, wt)) => self.net.train_members_taken(
-                x,
-                batch,
-                cache,
-                &mut g.net,
-                &mut heads,
-                &head,
-                params,
-                wt,
-                crate::nn::mlp::MembersStep {
-                    opt,
-                    decay,
-                    step_if: &|h: &Head<S>| step_if(h.state),
-                },
-            ),
+            Some((params, opt, decay, step_if, wt)) => {
+                let taken = TakenStep {
+                    params,
+                    transposes: wt,
+                    step: MembersStep {
+                        opt,
+                        decay,
+                        step_if: &|h: &Head<S>| step_if(h.state),
+                    },
+                };
+                self.net
+                    .train_pass(&pass, cache, &mut g.net, &mut heads, Some(taken))
+            }
             None => {
                 self.net
-                    .train_members(x, batch, cache, &mut g.net, &mut heads, &head);
+                    .train_pass(&pass, cache, &mut g.net, &mut heads, None);
                 Vec::new()
             }
         };
@@ -858,6 +833,59 @@ impl RowCache {
             v.resize(len, 0.0);
         }
     }
+}
+
+/// One train step's rows: `x` `[E, B, in]`, `t` `[E, B, d]`, and `weights(e, ℓ of member
+/// e's rows, its state)`, ∂L/∂ℓ of those rows (see [`GaussianEnsemble::train_rows`]).
+pub struct RowsPass<'a, W> {
+    pub x: &'a [f32],
+    pub t: &'a [f32],
+    pub batch: usize,
+    pub weights: W,
+}
+
+/// The network's Adam step of [`GaussianEnsemble::train_rows_step`]: its optimiser, the
+/// scale of each layer's decay coefficient, and whether a member steps from its state.
+pub struct RowsStep<'a, S> {
+    pub opt: &'a mut crate::nn::Adam,
+    pub decay_scale: f32,
+    pub step_if: &'a (dyn Fn(&S) -> bool + Sync),
+}
+
+/// Member e's rows of ℓ, of the kept derivatives and of the row weights, and the caller's
+/// state.
+struct Head<'a, S> {
+    ell: &'a mut [f32],
+    kept: [&'a mut [f32]; 5],
+    w: &'a mut [f32],
+    state: &'a mut S,
+}
+
+/// Each member's [`Head`] of a pass over `batch` rows of `d` outputs.
+fn member_heads<'a, S>(
+    ell: &'a mut [f32],
+    row_w: &'a mut [f32],
+    keep: &'a mut RowCache,
+    states: &'a mut [S],
+    batch: usize,
+    d: usize,
+) -> Vec<Head<'a, S>> {
+    let n = batch.max(1);
+    ell.chunks_mut(n)
+        .zip(row_w.chunks_mut(n))
+        .zip(keep.d_mu.chunks_mut(n * d))
+        .zip(keep.d_lv.chunks_mut(n * d))
+        .zip(keep.g_raw.chunks_mut(n * d))
+        .zip(keep.g_max.chunks_mut(n * d))
+        .zip(keep.g_min.chunks_mut(n * d))
+        .zip(states.iter_mut())
+        .map(|(((((((ell, w), m), l), gr), gx), gn), state)| Head {
+            ell,
+            kept: [m, l, gr, gx, gn],
+            w,
+            state,
+        })
+        .collect()
 }
 
 /// The parameters taken out of the network for a step in the pass, its optimiser, each

@@ -4,7 +4,7 @@
 //! counterpart is `burn_ensemble.rs`; [`crate::dynamics::trainer`] picks one.
 use std::collections::BTreeMap;
 
-use super::ensemble::{EnsembleGrads, GaussianEnsemble, RowCache};
+use super::ensemble::{EnsembleGrads, GaussianEnsemble, RowCache, RowsPass, RowsStep};
 use super::objective::{EpochPlan, RexConfig, member_rows_objective};
 use crate::nn::{Adam, Cache};
 
@@ -28,39 +28,32 @@ pub struct NativeScratch {
 }
 
 /// One minibatch on the native backend: ∂(τ·loss)/∂parameters into `grads` (overwritten),
-/// and the loss terms. `x` is `[E, B, in]`
-/// standardised, `t` `[E, B, d]`, `row_domains` `[E][B]`.
-#[allow(clippy::too_many_arguments)]
+/// and the loss terms.
 pub fn native_minibatch(
     model: &GaussianEnsemble,
-    x: &[f32],
-    t: &[f32],
-    b: usize,
-    row_domains: &[Vec<i32>],
+    batch: Batch,
     plan: EpochPlan,
     rex: &RexConfig,
     q_dro: &mut [BTreeMap<i32, f64>],
     scratch: &mut NativeScratch,
     grads: &mut EnsembleGrads,
 ) -> MinibatchTerms {
-    let (x, t) = (
-        Batch {
-            x,
-            t,
-            b,
-            row_domains,
-        },
+    native_minibatch_with(
+        Model::Read(model),
+        batch,
+        plan,
         (rex, q_dro, scratch, grads),
-    );
-    native_minibatch_with(Model::Read(model), x, plan, t)
+    )
 }
 
-/// One minibatch's inputs: `x` `[E, B, in]`, `t` `[E, B, d]`, `row_domains` `[E][B]`.
-pub(super) struct Batch<'a> {
-    pub(super) x: &'a [f32],
-    pub(super) t: &'a [f32],
-    pub(super) b: usize,
-    pub(super) row_domains: &'a [Vec<i32>],
+/// One minibatch's inputs: `x` `[E, B, in]` standardised, `t` `[E, B, d]`, `row_domains`
+/// `[E][B]`.
+#[derive(Clone, Copy)]
+pub struct Batch<'a> {
+    pub x: &'a [f32],
+    pub t: &'a [f32],
+    pub b: usize,
+    pub row_domains: &'a [Vec<i32>],
 }
 
 /// The model of a native minibatch: read only, or with the network's Adam step taken in the
@@ -104,7 +97,13 @@ pub(super) fn native_minibatch_with(
     let (model, decay) = match model {
         Model::Read(model) => {
             model.zero_grads(grads);
-            model.train_rows(x, t, b, cache, keep, grads, &mut members, weights);
+            let pass = RowsPass {
+                x,
+                t,
+                batch: b,
+                weights,
+            };
+            model.train_rows(pass, cache, keep, grads, &mut members);
             let decay = model.decay(Some(&mut grads.net[..]), tau as f32);
             (model, decay)
         }
@@ -112,19 +111,18 @@ pub(super) fn native_minibatch_with(
             model.zero_grads(grads);
             // A member whose loss is not finite keeps its weights (the trainer then stops).
             let finite = |m: &(&mut BTreeMap<i32, f64>, f64, _)| m.1.is_finite();
-            let (_, decay) = model.train_rows_step(
+            let pass = RowsPass {
                 x,
                 t,
-                b,
-                cache,
-                keep,
-                grads,
-                &mut members,
+                batch: b,
                 weights,
+            };
+            let step = RowsStep {
                 opt,
-                tau as f32,
-                &finite,
-            );
+                decay_scale: tau as f32,
+                step_if: &finite,
+            };
+            let (_, decay) = model.train_rows_step(pass, cache, keep, grads, &mut members, step);
             (&*model, decay)
         }
     };

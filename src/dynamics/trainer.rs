@@ -519,16 +519,13 @@ impl<'a> Trainer<'a> {
                 use super::burn_ensemble::{BurnEnsemble, train_device};
                 // The weights move in every step because the optimiser is the native Adam.
                 let be = BurnEnsemble::from_native(&self.model, &train_device());
-                let (l, g) = be.minibatch(
-                    &self.model,
+                let rows = Batch {
                     x,
                     t,
                     b,
                     row_domains,
-                    plan,
-                    &self.cfg.rex,
-                    &mut self.q_dro,
-                );
+                };
+                let (l, g) = be.minibatch(&self.model, rows, plan, &self.cfg.rex, &mut self.q_dro);
                 self.grads = g;
                 Ok(MinibatchTerms {
                     objective: l.objective,

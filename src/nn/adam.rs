@@ -76,43 +76,7 @@ impl Adam {
             eps,
             ..
         } = self.next_coef();
-        // Segments: the sum-of-squares blocks of the decay ranges, and the rest cut into each
-        // thread's share. The threads take segments one at a time: with a fixed split at a
-        // segment end, the thread holding the ensemble's later layers lags far behind the
-        // other in every 2-thread step.
-        let mut cuts = Vec::new();
-        for (r, _) in decay {
-            assert!(r.end <= params.len(), "decay range out of bounds");
-            cuts.extend((r.start..r.end).step_by(SUMSQ_BLOCK));
-            cuts.push(r.end);
-        }
-        cuts.push(params.len());
-        cuts.extend(
-            super::par::blocks(params.len(), threads, 1 << 16)
-                .into_iter()
-                .map(|r| r.end)
-                .filter(|&at| !decay.iter().any(|(r, _)| r.start < at && at < r.end)),
-        );
-        cuts.sort_unstable();
-        cuts.dedup();
-        // (range index, coefficient) of the segment starting at `at`.
-        let range_at = |at: usize| {
-            decay
-                .iter()
-                .enumerate()
-                .find(|(_, (r, _))| r.contains(&at))
-                .map(|(i, &(_, c))| (Some(i), c))
-                .unwrap_or((None, 0.0))
-        };
-        struct Segment<'a> {
-            p: &'a mut [f32],
-            g: &'a [f32],
-            m: &'a mut [f32],
-            v: &'a mut [f32],
-            decay: f32,
-            /// Where Σ p² of this block goes (decay ranges' blocks only).
-            sumsq: Option<&'a mut f64>,
-        }
+        let cuts = segment_ends(params.len(), threads, decay);
         let n_blocks = cuts.iter().filter(|&&c| c > 0).count();
         let mut sums = vec![0.0f64; n_blocks];
         let mut block_of = Vec::with_capacity(n_blocks);
@@ -128,7 +92,7 @@ impl Adam {
             let (g0, g1) = g.split_at(n);
             let (slot, rest) = sum_slots.split_first_mut().expect("a slot per segment");
             sum_slots = rest;
-            let (range, c) = range_at(at);
+            let (range, c) = range_at(decay, at);
             block_of.push(range);
             jobs.push(Segment {
                 p: p0,
@@ -164,6 +128,50 @@ impl Adam {
         }
         per_range
     }
+}
+
+/// The ends of the segments of [`Adam::update_decayed`] over `len` parameters: the
+/// sum-of-squares blocks of the decay ranges, and the rest cut into each thread's share. The
+/// threads take segments one at a time: with a fixed split at a segment end, the thread
+/// holding the ensemble's later layers lags far behind the other in every 2-thread step.
+fn segment_ends(len: usize, threads: usize, decay: &[(std::ops::Range<usize>, f32)]) -> Vec<usize> {
+    let mut cuts = Vec::new();
+    for (r, _) in decay {
+        assert!(r.end <= len, "decay range out of bounds");
+        cuts.extend((r.start..r.end).step_by(SUMSQ_BLOCK));
+        cuts.push(r.end);
+    }
+    cuts.push(len);
+    cuts.extend(
+        super::par::blocks(len, threads, 1 << 16)
+            .into_iter()
+            .map(|r| r.end)
+            .filter(|&at| !decay.iter().any(|(r, _)| r.start < at && at < r.end)),
+    );
+    cuts.sort_unstable();
+    cuts.dedup();
+    cuts
+}
+
+/// (range index, coefficient) of the segment of [`Adam::update_decayed`] starting at `at`.
+fn range_at(decay: &[(std::ops::Range<usize>, f32)], at: usize) -> (Option<usize>, f32) {
+    decay
+        .iter()
+        .enumerate()
+        .find(|(_, (r, _))| r.contains(&at))
+        .map(|(i, &(_, c))| (Some(i), c))
+        .unwrap_or((None, 0.0))
+}
+
+/// One segment of [`Adam::update_decayed`]: its parameters, gradients, moments and decay.
+struct Segment<'a> {
+    p: &'a mut [f32],
+    g: &'a [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+    decay: f32,
+    /// Where Σ p² of this block goes (decay ranges' blocks only).
+    sumsq: Option<&'a mut f64>,
 }
 
 /// Elements per block of a blocked sum of squares: blocks are summed on their own (on any

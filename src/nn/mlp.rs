@@ -12,7 +12,8 @@
 //! This file holds the layout, initialisation and the shared state of a pass (caches, the
 //! transposes kept between steps, the blocks a thread hands to another); `forward` the forward
 //! pass and inference, `backward` the backward pass and its gradient kernels, `train` the
-//! member-by-member training schedule with its Adam steps.
+//! training entry points and what a pass sets up, `schedule` its member-by-member jobs with
+//! their Adam steps.
 use serde::{Deserialize, Serialize};
 
 use super::gemm::{self, Init, MatMul, Operands, gemm_into, matmul_epi};
@@ -122,12 +123,45 @@ impl Cache {
 /// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
 pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
 
+/// The input of a forward: `[B, in]` fed to every member when `shared`, else `[E, B, in]`.
+#[derive(Clone, Copy)]
+struct Input<'a> {
+    data: &'a [f32],
+    shared: bool,
+    batch: usize,
+}
+
 /// Where a pass reads a member's weights: the network's vector, or the member's own pieces
 /// (W₀, b₀, W₁, b₁, …) that a train step holds while it updates other members' pieces.
 #[derive(Clone, Copy)]
 enum Weights<'p> {
     Net(&'p [f32]),
     Member(&'p [&'p mut [f32]]),
+}
+
+/// One training pass: per-member inputs `input` (`[E, B, in]`), and the head run between
+/// each member's forward and backward.
+pub(crate) struct TrainPass<'p, S> {
+    pub(crate) input: &'p [f32],
+    pub(crate) batch: usize,
+    pub(crate) head: &'p MemberHead<'p, S>,
+}
+
+/// A train step on parameters and transposes taken out of the network.
+pub(crate) struct TakenStep<'p, S> {
+    pub(crate) params: &'p mut [f32],
+    pub(crate) transposes: &'p mut Transposes,
+    pub(crate) step: MembersStep<'p, S>,
+}
+
+/// Where a product reads layer l's weights of member e: Wᵀ in `wt` where the caller has it,
+/// else W in `src`.
+#[derive(Clone, Copy)]
+struct LayerWeights<'p> {
+    l: usize,
+    e: usize,
+    src: Weights<'p>,
+    wt: Option<&'p [f32]>,
 }
 
 /// What [`EnsembleMlp::train_members_step`] does after the backward: one Adam step of each
@@ -423,6 +457,7 @@ impl EnsembleMlp {
 
 mod backward;
 mod forward;
+mod schedule;
 mod train;
 
 #[cfg(test)]

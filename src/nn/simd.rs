@@ -264,7 +264,7 @@ fn nll_body(b: NllBlock, scale: f32) {
 const NLL_LANES: usize = 96;
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // each slice its own argument, so noalias (see nll_body)
 fn nll_slices(
     [mu, raw, target, max, min]: [&[f32]; 5],
     term: &mut [f32],

@@ -55,22 +55,7 @@ impl EnsembleMlp {
         if want_input {
             cache.d_in.resize(e_n * batch * din0, 0.0);
         }
-        // Per-layer gradient blocks (W then b, layer by layer).
-        let mut layer_grads: Vec<Option<(&mut [f32], &mut [f32])>> = Vec::new();
-        match grads {
-            Some(g) => {
-                assert_eq!(g.len(), self.params.len(), "grads has the wrong size");
-                let mut rest = g;
-                for l in 0..nl {
-                    let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
-                    let (w, r) = rest.split_at_mut(e_n * din * dout);
-                    let (b, r) = r.split_at_mut(e_n * dout);
-                    rest = r;
-                    layer_grads.push(Some((w, b)));
-                }
-            }
-            None => layer_grads.resize_with(nl, || None),
-        }
+        let layer_grads = self.layer_grad_pieces(grads);
         // dLoss/d(output of layer l) for the hidden layers, a buffer each: units of
         // neighbouring layers run at the same time (below), so two buffers in turn would not do.
         let mut bufs = std::mem::take(&mut cache.grad);
@@ -78,7 +63,6 @@ impl EnsembleMlp {
         for (l, b) in bufs.iter_mut().enumerate() {
             b.resize(e_n * batch * self.sizes[l + 1], 0.0);
         }
-        let (acts, sig, shared) = (&cache.acts, &cache.sig, cache.shared);
         // Where the weight gradients are one unit (the first layer), the input gradients of a
         // member are cut in two to match it.
         let cuts = if layer_grads[0].is_some() {
@@ -100,44 +84,64 @@ impl EnsembleMlp {
                     .collect()
             })
             .collect();
-        enum Src<'s, 'a> {
-            Out(&'s [f32]),
-            Buf(RwLockReadGuard<'s, &'a mut [f32]>),
-        }
-        impl std::ops::Deref for Src<'_, '_> {
-            type Target = [f32];
-            fn deref(&self) -> &[f32] {
-                match self {
-                    Src::Out(s) => s,
-                    Src::Buf(g) => g,
-                }
-            }
-        }
-        // dLoss/d(output of layer l), rows of cut p of member e (all of them where there is
-        // one cut), once the unit that writes them is done. That unit comes earlier in the
-        // order units are taken in, so it has been taken, and it waits on nothing later.
-        let read = |l: usize, e: usize, p: usize| -> Src {
-            if l + 1 == nl {
-                let (w, r0) = (self.out_dim(), p * rows_per);
-                let r1 = (r0 + rows_per).min(batch);
-                Src::Out(&d_out[(e * batch + r0) * w..(e * batch + r1) * w])
-            } else {
-                Src::Buf(inbox[l][e][p].wait())
-            }
-        };
-        // A member's weight gradients (each element one chain over the batch) and its input
-        // gradients through the activation below, layer by layer from the top. A unit waits
-        // only for its own member's gradient from the layer above, not for a whole layer:
-        // no barrier between layers.
-        enum Unit<'a> {
-            Weights(usize, usize, &'a mut [f32], &'a mut [f32]),
-            Input(usize, usize, usize, Option<&'a mut [f32]>),
-        }
-        let mut first_in = want_input.then(|| {
+        let first_in = want_input.then(|| {
             cache.d_in[..e_n * batch * din0]
                 .chunks_mut(batch * din0)
                 .flat_map(|m| m.chunks_mut(rows_per * din0))
         });
+        let jobs = self.backward_units(layer_grads, first_in, cuts, threads);
+        let pass = BackwardPass {
+            acts: &cache.acts,
+            sig: &cache.sig,
+            shared: cache.shared,
+            d_out,
+            inbox: &inbox,
+            batch,
+            rows_per,
+            overwrite,
+        };
+        crate::nn::par::run_on(jobs, threads, |unit| pass.run(self, unit));
+        drop(inbox);
+        cache.grad = bufs;
+        if let Some(di) = d_input {
+            self.sum_input_grads(cache, di);
+        }
+    }
+
+    /// Each layer's pieces of `grads` (W then b), or none for every layer.
+    fn layer_grad_pieces<'g>(&self, grads: Option<&'g mut [f32]>) -> Vec<LayerGrads<'g>> {
+        let (e_n, nl) = (self.members, self.n_layers());
+        let mut layer_grads: Vec<LayerGrads> = Vec::new();
+        match grads {
+            Some(g) => {
+                assert_eq!(g.len(), self.params.len(), "grads has the wrong size");
+                let mut rest = g;
+                for l in 0..nl {
+                    let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+                    let (w, r) = rest.split_at_mut(e_n * din * dout);
+                    let (b, r) = r.split_at_mut(e_n * dout);
+                    rest = r;
+                    layer_grads.push(Some((w, b)));
+                }
+            }
+            None => layer_grads.resize_with(nl, || None),
+        }
+        layer_grads
+    }
+
+    /// A member's weight gradients (each element one chain over the batch) and its input
+    /// gradients through the activation below, layer by layer from the top, `cuts` input
+    /// units a member and layer; the first layer's input units write `first_in`'s blocks
+    /// where given. A unit waits only for its own member's gradient from the layer above,
+    /// not for a whole layer: no barrier between layers.
+    fn backward_units<'a>(
+        &self,
+        layer_grads: Vec<LayerGrads<'a>>,
+        mut first_in: Option<impl Iterator<Item = &'a mut [f32]>>,
+        cuts: usize,
+        threads: usize,
+    ) -> Vec<Unit<'a>> {
+        let want_input = first_in.is_some();
         let mut jobs = Vec::new();
         for (l, lg) in layer_grads.into_iter().enumerate().rev() {
             if let Some((w, b)) = lg {
@@ -147,7 +151,7 @@ impl EnsembleMlp {
                 }
             }
             if l > 0 || want_input {
-                for e in 0..e_n {
+                for e in 0..self.members {
                     for p in 0..cuts {
                         let dx = match (l, first_in.as_mut()) {
                             (0, Some(it)) => Some(it.next().expect("input gradient block")),
@@ -168,61 +172,25 @@ impl EnsembleMlp {
         if threads <= 1 {
             jobs.sort_by_key(|(e, _)| *e);
         }
-        let jobs: Vec<Unit> = jobs.into_iter().map(|(_, u)| u).collect();
-        let act = self.activation;
-        crate::nn::par::run_on(jobs, threads, |unit| match unit {
-            Unit::Weights(l, e, dw, db) => {
-                let din = self.sizes[l];
-                let x = &acts[l];
-                let xe = if l == 0 && shared {
-                    &x[..]
-                } else {
-                    &x[e * batch * din..(e + 1) * batch * din]
-                };
-                self.weight_grads(l, xe, &read(l, e, 0), dw, Some(db), overwrite);
-            }
-            Unit::Input(l, e, p, first) => {
-                let de = read(l, e, p);
-                let base = (e * batch + p * rows_per) * self.sizes[l];
-                let (_ready, mut guard);
-                let dx: &mut [f32] = match first {
-                    Some(dx) => dx,
-                    None => {
-                        let b = &inbox[l - 1][e][p];
-                        _ready = Ready(&b.ready);
-                        guard = b.rows.write().expect("gradient block");
-                        &mut guard
-                    }
-                };
-                let span = base..base + dx.len();
-                let below = (l > 0).then(|| {
-                    let s = if act == Activation::Swish {
-                        &sig[l - 1][span.clone()]
-                    } else {
-                        &[][..]
-                    };
-                    (&acts[l][span], s)
-                });
-                self.input_grads(l, e, &de, dx, below, Weights::Net(&self.params), None);
-            }
-        });
-        drop(inbox);
-        cache.grad = bufs;
-        if let Some(di) = d_input {
-            let n = batch * din0;
-            let dx = &cache.d_in;
-            if cache.shared {
-                assert_eq!(di.len(), n);
-                for e in 0..e_n {
-                    for (a, &b) in di.iter_mut().zip(&dx[e * n..(e + 1) * n]) {
-                        *a += b;
-                    }
-                }
-            } else {
-                assert_eq!(di.len(), e_n * n);
-                for (a, &b) in di.iter_mut().zip(&dx[..e_n * n]) {
+        jobs.into_iter().map(|(_, u)| u).collect()
+    }
+
+    /// Adds the input gradients of the last backward into `di` (summed over members in member
+    /// order where the input was shared).
+    fn sum_input_grads(&self, cache: &Cache, di: &mut [f32]) {
+        let (e_n, n) = (self.members, cache.batch * self.in_dim());
+        let dx = &cache.d_in;
+        if cache.shared {
+            assert_eq!(di.len(), n);
+            for e in 0..e_n {
+                for (a, &b) in di.iter_mut().zip(&dx[e * n..(e + 1) * n]) {
                     *a += b;
                 }
+            }
+        } else {
+            assert_eq!(di.len(), e_n * n);
+            for (a, &b) in di.iter_mut().zip(&dx[..e_n * n]) {
+                *a += b;
             }
         }
     }
@@ -264,17 +232,14 @@ impl EnsembleMlp {
     /// through the activation of layer l − 1 when `below` gives that layer's outputs and
     /// kept σ (empty for ReLU) for the same rows. `wt`: Wᵀ where the caller has it, else W
     /// is transposed into a scratch of this thread's.
-    #[allow(clippy::too_many_arguments)]
     pub(super) fn input_grads(
         &self,
-        l: usize,
-        e: usize,
+        w: LayerWeights,
         de: &[f32],
         dx: &mut [f32],
         below: Option<(&[f32], &[f32])>,
-        src: Weights,
-        wt: Option<&[f32]>,
     ) {
+        let LayerWeights { l, e, src, wt } = w;
         let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
         let act = self.activation;
         let op = MatMul {
@@ -295,5 +260,110 @@ impl EnsembleMlp {
                 Activation::Swish => simd::swish_backward_kept(rows, &y[r.clone()], &sig[r]),
             }
         });
+    }
+}
+
+/// A layer's gradient pieces of every member (W then b), where the pass computes them.
+type LayerGrads<'g> = Option<(&'g mut [f32], &'g mut [f32])>;
+
+/// A unit of a backward: a member's weight gradients of a layer (layer, member, dW, db), or
+/// the input gradients of one cut of its rows (layer, member, cut, the block of dLoss/dInput
+/// it writes at the first layer).
+enum Unit<'a> {
+    Weights(usize, usize, &'a mut [f32], &'a mut [f32]),
+    Input(usize, usize, usize, Option<&'a mut [f32]>),
+}
+
+/// dLoss/d(output of a layer) as a unit reads it: the caller's at the top, else a block of
+/// the layer above's units.
+enum Src<'s, 'a> {
+    Out(&'s [f32]),
+    Buf(RwLockReadGuard<'s, &'a mut [f32]>),
+}
+
+impl std::ops::Deref for Src<'_, '_> {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        match self {
+            Src::Out(s) => s,
+            Src::Buf(g) => g,
+        }
+    }
+}
+
+/// What every unit of a backward reads: the forward's activations and kept σ, the caller's
+/// dLoss/dOutput and the blocks units hand each other (`inbox[l][e][p]`), cut in blocks of
+/// `rows_per` rows.
+struct BackwardPass<'s, 'a> {
+    acts: &'s [Vec<f32>],
+    sig: &'s [Vec<f32>],
+    shared: bool,
+    d_out: &'s [f32],
+    inbox: &'s [Vec<Vec<Block<'a>>>],
+    batch: usize,
+    rows_per: usize,
+    overwrite: bool,
+}
+
+impl BackwardPass<'_, '_> {
+    /// dLoss/d(output of layer l), rows of cut p of member e (all of them where there is
+    /// one cut), once the unit that writes them is done. That unit comes earlier in the
+    /// order units are taken in, so it has been taken, and it waits on nothing later.
+    fn read(&self, net: &EnsembleMlp, l: usize, e: usize, p: usize) -> Src<'_, '_> {
+        let (batch, rows_per) = (self.batch, self.rows_per);
+        if l + 1 == net.n_layers() {
+            let (w, r0) = (net.out_dim(), p * rows_per);
+            let r1 = (r0 + rows_per).min(batch);
+            Src::Out(&self.d_out[(e * batch + r0) * w..(e * batch + r1) * w])
+        } else {
+            Src::Buf(self.inbox[l][e][p].wait())
+        }
+    }
+
+    fn run(&self, net: &EnsembleMlp, unit: Unit) {
+        let batch = self.batch;
+        match unit {
+            Unit::Weights(l, e, dw, db) => {
+                let din = net.sizes[l];
+                let x = &self.acts[l];
+                let xe = if l == 0 && self.shared {
+                    &x[..]
+                } else {
+                    &x[e * batch * din..(e + 1) * batch * din]
+                };
+                let de = self.read(net, l, e, 0);
+                net.weight_grads(l, xe, &de, dw, Some(db), self.overwrite);
+            }
+            Unit::Input(l, e, p, first) => {
+                let de = self.read(net, l, e, p);
+                let base = (e * batch + p * self.rows_per) * net.sizes[l];
+                let (_ready, mut guard);
+                let dx: &mut [f32] = match first {
+                    Some(dx) => dx,
+                    None => {
+                        let b = &self.inbox[l - 1][e][p];
+                        _ready = Ready(&b.ready);
+                        guard = b.rows.write().expect("gradient block");
+                        &mut guard
+                    }
+                };
+                let span = base..base + dx.len();
+                let below = (l > 0).then(|| {
+                    let s = if net.activation == Activation::Swish {
+                        &self.sig[l - 1][span.clone()]
+                    } else {
+                        &[][..]
+                    };
+                    (&self.acts[l][span], s)
+                });
+                let w = LayerWeights {
+                    l,
+                    e,
+                    src: Weights::Net(&net.params),
+                    wt: None,
+                };
+                net.input_grads(w, &de, dx, below);
+            }
+        }
     }
 }

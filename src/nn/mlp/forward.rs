@@ -35,6 +35,40 @@ impl EnsembleMlp {
         cache: &mut Cache,
         keep_pre: bool,
     ) {
+        let keep_pre = self.forward_cache(input, shared, batch, cache, keep_pre);
+        if batch == 0 {
+            return;
+        }
+        // Units: whole members, and the members left over from an even share (E mod threads)
+        // cut into one block of rows per thread (rows are independent through every layer).
+        // Cutting every member measures slower: both cores then stream every member's
+        // weights.
+        let threads = self.threads_for(batch, cache.threads);
+        let split_from = self.members - self.members % threads;
+        let rows_per = batch.div_ceil(threads);
+        let (x0, outs) = cache.acts.split_at_mut(1);
+        let input = Input {
+            data: &x0[0][..],
+            shared,
+            batch,
+        };
+        let keep = keep_pre.then_some(&mut cache.sig[..]);
+        let jobs = self.forward_jobs(outs, keep, batch, split_from, rows_per);
+        crate::nn::par::run_on(jobs, threads, |(e, r0, ys, sigs)| {
+            self.forward_unit(e, r0, &input, ys, sigs, Weights::Net(&self.params))
+        });
+    }
+
+    /// Sizes `cache` for a forward of `input` and copies it there; returns whether σ(z) is
+    /// kept (asked for, and swish).
+    fn forward_cache(
+        &self,
+        input: &[f32],
+        shared: bool,
+        batch: usize,
+        cache: &mut Cache,
+        keep_pre: bool,
+    ) -> bool {
         let (e_n, nl) = (self.members, self.n_layers());
         let in_len = if shared {
             batch * self.in_dim()
@@ -62,23 +96,22 @@ impl EnsembleMlp {
                 cache.sig[l].resize(len, 0.0);
             }
         }
-        if batch == 0 {
-            return;
-        }
-        // Units: whole members, and the members left over from an even share (E mod threads)
-        // cut into one block of rows per thread (rows are independent through every layer).
-        // Cutting every member measures slower: both cores then stream every member's
-        // weights.
-        let threads = self.threads_for(batch, cache.threads);
-        let split_from = e_n - e_n % threads;
-        let rows_per = batch.div_ceil(threads);
-        fn cut(
-            v: &mut [f32],
-            width: usize,
-            batch: usize,
-            split_from: usize,
-            rows_per: usize,
-        ) -> std::vec::IntoIter<&mut [f32]> {
+        keep_pre
+    }
+
+    /// The units of a forward: (member, first row, its blocks of each layer's outputs `outs`,
+    /// and of the kept σ `sig` where given), whole members before `split_from`, blocks of
+    /// `rows_per` rows from there.
+    fn forward_jobs<'a>(
+        &self,
+        outs: &'a mut [Vec<f32>],
+        sig: Option<&'a mut [Vec<f32>]>,
+        batch: usize,
+        split_from: usize,
+        rows_per: usize,
+    ) -> Vec<ForwardJob<'a>> {
+        let nl = self.n_layers();
+        let cut = |v: &'a mut Vec<f32>, width: usize| {
             let mut out: Vec<&mut [f32]> = Vec::new();
             for (e, m) in v.chunks_mut(batch * width).enumerate() {
                 if e < split_from {
@@ -88,26 +121,22 @@ impl EnsembleMlp {
                 }
             }
             out.into_iter()
-        }
-        let (x0, outs) = cache.acts.split_at_mut(1);
-        let x0 = &x0[0][..];
+        };
         let mut ys: Vec<_> = outs
             .iter_mut()
             .enumerate()
-            .map(|(l, v)| cut(v, self.sizes[l + 1], batch, split_from, rows_per))
+            .map(|(l, v)| cut(v, self.sizes[l + 1]))
             .collect();
-        let mut sigs: Vec<_> = cache
-            .sig
-            .iter_mut()
-            .enumerate()
-            .map(|(l, v)| {
-                (keep_pre && l + 1 < nl)
-                    .then(|| cut(v, self.sizes[l + 1], batch, split_from, rows_per))
-            })
-            .collect();
-        type Job<'a> = (usize, usize, Vec<&'a mut [f32]>, Vec<Option<&'a mut [f32]>>);
-        let mut jobs: Vec<Job> = Vec::new();
-        for e in 0..e_n {
+        let mut sigs: Vec<_> = match sig {
+            Some(sig) => sig
+                .iter_mut()
+                .enumerate()
+                .map(|(l, v)| (l + 1 < nl).then(|| cut(v, self.sizes[l + 1])))
+                .collect(),
+            None => (0..nl).map(|_| None).collect(),
+        };
+        let mut jobs: Vec<ForwardJob> = Vec::new();
+        for e in 0..self.members {
             let step = if e < split_from { batch } else { rows_per };
             for r0 in (0..batch).step_by(step) {
                 let y = ys
@@ -121,18 +150,7 @@ impl EnsembleMlp {
                 jobs.push((e, r0, y, s));
             }
         }
-        crate::nn::par::run_on(jobs, threads, |(e, r0, ys, sigs)| {
-            self.forward_unit(
-                e,
-                r0,
-                x0,
-                shared,
-                batch,
-                ys,
-                sigs,
-                Weights::Net(&self.params),
-            )
-        });
+        jobs
     }
 
     /// Inference of member `e` alone on `rows` rows of a shared input `[rows, in]`, one thread:
@@ -159,16 +177,12 @@ impl EnsembleMlp {
         if rows > 0 {
             let ys = bufs.iter_mut().map(|b| &mut b[..]).collect();
             let sigs = (0..nl).map(|_| None).collect();
-            self.forward_unit(
-                e,
-                0,
-                input,
-                true,
-                rows,
-                ys,
-                sigs,
-                Weights::Net(&self.params),
-            );
+            let input = Input {
+                data: input,
+                shared: true,
+                batch: rows,
+            };
+            self.forward_unit(e, 0, &input, ys, sigs, Weights::Net(&self.params));
         }
         &bufs[nl - 1]
     }
@@ -176,18 +190,20 @@ impl EnsembleMlp {
     /// Forward of member e's rows r0.. whose outputs are `ys[l]` (`[rows, out_l]`), keeping
     /// swish's σ(z) in `sigs[l]` where given. The bias starts each product; the activation runs
     /// on each block of rows as the product finishes it.
-    #[allow(clippy::too_many_arguments)]
     pub(super) fn forward_unit(
         &self,
         e: usize,
         r0: usize,
-        input: &[f32],
-        shared: bool,
-        batch: usize,
+        input: &Input,
         mut ys: Vec<&mut [f32]>,
         mut sigs: Vec<Option<&mut [f32]>>,
         src: Weights,
     ) {
+        let &Input {
+            data: input,
+            shared,
+            batch,
+        } = input;
         let nl = self.n_layers();
         for l in 0..nl {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
@@ -366,3 +382,6 @@ impl EnsembleMlp {
         out
     }
 }
+
+/// A unit of a forward: (member, first row, its block of each layer's outputs, of each kept σ).
+type ForwardJob<'a> = (usize, usize, Vec<&'a mut [f32]>, Vec<Option<&'a mut [f32]>>);
