@@ -458,7 +458,7 @@ impl GaussianEnsemble {
         g: &mut EnsembleGrads,
         states: &mut [S],
     ) -> Vec<f32> {
-        self.train_rows_impl(pass, cache, keep, g, states, None).0
+        self.train_rows_impl(pass, (cache, keep, g), states, None).0
     }
 
     /// [`train_rows`](Self::train_rows) with the network's Adam step in the same pass
@@ -489,7 +489,7 @@ impl GaussianEnsemble {
         let mut params = std::mem::take(&mut self.net.params);
         let mut wt = std::mem::take(&mut self.net.transposes);
         let step = (&mut params[..], opt, &decay[..], step_if, &mut wt);
-        let (ell, sums) = self.train_rows_impl(pass, cache, keep, g, states, Some(step));
+        let (ell, sums) = self.train_rows_impl(pass, (cache, keep, g), states, Some(step));
         self.net.params = params;
         self.net.transposes = wt;
         (ell, self.decay_value(&sums))
@@ -498,9 +498,7 @@ impl GaussianEnsemble {
     fn train_rows_impl<S: Send>(
         &self,
         pass: RowsPass<impl Fn(usize, &[f32], &mut S) -> Vec<f32> + Sync>,
-        cache: &mut Cache,
-        keep: &mut RowCache,
-        g: &mut EnsembleGrads,
+        (cache, keep, g): (&mut Cache, &mut RowCache, &mut EnsembleGrads),
         states: &mut [S],
         step: Option<NetStep<'_, S>>,
     ) -> (Vec<f32>, Vec<f64>) {

@@ -434,26 +434,135 @@ mod x86 {
     const LOG2E_HI: f32 = std::f32::consts::LOG2_E;
     const LOG2E_LO: f32 = 1.925_963e-8;
 
+    /// What σ needs of a vector ISA; AVX-512 and AVX2 differ only here.
+    trait Lanes {
+        type V: Copy;
+        /// # Safety
+        /// The CPU has the ISA (so for every method).
+        unsafe fn splat(x: f32) -> Self::V;
+        unsafe fn min(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn mul(a: Self::V, b: Self::V) -> Self::V;
+        /// To the nearest integer, ties to even.
+        unsafe fn round(a: Self::V) -> Self::V;
+        /// a·b + c, −(a·b) − c, −(a·b) + c, one rounding each.
+        unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn fnmsub(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn fnmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        /// p·2^k + 1 for integer k ∈ [−127, 128).
+        unsafe fn scaled_plus_one(p: Self::V, k: Self::V) -> Self::V;
+        /// The reciprocal estimate.
+        unsafe fn rcp(a: Self::V) -> Self::V;
+    }
+
+    /// An impl of [`Lanes`] from one ISA's intrinsics.
+    macro_rules! lanes_impl {
+        ($isa:ident, $v:ty, splat: $splat:path, min: $min:path, max: $max:path, mul: $mul:path,
+         fmadd: $fmadd:path, fnmsub: $fnmsub:path, fnmadd: $fnmadd:path,
+         round: |$r:ident| $round:expr, scaled_plus_one: |$p:ident, $k:ident| $scaled:expr,
+         rcp: $rcp:path) => {
+            struct $isa;
+
+            impl Lanes for $isa {
+                type V = $v;
+                #[inline(always)]
+                unsafe fn splat(x: f32) -> $v {
+                    // SAFETY: the caller's (so for every method).
+                    unsafe { $splat(x) }
+                }
+                #[inline(always)]
+                unsafe fn min(a: $v, b: $v) -> $v {
+                    unsafe { $min(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn max(a: $v, b: $v) -> $v {
+                    unsafe { $max(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn mul(a: $v, b: $v) -> $v {
+                    unsafe { $mul(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn round($r: $v) -> $v {
+                    unsafe { $round }
+                }
+                #[inline(always)]
+                unsafe fn fmadd(a: $v, b: $v, c: $v) -> $v {
+                    unsafe { $fmadd(a, b, c) }
+                }
+                #[inline(always)]
+                unsafe fn fnmsub(a: $v, b: $v, c: $v) -> $v {
+                    unsafe { $fnmsub(a, b, c) }
+                }
+                #[inline(always)]
+                unsafe fn fnmadd(a: $v, b: $v, c: $v) -> $v {
+                    unsafe { $fnmadd(a, b, c) }
+                }
+                #[inline(always)]
+                unsafe fn scaled_plus_one($p: $v, $k: $v) -> $v {
+                    unsafe { $scaled }
+                }
+                #[inline(always)]
+                unsafe fn rcp(a: $v) -> $v {
+                    unsafe { $rcp(a) }
+                }
+            }
+        };
+    }
+
+    #[cfg(feature = "avx512")]
+    lanes_impl!(Z16, __m512, splat: _mm512_set1_ps, min: _mm512_min_ps, max: _mm512_max_ps,
+        mul: _mm512_mul_ps, fmadd: _mm512_fmadd_ps, fnmsub: _mm512_fnmsub_ps,
+        fnmadd: _mm512_fnmadd_ps,
+        round: |t| _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t),
+        scaled_plus_one: |p, k| _mm512_add_ps(_mm512_scalef_ps(p, k), _mm512_set1_ps(1.0)),
+        rcp: _mm512_rcp14_ps);
+
+    lanes_impl!(Y8, __m256, splat: _mm256_set1_ps, min: _mm256_min_ps, max: _mm256_max_ps,
+        mul: _mm256_mul_ps, fmadd: _mm256_fmadd_ps, fnmsub: _mm256_fnmsub_ps,
+        fnmadd: _mm256_fnmadd_ps,
+        round: |t| _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t),
+        // 2^k by building the exponent bits (k ∈ [−127, 128) after the clamp).
+        scaled_plus_one: |p, k| {
+            let ki = _mm256_cvtps_epi32(k);
+            let two_k = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
+                ki,
+                _mm256_set1_epi32(127),
+            )));
+            _mm256_fmadd_ps(p, two_k, _mm256_set1_ps(1.0))
+        },
+        rcp: _mm256_rcp_ps);
+
+    /// σ(x) on the lanes of `L`.
+    ///
+    /// # Safety
+    /// The CPU has `L`'s ISA.
+    #[inline(always)]
+    unsafe fn sigmoid<L: Lanes>(x: L::V) -> L::V {
+        // SAFETY: the caller's.
+        unsafe {
+            let x = L::min(L::max(x, L::splat(-88.3)), L::splat(87.3));
+            // e^{−x} = 2^t, t = −x·log2 e = k + f with k = round(t), |f| ≤ ½.
+            let t = L::mul(x, L::splat(-LOG2E_HI));
+            let k = L::round(t);
+            let f = L::fnmsub(x, L::splat(LOG2E_HI), k);
+            let f = L::fnmadd(x, L::splat(LOG2E_LO), f);
+            let mut p = L::splat(Q[0]);
+            for &c in &Q[1..] {
+                p = L::fmadd(p, f, L::splat(c));
+            }
+            let p = L::fmadd(p, f, L::splat(1.0));
+            let d = L::scaled_plus_one(p, k);
+            let s = L::rcp(d);
+            L::mul(s, L::fnmadd(d, s, L::splat(2.0)))
+        }
+    }
+
     #[cfg(feature = "avx512")]
     #[target_feature(enable = "avx512f,fma")]
     fn sigmoid512(x: __m512) -> __m512 {
-        let x = _mm512_min_ps(
-            _mm512_max_ps(x, _mm512_set1_ps(-88.3)),
-            _mm512_set1_ps(87.3),
-        );
-        // e^{−x} = 2^t, t = −x·log2 e = k + f with k = round(t), |f| ≤ ½.
-        let t = _mm512_mul_ps(x, _mm512_set1_ps(-LOG2E_HI));
-        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
-        let f = _mm512_fnmsub_ps(x, _mm512_set1_ps(LOG2E_HI), k);
-        let f = _mm512_fnmadd_ps(x, _mm512_set1_ps(LOG2E_LO), f);
-        let mut p = _mm512_set1_ps(Q[0]);
-        for &c in &Q[1..] {
-            p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(c));
-        }
-        let p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.0));
-        let d = _mm512_add_ps(_mm512_scalef_ps(p, k), _mm512_set1_ps(1.0));
-        let s = _mm512_rcp14_ps(d);
-        _mm512_mul_ps(s, _mm512_fnmadd_ps(d, s, _mm512_set1_ps(2.0)))
+        // SAFETY: this function's features are Z16's.
+        unsafe { sigmoid::<Z16>(x) }
     }
 
     #[cfg(feature = "avx512")]
@@ -483,28 +592,8 @@ mod x86 {
 
     #[target_feature(enable = "avx2,fma")]
     fn sigmoid256(x: __m256) -> __m256 {
-        let x = _mm256_min_ps(
-            _mm256_max_ps(x, _mm256_set1_ps(-88.3)),
-            _mm256_set1_ps(87.3),
-        );
-        let t = _mm256_mul_ps(x, _mm256_set1_ps(-LOG2E_HI));
-        let k = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
-        let f = _mm256_fnmsub_ps(x, _mm256_set1_ps(LOG2E_HI), k);
-        let f = _mm256_fnmadd_ps(x, _mm256_set1_ps(LOG2E_LO), f);
-        let mut p = _mm256_set1_ps(Q[0]);
-        for &c in &Q[1..] {
-            p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(c));
-        }
-        let p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.0));
-        // 2^k by building the exponent bits (k ∈ [−127, 128) after the clamp).
-        let ki = _mm256_cvtps_epi32(k);
-        let two_k = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(
-            ki,
-            _mm256_set1_epi32(127),
-        )));
-        let d = _mm256_fmadd_ps(p, two_k, _mm256_set1_ps(1.0));
-        let s = _mm256_rcp_ps(d);
-        _mm256_mul_ps(s, _mm256_fnmadd_ps(d, s, _mm256_set1_ps(2.0)))
+        // SAFETY: this function's features are Y8's.
+        unsafe { sigmoid::<Y8>(x) }
     }
 
     #[target_feature(enable = "avx2,fma")]

@@ -43,104 +43,91 @@ trait Simd {
     unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
 }
 
-struct Avx512;
+/// An impl of [`Simd`] from one ISA's intrinsics, each method a safe wrapper's worth of code
+/// whose preconditions are the trait's.
+macro_rules! simd_impl {
+    ($isa:ident, $v:ty, $m:ty, $lanes:expr,
+     zero: $zero:expr, mask: |$cols:ident| $mask:expr,
+     load: |$lp:ident| $load:expr, load_masked: |$mp:ident, $mm:ident| $load_masked:expr,
+     store: |$sp:ident, $sv:ident| $store:expr,
+     store_masked: |$tp:ident, $tm:ident, $tv:ident| $store_masked:expr,
+     splat: |$xp:ident| $splat:expr, fma: |$fa:ident, $fb:ident, $fc:ident| $fma:expr) => {
+        struct $isa;
 
-impl Simd for Avx512 {
-    type V = __m512;
-    type M = __mmask16;
-    const LANES: usize = 16;
-    #[inline(always)]
-    unsafe fn zero() -> __m512 {
-        // SAFETY: the caller's.
-        unsafe { _mm512_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn mask(cols: usize) -> __mmask16 {
-        mask16(cols)
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> __m512 {
-        // SAFETY: the caller's.
-        unsafe { _mm512_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn load_masked(p: *const f32, m: __mmask16) -> __m512 {
-        // SAFETY: the caller's.
-        unsafe { _mm512_maskz_loadu_ps(m, p) }
-    }
-    #[inline(always)]
-    unsafe fn store(p: *mut f32, v: __m512) {
-        // SAFETY: the caller's.
-        unsafe { _mm512_storeu_ps(p, v) }
-    }
-    #[inline(always)]
-    unsafe fn store_masked(p: *mut f32, m: __mmask16, v: __m512) {
-        // SAFETY: the caller's.
-        unsafe { _mm512_mask_storeu_ps(p, m, v) }
-    }
-    #[inline(always)]
-    unsafe fn splat(p: *const f32) -> __m512 {
-        // SAFETY: the caller's.
-        unsafe { _mm512_set1_ps(*p) }
-    }
-    #[inline(always)]
-    unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
-        // SAFETY: the caller's.
-        unsafe { _mm512_fmadd_ps(a, b, c) }
-    }
+        impl Simd for $isa {
+            type V = $v;
+            type M = $m;
+            const LANES: usize = $lanes;
+            #[inline(always)]
+            unsafe fn zero() -> $v {
+                // SAFETY: the caller's.
+                unsafe { $zero }
+            }
+            #[inline(always)]
+            unsafe fn mask($cols: usize) -> $m {
+                $mask
+            }
+            #[inline(always)]
+            unsafe fn load($lp: *const f32) -> $v {
+                // SAFETY: the caller's.
+                unsafe { $load }
+            }
+            #[inline(always)]
+            unsafe fn load_masked($mp: *const f32, $mm: $m) -> $v {
+                // SAFETY: the caller's.
+                unsafe { $load_masked }
+            }
+            #[inline(always)]
+            unsafe fn store($sp: *mut f32, $sv: $v) {
+                // SAFETY: the caller's.
+                unsafe { $store }
+            }
+            #[inline(always)]
+            unsafe fn store_masked($tp: *mut f32, $tm: $m, $tv: $v) {
+                // SAFETY: the caller's.
+                unsafe { $store_masked }
+            }
+            #[inline(always)]
+            unsafe fn splat($xp: *const f32) -> $v {
+                // SAFETY: the caller's.
+                unsafe { $splat }
+            }
+            #[inline(always)]
+            unsafe fn fma($fa: $v, $fb: $v, $fc: $v) -> $v {
+                // SAFETY: the caller's.
+                unsafe { $fma }
+            }
+        }
+    };
 }
 
-struct Avx2;
+simd_impl!(Avx512, __m512, __mmask16, 16,
+    zero: _mm512_setzero_ps(),
+    mask: |cols| mask16(cols),
+    load: |p| _mm512_loadu_ps(p),
+    load_masked: |p, m| _mm512_maskz_loadu_ps(m, p),
+    store: |p, v| _mm512_storeu_ps(p, v),
+    store_masked: |p, m, v| _mm512_mask_storeu_ps(p, m, v),
+    splat: |p| _mm512_set1_ps(*p),
+    fma: |a, b, c| _mm512_fmadd_ps(a, b, c)
+);
 
 /// Lane masks for `_mm256_maskload_ps`: the first `cols` lanes of a vector.
 static MASK_SRC: [i32; 16] = [-1, -1, -1, -1, -1, -1, -1, -1, 0, 0, 0, 0, 0, 0, 0, 0];
 
-impl Simd for Avx2 {
-    type V = __m256;
-    type M = __m256i;
-    const LANES: usize = 8;
-    #[inline(always)]
-    unsafe fn zero() -> __m256 {
-        // SAFETY: the caller's.
-        unsafe { _mm256_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn mask(cols: usize) -> __m256i {
-        let cols = cols.min(8);
-        // SAFETY: 8 − cols + 8 ≤ 16 elements of a 16-element array.
-        unsafe { _mm256_loadu_si256(MASK_SRC.as_ptr().add(8 - cols) as *const __m256i) }
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> __m256 {
-        // SAFETY: the caller's.
-        unsafe { _mm256_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn load_masked(p: *const f32, m: __m256i) -> __m256 {
-        // SAFETY: the caller's.
-        unsafe { _mm256_maskload_ps(p, m) }
-    }
-    #[inline(always)]
-    unsafe fn store(p: *mut f32, v: __m256) {
-        // SAFETY: the caller's.
-        unsafe { _mm256_storeu_ps(p, v) }
-    }
-    #[inline(always)]
-    unsafe fn store_masked(p: *mut f32, m: __m256i, v: __m256) {
-        // SAFETY: the caller's.
-        unsafe { _mm256_maskstore_ps(p, m, v) }
-    }
-    #[inline(always)]
-    unsafe fn splat(p: *const f32) -> __m256 {
-        // SAFETY: the caller's.
-        unsafe { _mm256_broadcast_ss(&*p) }
-    }
-    #[inline(always)]
-    unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
-        // SAFETY: the caller's.
-        unsafe { _mm256_fmadd_ps(a, b, c) }
-    }
-}
+simd_impl!(Avx2, __m256, __m256i, 8,
+    zero: _mm256_setzero_ps(),
+    // SAFETY: 8 − cols + 8 ≤ 16 elements of a 16-element array.
+    mask: |cols| unsafe {
+        _mm256_loadu_si256(MASK_SRC.as_ptr().add(8 - cols.min(8)) as *const __m256i)
+    },
+    load: |p| _mm256_loadu_ps(p),
+    load_masked: |p, m| _mm256_maskload_ps(p, m),
+    store: |p, v| _mm256_storeu_ps(p, v),
+    store_masked: |p, m, v| _mm256_maskstore_ps(p, m, v),
+    splat: |p| _mm256_broadcast_ss(&*p),
+    fma: |a, b, c| _mm256_fmadd_ps(a, b, c)
+);
 
 /// A tile's operands, as pointers to its first element of C, A and B: C's rows (and B's) are
 /// `ldc` apart, A's element (r, p) is at `r·a_rs + p·a_cs`; `nc` of its columns are valid;
@@ -353,8 +340,6 @@ unsafe fn tile<I: Simd, const MR: usize, const NV: usize, const UNIT: bool, cons
         b,
         k,
         nc,
-        init,
-        bias,
         ..
     } = t;
     let ldb = ldc;
@@ -363,25 +348,7 @@ unsafe fn tile<I: Simd, const MR: usize, const NV: usize, const UNIT: bool, cons
     // masked-off lanes are neither read nor written.
     unsafe {
         let masks = [I::mask(nc), I::mask(nc.saturating_sub(l))];
-        let mut acc = [[I::zero(); NV]; MR];
-        match init {
-            Init::Zero => {}
-            Init::Dst => {
-                for (r, acc) in acc.iter_mut().enumerate() {
-                    for (v, acc) in acc.iter_mut().enumerate() {
-                        *acc = I::load_masked(c.add(r * ldc + l * v), masks[v]);
-                    }
-                }
-            }
-            Init::Bias(_) => {
-                for v in 0..NV {
-                    let bv = I::load_masked(bias.add(l * v), masks[v]);
-                    for acc in acc.iter_mut() {
-                        acc[v] = bv;
-                    }
-                }
-            }
-        }
+        let mut acc = start::<I, MR, NV>(c, ldc, t.init, t.bias, &masks);
         for p in 0..k {
             let brow = b.add(p * ldb);
             // B's rows (and a transposed A's) are a stride apart, which the hardware
@@ -421,6 +388,45 @@ unsafe fn tile<I: Simd, const MR: usize, const NV: usize, const UNIT: bool, cons
                 }
             }
         }
+    }
+}
+
+/// A tile's accumulators as `init` starts them: zero, C's values (rows `ldc` apart) or the
+/// bias at `bias`, the lanes of `masks` per vector.
+///
+/// # Safety
+/// The CPU has `I`'s ISA; the lanes of `masks` at C's MR rows (or at `bias`) are readable.
+#[inline(always)]
+unsafe fn start<I: Simd, const MR: usize, const NV: usize>(
+    c: *const f32,
+    ldc: usize,
+    init: Init,
+    bias: *const f32,
+    masks: &[I::M; 2],
+) -> [[I::V; NV]; MR] {
+    let l = I::LANES;
+    // SAFETY: the caller's.
+    unsafe {
+        let mut acc = [[I::zero(); NV]; MR];
+        match init {
+            Init::Zero => {}
+            Init::Dst => {
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    for (v, acc) in acc.iter_mut().enumerate() {
+                        *acc = I::load_masked(c.add(r * ldc + l * v), masks[v]);
+                    }
+                }
+            }
+            Init::Bias(_) => {
+                for v in 0..NV {
+                    let bv = I::load_masked(bias.add(l * v), masks[v]);
+                    for acc in acc.iter_mut() {
+                        acc[v] = bv;
+                    }
+                }
+            }
+        }
+        acc
     }
 }
 

@@ -35,7 +35,12 @@ impl EnsembleMlp {
         cache: &mut Cache,
         keep_pre: bool,
     ) {
-        let keep_pre = self.forward_cache(input, shared, batch, cache, keep_pre);
+        let input = Input {
+            data: input,
+            shared,
+            batch,
+        };
+        let keep_pre = self.forward_cache(&input, cache, keep_pre);
         if batch == 0 {
             return;
         }
@@ -61,14 +66,12 @@ impl EnsembleMlp {
 
     /// Sizes `cache` for a forward of `input` and copies it there; returns whether σ(z) is
     /// kept (asked for, and swish).
-    fn forward_cache(
-        &self,
-        input: &[f32],
-        shared: bool,
-        batch: usize,
-        cache: &mut Cache,
-        keep_pre: bool,
-    ) -> bool {
+    fn forward_cache(&self, input: &Input, cache: &mut Cache, keep_pre: bool) -> bool {
+        let &Input {
+            data: input,
+            shared,
+            batch,
+        } = input;
         let (e_n, nl) = (self.members, self.n_layers());
         let in_len = if shared {
             batch * self.in_dim()
