@@ -1,6 +1,5 @@
 //! Gathering for the report: the run folders under a study's root and their CSV files, read
 //! once for every table.
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::run::RunInfo;
@@ -55,25 +54,6 @@ pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
     out.sort_by(|a, b| a.dir.cmp(&b.dir));
     problems.sort();
     (out, problems)
-}
-
-/// Rows of a CSV as maps (header → value); none for a missing file.
-pub fn read_csv_maps(path: &Path) -> Vec<BTreeMap<String, String>> {
-    let Ok(mut r) = csv::Reader::from_path(path) else {
-        return Vec::new();
-    };
-    let Ok(h) = r.headers().cloned() else {
-        return Vec::new();
-    };
-    r.records()
-        .filter_map(|x| x.ok())
-        .map(|rec| {
-            h.iter()
-                .zip(rec.iter())
-                .map(|(a, b)| (a.to_string(), b.to_string()))
-                .collect()
-        })
-        .collect()
 }
 
 /// What is wrong with the files of a run that says it completed: its weights file that does not

@@ -172,6 +172,101 @@ pub(crate) fn unique_names<'a>(
     Ok(())
 }
 
+/// Every model scored on every set, in the order of `models` then `sets`.
+fn score_all(models: &[(String, GaussianEnsemble)], sets: &[(String, Dataset)]) -> Vec<SetScore> {
+    let mut scores = Vec::new();
+    for (mname, m) in models {
+        for (sname, ds) in sets {
+            let acc = score(m, ds);
+            scores.push(SetScore {
+                model: mname.clone(),
+                set: sname.clone(),
+                in_distribution: is_in_distribution(m, ds),
+                rows: ds.len(),
+                mse: acc.mse,
+                mse_of_mean: acc.mse_of_mean,
+                log_likelihood: acc.log_likelihood,
+                mean_variance: acc.mean_variance,
+            });
+        }
+    }
+    scores
+}
+
+/// scores.csv: one row per (model, set).
+fn scores_table(scores: &[SetScore]) -> TypedTable {
+    let mut matrix = TypedTable::new(
+        [
+            "model",
+            "set",
+            "split",
+            "rows",
+            "mse",
+            "mse_of_elite_mean",
+            "log_likelihood",
+            "mean_variance",
+        ]
+        .into_iter()
+        .map(|k| Col::new(k, k))
+        .collect(),
+    );
+    for s in scores {
+        matrix.push(vec![
+            Cell::Text(s.model.clone()),
+            Cell::Text(s.set.clone()),
+            if s.in_distribution { "ID" } else { "OOD" }.into(),
+            Cell::Int(s.rows as i64),
+            Cell::num_or_missing(s.mse),
+            Cell::num_or_missing(s.mse_of_mean),
+            Cell::num_or_missing(s.log_likelihood),
+            Cell::num_or_missing(s.mean_variance),
+        ]);
+    }
+    matrix
+}
+
+/// The per-set log-likelihood and variance plots, one series per model.
+fn set_plots(
+    models: &[(String, GaussianEnsemble)],
+    cats: &[String],
+    scores: &[SetScore],
+    out: &Path,
+) -> anyhow::Result<()> {
+    let series = |f: fn(&SetScore) -> f64| -> Vec<(String, Vec<(f64, f64)>)> {
+        models
+            .iter()
+            .map(|(m, _)| {
+                (
+                    m.clone(),
+                    scores
+                        .iter()
+                        .filter(|s| &s.model == m)
+                        .enumerate()
+                        .map(|(i, s)| (i as f64, f(s)))
+                        .collect(),
+                )
+            })
+            .collect()
+    };
+    plot::category_points(
+        &out.join("loglik_per_set"),
+        "Log-likelihood per evaluation set",
+        cats,
+        "log-likelihood per row (nats)",
+        &series(|s| s.log_likelihood),
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    plot::category_points(
+        &out.join("variance_per_set"),
+        "Mean predicted variance per evaluation set",
+        cats,
+        "mean predicted variance σ² (per output)",
+        &series(|s| s.mean_variance),
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    Ok(())
+}
+
 pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     // Inputs first: a run folder is not refused, nor an output folder made, for bad inputs.
     if let Ok(i) = RunInfo::read(out)
@@ -206,86 +301,13 @@ pub fn eval_models(models: &[PathBuf], datasets: &[PathBuf], out: &Path) -> anyh
         .collect::<anyhow::Result<_>>()?;
     let info = RunInfo::begin_output(out, "eval-models")
         .with_context(|| format!("creating {}", out.display()))?;
-    let mut scores = Vec::new();
-    for (mname, m) in &loaded {
-        for (sname, ds) in &sets {
-            let acc = score(m, ds);
-            scores.push(SetScore {
-                model: mname.clone(),
-                set: sname.clone(),
-                in_distribution: is_in_distribution(m, ds),
-                rows: ds.len(),
-                mse: acc.mse,
-                mse_of_mean: acc.mse_of_mean,
-                log_likelihood: acc.log_likelihood,
-                mean_variance: acc.mean_variance,
-            });
-        }
-    }
-    let mut matrix = TypedTable::new(
-        [
-            "model",
-            "set",
-            "split",
-            "rows",
-            "mse",
-            "mse_of_elite_mean",
-            "log_likelihood",
-            "mean_variance",
-        ]
-        .into_iter()
-        .map(|k| Col::new(k, k))
-        .collect(),
-    );
-    for s in &scores {
-        matrix.push(vec![
-            Cell::Text(s.model.clone()),
-            Cell::Text(s.set.clone()),
-            if s.in_distribution { "ID" } else { "OOD" }.into(),
-            Cell::Int(s.rows as i64),
-            Cell::num_or_missing(s.mse),
-            Cell::num_or_missing(s.mse_of_mean),
-            Cell::num_or_missing(s.log_likelihood),
-            Cell::num_or_missing(s.mean_variance),
-        ]);
-    }
-    matrix.write_csv(&out.join("scores.csv"))?;
+    let scores = score_all(&loaded, &sets);
+    scores_table(&scores).write_csv(&out.join("scores.csv"))?;
     let summary = model_summary_table(&scores);
     summary.write_csv(&out.join("models.csv"))?;
     write_text(&out.join("models.md"), &summary.to_markdown())?;
     let cats: Vec<String> = sets.iter().map(|s| s.0.clone()).collect();
-    let series = |f: fn(&SetScore) -> f64| -> Vec<(String, Vec<(f64, f64)>)> {
-        loaded
-            .iter()
-            .map(|(m, _)| {
-                (
-                    m.clone(),
-                    scores
-                        .iter()
-                        .filter(|s| &s.model == m)
-                        .enumerate()
-                        .map(|(i, s)| (i as f64, f(s)))
-                        .collect(),
-                )
-            })
-            .collect()
-    };
-    plot::category_points(
-        &out.join("loglik_per_set"),
-        "Log-likelihood per evaluation set",
-        &cats,
-        "log-likelihood per row (nats)",
-        &series(|s| s.log_likelihood),
-    )
-    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
-    plot::category_points(
-        &out.join("variance_per_set"),
-        "Mean predicted variance per evaluation set",
-        &cats,
-        "mean predicted variance σ² (per output)",
-        &series(|s| s.mean_variance),
-    )
-    .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+    set_plots(&loaded, &cats, &scores, out)?;
     println!("{}", summary.to_markdown());
     println!("wrote {}", out.display());
     info.complete_output(out)?;

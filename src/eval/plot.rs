@@ -3,6 +3,8 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::cartesian::Cartesian2d;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -215,16 +217,7 @@ pub fn lines(
     y_label: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> PlotResult {
-    png_and_svg(
-        stem,
-        &Lines {
-            title,
-            x_label,
-            y_label,
-            series,
-            categories: None,
-        },
-    )
+    png_and_svg(stem, &Lines::over(title, x_label, y_label, series))
 }
 
 /// One marker per series and category (x = 0, 1, … labelled with `categories`; the series
@@ -240,11 +233,8 @@ pub fn category_points(
     png_and_svg(
         stem,
         &Lines {
-            title,
-            x_label: "evaluation set",
-            y_label,
-            series,
             categories: Some(categories),
+            ..Lines::over(title, "evaluation set", y_label, series)
         },
     )
 }
@@ -257,51 +247,96 @@ struct Lines<'a> {
     categories: Option<&'a [String]>,
 }
 
+impl<'a> Lines<'a> {
+    /// Lines over a numeric x axis.
+    fn over(
+        title: &'a str,
+        x_label: &'a str,
+        y_label: &'a str,
+        series: &'a [(String, Vec<(f64, f64)>)],
+    ) -> Lines<'a> {
+        Lines {
+            title,
+            x_label,
+            y_label,
+            series,
+            categories: None,
+        }
+    }
+}
+
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A chart with its caption over `x` × `y`, with room for the axis labels (`x_area`, `y_area`
+/// pixels) and for the last x tick label, centred on the right edge.
+fn captioned<'a, DB: DrawingBackend>(
+    root: &'a Area<DB>,
+    title: &str,
+    (x_area, y_area): (u32, u32),
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+) -> Result<Chart<'a, DB>, String>
+where
+    DB::ErrorType: 'static,
+{
+    ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(14)
+        .margin_right(36)
+        .x_label_area_size(x_area)
+        .y_label_area_size(y_area)
+        .build_cartesian_2d(x, y)
+        .map_err(|e| e.to_string())
+}
+
 impl Figure for Lines<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
     where
         DB::ErrorType: 'static,
     {
-        let Lines {
-            title,
-            x_label,
-            y_label,
-            series,
-            categories,
-        } = *self;
-        let named = series.len() > 1 || series.first().is_some_and(|s| !s.0.is_empty());
+        let named = self.series.len() > 1 || self.series.first().is_some_and(|s| !s.0.is_empty());
         let entries: Vec<(String, RGBColor, bool)> = if named {
-            series
+            self.series
                 .iter()
                 .enumerate()
-                .map(|(i, s)| (s.0.clone(), palette(i), categories.is_some()))
+                .map(|(i, s)| (s.0.clone(), palette(i), self.categories.is_some()))
                 .collect()
         } else {
             Vec::new()
         };
         let root = &legend_below(root, &entries)?;
-        let ((x0, x1), (y0, y1)) = bounds(series);
-        let (x0, x1) = match categories {
+        let ((x0, x1), (y0, y1)) = bounds(self.series);
+        let (x0, x1) = match self.categories {
             Some(c) => (-0.5, c.len().max(1) as f64 - 0.5),
             None => (x0, x1),
         };
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, ("sans-serif", 22))
-            .margin(14)
-            // Room for the last x tick label, centred on the right edge.
-            .margin_right(36)
-            .x_label_area_size(if categories.is_some() { 70 } else { 50 })
-            // Room for tick labels and, apart from them, the axis name.
-            .y_label_area_size(95)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|e| e.to_string())?;
+        // Room for tick labels and, apart from them, the axis name.
+        let areas = (if self.categories.is_some() { 70 } else { 50 }, 95);
+        let mut chart = captioned(root, self.title, areas, x0..x1, y0..y1)?;
+        self.mesh(&mut chart, x1 - x0, y1 - y0)?;
+        self.curves(&mut chart)
+    }
+}
+
+impl Lines<'_> {
+    /// Axes and grid; x ticks at the categories, at whole numbers or at real values.
+    fn mesh<DB: DrawingBackend>(
+        &self,
+        chart: &mut Chart<'_, DB>,
+        x_span: f64,
+        y_span: f64,
+    ) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let categories = self.categories;
         let cats: Vec<String> = categories.map(|c| c.to_vec()).unwrap_or_default();
-        let whole = integer_x(series);
-        let (xd, yd) = (tick_decimals(x1 - x0), tick_decimals(y1 - y0));
+        let whole = integer_x(self.series);
+        let (xd, yd) = (tick_decimals(x_span), tick_decimals(y_span));
         let y_fmt = |v: &f64| tick(*v, yd);
         let mut mesh = chart.configure_mesh();
-        mesh.x_desc(x_label)
-            .y_desc(y_label)
+        mesh.x_desc(self.x_label)
+            .y_desc(self.y_label)
             .label_style(("sans-serif", 14))
             .axis_desc_style(("sans-serif", 16))
             .y_label_formatter(&y_fmt);
@@ -332,15 +367,23 @@ impl Figure for Lines<'_> {
             mesh.x_label_formatter(&real_fmt);
         }
         mesh.draw().map_err(|e| e.to_string())?;
-        let n = series.len();
-        for (i, (name, pts)) in series.iter().enumerate() {
+        Ok(())
+    }
+
+    /// Each series: markers side by side per category, or a line (with markers when short).
+    fn curves<DB: DrawingBackend>(&self, chart: &mut Chart<'_, DB>) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let n = self.series.len();
+        for (i, (name, pts)) in self.series.iter().enumerate() {
             let color = palette(i);
             let pts: Vec<(f64, f64)> = pts
                 .iter()
                 .copied()
                 .filter(|p| p.0.is_finite() && p.1.is_finite())
                 .collect();
-            if categories.is_some() {
+            if self.categories.is_some() {
                 // Side by side within a category, so that equal values stay visible.
                 let dx = if n > 1 {
                     (i as f64 - (n - 1) as f64 / 2.0) * (0.5 / n as f64)
@@ -409,36 +452,24 @@ impl Figure for ScatterFit<'_> {
     where
         DB::ErrorType: 'static,
     {
-        let ScatterFit {
-            title,
-            x_label,
-            y_label,
-            pts,
-            fit: (a, b),
-        } = *self;
+        let (a, b) = self.fit;
         let root = &legend_below(
             root,
             &[(format!("fit: y = {a:.3}·x + {b:.3}"), palette(3), false)],
         )?;
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, ("sans-serif", 22))
-            .margin(14)
-            .margin_right(36)
-            .x_label_area_size(50)
-            .y_label_area_size(80)
-            .build_cartesian_2d(-0.02f64..1.02, -0.02f64..1.02)
-            .map_err(|e| e.to_string())?;
+        let mut chart = captioned(root, self.title, (50, 80), -0.02f64..1.02, -0.02f64..1.02)?;
         chart
             .configure_mesh()
-            .x_desc(x_label)
-            .y_desc(y_label)
+            .x_desc(self.x_label)
+            .y_desc(self.y_label)
             .label_style(("sans-serif", 14))
             .axis_desc_style(("sans-serif", 16))
             .draw()
             .map_err(|e| e.to_string())?;
         chart
             .draw_series(
-                pts.iter()
+                self.pts
+                    .iter()
                     .map(|&p| Circle::new(p, 2, palette(0).mix(0.4).filled())),
             )
             .map_err(|e| e.to_string())?;
@@ -539,40 +570,50 @@ struct Heatmap<'a> {
     value_label: &'a str,
 }
 
+/// The colour scale's range: the finite values' (widened around a single value), or [0, 1].
+fn value_range(values: &[Vec<f64>]) -> (f64, f64) {
+    let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    if !lo.is_finite() {
+        (0.0, 1.0)
+    } else if hi - lo < 1e-9 * lo.abs().max(1.0) {
+        let d = widen(lo, hi);
+        (lo - d, hi + d)
+    } else {
+        (lo, hi)
+    }
+}
+
 impl Figure for Heatmap<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &Area<DB>) -> PlotResult
     where
         DB::ErrorType: 'static,
     {
-        let Heatmap {
-            title,
-            rows,
-            cols,
-            values,
-            value_label,
-        } = *self;
-        let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
-        let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        });
-        let (lo, hi) = if !lo.is_finite() {
-            (0.0, 1.0)
-        } else if hi - lo < 1e-9 * lo.abs().max(1.0) {
-            let d = widen(lo, hi);
-            (lo - d, hi + d)
-        } else {
-            (lo, hi)
-        };
-        let span = hi - lo;
-        let (nr, nc) = (rows.len(), cols.len());
+        let (lo, hi) = value_range(self.values);
         let root = root
             .margin(10, 0, 0, 0)
-            .titled(title, ("sans-serif", 22))
+            .titled(self.title, ("sans-serif", 22))
             .map_err(|e| e.to_string())?;
         let (w, _) = root.dim_in_pixel();
         let (main, bar) = root.split_horizontally(w as i32 - 150);
+        self.cells(&main, lo, hi)?;
+        self.colour_bar(&bar, lo, hi)
+    }
+}
+
+impl Heatmap<'_> {
+    /// The grid: one coloured cell per (policy, model) with its value written in it.
+    fn cells<DB: DrawingBackend>(&self, main: &Area<DB>, lo: f64, hi: f64) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let (rows, cols) = (self.rows, self.cols);
+        let span = hi - lo;
+        let (nr, nc) = (rows.len(), cols.len());
         let longest = rows.iter().map(|r| r.chars().count()).max().unwrap_or(0);
-        let mut chart = ChartBuilder::on(&main)
+        let mut chart = ChartBuilder::on(main)
             .margin(14)
             .x_label_area_size(60)
             .y_label_area_size((longest as u32 * 8 + 40).clamp(80, 320))
@@ -606,7 +647,7 @@ impl Figure for Heatmap<'_> {
             .axis_desc_style(("sans-serif", 15))
             .draw()
             .map_err(|e| e.to_string())?;
-        for (r, row) in values.iter().enumerate() {
+        for (r, row) in self.values.iter().enumerate() {
             for (c, &v) in row.iter().enumerate() {
                 let y = (nr - 1 - r) as f64;
                 let color = if v.is_finite() {
@@ -633,8 +674,16 @@ impl Figure for Heatmap<'_> {
                     .map_err(|e| e.to_string())?;
             }
         }
-        // The colour bar: the map from low (bottom) to high (top), its values on the right.
-        let mut cb = ChartBuilder::on(&bar)
+        Ok(())
+    }
+
+    /// The colour bar: the map from low (bottom) to high (top), its values on the right.
+    fn colour_bar<DB: DrawingBackend>(&self, bar: &Area<DB>, lo: f64, hi: f64) -> PlotResult
+    where
+        DB::ErrorType: 'static,
+    {
+        let span = hi - lo;
+        let mut cb = ChartBuilder::on(bar)
             .margin_top(14)
             .margin_bottom(74)
             .margin_right(8)
@@ -646,7 +695,7 @@ impl Figure for Heatmap<'_> {
         cb.configure_mesh()
             .disable_mesh()
             .disable_x_axis()
-            .y_desc(value_label)
+            .y_desc(self.value_label)
             .y_label_formatter(&|v| tick(*v, tick_decimals(span)))
             .label_style(("sans-serif", 13))
             .axis_desc_style(("sans-serif", 15))

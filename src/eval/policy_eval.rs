@@ -137,25 +137,9 @@ fn own_model_changed(policy_run: &Path) -> Option<String> {
     crate::run::check_unchanged(policy_run, &recorded).err()
 }
 
-/// `eval policies`: policies.csv/.md (real, own-model and D4RL returns) and, with `models`,
-/// the cross-model matrix and its heatmap in `out`.
-pub fn eval_policies(
-    policies: &[PathBuf],
-    models: &[PathBuf],
-    episodes: usize,
-    steps: usize,
-    seed: u64,
-    out: &Path,
-) -> anyhow::Result<()> {
-    if episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    super::model_eval::unique_names(
-        policies.iter().map(|p| (run_name(p), p)),
-        "--policies",
-        "policy",
-    )?;
-    super::model_eval::unique_names(models.iter().map(|p| (run_name(p), p)), "--models", "model")?;
+/// Refuses a folder among `policies` that is no policy run, and a list with nothing to
+/// evaluate.
+fn check_policies(policies: &[PathBuf]) -> anyhow::Result<()> {
     // A folder that is no policy run is a mistake in the command line, not a row of "—".
     let mut evaluable = 0;
     for p in policies {
@@ -182,14 +166,11 @@ pub fn eval_policies(
             "none of --policies has a policy.h5 (each run ended without one): nothing to evaluate"
         );
     }
-    let sim = Arc::new(HalfCheetah::load_model()?);
-    let cross: Vec<(String, GaussianEnsemble)> = models
-        .iter()
-        .map(|p| Ok((run_name(p), load_model(p)?)))
-        .collect::<anyhow::Result<_>>()?;
-    let info = RunInfo::begin_output(out, "eval-policies")
-        .with_context(|| format!("creating {}", out.display()))?;
-    let mut table = TypedTable::new(vec![
+    Ok(())
+}
+
+fn policies_table() -> TypedTable {
+    TypedTable::new(vec![
         Col::new("policy", "policy"),
         Col::mean_std("real return (mean ± std)", "real_return"),
         Col::new("D4RL score", "real_d4rl_score"),
@@ -206,90 +187,193 @@ pub fn eval_policies(
         },
         // The own-model returns are sums over these steps, the real ones over --steps.
         Col::new("model episode steps (mean)", "model_episode_steps_mean"),
-    ]);
+    ])
+}
+
+/// How the policies are evaluated: episodes of `steps` steps from `seed`'s resets.
+struct Episodes<'a> {
+    sim: &'a Arc<Model>,
+    episodes: usize,
+    steps: usize,
+    seed: u64,
+}
+
+/// The own-model columns of a policy run: how its model is taken, the returns with the learned
+/// and the true reward (NaN without the model), the episodes ended and their mean length.
+fn own_model_returns(
+    p: &Path,
+    actor: &Actor,
+    ep: &Episodes,
+) -> anyhow::Result<(Cell, f64, f64, Cell, Cell)> {
+    let own = own_model(p);
+    // A prepared model kept in the run folder does not depend on the file it came from.
+    let changed = match own {
+        Some((_, true)) => None,
+        _ => own_model_changed(p),
+    };
+    if let Some(why) = &changed {
+        eprintln!("warning: {why}; its own-model columns are left empty");
+    }
+    let own = own.filter(|_| changed.is_none());
+    let own_as = match &own {
+        Some((_, true)) => Cell::Text("prepared on D_env".into()),
+        Some((_, false)) => Cell::Text("as trained".into()),
+        None => Cell::missing(),
+    };
+    let Some((mp, _)) = own else {
+        return Ok((own_as, f64::NAN, f64::NAN, Cell::missing(), Cell::missing()));
+    };
+    let m = load_model(&mp)?;
+    let r = model_returns(actor, &m, ep.sim, ep.episodes, ep.steps, ep.seed);
+    Ok((
+        own_as,
+        r.learned.mean,
+        r.truth.mean,
+        Cell::Count {
+            done: r.ended,
+            of: ep.episodes,
+        },
+        Cell::Fixed(r.mean_steps, 1),
+    ))
+}
+
+/// A policy's row of policies.csv: real, own-model and D4RL returns.
+fn policy_row(
+    table: &mut TypedTable,
+    name: &str,
+    p: &Path,
+    actor: &Actor,
+    ep: &Episodes,
+) -> anyhow::Result<Vec<Cell>> {
+    let real = evaluate(actor, ep.sim, ep.episodes, ep.steps, ep.seed);
+    let (own_as, own_l, own_t, ended, lasted) = own_model_returns(p, actor, ep)?;
+    let ret = |x: f64| {
+        if x.is_finite() {
+            Cell::Fixed(x, 1)
+        } else {
+            Cell::missing()
+        }
+    };
+    let real_score = d4rl_cell(table, real.mean, ep.steps);
+    let learned_score = d4rl_cell(table, own_l, ep.steps);
+    let true_score = d4rl_cell(table, own_t, ep.steps);
+    Ok(vec![
+        Cell::Text(name.to_string()),
+        Cell::MeanStd {
+            mean: real.mean,
+            std: real.std,
+            n: ep.episodes,
+            decimals: Some(1),
+        },
+        real_score,
+        own_as,
+        ret(own_l),
+        learned_score,
+        ret(own_t),
+        true_score,
+        Cell::num_or_missing(own_l - real.mean),
+        ended,
+        lasted,
+    ])
+}
+
+/// A run without a final policy (diverged, say): listed with its status, not an error.
+fn no_policy_row(table: &TypedTable, p: &Path) -> Vec<Cell> {
+    let status = RunInfo::read(p)
+        .map(|i| i.status.to_string())
+        .unwrap_or_else(|_| "unknown".into());
+    println!(
+        "skipping {}: no policy.h5 (run status: {status})",
+        p.display()
+    );
+    let mut row = vec![Cell::Text(run_name(p))];
+    row.extend(std::iter::repeat_n(
+        Cell::Missing(status),
+        table.columns.len() - 1,
+    ));
+    row
+}
+
+/// cross_model.csv and its heat map: each policy's return in each of `cross`'s models.
+fn write_cross(
+    cross: &[(String, GaussianEnsemble)],
+    names: &[String],
+    matrix: &[Vec<f64>],
+    ep: &Episodes,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let cols: Vec<String> = cross.iter().map(|c| c.0.clone()).collect();
+    // Model run names are the column headers (they name the models, not quantities).
+    let mut hdr = vec![Col::new("policy", "policy")];
+    hdr.extend(cols.iter().map(|s| Col::new(s, s)));
+    let mut t = TypedTable::new(hdr);
+    for (n, row) in names.iter().zip(matrix) {
+        let mut r = vec![Cell::Text(n.clone())];
+        r.extend(row.iter().map(|&v| Cell::num_or_missing(v)));
+        t.push(r);
+    }
+    t.write_csv(&out.join("cross_model.csv"))?;
+    let (episodes, steps) = (ep.episodes, ep.steps);
+    plot::heatmap(
+        &out.join("cross_model"),
+        &format!(
+            "Return of each policy in each learned model ({episodes} episodes of {steps} steps)"
+        ),
+        names,
+        &cols,
+        matrix,
+        "return in the model (learned reward)",
+    )
+    .map_err(|e| anyhow::anyhow!("plot: {e}"))
+}
+
+/// `eval policies`: policies.csv/.md (real, own-model and D4RL returns) and, with `models`,
+/// the cross-model matrix and its heatmap in `out`.
+pub fn eval_policies(
+    policies: &[PathBuf],
+    models: &[PathBuf],
+    episodes: usize,
+    steps: usize,
+    seed: u64,
+    out: &Path,
+) -> anyhow::Result<()> {
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    super::model_eval::unique_names(
+        policies.iter().map(|p| (run_name(p), p)),
+        "--policies",
+        "policy",
+    )?;
+    super::model_eval::unique_names(models.iter().map(|p| (run_name(p), p)), "--models", "model")?;
+    check_policies(policies)?;
+    let sim = Arc::new(HalfCheetah::load_model()?);
+    let cross: Vec<(String, GaussianEnsemble)> = models
+        .iter()
+        .map(|p| Ok((run_name(p), load_model(p)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let info = RunInfo::begin_output(out, "eval-policies")
+        .with_context(|| format!("creating {}", out.display()))?;
+    let ep = Episodes {
+        sim: &sim,
+        episodes,
+        steps,
+        seed,
+    };
+    let mut table = policies_table();
     let mut matrix: Vec<Vec<f64>> = Vec::new();
     let mut names = Vec::new();
     for p in policies {
-        // A diverged run has no final policy: it is listed as such, not an error.
         if p.is_dir() && !p.join(POLICY_FILE).exists() {
-            let status = RunInfo::read(p)
-                .map(|i| i.status.to_string())
-                .unwrap_or_else(|_| "unknown".into());
-            println!(
-                "skipping {}: no policy.h5 (run status: {status})",
-                p.display()
-            );
-            let mut row = vec![Cell::Text(run_name(p))];
-            row.extend(std::iter::repeat_n(
-                Cell::Missing(status),
-                table.columns.len() - 1,
-            ));
+            let row = no_policy_row(&table, p);
             table.push(row);
             continue;
         }
         let snap =
             PolicySnapshot::load(p).with_context(|| format!("loading policy {}", p.display()))?;
         let name = run_name(p);
-        let real = evaluate(&snap.actor, &sim, episodes, steps, seed);
-        let own = own_model(p);
-        // A prepared model kept in the run folder does not depend on the file it came from.
-        let changed = match own {
-            Some((_, true)) => None,
-            _ => own_model_changed(p),
-        };
-        if let Some(why) = &changed {
-            eprintln!("warning: {why}; its own-model columns are left empty");
-        }
-        let own = own.filter(|_| changed.is_none());
-        let own_as = match &own {
-            Some((_, true)) => Cell::Text("prepared on D_env".into()),
-            Some((_, false)) => Cell::Text("as trained".into()),
-            None => Cell::missing(),
-        };
-        let (own_l, own_t, ended, lasted) = match own {
-            Some((mp, _)) => {
-                let m = load_model(&mp)?;
-                let r = model_returns(&snap.actor, &m, &sim, episodes, steps, seed);
-                (
-                    r.learned.mean,
-                    r.truth.mean,
-                    Cell::Count {
-                        done: r.ended,
-                        of: episodes,
-                    },
-                    Cell::Fixed(r.mean_steps, 1),
-                )
-            }
-            None => (f64::NAN, f64::NAN, Cell::missing(), Cell::missing()),
-        };
-        let ret = |x: f64| {
-            if x.is_finite() {
-                Cell::Fixed(x, 1)
-            } else {
-                Cell::missing()
-            }
-        };
-        let real_score = d4rl_cell(&mut table, real.mean, steps);
-        let learned_score = d4rl_cell(&mut table, own_l, steps);
-        let true_score = d4rl_cell(&mut table, own_t, steps);
-        table.push(vec![
-            Cell::Text(name.clone()),
-            Cell::MeanStd {
-                mean: real.mean,
-                std: real.std,
-                n: episodes,
-                decimals: Some(1),
-            },
-            real_score,
-            own_as,
-            ret(own_l),
-            learned_score,
-            ret(own_t),
-            true_score,
-            Cell::num_or_missing(own_l - real.mean),
-            ended,
-            lasted,
-        ]);
+        let row = policy_row(&mut table, &name, p, &snap.actor, &ep)?;
+        table.push(row);
         matrix.push(
             cross
                 .iter()
@@ -305,28 +389,7 @@ pub fn eval_policies(
     table.write_csv(&out.join("policies.csv"))?;
     write_text(&out.join("policies.md"), &table.to_markdown())?;
     if !cross.is_empty() {
-        let cols: Vec<String> = cross.iter().map(|c| c.0.clone()).collect();
-        // Model run names are the column headers (they name the models, not quantities).
-        let mut hdr = vec![Col::new("policy", "policy")];
-        hdr.extend(cols.iter().map(|s| Col::new(s, s)));
-        let mut t = TypedTable::new(hdr);
-        for (n, row) in names.iter().zip(&matrix) {
-            let mut r = vec![Cell::Text(n.clone())];
-            r.extend(row.iter().map(|&v| Cell::num_or_missing(v)));
-            t.push(r);
-        }
-        t.write_csv(&out.join("cross_model.csv"))?;
-        plot::heatmap(
-            &out.join("cross_model"),
-            &format!(
-                "Return of each policy in each learned model ({episodes} episodes of {steps} steps)"
-            ),
-            &names,
-            &cols,
-            &matrix,
-            "return in the model (learned reward)",
-        )
-        .map_err(|e| anyhow::anyhow!("plot: {e}"))?;
+        write_cross(&cross, &names, &matrix, &ep, out)?;
     }
     println!("{}", table.to_markdown());
     println!("wrote {}", out.display());

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use super::gather::{RunEntry, read_csv_maps, scan_with_problems};
+use super::gather::{RunEntry, scan_with_problems};
 use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
 use crate::dynamics::ModelConfig;
@@ -14,6 +14,9 @@ use crate::io::table::{Cell, Col, TypedTable, mean_std};
 use crate::policy::mopo::PolicyConfig;
 use crate::policy::online::DemoConfig;
 use crate::policy::snapshot::PolicySnapshot;
+use crate::run::records::{
+    self, DemoStepRecord, ModelEpochRecord, PolicyEpochRecord, RecordError, ScoreRecord,
+};
 use crate::run::{ModelRunSummary, PolicyInputs, RunStatus};
 
 #[derive(Debug, thiserror::Error)]
@@ -40,8 +43,13 @@ fn stem(p: &str) -> String {
         .unwrap_or_else(|| p.to_string())
 }
 
-fn f(m: &BTreeMap<String, String>, k: &str) -> f64 {
-    m.get(k).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
+impl From<RecordError> for ReportError {
+    fn from(e: RecordError) -> ReportError {
+        ReportError::Run {
+            path: e.path,
+            problem: e.problem,
+        }
+    }
 }
 
 /// What a policy run was trained with.
@@ -61,10 +69,47 @@ pub struct PolicyRun {
     /// Steps of its evaluation episodes (`mopo.max_episode_steps`).
     pub episode_steps: usize,
     pub final_return: f64,
-    pub metrics: Vec<BTreeMap<String, String>>,
+    pub metrics: Vec<PolicyEpochRecord>,
 }
 
-fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
+/// The folder of the model a policy run names (the model file's folder, for a file).
+fn model_dir_of(inputs: &PolicyInputs) -> PathBuf {
+    let model_dir = inputs.model.clone();
+    if model_dir.is_file() {
+        model_dir
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    } else {
+        model_dir
+    }
+}
+
+/// A policy run's dataset (its model's training data) and the name of its rollout starts.
+fn data_and_starts(inputs: &PolicyInputs, model_dir: &Path) -> (String, String) {
+    let model_summary = ModelRunSummary::read(model_dir).ok();
+    let model_data = model_summary
+        .as_ref()
+        .map(|m| m.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
+        .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
+    // Rollouts start from the model's own data when the start set holds exactly the
+    // model's training demonstrators (a mix of the files the model was trained on, say),
+    // whatever the files are called; otherwise they are out-of-distribution starts.
+    let start_name = stem(&inputs.start_data.to_string_lossy());
+    let own_starts = model_summary.as_ref().is_some_and(|m| {
+        let trained: BTreeSet<&String> = m.domains.values().collect();
+        crate::data::hdf5_io::domain_names(&inputs.start_data)
+            .is_ok_and(|d| d.values().collect::<BTreeSet<_>>() == trained)
+    });
+    let start = if own_starts || start_name == model_data {
+        model_data.clone()
+    } else {
+        start_name
+    };
+    (model_data, start)
+}
+
+fn policy_runs(runs: &[RunEntry]) -> Result<Vec<PolicyRun>, ReportError> {
     let mut out = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "train-policy") {
         let Ok(cfg) = read_toml::<PolicyConfig>(&r.dir) else {
@@ -76,40 +121,14 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             start_data: PathBuf::new(),
             fingerprints: Default::default(),
         });
-        let model_dir = inputs.model.clone();
-        let model_dir = if model_dir.is_file() {
-            model_dir
-                .parent()
-                .map(Path::to_path_buf)
-                .unwrap_or_default()
-        } else {
-            model_dir
-        };
+        let model_dir = model_dir_of(&inputs);
         let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
         // The policy's dataset is its model's training data; its starts are D_env.
-        let model_summary = ModelRunSummary::read(&model_dir).ok();
-        let model_data = model_summary
-            .as_ref()
-            .map(|m| m.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
-            .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
-        // Rollouts start from the model's own data when the start set holds exactly the
-        // model's training demonstrators (a mix of the files the model was trained on, say),
-        // whatever the files are called; otherwise they are out-of-distribution starts.
-        let start_name = stem(&inputs.start_data.to_string_lossy());
-        let own_starts = model_summary.as_ref().is_some_and(|m| {
-            let trained: BTreeSet<&String> = m.domains.values().collect();
-            crate::data::hdf5_io::domain_names(&inputs.start_data)
-                .is_ok_and(|d| d.values().collect::<BTreeSet<_>>() == trained)
-        });
-        let start = if own_starts || start_name == model_data {
-            model_data.clone()
-        } else {
-            start_name
-        };
-        let metrics = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
+        let (model_data, start) = data_and_starts(&inputs, &model_dir);
+        let metrics: Vec<PolicyEpochRecord> = records::read(&r.dir.join(crate::run::METRICS_CSV))?;
         let final_return = metrics
             .last()
-            .map(|m| f(m, "eval_return_mean"))
+            .map(|m| m.eval_return_mean)
             .unwrap_or(f64::NAN);
         out.push(PolicyRun {
             dir: r.dir.clone(),
@@ -130,7 +149,7 @@ fn policy_runs(runs: &[RunEntry]) -> Vec<PolicyRun> {
             metrics,
         });
     }
-    out
+    Ok(out)
 }
 
 pub struct Report {
@@ -152,17 +171,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
     for p in &unreadable {
         eprintln!("warning: skipping a run with an unreadable run.json: {p}");
     }
-    // A run counts as completed only when its files read: one whose weights, summary or
-    // metrics are broken is counted as failed, and named.
-    let mut problems = Vec::new();
-    for r in runs.iter_mut() {
-        if let Some(p) = crate::eval::gather::output_problem(r) {
-            eprintln!("warning: {}: {p}; counted as failed", r.dir.display());
-            problems.push(format!("`{}`: {p}", r.dir.display()));
-            r.info.status = crate::run::RunStatus::Failed;
-            r.info.message = format!("its files do not read: {p}");
-        }
-    }
+    let problems = fail_unreadable_outputs(&mut runs);
     let mut rep = Report {
         markdown: format!(
             "# mopo-rex report\n\nRuns found under `{}`: {}.\n\n",
@@ -183,26 +192,56 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
             problems.join("; ")
         ));
     }
+    rep.markdown.push_str(&run_notes(&runs));
+    demonstrators(&runs, out, &mut rep)?;
+    let models = model_training(&runs, out, &mut rep)?;
+    model_accuracy(&runs, &models, out, &mut rep)?;
+    policies(&runs, out, &mut rep)?;
+    policy_evaluations(&runs, &mut rep);
+    let skips = skipped(root);
+    not_run_here(&skips, &mut rep);
+    beside_the_thesis(&runs, &skips, &mut rep)?;
+    Ok(rep)
+}
+
+/// A run counts as completed only when its files read: one whose weights, summary or metrics
+/// are broken is counted as failed, and named (the returned problems).
+fn fail_unreadable_outputs(runs: &mut [RunEntry]) -> Vec<String> {
+    let mut problems = Vec::new();
+    for r in runs.iter_mut() {
+        if let Some(p) = crate::eval::gather::output_problem(r) {
+            eprintln!("warning: {}: {p}; counted as failed", r.dir.display());
+            problems.push(format!("`{}`: {p}", r.dir.display()));
+            r.info.status = crate::run::RunStatus::Failed;
+            r.info.message = format!("its files do not read: {p}");
+        }
+    }
+    problems
+}
+
+/// The notes on runs that are still running, interrupted, or ended without their result.
+fn run_notes(runs: &[RunEntry]) -> String {
+    use crate::run::Observed;
+    let mut md = String::new();
+    let at_step = |r: &RunEntry| format!("`{}` (step {})", r.dir.display(), r.info.step);
     let live: Vec<String> = runs
         .iter()
-        .filter(|r| {
-            r.info.observed() == crate::run::Observed::Recorded(crate::run::RunStatus::Running)
-        })
-        .map(|r| format!("`{}` (step {})", r.dir.display(), r.info.step))
+        .filter(|r| r.info.observed() == Observed::Recorded(RunStatus::Running))
+        .map(at_step)
         .collect();
     if !live.is_empty() {
-        rep.markdown.push_str(&format!(
+        md.push_str(&format!(
             "**Still running** (counted as attempted, not completed, until they end): {}.\n\n",
             live.join(", ")
         ));
     }
     let interrupted: Vec<String> = runs
         .iter()
-        .filter(|r| r.info.observed() == crate::run::Observed::Interrupted)
-        .map(|r| format!("`{}` (step {})", r.dir.display(), r.info.step))
+        .filter(|r| r.info.observed() == Observed::Interrupted)
+        .map(at_step)
         .collect();
     if !interrupted.is_empty() {
-        rep.markdown.push_str(&format!(
+        md.push_str(&format!(
             "**Interrupted runs** (status running, process gone; continue them with `--resume`): {}.\n\n",
             interrupted.join(", ")
         ));
@@ -213,9 +252,7 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         .filter(|r| {
             matches!(
                 r.info.observed(),
-                crate::run::Observed::Recorded(
-                    crate::run::RunStatus::Failed | crate::run::RunStatus::Diverged
-                )
+                Observed::Recorded(RunStatus::Failed | RunStatus::Diverged)
             )
         })
         .map(|r| {
@@ -230,22 +267,14 @@ pub fn build(root: &Path, out: &Path) -> Result<Report, ReportError> {
         })
         .collect();
     if !ended.is_empty() {
-        rep.markdown.push_str(&format!(
+        md.push_str(&format!(
             "**Runs that ended without their result** (failed or diverged; counted as attempted in the tables): {}.
 
 ",
             ended.join("; ")
         ));
     }
-    demonstrators(&runs, out, &mut rep)?;
-    let models = model_training(&runs, out, &mut rep)?;
-    model_accuracy(&runs, &models, out, &mut rep)?;
-    policies(&runs, out, &mut rep)?;
-    policy_evaluations(&runs, &mut rep);
-    let skips = skipped(root);
-    not_run_here(&skips, &mut rep);
-    beside_the_thesis(&runs, &skips, &mut rep);
-    Ok(rep)
+    md
 }
 
 /// D4RL's normalised score is defined for 1000-step episodes (its reference returns are).
@@ -316,11 +345,10 @@ fn demonstrators(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), 
                 }
             }
         }
-        let m = read_csv_maps(&r.dir.join(crate::run::METRICS_CSV));
+        let m: Vec<DemoStepRecord> = records::read(&r.dir.join(crate::run::METRICS_CSV))?;
         let pts: Vec<(f64, f64)> = m
             .iter()
-            .filter(|row| row.get("eval_return_mean").is_some_and(|v| !v.is_empty()))
-            .map(|row| (f(row, "step"), f(row, "eval_return_mean")))
+            .filter_map(|row| Some((row.step as f64, row.eval_return_mean?)))
             .collect();
         curves.push((format!("{name} ({flavour}, seed {seed})"), pts));
     }
@@ -388,25 +416,15 @@ struct ModelRow {
     elite_mse: f64,
     /// Members whose final weights come from phase 1.
     phase1_members: f64,
-    metrics: Vec<BTreeMap<String, String>>,
+    metrics: Vec<ModelEpochRecord>,
 }
 
-/// Per epoch, the mean over `rows` of column `key` (or of the mean of the columns `key`*).
-fn epoch_curve(rows: &[&ModelRow], key: &str, prefix: bool) -> Vec<(f64, f64)> {
+/// Per epoch, the mean over `rows` of `value`.
+fn epoch_curve(rows: &[&ModelRow], value: impl Fn(&ModelEpochRecord) -> f64) -> Vec<(f64, f64)> {
     let mut by_epoch: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
     for r in rows {
         for m in &r.metrics {
-            let v = if prefix {
-                let vals: Vec<f64> = m
-                    .iter()
-                    .filter(|(k, _)| k.starts_with(key))
-                    .filter_map(|(_, v)| v.parse().ok())
-                    .collect();
-                vals.iter().sum::<f64>() / vals.len().max(1) as f64
-            } else {
-                f(m, key)
-            };
-            by_epoch.entry(f(m, "epoch") as u64).or_default().push(v);
+            by_epoch.entry(m.epoch).or_default().push(value(m));
         }
     }
     by_epoch
@@ -415,64 +433,57 @@ fn epoch_curve(rows: &[&ModelRow], key: &str, prefix: bool) -> Vec<(f64, f64)> {
         .collect()
 }
 
-/// Model training runs grouped by (data, objective, β, k): epochs, elite holdout MSE, members
-/// kept on phase-1 weights, and the loss terms and holdout MSE per epoch through the phase
-/// switch.
-fn model_training(
-    runs: &[RunEntry],
-    out: &Path,
-    rep: &mut Report,
-) -> Result<ModelIndex, ReportError> {
-    let md = &mut rep.markdown;
-    let tables = &mut rep.tables;
-    let mut t = TypedTable::new(vec![
-        Col::new("data", "data"),
-        Col::new("objective", "objective"),
-        Col::new("β", "beta"),
-        Col::new("k", "rex_epochs_multiplier"),
-        Col::new("seeds", "seeds"),
-        Col::new("runs", "runs"),
-        Col::new("epochs (ERM + REx)", "epochs_mean"),
-        Col::mean_std("elite holdout MSE", "elite_holdout_mse"),
-        Col::new("members on phase-1 weights", "phase1_members_mean"),
-        Col::completed(),
-    ]);
-    let mut groups: BTreeMap<(String, String, String, String), Vec<ModelRow>> = BTreeMap::new();
+/// The mean of an epoch's per-member holdout MSEs.
+fn member_mean(m: &ModelEpochRecord) -> f64 {
+    m.holdout_mse.iter().sum::<f64>() / m.holdout_mse.len().max(1) as f64
+}
+
+/// The training files a model run names: its summary's, or, for a run without one
+/// (interrupted, failed), its checkpoint's.
+fn model_data_files(dir: &Path, summary: Option<&ModelRunSummary>) -> Vec<String> {
+    match summary {
+        Some(s) => s.data.clone(),
+        None => crate::io::store::StoreReader::open(&dir.join(crate::run::CHECKPOINT))
+            .ok()
+            .and_then(|ck| ck.json::<Vec<PathBuf>>("run/data").ok())
+            .map(|v| v.iter().map(|p| p.display().to_string()).collect())
+            .unwrap_or_default(),
+    }
+}
+
+/// (epochs, elite holdout MSE, members on phase-1 weights) of a summary; NaN without one.
+fn summary_numbers(summary: Option<&ModelRunSummary>) -> (f64, f64, f64) {
+    summary.map_or((f64::NAN, f64::NAN, f64::NAN), |s| {
+        let w = &s.summary.weight_source;
+        (
+            (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
+            s.summary.elite_holdout_mse,
+            if w.is_empty() {
+                f64::NAN
+            } else {
+                w.iter().filter(|w| w.phase == 1).count() as f64
+            },
+        )
+    })
+}
+
+type ModelGroups = BTreeMap<(String, String, String, String), Vec<ModelRow>>;
+
+/// Model runs grouped by (data, objective, β, k), and the index the accuracy section uses.
+fn model_groups(runs: &[RunEntry]) -> Result<(ModelGroups, ModelIndex), ReportError> {
+    let mut groups = ModelGroups::new();
     let mut index = ModelIndex::default();
     for r in runs.iter().filter(|r| r.info.kind == "train-model") {
         let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
             continue;
         };
         let summary = ModelRunSummary::read(&r.dir).ok();
-        // A run without a summary (interrupted, failed) still names its data in its checkpoint.
-        let data_files: Vec<String> = match &summary {
-            Some(s) => s.data.clone(),
-            None => crate::io::store::StoreReader::open(&r.dir.join(crate::run::CHECKPOINT))
-                .ok()
-                .and_then(|ck| ck.json::<Vec<PathBuf>>("run/data").ok())
-                .map(|v| v.iter().map(|p| p.display().to_string()).collect())
-                .unwrap_or_default(),
-        };
-        let data = data_files
+        let data = model_data_files(&r.dir, summary.as_ref())
             .iter()
             .map(|x| stem(x))
             .collect::<Vec<_>>()
             .join("+");
-        let (epochs, mse, phase1_members) =
-            summary
-                .as_ref()
-                .map_or((f64::NAN, f64::NAN, f64::NAN), |s| {
-                    let w = &s.summary.weight_source;
-                    (
-                        (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
-                        s.summary.elite_holdout_mse,
-                        if w.is_empty() {
-                            f64::NAN
-                        } else {
-                            w.iter().filter(|w| w.phase == 1).count() as f64
-                        },
-                    )
-                });
+        let (epochs, mse, phase1_members) = summary_numbers(summary.as_ref());
         let obj = cfg.rex.objective.name().to_string();
         let name = r
             .dir
@@ -495,54 +506,89 @@ fn model_training(
                 epochs,
                 elite_mse: mse,
                 phase1_members,
-                metrics: read_csv_maps(&r.dir.join(crate::run::METRICS_CSV)),
+                metrics: records::read_model_epochs(&r.dir.join(crate::run::METRICS_CSV))?,
             });
     }
+    Ok((groups, index))
+}
+
+fn model_training_table() -> TypedTable {
+    TypedTable::new(vec![
+        Col::new("data", "data"),
+        Col::new("objective", "objective"),
+        Col::new("β", "beta"),
+        Col::new("k", "rex_epochs_multiplier"),
+        Col::new("seeds", "seeds"),
+        Col::new("runs", "runs"),
+        Col::new("epochs (ERM + REx)", "epochs_mean"),
+        Col::mean_std("elite holdout MSE", "elite_holdout_mse"),
+        Col::new("members on phase-1 weights", "phase1_members_mean"),
+        Col::completed(),
+    ])
+}
+
+/// One group's row of the training table, from its runs `v` and the completed ones among them.
+fn model_training_row(key: [&str; 4], v: &[ModelRow], done: &[&ModelRow]) -> Vec<Cell> {
+    let [data, obj, beta, k] = key;
+    let (em, _) = mean_std(&done.iter().map(|x| x.epochs).collect::<Vec<_>>());
+    let mses: Vec<f64> = done.iter().map(|x| x.elite_mse).collect();
+    let (p1, _) = mean_std(&done.iter().map(|x| x.phase1_members).collect::<Vec<_>>());
+    let opt = |x: f64| {
+        if x.is_finite() {
+            Cell::Fixed(x, 1)
+        } else {
+            Cell::missing()
+        }
+    };
+    vec![
+        data.into(),
+        obj.into(),
+        beta.into(),
+        k.into(),
+        Cell::Int(distinct(v.iter().map(|x| x.seed)) as i64),
+        Cell::Int(v.len() as i64),
+        opt(em),
+        Cell::mean_std(&mses, None),
+        opt(p1),
+        Cell::Count {
+            done: done.len(),
+            of: v.len(),
+        },
+    ]
+}
+
+/// Model training runs grouped by (data, objective, β, k): epochs, elite holdout MSE, members
+/// kept on phase-1 weights, and the loss terms and holdout MSE per epoch through the phase
+/// switch.
+fn model_training(
+    runs: &[RunEntry],
+    out: &Path,
+    rep: &mut Report,
+) -> Result<ModelIndex, ReportError> {
+    let md = &mut rep.markdown;
+    let mut t = model_training_table();
+    let (groups, index) = model_groups(runs)?;
     let (mut terms, mut holdout) = (Vec::new(), Vec::new());
     for ((data, obj, beta, k), v) in &groups {
         let done: Vec<&ModelRow> = v
             .iter()
             .filter(|x| x.status == RunStatus::Completed)
             .collect();
-        let (em, _) = mean_std(&done.iter().map(|x| x.epochs).collect::<Vec<_>>());
-        let mses: Vec<f64> = done.iter().map(|x| x.elite_mse).collect();
-        let (p1, _) = mean_std(&done.iter().map(|x| x.phase1_members).collect::<Vec<_>>());
-        let opt = |x: f64| {
-            if x.is_finite() {
-                Cell::Fixed(x, 1)
-            } else {
-                Cell::missing()
-            }
-        };
-        t.push(vec![
-            data.as_str().into(),
-            obj.as_str().into(),
-            beta.as_str().into(),
-            k.as_str().into(),
-            Cell::Int(distinct(v.iter().map(|x| x.seed)) as i64),
-            Cell::Int(v.len() as i64),
-            opt(em),
-            Cell::mean_std(&mses, None),
-            opt(p1),
-            Cell::Count {
-                done: done.len(),
-                of: v.len(),
-            },
-        ]);
+        t.push(model_training_row([data, obj, beta, k], v, &done));
         let label = format!("{data} {obj} β={beta} k={k}");
         terms.push((
             format!("{label}: sum of risks Σ_e R_e"),
-            epoch_curve(&done, "sum_risks", false),
+            epoch_curve(&done, |m| m.sum_risks),
         ));
         terms.push((
             format!("{label}: variance of risks Var_e R_e"),
-            epoch_curve(&done, "var_risks", false),
+            epoch_curve(&done, |m| m.var_risks),
         ));
-        holdout.push((label, epoch_curve(&done, "holdout_mse_", true)));
+        holdout.push((label, epoch_curve(&done, member_mean)));
     }
     md.push_str("\n## Dynamics models: training\n\nMembers on phase-1 weights: how many of the ensemble's members end on a phase-1 snapshot because their phase-2 holdout metric (Σ_e MSE_e + β·Var_e MSE_e) never beat their phase-1 best (mean over seeds).\n\n");
     md.push_str(&t.to_markdown());
-    tables.insert("model_training".to_string(), t);
+    rep.tables.insert("model_training".to_string(), t);
     if holdout.iter().any(|s| !s.1.is_empty()) {
         plot::lines(
             &out.join("plots/model_loss_terms"),
@@ -560,10 +606,64 @@ fn model_training(
             &holdout,
         )
         .map_err(plot_err("model_holdout_mse"))?;
-        md.push_str("\n![model loss terms](plots/model_loss_terms.png)\n\n![model holdout MSE](plots/model_holdout_mse.png)\n");
+        rep.markdown.push_str("\n![model loss terms](plots/model_loss_terms.png)\n\n![model holdout MSE](plots/model_holdout_mse.png)\n");
     }
 
     Ok(index)
+}
+
+/// A `scores.csv` row as the accuracy summary takes it: a missing score is NaN.
+pub fn set_score(row: &ScoreRecord) -> SetScore {
+    SetScore {
+        model: row.model.clone(),
+        set: row.set.clone(),
+        in_distribution: row.split == "ID",
+        rows: row.rows,
+        mse: row.mse.unwrap_or(f64::NAN),
+        mse_of_mean: row.mse_of_elite_mean.unwrap_or(f64::NAN),
+        log_likelihood: row.log_likelihood.unwrap_or(f64::NAN),
+        mean_variance: row.mean_variance.unwrap_or(f64::NAN),
+    }
+}
+
+/// Every `eval models` output's scores.
+fn eval_scores(runs: &[RunEntry]) -> Result<Vec<ScoreRecord>, ReportError> {
+    let mut scores = Vec::new();
+    for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
+        scores.extend(records::read::<ScoreRecord>(&r.dir.join("scores.csv"))?);
+    }
+    Ok(scores)
+}
+
+/// Per model group (its data and β), the mean log-likelihood on each of `sets` (x = its index).
+fn loglik_series(
+    scores: &[SetScore],
+    index: &ModelIndex,
+    sets: &[String],
+) -> Vec<(String, Vec<(f64, f64)>)> {
+    let mut plane: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+    for s in scores {
+        let beta = index.beta.get(&s.model).map(|x| x.1).unwrap_or_default();
+        let data = index.data.get(&s.model).cloned().unwrap_or_default();
+        plane
+            .entry(format!("{data} β = {beta}"))
+            .or_default()
+            .entry(s.set.clone())
+            .or_default()
+            .push(s.log_likelihood);
+    }
+    plane
+        .iter()
+        .map(|(b, per)| {
+            (
+                b.clone(),
+                sets.iter()
+                    .enumerate()
+                    .filter_map(|(i, s)| per.get(s).map(|v| (i as f64, mean_std(v).0)))
+                    .collect(),
+            )
+        })
+        .collect()
 }
 
 /// Every model's ID/OOD accuracy (from `eval models` outputs), and the per-set plot.
@@ -573,89 +673,205 @@ fn model_accuracy(
     out: &Path,
     rep: &mut Report,
 ) -> Result<(), ReportError> {
+    let scores: Vec<SetScore> = eval_scores(runs)?.iter().map(set_score).collect();
+    if scores.is_empty() {
+        return Ok(());
+    }
+    let mut cols = vec![
+        Col::new("model", "model"),
+        Col::new("objective", "objective"),
+        Col::new("β", "beta"),
+    ];
+    cols.extend(ModelSummary::columns());
+    let mut t = TypedTable::new(cols);
+    let mut summaries = summarize(&scores);
+    summaries.sort_by(|a, b| a.model.cmp(&b.model));
+    for m in summaries {
+        let (obj, beta) = index.beta.get(&m.model).cloned().unwrap_or_default();
+        let mut row = vec![m.model.as_str().into(), obj.into(), beta.to_string().into()];
+        row.extend(m.typed_cells());
+        t.push(row);
+    }
+    let mut sets: Vec<String> = scores.iter().map(|s| s.set.clone()).collect();
+    sets.sort();
+    sets.dedup();
     let md = &mut rep.markdown;
-    let tables = &mut rep.tables;
-    let mut scores: Vec<SetScore> = Vec::new();
-    for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
-        for row in read_csv_maps(&r.dir.join("scores.csv")) {
-            scores.push(SetScore {
-                model: row["model"].clone(),
-                set: row["set"].clone(),
-                in_distribution: row["split"] == "ID",
-                rows: f(&row, "rows") as usize,
-                mse: f(&row, "mse"),
-                mse_of_mean: f(&row, "mse_of_elite_mean"),
-                log_likelihood: f(&row, "log_likelihood"),
-                mean_variance: f(&row, "mean_variance"),
-            });
+    md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE = mean over elites of each elite's MSE of (Δobs, reward), as the thesis's scoring (the MSE of the elites' mean prediction is in eval-models/scores.csv, `mse_of_elite_mean`); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
+    md.push_str(&t.to_markdown());
+    rep.tables.insert("model_accuracy".to_string(), t);
+    plot::category_points(
+        &out.join("plots/loglik_per_set"),
+        "Log-likelihood per evaluation set (mean over seeds)",
+        &sets,
+        "log-likelihood per row (nats)",
+        &loglik_series(&scores, index, &sets),
+    )
+    .map_err(plot_err("loglik_per_set"))?;
+    md.push_str("\n![log-likelihood per evaluation set](plots/loglik_per_set.png)\n");
+    Ok(())
+}
+
+type PolicyKey = (String, String, String, usize, String);
+
+fn policies_table() -> TypedTable {
+    TypedTable::new(vec![
+        Col::new("dataset", "dataset"),
+        Col::new("λ", "lambda"),
+        Col::new("h", "horizon"),
+        Col::new("β", "beta"),
+        Col::mean_std("final return (mean ± std)", "final_return"),
+        Col::new("D4RL score", "d4rl_score"),
+        Col::new("episode steps", "episode_steps"),
+        Col::new("seeds", "seeds"),
+        Col::completed(),
+        Col::new("Q blow-ups", "q_blowups"),
+    ])
+}
+
+fn policies_ood_table() -> TypedTable {
+    TypedTable::new(vec![
+        Col::new("dataset", "dataset"),
+        Col::new("rollout starts", "rollout_starts"),
+        Col::new("λ", "lambda"),
+        Col::new("h", "horizon"),
+        Col::new("β", "beta"),
+        Col::mean_std("final return (mean ± std)", "final_return"),
+        Col::new("seeds", "seeds"),
+        Col::completed(),
+        Col::new("Q blow-ups", "q_blowups"),
+    ])
+}
+
+/// One group's row: of `t` when its rollouts start from its own data, else of `t_ood`.
+fn push_policy_row(t: &mut TypedTable, t_ood: &mut TypedTable, key: &PolicyKey, v: &[&PolicyRun]) {
+    let (data, start, lambda, h, beta) = key;
+    let done: Vec<f64> = v
+        .iter()
+        .filter(|p| p.status == RunStatus::Completed)
+        .map(|p| p.final_return)
+        .collect();
+    let (m, _) = mean_std(&done);
+    let ca = Cell::Count {
+        done: done.len(),
+        of: v.len(),
+    };
+    let qb = Cell::Int(v.iter().filter(|p| p.q_blowup).count() as i64);
+    let seeds = Cell::Int(distinct(v.iter().map(|p| p.seed)) as i64);
+    if data == start {
+        let steps = v
+            .iter()
+            .map(|p| p.episode_steps)
+            .max()
+            .unwrap_or(D4RL_EPISODE_STEPS);
+        let score = d4rl_cell(t, m, steps);
+        t.push(vec![
+            data.as_str().into(),
+            lambda.as_str().into(),
+            Cell::Int(*h as i64),
+            beta.as_str().into(),
+            Cell::mean_std(&done, Some(1)),
+            score,
+            Cell::Int(steps as i64),
+            seeds,
+            ca,
+            qb,
+        ]);
+    } else {
+        t_ood.push(vec![
+            data.as_str().into(),
+            start.as_str().into(),
+            lambda.as_str().into(),
+            Cell::Int(*h as i64),
+            beta.as_str().into(),
+            Cell::mean_std(&done, Some(1)),
+            seeds,
+            ca,
+            qb,
+        ]);
+    }
+}
+
+/// Per step, the mean of `value` over the epochs of `runs`.
+fn step_curve(runs: &[&PolicyRun], value: fn(&PolicyEpochRecord) -> f64) -> Vec<(f64, f64)> {
+    let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for p in runs {
+        for row in &p.metrics {
+            by_step.entry(row.step).or_default().push(value(row));
         }
     }
-    if !scores.is_empty() {
-        let mut cols = vec![
-            Col::new("model", "model"),
-            Col::new("objective", "objective"),
-            Col::new("β", "beta"),
-        ];
-        cols.extend(ModelSummary::columns());
-        let mut t = TypedTable::new(cols);
-        let mut summaries = summarize(&scores);
-        summaries.sort_by(|a, b| a.model.cmp(&b.model));
-        for m in summaries {
-            let (obj, beta) = index.beta.get(&m.model).cloned().unwrap_or_default();
-            let mut row = vec![m.model.as_str().into(), obj.into(), beta.to_string().into()];
-            row.extend(m.typed_cells());
-            t.push(row);
-        }
-        let mut sets: Vec<String> = scores.iter().map(|s| s.set.clone()).collect();
-        sets.sort();
-        sets.dedup();
-        let mut plane: BTreeMap<String, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
-        for s in &scores {
-            let beta = index.beta.get(&s.model).map(|x| x.1).unwrap_or_default();
-            let data = index.data.get(&s.model).cloned().unwrap_or_default();
-            plane
-                .entry(format!("{data} β = {beta}"))
-                .or_default()
-                .entry(s.set.clone())
-                .or_default()
-                .push(s.log_likelihood);
-        }
-        md.push_str("\n## Dynamics models: accuracy on evaluation sets\n\nMSE = mean over elites of each elite's MSE of (Δobs, reward), as the thesis's scoring (the MSE of the elites' mean prediction is in eval-models/scores.csv, `mse_of_elite_mean`); log-likelihood = per row Σ over 18 outputs of log N(t; μ_e, σ_e²), mean over elites and rows. ID = the set's demonstrator is among the model's training domains.\n\n");
-        md.push_str(&t.to_markdown());
-        tables.insert("model_accuracy".to_string(), t);
-        let series: Vec<(String, Vec<(f64, f64)>)> = plane
+    by_step
+        .into_iter()
+        .map(|(k, v)| (k as f64, mean_std(&v).0))
+        .collect()
+}
+
+/// The traces plotted per policy group: (value, title, file, y label).
+type Trace = (
+    fn(&PolicyEpochRecord) -> f64,
+    &'static str,
+    &'static str,
+    &'static str,
+);
+
+const TRACES: [Trace; 3] = [
+    (
+        |m| m.q_mean,
+        "Mean Q-value during training (mean over seeds)",
+        "trace_q",
+        "mean Q-value",
+    ),
+    (
+        |m| m.penalty_mean,
+        "Mean MOPO penalty (unscaled) of the rollouts (mean over seeds)",
+        "trace_penalty",
+        "mean penalty u(s, a) (unscaled)",
+    ),
+    (
+        |m| m.penalised_reward_mean,
+        "Mean penalised reward of the rollouts (mean over seeds)",
+        "trace_penalised_reward",
+        "mean penalised reward r − λu",
+    ),
+];
+
+/// The learning curves and the Q, penalty and penalised-reward traces of the groups.
+fn policy_plots(
+    curves: &[(String, Vec<(f64, f64)>)],
+    traces: &BTreeMap<String, Vec<&PolicyRun>>,
+    out: &Path,
+    md: &mut String,
+) -> Result<(), ReportError> {
+    plot::lines(
+        &out.join("plots/policy_learning_curves"),
+        "MOPO learning curves (mean over seeds)",
+        "SAC updates",
+        "return (mean over evaluation episodes)",
+        curves,
+    )
+    .map_err(plot_err("policy curves"))?;
+    md.push_str("\n![policy learning curves](plots/policy_learning_curves.png)\n");
+    for (value, title, file, y_label) in TRACES {
+        let series: Vec<(String, Vec<(f64, f64)>)> = traces
             .iter()
-            .map(|(b, per)| {
-                (
-                    b.clone(),
-                    sets.iter()
-                        .enumerate()
-                        .filter_map(|(i, s)| per.get(s).map(|v| (i as f64, mean_std(v).0)))
-                        .collect(),
-                )
-            })
+            .map(|(b, runs)| (b.clone(), step_curve(runs, value)))
             .collect();
-        plot::category_points(
-            &out.join("plots/loglik_per_set"),
-            "Log-likelihood per evaluation set (mean over seeds)",
-            &sets,
-            "log-likelihood per row (nats)",
+        plot::lines(
+            &out.join(format!("plots/{file}")),
+            title,
+            "SAC updates",
+            y_label,
             &series,
         )
-        .map_err(plot_err("loglik_per_set"))?;
-        md.push_str("\n![log-likelihood per evaluation set](plots/loglik_per_set.png)\n");
+        .map_err(plot_err(file))?;
+        md.push_str(&format!("\n![{title}](plots/{file}.png)\n"));
     }
-
     Ok(())
 }
 
 /// Policy runs grouped by (data, starts, λ, h, β): final returns, learning curves, traces.
 fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), ReportError> {
-    let md = &mut rep.markdown;
-    let tables = &mut rep.tables;
-    let pruns = policy_runs(runs);
-    let mut groups: BTreeMap<(String, String, String, usize, String), Vec<&PolicyRun>> =
-        BTreeMap::new();
+    let pruns = policy_runs(runs)?;
+    let mut groups: BTreeMap<PolicyKey, Vec<&PolicyRun>> = BTreeMap::new();
     for p in &pruns {
         groups
             .entry((
@@ -668,76 +884,12 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             .or_default()
             .push(p);
     }
-    let mut t = TypedTable::new(vec![
-        Col::new("dataset", "dataset"),
-        Col::new("λ", "lambda"),
-        Col::new("h", "horizon"),
-        Col::new("β", "beta"),
-        Col::mean_std("final return (mean ± std)", "final_return"),
-        Col::new("D4RL score", "d4rl_score"),
-        Col::new("episode steps", "episode_steps"),
-        Col::new("seeds", "seeds"),
-        Col::completed(),
-        Col::new("Q blow-ups", "q_blowups"),
-    ]);
-    let mut t_ood = TypedTable::new(vec![
-        Col::new("dataset", "dataset"),
-        Col::new("rollout starts", "rollout_starts"),
-        Col::new("λ", "lambda"),
-        Col::new("h", "horizon"),
-        Col::new("β", "beta"),
-        Col::mean_std("final return (mean ± std)", "final_return"),
-        Col::new("seeds", "seeds"),
-        Col::completed(),
-        Col::new("Q blow-ups", "q_blowups"),
-    ]);
+    let (mut t, mut t_ood) = (policies_table(), policies_ood_table());
     let mut curves = Vec::new();
     let mut traces: BTreeMap<String, Vec<&PolicyRun>> = BTreeMap::new();
-    for ((data, start, lambda, h, beta), v) in &groups {
-        let done: Vec<f64> = v
-            .iter()
-            .filter(|p| p.status == RunStatus::Completed)
-            .map(|p| p.final_return)
-            .collect();
-        let (m, _) = mean_std(&done);
-        let ca = Cell::Count {
-            done: done.len(),
-            of: v.len(),
-        };
-        let qb = Cell::Int(v.iter().filter(|p| p.q_blowup).count() as i64);
-        let seeds = Cell::Int(distinct(v.iter().map(|p| p.seed)) as i64);
-        if data == start {
-            let steps = v
-                .iter()
-                .map(|p| p.episode_steps)
-                .max()
-                .unwrap_or(D4RL_EPISODE_STEPS);
-            let score = d4rl_cell(&mut t, m, steps);
-            t.push(vec![
-                data.as_str().into(),
-                lambda.as_str().into(),
-                Cell::Int(*h as i64),
-                beta.as_str().into(),
-                Cell::mean_std(&done, Some(1)),
-                score,
-                Cell::Int(steps as i64),
-                seeds,
-                ca,
-                qb,
-            ]);
-        } else {
-            t_ood.push(vec![
-                data.as_str().into(),
-                start.as_str().into(),
-                lambda.as_str().into(),
-                Cell::Int(*h as i64),
-                beta.as_str().into(),
-                Cell::mean_std(&done, Some(1)),
-                seeds,
-                ca,
-                qb,
-            ]);
-        }
+    for (key, v) in &groups {
+        push_policy_row(&mut t, &mut t_ood, key, v);
+        let (data, start, lambda, h, beta) = key;
         let label = format!(
             "{data} λ={lambda} h={h} β={beta}{}",
             if data == start {
@@ -746,93 +898,19 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
                 format!(" starts={start}")
             }
         );
-        let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-        for p in v {
-            for row in &p.metrics {
-                by_step
-                    .entry(f(row, "step") as u64)
-                    .or_default()
-                    .push(f(row, "eval_return_mean"));
-            }
-            traces.entry(label.clone()).or_default().push(p);
-        }
-        curves.push((
-            label,
-            by_step
-                .into_iter()
-                .map(|(k, v)| (k as f64, mean_std(&v).0))
-                .collect::<Vec<_>>(),
-        ));
+        traces.entry(label.clone()).or_default().extend(v);
+        curves.push((label, step_curve(v, |m| m.eval_return_mean)));
     }
+    let md = &mut rep.markdown;
     md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed runs; seeds counts the distinct seeds among the attempted runs; completed/attempted counts as not completed the runs whose policy can no longer act (non-finite parameters, actions or losses: the thesis's rule); a run whose Q values ran away but still acted completed and is counted under Q blow-ups.\n\n");
     md.push_str(&t.to_markdown());
     md.push_str("\n## Policies with out-of-distribution rollout starts\n\n");
     md.push_str(&t_ood.to_markdown());
-    tables.insert("policies".to_string(), t);
-    tables.insert("policies_ood_starts".to_string(), t_ood);
+    rep.tables.insert("policies".to_string(), t);
+    rep.tables.insert("policies_ood_starts".to_string(), t_ood);
     if !curves.is_empty() {
-        plot::lines(
-            &out.join("plots/policy_learning_curves"),
-            "MOPO learning curves (mean over seeds)",
-            "SAC updates",
-            "return (mean over evaluation episodes)",
-            &curves,
-        )
-        .map_err(plot_err("policy curves"))?;
-        md.push_str("\n![policy learning curves](plots/policy_learning_curves.png)\n");
-        for (key, title, file, y_label) in [
-            (
-                "q_mean",
-                "Mean Q-value during training (mean over seeds)",
-                "trace_q",
-                "mean Q-value",
-            ),
-            (
-                "penalty_mean",
-                "Mean MOPO penalty (unscaled) of the rollouts (mean over seeds)",
-                "trace_penalty",
-                "mean penalty u(s, a) (unscaled)",
-            ),
-            (
-                "penalised_reward_mean",
-                "Mean penalised reward of the rollouts (mean over seeds)",
-                "trace_penalised_reward",
-                "mean penalised reward r − λu",
-            ),
-        ] {
-            let series: Vec<(String, Vec<(f64, f64)>)> = traces
-                .iter()
-                .map(|(b, runs)| {
-                    let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-                    for p in runs {
-                        for row in &p.metrics {
-                            by_step
-                                .entry(f(row, "step") as u64)
-                                .or_default()
-                                .push(f(row, key));
-                        }
-                    }
-                    (
-                        b.clone(),
-                        by_step
-                            .into_iter()
-                            .map(|(k, v)| (k as f64, mean_std(&v).0))
-                            .collect(),
-                    )
-                })
-                .collect();
-            plot::lines(
-                &out.join(format!("plots/{file}")),
-                title,
-                "SAC updates",
-                y_label,
-                &series,
-            )
-            .map_err(plot_err(file))?;
-            md.push_str(&format!("\n![{title}](plots/{file}.png)\n"));
-        }
+        policy_plots(&curves, &traces, out, md)?;
     }
-
     Ok(())
 }
 
@@ -870,23 +948,28 @@ Parts of the study that `pipeline` skipped; the cells they feed are marked below
 }
 
 /// The thesis's published values beside this run's (Tables 3.1–6.4, B.1).
-fn beside_the_thesis(runs: &[RunEntry], skips: &[crate::run::Skip], rep: &mut Report) {
+fn beside_the_thesis(
+    runs: &[RunEntry],
+    skips: &[crate::run::Skip],
+    rep: &mut Report,
+) -> Result<(), ReportError> {
     let tables: std::collections::BTreeSet<String> = skips
         .iter()
         .flat_map(|s| super::thesis::table_ids(&s.feeds))
         .collect();
     let ood_without_d4rl = skips.iter().any(|s| s.stage == "eval");
     let t = super::thesis::beside_with_skips(
-        &super::thesis::cells_from_runs(runs),
+        &super::thesis::cells_from_runs(runs)?,
         &tables,
         ood_without_d4rl,
     );
     if t.rows.is_empty() {
-        return;
+        return Ok(());
     }
     rep.markdown.push_str("\n## Beside the thesis\n\nEach cell of this run that the thesis published (`assets/thesis_tables.toml`), with the difference in units of the pooled standard deviation √((s_run² + s_thesis²)/2): |difference| ≲ 1 reproduces within the spread. The thesis's numbers come from its full scale (3 seeds, 0.5M-update policies, 0.1M-row datasets); a reduced run is expected to differ where scale matters.\n\n");
     rep.markdown.push_str(&t.to_markdown());
     rep.tables.insert("thesis_comparison".to_string(), t);
+    Ok(())
 }
 
 /// `eval policies` outputs, pasted as they are.

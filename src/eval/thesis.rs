@@ -4,7 +4,11 @@
 //! difference is given in units of the pooled standard deviation √((s_run² + s_thesis²)/2).
 use std::collections::{BTreeMap, BTreeSet};
 
+use super::gather::RunEntry;
+use super::model_eval::SetScore;
 use crate::io::table::{Cell, Col, TypedTable, mean_std};
+use crate::run::CONFIG_TOML;
+use crate::run::records::{self, PolicyEpochRecord, RecordError, ScoreRecord};
 
 /// The transcription, embedded so a report needs no file beside the binary.
 pub const TABLES_TOML: &str = include_str!("../../assets/thesis_tables.toml");
@@ -340,17 +344,21 @@ fn d4rl_set(data: &str) -> Option<String> {
     Some(set.replace('-', "_"))
 }
 
-/// Every cell of Tables 3.1, 4.1, 5.1, 5.2, 6.1–6.4 and B.1 that the runs under a report's
-/// root fill.
-pub fn cells_from_runs(runs: &[super::gather::RunEntry]) -> Vec<RunCell> {
-    use crate::dynamics::ModelConfig;
-    use crate::policy::mopo::PolicyConfig;
-    use crate::policy::online::DemoConfig;
-    use crate::run::{CONFIG_TOML, METRICS_CSV, ModelRunSummary, PolicyInputs, RunStatus};
-    type Key = (&'static str, Vec<(&'static str, String)>, &'static str);
-    let mut cells: BTreeMap<Key, RunCell> = BTreeMap::new();
-    let mut push = |table, keys: Vec<(&'static str, String)>, column, v: Option<f64>| {
-        let c = cells
+/// A run's cells as they are filled, by (table, keys, column).
+#[derive(Default)]
+struct Cells(BTreeMap<(&'static str, Vec<(&'static str, String)>, &'static str), RunCell>);
+
+impl Cells {
+    /// One attempted run of a cell, with its value where it has one.
+    fn push(
+        &mut self,
+        table: &'static str,
+        keys: Vec<(&'static str, String)>,
+        column: &'static str,
+        v: Option<f64>,
+    ) {
+        let c = self
+            .0
             .entry((table, keys.clone(), column))
             .or_insert_with(|| RunCell {
                 table,
@@ -363,194 +371,209 @@ pub fn cells_from_runs(runs: &[super::gather::RunEntry]) -> Vec<RunCell> {
         if let Some(v) = v {
             c.values.push(v);
         }
+    }
+}
+
+/// What the cells know of the study's models: run directory name → (training data, β) of
+/// every model, and the demonstrator of a model trained on one demonstrator's data.
+#[derive(Default)]
+struct Models {
+    data_beta: BTreeMap<String, (String, f64)>,
+    single: BTreeMap<String, Demonstrator>,
+}
+
+/// Table 4.1: the return of each demonstrator snapshot.
+fn demo_cells(r: &RunEntry, cells: &mut Cells) {
+    use crate::policy::online::DemoConfig;
+    let Ok(cfg) = crate::config::load::<DemoConfig>(&r.dir.join(CONFIG_TOML)) else {
+        return;
     };
-    // run directory name → (training data, β) of every model, and the demonstrator of a
-    // model trained on one demonstrator's data.
-    let mut models: BTreeMap<String, (String, f64)> = BTreeMap::new();
-    let mut single: BTreeMap<String, Demonstrator> = BTreeMap::new();
+    let Ok(rd) = std::fs::read_dir(r.dir.join("snapshots")) else {
+        return;
+    };
+    for e in rd.filter_map(|e| e.ok()) {
+        if let Ok(snap) = crate::policy::snapshot::PolicySnapshot::load(&e.path()) {
+            cells.push(
+                "4.1",
+                vec![
+                    ("flavour", cfg.train.flavour.name().to_string()),
+                    ("steps", num_key(snap.meta.training_steps as f64)),
+                ],
+                "return",
+                Some(snap.meta.eval_return_mean),
+            );
+        }
+    }
+}
+
+/// A completed train-model run's data, β and (for one demonstrator's data) demonstrator.
+fn add_model(r: &RunEntry, models: &mut Models) {
+    use crate::dynamics::ModelConfig;
+    use crate::run::ModelRunSummary;
+    let (Ok(cfg), Ok(sum)) = (
+        crate::config::load::<ModelConfig>(&r.dir.join(CONFIG_TOML)),
+        ModelRunSummary::read(&r.dir),
+    ) else {
+        return;
+    };
+    let data = sum
+        .data
+        .iter()
+        .map(|d| stem(d))
+        .collect::<Vec<_>>()
+        .join("+");
+    let name = r
+        .dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    if let (1, Some(d)) = (
+        sum.domains.len(),
+        sum.domains.values().next().and_then(|n| demonstrator(n)),
+    ) {
+        let records = sum.summary.train_rows + sum.summary.holdout_rows;
+        models
+            .single
+            .insert(name.clone(), Demonstrator { records, ..d });
+    }
+    models.data_beta.insert(name, (data, cfg.rex.beta));
+}
+
+/// Tables 5.1 (one demonstrator's data) and 5.2: each model's ID/OOD accuracy.
+fn accuracy_cells(r: &RunEntry, models: &Models, cells: &mut Cells) -> Result<(), RecordError> {
+    let scores: Vec<SetScore> = records::read::<ScoreRecord>(&r.dir.join("scores.csv"))?
+        .into_iter()
+        .filter(|row| row.mse.is_some() && row.log_likelihood.is_some())
+        .map(|row| super::report::set_score(&row))
+        .collect();
+    for m in super::model_eval::summarize(&scores) {
+        let Some((data, beta)) = models.data_beta.get(&m.model) else {
+            continue;
+        };
+        let (table, keys) = match models.single.get(&m.model) {
+            Some(d) => (
+                "5.1",
+                vec![
+                    ("flavour", d.flavour.clone()),
+                    ("row_type", "model".to_string()),
+                    ("steps", num_key(d.steps as f64)),
+                ],
+            ),
+            None => (
+                "5.2",
+                vec![("dataset", data.clone()), ("beta", num_key(*beta))],
+            ),
+        };
+        for (col, v) in [
+            ("id_mse", m.id_mse),
+            ("ood_mse_avg", m.ood_mse_avg),
+            ("ood_mse_worst", m.ood_mse_worst),
+            ("id_loglik", m.id_ll),
+            ("ood_loglik_avg", m.ood_ll_avg),
+            ("ood_loglik_worst", m.ood_ll_worst),
+        ] {
+            cells.push(table, keys.clone(), col, v.is_finite().then_some(v));
+        }
+    }
+    Ok(())
+}
+
+/// Tables 3.1, 6.1–6.4 and B.1: a policy run's final return, by its model and its starts.
+fn policy_cells(r: &RunEntry, models: &Models, cells: &mut Cells) -> Result<(), RecordError> {
+    use crate::policy::mopo::PolicyConfig;
+    use crate::run::{METRICS_CSV, PolicyInputs, RunStatus};
+    let (Ok(cfg), Ok(inputs)) = (
+        crate::config::load::<PolicyConfig>(&r.dir.join(CONFIG_TOML)),
+        PolicyInputs::read(&r.dir),
+    ) else {
+        return Ok(());
+    };
+    let model_name = if inputs.model.is_dir() {
+        inputs.model.file_name()
+    } else {
+        inputs.model.parent().and_then(|p| p.file_name())
+    }
+    .map(|n| n.to_string_lossy().into_owned())
+    .unwrap_or_default();
+    let Some((data, beta)) = models.data_beta.get(&model_name) else {
+        return Ok(());
+    };
+    let start = stem(&inputs.start_data.to_string_lossy());
+    let ret = if r.info.status == RunStatus::Completed {
+        records::read::<PolicyEpochRecord>(&r.dir.join(METRICS_CSV))?
+            .last()
+            .map(|m| m.eval_return_mean)
+    } else {
+        None
+    };
+    let (lambda, h) = (cfg.mopo.lambda as f64, cfg.mopo.horizon);
+    if let Some(set) = d4rl_set(data) {
+        // Table 3.1: MOPO on a D4RL file, scored the D4RL way.
+        let keys = vec![("dataset", set)];
+        cells.push("3.1", keys.clone(), "repro_raw_return", ret);
+        cells.push(
+            "3.1",
+            keys,
+            "repro_norm_score",
+            ret.map(crate::env::half_cheetah::d4rl_score),
+        );
+        return Ok(());
+    }
+    if let Some(d) = models.single.get(&model_name) {
+        // Tables 6.1 / B.1 (own starts, h = 5, λ = 1 / 0) and 6.2 (OOD starts).
+        if start == *data && h == 5 && (lambda == 1.0 || lambda == 0.0) {
+            let keys = vec![
+                ("flavour", d.flavour.clone()),
+                ("steps", num_key(d.steps as f64)),
+                ("records", num_key(d.records as f64)),
+            ];
+            let table = if lambda == 1.0 { "6.1" } else { "B.1" };
+            cells.push(table, keys, "return", ret);
+        } else if start != *data {
+            let keys = vec![
+                ("start_data", start_key(&start)),
+                ("steps", num_key(d.steps as f64)),
+            ];
+            cells.push("6.2", keys, "return", ret);
+        }
+        return Ok(());
+    }
+    let mut keys = vec![
+        ("dataset", data.clone()),
+        ("lambda", num_key(lambda)),
+        ("h", num_key(h as f64)),
+        ("beta", num_key(*beta)),
+    ];
+    let table = if start == *data {
+        "6.3"
+    } else {
+        keys.push(("start_data", start_key(&start)));
+        "6.4"
+    };
+    cells.push(table, keys, "return", ret);
+    Ok(())
+}
+
+/// Every cell of Tables 3.1, 4.1, 5.1, 5.2, 6.1–6.4 and B.1 that the runs under a report's
+/// root fill.
+pub fn cells_from_runs(runs: &[RunEntry]) -> Result<Vec<RunCell>, RecordError> {
+    let mut cells = Cells::default();
+    let mut models = Models::default();
     for r in runs {
-        let cfg_path = r.dir.join(CONFIG_TOML);
         match r.info.kind.as_str() {
-            "train-demo" => {
-                let Ok(cfg) = crate::config::load::<DemoConfig>(&cfg_path) else {
-                    continue;
-                };
-                let Ok(rd) = std::fs::read_dir(r.dir.join("snapshots")) else {
-                    continue;
-                };
-                for e in rd.filter_map(|e| e.ok()) {
-                    if let Ok(snap) = crate::policy::snapshot::PolicySnapshot::load(&e.path()) {
-                        push(
-                            "4.1",
-                            vec![
-                                ("flavour", cfg.train.flavour.name().to_string()),
-                                ("steps", num_key(snap.meta.training_steps as f64)),
-                            ],
-                            "return",
-                            Some(snap.meta.eval_return_mean),
-                        );
-                    }
-                }
-            }
-            "train-model" => {
-                let (Ok(cfg), Ok(sum)) = (
-                    crate::config::load::<ModelConfig>(&cfg_path),
-                    ModelRunSummary::read(&r.dir),
-                ) else {
-                    continue;
-                };
-                let data = sum
-                    .data
-                    .iter()
-                    .map(|d| stem(d))
-                    .collect::<Vec<_>>()
-                    .join("+");
-                let name = r
-                    .dir
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                if let (1, Some(d)) = (
-                    sum.domains.len(),
-                    sum.domains.values().next().and_then(|n| demonstrator(n)),
-                ) {
-                    let records = sum.summary.train_rows + sum.summary.holdout_rows;
-                    single.insert(name.clone(), Demonstrator { records, ..d });
-                }
-                models.insert(name, (data, cfg.rex.beta));
-            }
+            "train-demo" => demo_cells(r, &mut cells),
+            "train-model" => add_model(r, &mut models),
             _ => {}
         }
     }
     for r in runs {
         match r.info.kind.as_str() {
-            "eval-models" => {
-                let scores: Vec<super::model_eval::SetScore> =
-                    super::gather::read_csv_maps(&r.dir.join("scores.csv"))
-                        .into_iter()
-                        .filter_map(|row| {
-                            let f = |k: &str| row.get(k).and_then(|v| v.parse::<f64>().ok());
-                            Some(super::model_eval::SetScore {
-                                model: row.get("model")?.clone(),
-                                set: row.get("set")?.clone(),
-                                in_distribution: row.get("split")? == "ID",
-                                rows: f("rows")? as usize,
-                                mse: f("mse")?,
-                                mse_of_mean: f("mse_of_elite_mean").unwrap_or(f64::NAN),
-                                log_likelihood: f("log_likelihood")?,
-                                mean_variance: f("mean_variance").unwrap_or(f64::NAN),
-                            })
-                        })
-                        .collect();
-                for m in super::model_eval::summarize(&scores) {
-                    let Some((data, beta)) = models.get(&m.model) else {
-                        continue;
-                    };
-                    let (table, keys) = match single.get(&m.model) {
-                        Some(d) => (
-                            "5.1",
-                            vec![
-                                ("flavour", d.flavour.clone()),
-                                ("row_type", "model".to_string()),
-                                ("steps", num_key(d.steps as f64)),
-                            ],
-                        ),
-                        None => (
-                            "5.2",
-                            vec![("dataset", data.clone()), ("beta", num_key(*beta))],
-                        ),
-                    };
-                    for (col, v) in [
-                        ("id_mse", m.id_mse),
-                        ("ood_mse_avg", m.ood_mse_avg),
-                        ("ood_mse_worst", m.ood_mse_worst),
-                        ("id_loglik", m.id_ll),
-                        ("ood_loglik_avg", m.ood_ll_avg),
-                        ("ood_loglik_worst", m.ood_ll_worst),
-                    ] {
-                        push(table, keys.clone(), col, v.is_finite().then_some(v));
-                    }
-                }
-            }
-            "train-policy" => {
-                let (Ok(cfg), Ok(inputs)) = (
-                    crate::config::load::<PolicyConfig>(&r.dir.join(CONFIG_TOML)),
-                    PolicyInputs::read(&r.dir),
-                ) else {
-                    continue;
-                };
-                let model_name = if inputs.model.is_dir() {
-                    inputs.model.file_name()
-                } else {
-                    inputs.model.parent().and_then(|p| p.file_name())
-                }
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-                let Some((data, beta)) = models.get(&model_name) else {
-                    continue;
-                };
-                let start = stem(&inputs.start_data.to_string_lossy());
-                let ret = (r.info.status == RunStatus::Completed)
-                    .then(|| {
-                        super::gather::read_csv_maps(&r.dir.join(METRICS_CSV))
-                            .last()
-                            .and_then(|m| m.get("eval_return_mean")?.parse::<f64>().ok())
-                    })
-                    .flatten();
-                let (lambda, h) = (cfg.mopo.lambda as f64, cfg.mopo.horizon);
-                if let Some(set) = d4rl_set(data) {
-                    // Table 3.1: MOPO on a D4RL file, scored the D4RL way.
-                    let keys = vec![("dataset", set)];
-                    push("3.1", keys.clone(), "repro_raw_return", ret);
-                    push(
-                        "3.1",
-                        keys,
-                        "repro_norm_score",
-                        ret.map(crate::env::half_cheetah::d4rl_score),
-                    );
-                    continue;
-                }
-                if let Some(d) = single.get(&model_name) {
-                    // Tables 6.1 / B.1 (own starts, h = 5, λ = 1 / 0) and 6.2 (OOD starts).
-                    if start == *data && h == 5 && (lambda == 1.0 || lambda == 0.0) {
-                        let keys = vec![
-                            ("flavour", d.flavour.clone()),
-                            ("steps", num_key(d.steps as f64)),
-                            ("records", num_key(d.records as f64)),
-                        ];
-                        push(
-                            if lambda == 1.0 { "6.1" } else { "B.1" },
-                            keys,
-                            "return",
-                            ret,
-                        );
-                    } else if start != *data {
-                        let keys = vec![
-                            ("start_data", start_key(&start)),
-                            ("steps", num_key(d.steps as f64)),
-                        ];
-                        push("6.2", keys, "return", ret);
-                    }
-                    continue;
-                }
-                let mut keys = vec![
-                    ("dataset", data.clone()),
-                    ("lambda", num_key(lambda)),
-                    ("h", num_key(h as f64)),
-                    ("beta", num_key(*beta)),
-                ];
-                let table = if start == *data {
-                    "6.3"
-                } else {
-                    keys.push(("start_data", start_key(&start)));
-                    "6.4"
-                };
-                push(table, keys, "return", ret);
-            }
+            "eval-models" => accuracy_cells(r, &models, &mut cells)?,
+            "train-policy" => policy_cells(r, &models, &mut cells)?,
             _ => {}
         }
     }
-    cells.into_values().collect()
+    Ok(cells.0.into_values().collect())
 }
 
 #[cfg(test)]
