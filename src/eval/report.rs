@@ -1,23 +1,22 @@
-//! The study's tables and figures from run directories alone: it reads `run.json`,
-//! `config.toml`, `metrics.csv`, `summary.json`, `inputs.json`, snapshots and `eval` outputs,
-//! groups runs by their resolved configs, and writes `report.md`, one CSV per table and PNG/SVG
-//! plots. Nothing is retrained.
-use std::collections::{BTreeMap, BTreeSet};
+//! The study's tables and figures from run directories alone: from the runs as
+//! [`super::gather`] reads them (`run.json`, `config.toml`, `metrics.csv`, `summary.json`,
+//! `inputs.json`, snapshots and `eval` outputs) it groups runs by their resolved configs and
+//! writes `report.md`, one CSV per table and PNG/SVG plots. Nothing is retrained.
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use super::gather::{RunEntry, scan_with_problems};
+use super::gather::{
+    ModelIndex, ModelRow, PolicyRun, RunEntry, eval_scores, model_groups, policy_runs,
+    scan_with_problems, set_score,
+};
 use super::model_eval::{ModelSummary, SetScore, summarize};
 use super::plot;
-use crate::dynamics::ModelConfig;
 use crate::env::half_cheetah::d4rl_score;
 use crate::io::table::{Cell, Col, TypedTable, mean_std};
-use crate::policy::mopo::PolicyConfig;
 use crate::policy::online::DemoConfig;
 use crate::policy::snapshot::PolicySnapshot;
-use crate::run::records::{
-    self, DemoStepRecord, ModelEpochRecord, PolicyEpochRecord, RecordError, ScoreRecord,
-};
-use crate::run::{ModelRunSummary, PolicyInputs, RunStatus};
+use crate::run::RunStatus;
+use crate::run::records::{self, DemoStepRecord, ModelEpochRecord, PolicyEpochRecord, RecordError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -36,13 +35,6 @@ fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Result<T, ReportErro
     })
 }
 
-fn stem(p: &str) -> String {
-    Path::new(p)
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| p.to_string())
-}
-
 impl From<RecordError> for ReportError {
     fn from(e: RecordError) -> ReportError {
         ReportError::Run {
@@ -50,106 +42,6 @@ impl From<RecordError> for ReportError {
             problem: e.problem,
         }
     }
-}
-
-/// What a policy run was trained with.
-#[derive(Clone, Debug)]
-pub struct PolicyRun {
-    pub dir: PathBuf,
-    pub status: RunStatus,
-    /// Its Q values ran away (|mean Q| above `mopo.max_abs_q`) but it still acted.
-    pub q_blowup: bool,
-    pub dataset: String,
-    pub start: String,
-    pub lambda: f32,
-    pub horizon: usize,
-    pub beta: f64,
-    pub objective: String,
-    pub seed: u64,
-    /// Steps of its evaluation episodes (`mopo.max_episode_steps`).
-    pub episode_steps: usize,
-    pub final_return: f64,
-    pub metrics: Vec<PolicyEpochRecord>,
-}
-
-/// The folder of the model a policy run names (the model file's folder, for a file).
-fn model_dir_of(inputs: &PolicyInputs) -> PathBuf {
-    let model_dir = inputs.model.clone();
-    if model_dir.is_file() {
-        model_dir
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_default()
-    } else {
-        model_dir
-    }
-}
-
-/// A policy run's dataset (its model's training data) and the name of its rollout starts.
-fn data_and_starts(inputs: &PolicyInputs, model_dir: &Path) -> (String, String) {
-    let model_summary = ModelRunSummary::read(model_dir).ok();
-    let model_data = model_summary
-        .as_ref()
-        .map(|m| m.data.iter().map(|x| stem(x)).collect::<Vec<_>>().join("+"))
-        .unwrap_or_else(|| stem(&inputs.data.to_string_lossy()));
-    // Rollouts start from the model's own data when the start set holds exactly the
-    // model's training demonstrators (a mix of the files the model was trained on, say),
-    // whatever the files are called; otherwise they are out-of-distribution starts.
-    let start_name = stem(&inputs.start_data.to_string_lossy());
-    let own_starts = model_summary.as_ref().is_some_and(|m| {
-        let trained: BTreeSet<&String> = m.domains.values().collect();
-        crate::data::hdf5_io::domain_names(&inputs.start_data)
-            .is_ok_and(|d| d.values().collect::<BTreeSet<_>>() == trained)
-    });
-    let start = if own_starts || start_name == model_data {
-        model_data.clone()
-    } else {
-        start_name
-    };
-    (model_data, start)
-}
-
-fn policy_runs(runs: &[RunEntry]) -> Result<Vec<PolicyRun>, ReportError> {
-    let mut out = Vec::new();
-    for r in runs.iter().filter(|r| r.info.kind == "train-policy") {
-        let Ok(cfg) = read_toml::<PolicyConfig>(&r.dir) else {
-            continue;
-        };
-        let inputs = PolicyInputs::read(&r.dir).unwrap_or(PolicyInputs {
-            model: PathBuf::new(),
-            data: PathBuf::new(),
-            start_data: PathBuf::new(),
-            fingerprints: Default::default(),
-        });
-        let model_dir = model_dir_of(&inputs);
-        let mcfg: Option<ModelConfig> = read_toml(&model_dir).ok();
-        // The policy's dataset is its model's training data; its starts are D_env.
-        let (model_data, start) = data_and_starts(&inputs, &model_dir);
-        let metrics: Vec<PolicyEpochRecord> = records::read(&r.dir.join(crate::run::METRICS_CSV))?;
-        let final_return = metrics
-            .last()
-            .map(|m| m.eval_return_mean)
-            .unwrap_or(f64::NAN);
-        out.push(PolicyRun {
-            dir: r.dir.clone(),
-            status: r.info.status,
-            q_blowup: r.info.q_blowup.is_some(),
-            dataset: model_data,
-            start,
-            lambda: cfg.mopo.lambda,
-            horizon: cfg.mopo.horizon,
-            beta: mcfg.as_ref().map(|m| m.rex.beta).unwrap_or(f64::NAN),
-            objective: mcfg
-                .as_ref()
-                .map(|m| format!("{:?}", m.rex.objective).to_lowercase())
-                .unwrap_or_default(),
-            seed: cfg.mopo.seed,
-            episode_steps: cfg.mopo.max_episode_steps,
-            final_return,
-            metrics,
-        });
-    }
-    Ok(out)
 }
 
 pub struct Report {
@@ -399,26 +291,6 @@ fn demonstrators(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), 
     Ok(())
 }
 
-/// What the model sections know of each train-model run, by run name.
-#[derive(Default)]
-struct ModelIndex {
-    /// (objective, β)
-    beta: BTreeMap<String, (String, f64)>,
-    /// Training data (file stems joined by "+").
-    data: BTreeMap<String, String>,
-}
-
-/// One model run as the training table sees it.
-struct ModelRow {
-    status: RunStatus,
-    seed: u64,
-    epochs: f64,
-    elite_mse: f64,
-    /// Members whose final weights come from phase 1.
-    phase1_members: f64,
-    metrics: Vec<ModelEpochRecord>,
-}
-
 /// Per epoch, the mean over `rows` of `value`.
 fn epoch_curve(rows: &[&ModelRow], value: impl Fn(&ModelEpochRecord) -> f64) -> Vec<(f64, f64)> {
     let mut by_epoch: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
@@ -436,80 +308,6 @@ fn epoch_curve(rows: &[&ModelRow], value: impl Fn(&ModelEpochRecord) -> f64) -> 
 /// The mean of an epoch's per-member holdout MSEs.
 fn member_mean(m: &ModelEpochRecord) -> f64 {
     m.holdout_mse.iter().sum::<f64>() / m.holdout_mse.len().max(1) as f64
-}
-
-/// The training files a model run names: its summary's, or, for a run without one
-/// (interrupted, failed), its checkpoint's.
-fn model_data_files(dir: &Path, summary: Option<&ModelRunSummary>) -> Vec<String> {
-    match summary {
-        Some(s) => s.data.clone(),
-        None => crate::io::store::StoreReader::open(&dir.join(crate::run::CHECKPOINT))
-            .ok()
-            .and_then(|ck| ck.json::<Vec<PathBuf>>("run/data").ok())
-            .map(|v| v.iter().map(|p| p.display().to_string()).collect())
-            .unwrap_or_default(),
-    }
-}
-
-/// (epochs, elite holdout MSE, members on phase-1 weights) of a summary; NaN without one.
-fn summary_numbers(summary: Option<&ModelRunSummary>) -> (f64, f64, f64) {
-    summary.map_or((f64::NAN, f64::NAN, f64::NAN), |s| {
-        let w = &s.summary.weight_source;
-        (
-            (s.summary.phase1_epochs + s.summary.phase2_epochs) as f64,
-            s.summary.elite_holdout_mse,
-            if w.is_empty() {
-                f64::NAN
-            } else {
-                w.iter().filter(|w| w.phase == 1).count() as f64
-            },
-        )
-    })
-}
-
-type ModelGroups = BTreeMap<(String, String, String, String), Vec<ModelRow>>;
-
-/// Model runs grouped by (data, objective, β, k), and the index the accuracy section uses.
-fn model_groups(runs: &[RunEntry]) -> Result<(ModelGroups, ModelIndex), ReportError> {
-    let mut groups = ModelGroups::new();
-    let mut index = ModelIndex::default();
-    for r in runs.iter().filter(|r| r.info.kind == "train-model") {
-        let Ok(cfg) = read_toml::<ModelConfig>(&r.dir) else {
-            continue;
-        };
-        let summary = ModelRunSummary::read(&r.dir).ok();
-        let data = model_data_files(&r.dir, summary.as_ref())
-            .iter()
-            .map(|x| stem(x))
-            .collect::<Vec<_>>()
-            .join("+");
-        let (epochs, mse, phase1_members) = summary_numbers(summary.as_ref());
-        let obj = cfg.rex.objective.name().to_string();
-        let name = r
-            .dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        index.data.insert(name.clone(), data.clone());
-        index.beta.insert(name, (obj.clone(), cfg.rex.beta));
-        groups
-            .entry((
-                data,
-                obj,
-                cfg.rex.beta.to_string(),
-                cfg.rex.rex_epochs_multiplier.to_string(),
-            ))
-            .or_default()
-            .push(ModelRow {
-                status: r.info.status,
-                seed: cfg.train.seed,
-                epochs,
-                elite_mse: mse,
-                phase1_members,
-                metrics: records::read_model_epochs(&r.dir.join(crate::run::METRICS_CSV))?,
-            });
-    }
-    Ok((groups, index))
 }
 
 fn model_training_table() -> TypedTable {
@@ -610,29 +408,6 @@ fn model_training(
     }
 
     Ok(index)
-}
-
-/// A `scores.csv` row as the accuracy summary takes it: a missing score is NaN.
-pub fn set_score(row: &ScoreRecord) -> SetScore {
-    SetScore {
-        model: row.model.clone(),
-        set: row.set.clone(),
-        in_distribution: row.split == "ID",
-        rows: row.rows,
-        mse: row.mse.unwrap_or(f64::NAN),
-        mse_of_mean: row.mse_of_elite_mean.unwrap_or(f64::NAN),
-        log_likelihood: row.log_likelihood.unwrap_or(f64::NAN),
-        mean_variance: row.mean_variance.unwrap_or(f64::NAN),
-    }
-}
-
-/// Every `eval models` output's scores.
-fn eval_scores(runs: &[RunEntry]) -> Result<Vec<ScoreRecord>, ReportError> {
-    let mut scores = Vec::new();
-    for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
-        scores.extend(records::read::<ScoreRecord>(&r.dir.join("scores.csv"))?);
-    }
-    Ok(scores)
 }
 
 /// Per model group (its data and β), the mean log-likelihood on each of `sets` (x = its index).

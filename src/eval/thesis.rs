@@ -344,9 +344,12 @@ fn d4rl_set(data: &str) -> Option<String> {
     Some(set.replace('-', "_"))
 }
 
-/// A run's cells as they are filled, by (table, keys, column).
+/// A run cell's (table, keys, column).
+type CellKey = (&'static str, Vec<(&'static str, String)>, &'static str);
+
+/// A run's cells as they are filled.
 #[derive(Default)]
-struct Cells(BTreeMap<(&'static str, Vec<(&'static str, String)>, &'static str), RunCell>);
+struct Cells(BTreeMap<CellKey, RunCell>);
 
 impl Cells {
     /// One attempted run of a cell, with its value where it has one.
@@ -444,7 +447,7 @@ fn accuracy_cells(r: &RunEntry, models: &Models, cells: &mut Cells) -> Result<()
     let scores: Vec<SetScore> = records::read::<ScoreRecord>(&r.dir.join("scores.csv"))?
         .into_iter()
         .filter(|row| row.mse.is_some() && row.log_likelihood.is_some())
-        .map(|row| super::report::set_score(&row))
+        .map(|row| super::gather::set_score(&row))
         .collect();
     for m in super::model_eval::summarize(&scores) {
         let Some((data, beta)) = models.data_beta.get(&m.model) else {
