@@ -110,7 +110,7 @@ fn read_toml<T: serde::de::DeserializeOwned>(dir: &Path) -> Option<T> {
 }
 
 /// A file's name without its folder and extension (the whole text when it has none).
-pub fn stem(p: &str) -> String {
+fn stem(p: &str) -> String {
     Path::new(p)
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
