@@ -105,10 +105,15 @@ fn env_spec(env_id: &str) -> String {
     let version = env_id.rsplit_once("-v").map(|(_, v)| v).unwrap_or("5");
     let id = serde_json::Value::from(env_id);
     format!(
-        "{{\"id\": {id}, \"entry_point\": \"gymnasium.envs.mujoco.half_cheetah_v{version}:HalfCheetahEnv\", \
-         \"reward_threshold\": 4800.0, \"nondeterministic\": false, \"max_episode_steps\": {MAX_EPISODE_STEPS}, \
-         \"order_enforce\": true, \"disable_env_checker\": false, \"kwargs\": {{}}, \
-         \"additional_wrappers\": [], \"vector_entry_point\": null}}"
+        concat!(
+            "{{\"id\": {id}, \"entry_point\": \"gymnasium.envs.mujoco.half_cheetah_v{version}:HalfCheetahEnv\", ",
+            "\"reward_threshold\": 4800.0, \"nondeterministic\": false, \"max_episode_steps\": {steps}, ",
+            "\"order_enforce\": true, \"disable_env_checker\": false, \"kwargs\": {{}}, ",
+            "\"additional_wrappers\": [], \"vector_entry_point\": null}}"
+        ),
+        id = id,
+        version = version,
+        steps = MAX_EPISODE_STEPS
     )
 }
 
@@ -173,82 +178,103 @@ fn write_dir(tmp: &Path, ds: &Dataset, id: &str) -> Result<(usize, usize), DataE
     let episodes = ds.episodes();
     let f = crate::io::h5::create(&main).map_err(|e| h5err(&main, "/", e))?;
     for (k, ep) in episodes.iter().enumerate() {
-        let key = format!("episode_{k}");
-        let g = f.create_group(&key).map_err(|e| h5err(&main, &key, e))?;
-        let (a, b) = (ep.start, ep.end);
-        let t = b - a;
-        let mut obs: Vec<f64> = ds.observations[a * OBS_DIM..b * OBS_DIM]
-            .iter()
-            .map(|&x| x as f64)
-            .collect();
-        obs.extend(ds.next_obs(b - 1).iter().map(|&x| x as f64));
-        let rewards: Vec<f64> = ds.rewards[a..b].iter().map(|&x| x as f64).collect();
-        let put = |name: &str, r: hdf5::Result<hdf5::Dataset>| {
-            r.map(|_| ())
-                .map_err(|e| h5err(&main, &format!("{key}/{name}"), e))
-        };
-        put(
-            "observations",
-            g.new_dataset_builder()
-                .with_data(ArrayView2::from_shape((t + 1, OBS_DIM), &obs[..]).expect("shape"))
-                .create("observations"),
-        )?;
-        put(
-            "actions",
-            g.new_dataset_builder()
-                .with_data(
-                    ArrayView2::from_shape((t, ACT_DIM), &ds.actions[a * ACT_DIM..b * ACT_DIM])
-                        .expect("shape"),
-                )
-                .create("actions"),
-        )?;
-        put(
-            "rewards",
-            g.new_dataset_builder()
-                .with_data(ArrayView1::from(&rewards))
-                .create("rewards"),
-        )?;
-        put(
-            "terminations",
-            g.new_dataset_builder()
-                .with_data(ArrayView1::from(&ds.terminals[a..b]))
-                .create("terminations"),
-        )?;
-        put(
-            "truncations",
-            g.new_dataset_builder()
-                .with_data(ArrayView1::from(&ds.timeouts[a..b]))
-                .create("truncations"),
-        )?;
-        if let (Some(qpos), Some(qvel)) = (&ds.qpos, &ds.qvel) {
-            let infos = g
-                .create_group("infos")
-                .map_err(|e| h5err(&main, &format!("{key}/infos"), e))?;
-            for (name, q, w) in [("qpos", qpos, NQ), ("qvel", qvel, NV)] {
-                infos
-                    .new_dataset_builder()
-                    .with_data(ArrayView2::from_shape((t, w), &q[a * w..b * w]).expect("shape"))
-                    .create(name)
-                    .map_err(|e| h5err(&main, &format!("{key}/infos/{name}"), e))?;
-            }
-        }
-        let attr_i64 = |name: &str, v: i64| {
-            g.new_attr::<i64>()
-                .shape(())
-                .create(name)
-                .and_then(|at| at.write_scalar(&v))
-                .map_err(|e| h5err(&main, &format!("{key}@{name}"), e))
-        };
-        attr_i64("id", k as i64)?;
-        attr_i64("total_steps", t as i64)?;
-        g.new_attr::<i32>()
-            .shape(())
-            .create("domain")
-            .and_then(|at| at.write_scalar(&ds.domains[a]))
-            .map_err(|e| h5err(&main, &format!("{key}@domain"), e))?;
+        write_episode(&f, &main, ds, k, (ep.start, ep.end))?;
     }
     f.close().map_err(|e| h5err(&main, "/", e))?;
+    write_metadata(tmp, &main, ds, id, episodes.len())?;
+    Ok((episodes.len(), ds.len()))
+}
 
+/// Writes rows `a..b` of `ds` as the group `episode_{k}` of `f`.
+fn write_episode(
+    f: &hdf5::File,
+    main: &Path,
+    ds: &Dataset,
+    k: usize,
+    (a, b): (usize, usize),
+) -> Result<(), DataError> {
+    let key = format!("episode_{k}");
+    let g = f.create_group(&key).map_err(|e| h5err(main, &key, e))?;
+    let t = b - a;
+    let mut obs: Vec<f64> = ds.observations[a * OBS_DIM..b * OBS_DIM]
+        .iter()
+        .map(|&x| x as f64)
+        .collect();
+    obs.extend(ds.next_obs(b - 1).iter().map(|&x| x as f64));
+    let rewards: Vec<f64> = ds.rewards[a..b].iter().map(|&x| x as f64).collect();
+    let put = |name: &str, r: hdf5::Result<hdf5::Dataset>| {
+        r.map(|_| ())
+            .map_err(|e| h5err(main, &format!("{key}/{name}"), e))
+    };
+    put(
+        "observations",
+        g.new_dataset_builder()
+            .with_data(ArrayView2::from_shape((t + 1, OBS_DIM), &obs[..]).expect("shape"))
+            .create("observations"),
+    )?;
+    put(
+        "actions",
+        g.new_dataset_builder()
+            .with_data(
+                ArrayView2::from_shape((t, ACT_DIM), &ds.actions[a * ACT_DIM..b * ACT_DIM])
+                    .expect("shape"),
+            )
+            .create("actions"),
+    )?;
+    put(
+        "rewards",
+        g.new_dataset_builder()
+            .with_data(ArrayView1::from(&rewards))
+            .create("rewards"),
+    )?;
+    put(
+        "terminations",
+        g.new_dataset_builder()
+            .with_data(ArrayView1::from(&ds.terminals[a..b]))
+            .create("terminations"),
+    )?;
+    put(
+        "truncations",
+        g.new_dataset_builder()
+            .with_data(ArrayView1::from(&ds.timeouts[a..b]))
+            .create("truncations"),
+    )?;
+    if let (Some(qpos), Some(qvel)) = (&ds.qpos, &ds.qvel) {
+        let infos = g
+            .create_group("infos")
+            .map_err(|e| h5err(main, &format!("{key}/infos"), e))?;
+        for (name, q, w) in [("qpos", qpos, NQ), ("qvel", qvel, NV)] {
+            infos
+                .new_dataset_builder()
+                .with_data(ArrayView2::from_shape((t, w), &q[a * w..b * w]).expect("shape"))
+                .create(name)
+                .map_err(|e| h5err(main, &format!("{key}/infos/{name}"), e))?;
+        }
+    }
+    let attr_i64 = |name: &str, v: i64| {
+        g.new_attr::<i64>()
+            .shape(())
+            .create(name)
+            .and_then(|at| at.write_scalar(&v))
+            .map_err(|e| h5err(main, &format!("{key}@{name}"), e))
+    };
+    attr_i64("id", k as i64)?;
+    attr_i64("total_steps", t as i64)?;
+    g.new_attr::<i32>()
+        .shape(())
+        .create("domain")
+        .and_then(|at| at.write_scalar(&ds.domains[a]))
+        .map_err(|e| h5err(main, &format!("{key}@domain"), e))
+}
+
+/// Writes `metadata.json` beside the finished `main` file (its size is one of the fields).
+fn write_metadata(
+    tmp: &Path,
+    main: &Path,
+    ds: &Dataset,
+    id: &str,
+    episodes: usize,
+) -> Result<(), DataError> {
     let m = &ds.metadata;
     let env_id = if m.env_id.is_empty() {
         HALF_CHEETAH_ENV_ID
@@ -256,11 +282,11 @@ fn write_dir(tmp: &Path, ds: &Dataset, id: &str) -> Result<(usize, usize), DataE
         &m.env_id
     };
     let spec = env_spec(env_id);
-    let size_mb = (crate::io::h5::file_size(&main) as f64 / 1e6 * 10.0).round() / 10.0;
+    let size_mb = (crate::io::h5::file_size(main) as f64 / 1e6 * 10.0).round() / 10.0;
     let domains: Vec<String> = ds.domain_ids().iter().map(|&d| ds.domain_name(d)).collect();
     let meta = serde_json::json!({
         "dataset_id": id,
-        "total_episodes": episodes.len(),
+        "total_episodes": episodes,
         "total_steps": ds.len(),
         "data_format": "hdf5",
         "observation_space": box_space("float64", OBS_DIM, "-Infinity", "Infinity"),
@@ -284,8 +310,7 @@ fn write_dir(tmp: &Path, ds: &Dataset, id: &str) -> Result<(usize, usize), DataE
     });
     let text = serde_json::to_string_pretty(&meta).expect("metadata serializes");
     let path = tmp.join(METADATA_FILE);
-    std::fs::write(&path, text).map_err(|e| file_err(&path, e.to_string()))?;
-    Ok((episodes.len(), ds.len()))
+    std::fs::write(&path, text).map_err(|e| file_err(&path, e.to_string()))
 }
 
 /// Python's `json` writes NaN and ±Infinity (a Box's bounds are ±Infinity), which are not
@@ -338,12 +363,57 @@ fn data_dir(dir: &Path) -> Result<PathBuf, DataError> {
 /// other datasets it is built from Minari's fields (the dataset id becomes the demonstrator).
 pub fn import(dir: &Path) -> Result<Dataset, DataError> {
     let data = data_dir(dir)?;
-    let meta_path = data.join(METADATA_FILE);
+    let header = read_header(&data.join(METADATA_FILE))?;
+    let main = data.join(MAIN_FILE);
+    let f = crate::io::h5::open_existing(&main).map_err(|p| file_err(&main, p))?;
+    let size = crate::io::h5::file_size(&main);
+    let mut ds = Dataset::empty(header.metadata);
+    let mut state = Some((Vec::new(), Vec::new()));
+    let total = header.total_episodes;
+    for k in 0..total {
+        let key = format!("episode_{k}");
+        let g = f.group(&key).map_err(|e| h5err(&main, &key, e))?;
+        let ep = EpisodeGroup {
+            g: &g,
+            main: &main,
+            key: &key,
+            size,
+        };
+        ep.append(&mut ds, &mut state, k + 1 < total)?;
+    }
+    (ds.qpos, ds.qvel) = match state {
+        Some((qpos, qvel)) => (Some(qpos), Some(qvel)),
+        None => (None, None),
+    };
+    if ds.metadata.env_id.is_empty() {
+        ds.metadata.env_id = header.env_id;
+    }
+    // Domain ids without a name (a foreign file's `domain` attributes) get a generic one.
+    let names: BTreeMap<i32, String> = ds
+        .domain_ids()
+        .into_iter()
+        .map(|d| (d, ds.domain_name(d)))
+        .collect();
+    for (d, n) in names {
+        ds.metadata.domain_names.entry(d).or_insert(n);
+    }
+    ds.validate(&main)?;
+    Ok(ds)
+}
+
+/// What `metadata.json` says of the dataset.
+struct Header {
+    total_episodes: u64,
+    env_id: String,
+    metadata: Metadata,
+}
+
+fn read_header(meta_path: &Path) -> Result<Header, DataError> {
     let text =
-        std::fs::read_to_string(&meta_path).map_err(|e| file_err(&meta_path, e.to_string()))?;
+        std::fs::read_to_string(meta_path).map_err(|e| file_err(meta_path, e.to_string()))?;
     let text = python_json(&text);
     let raw: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| file_err(&meta_path, format!("not valid JSON ({e})")))?;
+        .map_err(|e| file_err(meta_path, format!("not valid JSON ({e})")))?;
     let field = |k: &str| {
         raw.get(k)
             .and_then(|v| v.as_str())
@@ -352,7 +422,7 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
     };
     if field("data_format") != "hdf5" {
         return Err(DataError::invalid(
-            &meta_path,
+            meta_path,
             "data_format",
             format!(
                 "{:?}: only Minari's hdf5 format is read",
@@ -360,27 +430,11 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
             ),
         ));
     }
-    for (key, dim) in [("observation_space", OBS_DIM), ("action_space", ACT_DIM)] {
-        if let Some(s) = raw.get(key).and_then(|v| v.as_str()) {
-            let space: serde_json::Value = serde_json::from_str(&python_json(s)).map_err(|e| {
-                DataError::invalid(&meta_path, key, format!("not valid JSON ({e})"))
-            })?;
-            let shape = space.get("shape").cloned().unwrap_or_default();
-            if space.get("type").and_then(|t| t.as_str()) != Some("Box")
-                || shape != serde_json::json!([dim])
-            {
-                return Err(DataError::invalid(
-                    &meta_path,
-                    key,
-                    format!("{s}: expected a Box of shape [{dim}] (HalfCheetah)"),
-                ));
-            }
-        }
-    }
+    check_spaces(meta_path, &raw)?;
     let total = raw
         .get("total_episodes")
         .and_then(|v| v.as_u64())
-        .ok_or_else(|| DataError::invalid(&meta_path, "total_episodes", "missing"))?;
+        .ok_or_else(|| DataError::invalid(meta_path, "total_episodes", "missing"))?;
     let env_id = raw
         .get("env_spec")
         .and_then(|v| v.as_str())
@@ -402,71 +456,62 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
             ..Metadata::default()
         }
     });
+    Ok(Header {
+        total_episodes: total,
+        env_id,
+        metadata,
+    })
+}
 
-    let main = data.join(MAIN_FILE);
-    let f = crate::io::h5::open_existing(&main).map_err(|p| file_err(&main, p))?;
-    let size = crate::io::h5::file_size(&main);
-    let mut ds = Dataset::empty(metadata);
-    let mut with_state = true;
-    let (mut qpos, mut qvel) = (Vec::new(), Vec::new());
-    for k in 0..total {
-        let key = format!("episode_{k}");
-        let g = f.group(&key).map_err(|e| h5err(&main, &key, e))?;
-        let read = |name: &str, cols: usize| -> Result<(Vec<f64>, usize), DataError> {
-            let full = format!("{key}/{name}");
-            let d = g.dataset(name).map_err(|e| h5err(&main, &full, e))?;
-            let n = crate::io::h5::checked_len(&d, size)
-                .map_err(|p| DataError::invalid(&main, &full, p))?;
-            let shape = d.shape();
-            let rows = shape.first().copied().unwrap_or(0);
-            let want: &[usize] = if cols == 1 { &[rows] } else { &[rows, cols] };
-            let alt = [rows, 1];
-            if shape != want && !(cols == 1 && shape == alt) {
+/// The observation and action spaces, when given, must be HalfCheetah's Boxes.
+fn check_spaces(meta_path: &Path, raw: &serde_json::Value) -> Result<(), DataError> {
+    for (key, dim) in [("observation_space", OBS_DIM), ("action_space", ACT_DIM)] {
+        if let Some(s) = raw.get(key).and_then(|v| v.as_str()) {
+            let space: serde_json::Value = serde_json::from_str(&python_json(s))
+                .map_err(|e| DataError::invalid(meta_path, key, format!("not valid JSON ({e})")))?;
+            let shape = space.get("shape").cloned().unwrap_or_default();
+            if space.get("type").and_then(|t| t.as_str()) != Some("Box")
+                || shape != serde_json::json!([dim])
+            {
                 return Err(DataError::invalid(
-                    &main,
-                    &full,
-                    format!("shape {shape:?}, expected (rows, {cols})"),
+                    meta_path,
+                    key,
+                    format!("{s}: expected a Box of shape [{dim}] (HalfCheetah)"),
                 ));
             }
-            let desc = d
-                .dtype()
-                .and_then(|t| t.to_descriptor())
-                .map_err(|e| h5err(&main, &full, e))?;
-            let v: Vec<f64> = match desc {
-                TypeDescriptor::Boolean => d
-                    .read_raw::<bool>()
-                    .map_err(|e| h5err(&main, &full, e))?
-                    .into_iter()
-                    .map(|b| b as u8 as f64)
-                    .collect(),
-                TypeDescriptor::Float(_)
-                | TypeDescriptor::Integer(_)
-                | TypeDescriptor::Unsigned(_) => {
-                    d.read_raw::<f64>().map_err(|e| h5err(&main, &full, e))?
-                }
-                other => {
-                    return Err(DataError::invalid(
-                        &main,
-                        &full,
-                        format!(
-                            "type {}, expected numbers",
-                            super::hdf5_io::type_name(&other)
-                        ),
-                    ));
-                }
-            };
-            debug_assert_eq!(v.len(), n);
-            Ok((v, rows))
-        };
-        let (obs, n_obs) = read("observations", OBS_DIM)?;
-        let (act, t) = read("actions", ACT_DIM)?;
-        let (rew, n_rew) = read("rewards", 1)?;
-        let (term, n_term) = read("terminations", 1)?;
-        let (trunc, n_trunc) = read("truncations", 1)?;
+        }
+    }
+    Ok(())
+}
+
+/// One `episode_{k}` group of the main file being read.
+struct EpisodeGroup<'a> {
+    g: &'a hdf5::Group,
+    main: &'a Path,
+    key: &'a str,
+    size: u64,
+}
+
+impl EpisodeGroup<'_> {
+    /// Appends the episode's steps to `ds`, and its states to `state` while every episode so
+    /// far had them (`state` becomes `None` at the first that has not). `more` says whether
+    /// another episode follows in the file.
+    fn append(
+        &self,
+        ds: &mut Dataset,
+        state: &mut Option<(Vec<f64>, Vec<f64>)>,
+        more: bool,
+    ) -> Result<(), DataError> {
+        let (main, key) = (self.main, self.key);
+        let (obs, n_obs) = self.read("observations", OBS_DIM)?;
+        let (act, t) = self.read("actions", ACT_DIM)?;
+        let (rew, n_rew) = self.read("rewards", 1)?;
+        let (term, n_term) = self.read("terminations", 1)?;
+        let (trunc, n_trunc) = self.read("truncations", 1)?;
         if n_obs != t + 1 || n_rew != t || n_term != t || n_trunc != t {
             return Err(DataError::invalid(
-                &main,
-                &key,
+                main,
+                key,
                 format!(
                     "{n_obs} observations, {t} actions, {n_rew} rewards, {n_term} terminations, \
                      {n_trunc} truncations (expected T+1 observations and T of the others)"
@@ -474,12 +519,12 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
             ));
         }
         if t == 0 {
-            continue;
+            return Ok(());
         }
-        let domain = match g.attr("domain") {
+        let domain = match self.g.attr("domain") {
             Ok(a) => a
                 .read_scalar::<i32>()
-                .map_err(|e| h5err(&main, &format!("{key}@domain"), e))?,
+                .map_err(|e| h5err(main, &format!("{key}@domain"), e))?,
             Err(_) => 0,
         };
         let to_f32 = |xs: &[f64]| xs.iter().map(|&x| x as f32).collect::<Vec<f32>>();
@@ -492,20 +537,18 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
         // Every episode but the file's last must end in a flag, or it would run into the next
         // one; Minari allows an episode to stop without either.
         let last = ds.len() - 1;
-        if k + 1 < total && !ds.terminals[last] && !ds.timeouts[last] {
+        if more && !ds.terminals[last] && !ds.timeouts[last] {
             ds.timeouts[last] = true;
         }
         ds.domains.extend(std::iter::repeat_n(domain, t));
-        if with_state {
-            match (g.dataset("infos/qpos"), g.dataset("infos/qvel")) {
+        if let Some((qpos, qvel)) = state {
+            match (self.g.dataset("infos/qpos"), self.g.dataset("infos/qvel")) {
                 (Ok(_), Ok(_)) => {
-                    for (name, w, dst) in
-                        [("infos/qpos", NQ, &mut qpos), ("infos/qvel", NV, &mut qvel)]
-                    {
-                        let (v, rows) = read(name, w)?;
+                    for (name, w, dst) in [("infos/qpos", NQ, qpos), ("infos/qvel", NV, qvel)] {
+                        let (v, rows) = self.read(name, w)?;
                         if rows < t {
                             return Err(DataError::invalid(
-                                &main,
+                                main,
                                 &format!("{key}/{name}"),
                                 format!("{rows} rows for {t} steps"),
                             ));
@@ -513,31 +556,59 @@ pub fn import(dir: &Path) -> Result<Dataset, DataError> {
                         dst.extend_from_slice(&v[..t * w]);
                     }
                 }
-                _ => with_state = false,
+                _ => *state = None,
             }
         }
+        Ok(())
     }
-    if with_state {
-        ds.qpos = Some(qpos);
-        ds.qvel = Some(qvel);
-    } else {
-        ds.qpos = None;
-        ds.qvel = None;
+
+    /// The numbers of dataset `name` (rows of `cols` values; a column may also be stored as
+    /// (rows, 1)), and its number of rows.
+    fn read(&self, name: &str, cols: usize) -> Result<(Vec<f64>, usize), DataError> {
+        let main = self.main;
+        let full = format!("{}/{name}", self.key);
+        let d = self.g.dataset(name).map_err(|e| h5err(main, &full, e))?;
+        let n = crate::io::h5::checked_len(&d, self.size)
+            .map_err(|p| DataError::invalid(main, &full, p))?;
+        let shape = d.shape();
+        let rows = shape.first().copied().unwrap_or(0);
+        let want: &[usize] = if cols == 1 { &[rows] } else { &[rows, cols] };
+        let alt = [rows, 1];
+        if shape != want && !(cols == 1 && shape == alt) {
+            return Err(DataError::invalid(
+                main,
+                &full,
+                format!("shape {shape:?}, expected (rows, {cols})"),
+            ));
+        }
+        let desc = d
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| h5err(main, &full, e))?;
+        let v: Vec<f64> = match desc {
+            TypeDescriptor::Boolean => d
+                .read_raw::<bool>()
+                .map_err(|e| h5err(main, &full, e))?
+                .into_iter()
+                .map(|b| b as u8 as f64)
+                .collect(),
+            TypeDescriptor::Float(_) | TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) => {
+                d.read_raw::<f64>().map_err(|e| h5err(main, &full, e))?
+            }
+            other => {
+                return Err(DataError::invalid(
+                    main,
+                    &full,
+                    format!(
+                        "type {}, expected numbers",
+                        super::hdf5_io::type_name(&other)
+                    ),
+                ));
+            }
+        };
+        debug_assert_eq!(v.len(), n);
+        Ok((v, rows))
     }
-    if ds.metadata.env_id.is_empty() {
-        ds.metadata.env_id = env_id;
-    }
-    // Domain ids without a name (a foreign file's `domain` attributes) get a generic one.
-    let names: BTreeMap<i32, String> = ds
-        .domain_ids()
-        .into_iter()
-        .map(|d| (d, ds.domain_name(d)))
-        .collect();
-    for (d, n) in names {
-        ds.metadata.domain_names.entry(d).or_insert(n);
-    }
-    ds.validate(&main)?;
-    Ok(ds)
 }
 
 #[cfg(test)]
