@@ -257,19 +257,7 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
     }
     let mut metadata = read_metadata(&src)?;
     if metadata.domain_names.is_empty() {
-        let name = if metadata.demonstrator.is_empty() {
-            path.file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default()
-        } else {
-            metadata.demonstrator.clone()
-        };
-        let mut ids = domains.clone();
-        ids.sort_unstable();
-        ids.dedup();
-        for id in ids {
-            metadata.domain_names.insert(id, name.clone());
-        }
+        name_domains(&mut metadata, path, &domains);
     }
     let has_next = src.exists("next_observations");
     let mut ds = Dataset {
@@ -288,42 +276,9 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
         qvel,
         metadata,
     };
-    // The env clips actions to [-1, 1] before stepping, so a stored action outside it is not
-    // the action that produced its row's next state: models trained on it learn from inputs
-    // the env never saw. Said once per file; `data verify` re-simulates with the clip.
-    let outside = ds.actions.iter().filter(|a| a.abs() > 1.0 + 1e-6).count();
-    if outside > 0 {
-        let worst = ds.actions.iter().fold(0.0f32, |m, a| m.max(a.abs()));
-        eprintln!(
-            "warning: {}: `actions`: {outside} of {} values lie outside [-1, 1] (largest |a| = \
-             {worst}); HalfCheetah clips actions to [-1, 1] before each step",
-            path.display(),
-            ds.actions.len()
-        );
-    }
+    warn_outside_actions(path, &ds.actions);
     if inferred {
-        // Without `timeouts`, a row whose next_observations is not the next row's observation
-        // ends an episode too (D4RL's own rule where its files carry no timeouts).
-        if has_next {
-            for i in 0..n.saturating_sub(1) {
-                let next = &ds.next_observations[i * OBS_DIM..(i + 1) * OBS_DIM];
-                let following = &ds.observations[(i + 1) * OBS_DIM..(i + 2) * OBS_DIM];
-                if !ds.terminals[i] && next != following {
-                    ds.timeouts[i] = true;
-                }
-            }
-        }
-        eprintln!(
-            "warning: {}: no `timeouts`: episode ends inferred from `terminals`, every {} steps, at changes of domain{} ({} episodes)",
-            path.display(),
-            MAX_EPISODE_STEPS,
-            if has_next {
-                " and where next_observations is not the next row's observation"
-            } else {
-                ""
-            },
-            ds.episodes().len()
-        );
+        infer_episode_ends(path, &mut ds, has_next);
     }
     if !has_next {
         // Validate the columns that exist first so NaN is reported against its real key.
@@ -340,6 +295,67 @@ pub fn read(path: &Path) -> Result<Dataset, DataError> {
     }
     ds.validate(path)?;
     Ok(ds)
+}
+
+/// Names every domain of a file whose metadata names none after its demonstrator, or the
+/// file's stem when there is none.
+fn name_domains(metadata: &mut Metadata, path: &Path, domains: &[i32]) {
+    let name = if metadata.demonstrator.is_empty() {
+        path.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    } else {
+        metadata.demonstrator.clone()
+    };
+    let mut ids = domains.to_vec();
+    ids.sort_unstable();
+    ids.dedup();
+    for id in ids {
+        metadata.domain_names.insert(id, name.clone());
+    }
+}
+
+fn warn_outside_actions(path: &Path, actions: &[f32]) {
+    // The env clips actions to [-1, 1] before stepping, so a stored action outside it is not
+    // the action that produced its row's next state: models trained on it learn from inputs
+    // the env never saw. Said once per file; `data verify` re-simulates with the clip.
+    let outside = actions.iter().filter(|a| a.abs() > 1.0 + 1e-6).count();
+    if outside > 0 {
+        let worst = actions.iter().fold(0.0f32, |m, a| m.max(a.abs()));
+        eprintln!(
+            "warning: {}: `actions`: {outside} of {} values lie outside [-1, 1] (largest |a| = \
+             {worst}); HalfCheetah clips actions to [-1, 1] before each step",
+            path.display(),
+            actions.len()
+        );
+    }
+}
+
+/// Episode ends of a file without `timeouts`.
+fn infer_episode_ends(path: &Path, ds: &mut Dataset, has_next: bool) {
+    let n = ds.len();
+    // Without `timeouts`, a row whose next_observations is not the next row's observation
+    // ends an episode too (D4RL's own rule where its files carry no timeouts).
+    if has_next {
+        for i in 0..n.saturating_sub(1) {
+            let next = &ds.next_observations[i * OBS_DIM..(i + 1) * OBS_DIM];
+            let following = &ds.observations[(i + 1) * OBS_DIM..(i + 2) * OBS_DIM];
+            if !ds.terminals[i] && next != following {
+                ds.timeouts[i] = true;
+            }
+        }
+    }
+    eprintln!(
+        "warning: {}: no `timeouts`: episode ends inferred from `terminals`, every {} steps, at changes of domain{} ({} episodes)",
+        path.display(),
+        MAX_EPISODE_STEPS,
+        if has_next {
+            " and where next_observations is not the next row's observation"
+        } else {
+            ""
+        },
+        ds.episodes().len()
+    );
 }
 
 fn check_vector_shape(path: &Path, key: &str, shape: &[usize], n: usize) -> Result<(), DataError> {
@@ -564,48 +580,8 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
     if !src.exists("metadata") {
         return Ok(m);
     }
-    // Foreign files keep odd things under metadata/; a field that is absent or of another type
-    // is left at its default, but a string that is there must be valid.
-    let text = |key: &str| -> Result<Option<String>, DataError> {
-        let key = format!("metadata/{key}");
-        if !src.exists(&key) {
-            return Ok(None);
-        }
-        let Ok((d, desc)) = src.open(&key) else {
-            return Ok(None);
-        };
-        if matches!(
-            desc,
-            TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
-        ) {
-            crate::io::h5::check_vlen_refs(src.path, &d, src.size).map_err(|p| src.err(&key, p))?;
-        }
-        let bytes = match desc {
-            TypeDescriptor::VarLenUnicode => d
-                .read_scalar::<VarLenUnicode>()
-                .ok()
-                .map(|s| s.as_bytes().to_vec()),
-            TypeDescriptor::VarLenAscii => d
-                .read_scalar::<VarLenAscii>()
-                .ok()
-                .map(|s| s.as_bytes().to_vec()),
-            _ => None,
-        };
-        bytes
-            .map(|b| crate::io::h5::utf8(&b).map_err(|p| src.err(&key, p)))
-            .transpose()
-    };
-    let int = |key: &str| -> Option<i64> {
-        let key = format!("metadata/{key}");
-        if !src.exists(&key) {
-            return None;
-        }
-        let (d, desc) = src.open(&key).ok()?;
-        if !is_number(&desc) {
-            return None;
-        }
-        d.read_scalar::<i64>().ok()
-    };
+    let text = |key: &str| src.metadata_text(key);
+    let int = |key: &str| src.metadata_int(key);
     m.demonstrator = text("demonstrator")?.unwrap_or_default();
     m.algorithm = text("algorithm")?.unwrap_or_default();
     m.flavour = text("flavour")?.unwrap_or_default();
@@ -620,35 +596,89 @@ fn read_metadata(src: &Source) -> Result<Metadata, DataError> {
     m.deterministic = int("deterministic").unwrap_or(0) != 0;
     let (ids_key, names_key) = ("metadata/domain_ids", "metadata/domain_names");
     if src.exists(ids_key) && src.exists(names_key) {
-        let ids = read_domains(src, ids_key, None)?;
-        let (d, desc) = src.open(names_key)?;
-        if !matches!(
+        m.domain_names = read_domain_names(src, ids_key, names_key)?;
+    }
+    Ok(m)
+}
+
+// Foreign files keep odd things under metadata/; a field that is absent or of another type
+// is left at its default, but a string that is there must be valid.
+impl Source<'_> {
+    fn metadata_text(&self, key: &str) -> Result<Option<String>, DataError> {
+        let key = format!("metadata/{key}");
+        if !self.exists(&key) {
+            return Ok(None);
+        }
+        let Ok((d, desc)) = self.open(&key) else {
+            return Ok(None);
+        };
+        if matches!(
             desc,
             TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
         ) {
-            return Err(src.err(
-                names_key,
-                format!("type {}, expected strings", type_name(&desc)),
-            ));
+            crate::io::h5::check_vlen_refs(self.path, &d, self.size)
+                .map_err(|p| self.err(&key, p))?;
         }
-        crate::io::h5::check_vlen_refs(src.path, &d, src.size)
-            .map_err(|p| src.err(names_key, p))?;
-        let names = d
-            .read_raw::<VarLenUnicode>()
-            .map_err(|e| h5err(src.path, names_key, e))?;
-        if ids.len() != names.len() {
-            return Err(src.err(names_key, "length differs from metadata/domain_ids"));
-        }
-        m.domain_names = ids
-            .into_iter()
-            .zip(names.iter())
-            .enumerate()
-            .map(|(row, (id, s))| {
-                crate::io::h5::utf8(s.as_bytes())
-                    .map(|s| (id, s))
-                    .map_err(|p| src.err(names_key, format!("row {row}: {p}")))
-            })
-            .collect::<Result<BTreeMap<_, _>, _>>()?;
+        let bytes = match desc {
+            TypeDescriptor::VarLenUnicode => d
+                .read_scalar::<VarLenUnicode>()
+                .ok()
+                .map(|s| s.as_bytes().to_vec()),
+            TypeDescriptor::VarLenAscii => d
+                .read_scalar::<VarLenAscii>()
+                .ok()
+                .map(|s| s.as_bytes().to_vec()),
+            _ => None,
+        };
+        bytes
+            .map(|b| crate::io::h5::utf8(&b).map_err(|p| self.err(&key, p)))
+            .transpose()
     }
-    Ok(m)
+
+    fn metadata_int(&self, key: &str) -> Option<i64> {
+        let key = format!("metadata/{key}");
+        if !self.exists(&key) {
+            return None;
+        }
+        let (d, desc) = self.open(&key).ok()?;
+        if !is_number(&desc) {
+            return None;
+        }
+        d.read_scalar::<i64>().ok()
+    }
+}
+
+/// The domain names stored as parallel id and name columns.
+fn read_domain_names(
+    src: &Source,
+    ids_key: &str,
+    names_key: &str,
+) -> Result<BTreeMap<i32, String>, DataError> {
+    let ids = read_domains(src, ids_key, None)?;
+    let (d, desc) = src.open(names_key)?;
+    if !matches!(
+        desc,
+        TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii
+    ) {
+        return Err(src.err(
+            names_key,
+            format!("type {}, expected strings", type_name(&desc)),
+        ));
+    }
+    crate::io::h5::check_vlen_refs(src.path, &d, src.size).map_err(|p| src.err(names_key, p))?;
+    let names = d
+        .read_raw::<VarLenUnicode>()
+        .map_err(|e| h5err(src.path, names_key, e))?;
+    if ids.len() != names.len() {
+        return Err(src.err(names_key, "length differs from metadata/domain_ids"));
+    }
+    ids.into_iter()
+        .zip(names.iter())
+        .enumerate()
+        .map(|(row, (id, s))| {
+            crate::io::h5::utf8(s.as_bytes())
+                .map(|s| (id, s))
+                .map_err(|p| src.err(names_key, format!("row {row}: {p}")))
+        })
+        .collect()
 }
