@@ -98,21 +98,7 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
                 format!("spec asks for {take} episodes, the file has {}", eps.len()),
             ));
         }
-        // Parts from different environments cannot make one dataset; a part that does not
-        // say (a D4RL file, an older file) is taken to be from the others' environment.
-        if !src.metadata.env_id.is_empty() {
-            if meta.env_id.is_empty() {
-                meta.env_id = src.metadata.env_id.clone();
-            } else if meta.env_id != src.metadata.env_id {
-                return Err(DataError::Spec {
-                    spec: spec.path.display().to_string(),
-                    problem: format!(
-                        "the part is from {}, the parts before it from {}",
-                        src.metadata.env_id, meta.env_id
-                    ),
-                });
-            }
-        }
+        adopt_env_id(&mut meta, spec, &src)?;
         let src_ids = src.domain_ids();
         for ep in &eps[..take] {
             let end = match spec.steps {
@@ -145,7 +131,34 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
         }
         sources.push(describe(spec));
     }
-    // Two demonstrators of one name are one in every table (and in ID/OOD, which goes by name).
+    warn_shared_names(&meta);
+    meta.source = sources.join(" ");
+    meta.episodes = episodes;
+    out.metadata = meta;
+    Ok(out)
+}
+
+/// Parts from different environments cannot make one dataset; a part that does not say (a
+/// D4RL file, an older file) is taken to be from the others' environment.
+fn adopt_env_id(meta: &mut Metadata, spec: &CombineSpec, src: &Dataset) -> Result<(), DataError> {
+    if !src.metadata.env_id.is_empty() {
+        if meta.env_id.is_empty() {
+            meta.env_id = src.metadata.env_id.clone();
+        } else if meta.env_id != src.metadata.env_id {
+            return Err(DataError::Spec {
+                spec: spec.path.display().to_string(),
+                problem: format!(
+                    "the part is from {}, the parts before it from {}",
+                    src.metadata.env_id, meta.env_id
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Two demonstrators of one name are one in every table (and in ID/OOD, which goes by name).
+fn warn_shared_names(meta: &Metadata) {
     let mut by_name: BTreeMap<&str, Vec<i32>> = BTreeMap::new();
     for (id, name) in &meta.domain_names {
         by_name.entry(name.as_str()).or_default().push(*id);
@@ -156,10 +169,6 @@ pub fn combine(specs: &[CombineSpec], out_name: &str) -> Result<Dataset, DataErr
              name, so they will read as one demonstrator (give each part a name=NAME)"
         );
     }
-    meta.source = sources.join(" ");
-    meta.episodes = episodes;
-    out.metadata = meta;
-    Ok(out)
 }
 
 fn describe(s: &CombineSpec) -> String {

@@ -117,7 +117,6 @@ pub fn check_vlen_refs(path: &Path, d: &hdf5::Dataset, file_size: u64) -> Result
         Ok(buf)
     };
     let refs = read_at(offset, n as u64 * 16)?;
-    let u64_at = |b: &[u8], i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or([0; 8]));
     let mut heaps: HashMap<u64, HashMap<u16, u64>> = HashMap::new();
     for (row, r) in refs.chunks_exact(16).enumerate() {
         let len = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
@@ -136,36 +135,7 @@ pub fn check_vlen_refs(path: &Path, d: &hdf5::Dataset, file_size: u64) -> Result
                     return Err(bad(format!("no heap collection at {addr}")));
                 }
                 let heap = read_at(addr, size).map_err(bad)?;
-                // Walked as HDF5 walks it when it loads the collection: an object (id > 0)
-                // takes a 16-byte header plus its size rounded up to 8; a free-space block
-                // (id 0) takes its size, header included. A block that does not advance the
-                // walk (a free-space size below 16) makes HDF5 1.10 loop forever, so every
-                // step must advance and stay inside the collection.
-                let mut objects = HashMap::new();
-                let mut p = 16usize;
-                while p + 16 <= heap.len() {
-                    let id = u16::from_le_bytes([heap[p], heap[p + 1]]);
-                    let obj = u64_at(&heap, p + 8);
-                    let need = if id == 0 {
-                        Some(obj).filter(|&n| n >= 16)
-                    } else {
-                        obj.checked_add(7).map(|x| x / 8 * 8 + 16)
-                    };
-                    let need = need
-                        .filter(|&need| p as u64 + need <= size)
-                        .ok_or_else(|| {
-                            bad(if id == 0 {
-                                format!("free space of {obj} bytes at {p} in its collection")
-                            } else {
-                                format!("heap object {id} overruns its collection")
-                            })
-                        })?;
-                    if id != 0 && objects.insert(id, obj).is_some() {
-                        return Err(bad(format!("heap object {id} twice in its collection")));
-                    }
-                    p += need as usize;
-                }
-                slot.insert(objects)
+                slot.insert(heap_objects(&heap, size).map_err(bad)?)
             }
         };
         let size = u16::try_from(idx)
@@ -176,4 +146,41 @@ pub fn check_vlen_refs(path: &Path, d: &hdf5::Dataset, file_size: u64) -> Result
         }
     }
     Ok(())
+}
+
+fn u64_at(b: &[u8], i: usize) -> u64 {
+    u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or([0; 8]))
+}
+
+/// The sizes of a global heap collection's objects, by id. Walked as HDF5 walks it when it
+/// loads the collection: an object (id > 0) takes a 16-byte header plus its size rounded up to
+/// 8; a free-space block (id 0) takes its size, header included. A block that does not advance
+/// the walk (a free-space size below 16) makes HDF5 1.10 loop forever, so every step must
+/// advance and stay inside the collection.
+fn heap_objects(heap: &[u8], size: u64) -> Result<std::collections::HashMap<u16, u64>, String> {
+    let mut objects = std::collections::HashMap::new();
+    let mut p = 16usize;
+    while p + 16 <= heap.len() {
+        let id = u16::from_le_bytes([heap[p], heap[p + 1]]);
+        let obj = u64_at(heap, p + 8);
+        let need = if id == 0 {
+            Some(obj).filter(|&n| n >= 16)
+        } else {
+            obj.checked_add(7).map(|x| x / 8 * 8 + 16)
+        };
+        let need = need
+            .filter(|&need| p as u64 + need <= size)
+            .ok_or_else(|| {
+                if id == 0 {
+                    format!("free space of {obj} bytes at {p} in its collection")
+                } else {
+                    format!("heap object {id} overruns its collection")
+                }
+            })?;
+        if id != 0 && objects.insert(id, obj).is_some() {
+            return Err(format!("heap object {id} twice in its collection"));
+        }
+        p += need as usize;
+    }
+    Ok(objects)
 }
