@@ -128,8 +128,56 @@ pub fn run_jobs(
             ));
         }
     }
+    let init = initial_states(jobs, &states, &index, only);
+    let to_run = init.iter().filter(|s| **s == St::Pending).count();
+    let init_done = init.iter().filter(|s| **s == St::Skipped).count();
+    let bar = Progress::new(
+        ProgressSpec {
+            label: "pipeline",
+            noun: "jobs",
+            total: Some(to_run as u64),
+            rate: None,
+            every_n: 1,
+            template: "pipeline {bar:30} {pos}/{len} jobs  {elapsed}  {msg}",
+        },
+        0,
+    );
+    bar.log(format!(
+        "pipeline: {to_run} jobs to run ({} already complete), {} workers, logs in {}",
+        init_done,
+        workers.max(1),
+        log_dir.display()
+    ));
+    let sched = Scheduler {
+        jobs,
+        index,
+        states,
+        state: Mutex::new(init),
+        cv: Condvar::new(),
+        bar,
+        exe,
+        log_dir,
+        threads,
+    };
+    std::thread::scope(|scope| {
+        for _ in 0..workers.max(1) {
+            scope.spawn(|| sched.work());
+        }
+    });
+    sched.bar.finish();
+    summary(jobs, sched.state.into_inner().unwrap())
+}
+
+/// Each job's state before any runs: another stage's, already done, or pending. With `only`, a
+/// job whose input another stage makes and has not completed cannot run.
+fn initial_states(
+    jobs: &[Job],
+    states: &[JobState],
+    index: &BTreeMap<&str, usize>,
+    only: Option<Stage>,
+) -> Vec<St> {
     let mut init = Vec::with_capacity(jobs.len());
-    for (j, s) in jobs.iter().zip(&states) {
+    for (j, s) in jobs.iter().zip(states) {
         let other_stage = only.is_some_and(|s| s != j.stage);
         // An existing report.md says nothing about whether the runs it summarises changed since,
         // so the report is always rebuilt.
@@ -142,7 +190,6 @@ pub fn run_jobs(
             St::Pending
         });
     }
-    // With --only, a job whose input another stage makes and has not completed cannot run.
     if only.is_some() {
         for i in 0..jobs.len() {
             let missing = jobs[i].deps.iter().find(|d| {
@@ -163,29 +210,139 @@ pub fn run_jobs(
             }
         }
     }
-    let to_run = init.iter().filter(|s| **s == St::Pending).count();
-    let init_done = init.iter().filter(|s| **s == St::Skipped).count();
-    let state = Mutex::new(init);
-    let cv = Condvar::new();
-    let bar = Progress::new(
-        ProgressSpec {
-            label: "pipeline",
-            noun: "jobs",
-            total: Some(to_run as u64),
-            rate: None,
-            every_n: 1,
-            template: "pipeline {bar:30} {pos}/{len} jobs  {elapsed}  {msg}",
-        },
-        0,
-    );
-    bar.log(format!(
-        "pipeline: {to_run} jobs to run ({} already complete), {} workers, logs in {}",
-        init_done,
-        workers.max(1),
-        log_dir.display()
-    ));
-    let running_msg = |st: &[St]| -> String {
-        let r: Vec<&str> = jobs
+    init
+}
+
+/// The jobs' shared states and what the workers need to run them.
+struct Scheduler<'a> {
+    jobs: &'a [Job],
+    index: BTreeMap<&'a str, usize>,
+    states: Vec<JobState>,
+    state: Mutex<Vec<St>>,
+    cv: Condvar,
+    bar: Progress,
+    exe: &'a Path,
+    log_dir: &'a Path,
+    threads: usize,
+}
+
+impl Scheduler<'_> {
+    /// One worker: runs ready jobs until none is left to start.
+    fn work(&self) {
+        loop {
+            let Some(i) = self.pick() else {
+                self.cv.notify_all();
+                return;
+            };
+            let outcome = self.run(i);
+            let mut st = self.state.lock().unwrap();
+            st[i] = outcome;
+            self.bar.set_message(self.running_msg(&st));
+            self.bar.inc(1);
+            self.cv.notify_all();
+        }
+    }
+
+    /// Waits for a job whose dependencies are done and marks it running; `None` when no job
+    /// is left to start (or a signal came).
+    fn pick(&self) -> Option<usize> {
+        let jobs = self.jobs;
+        let mut st = self.state.lock().unwrap();
+        loop {
+            self.block_failed_dependents(&mut st);
+            let ready = (0..jobs.len()).find(|&i| {
+                st[i] == St::Pending
+                    && jobs[i].deps.iter().all(|d| {
+                        self.index
+                            .get(d.as_str())
+                            .is_none_or(|&k| matches!(st[k], St::Ok | St::Skipped | St::OtherStage))
+                    })
+            });
+            // After a signal no job starts; the running ones checkpoint.
+            if crate::run::signals::requested().is_some() {
+                for s in st.iter_mut() {
+                    if *s == St::Pending {
+                        *s = St::Interrupted;
+                    }
+                }
+                return None;
+            }
+            if let Some(i) = ready {
+                st[i] = St::Running;
+                self.bar.set_message(self.running_msg(&st));
+                return Some(i);
+            }
+            if !st.contains(&St::Pending) {
+                return None;
+            }
+            st = self.cv.wait(st).unwrap();
+        }
+    }
+
+    /// Blocks jobs whose dependencies failed.
+    fn block_failed_dependents(&self, st: &mut [St]) {
+        let jobs = self.jobs;
+        let mut changed = true;
+        while changed {
+            changed = false;
+            for i in 0..jobs.len() {
+                if st[i] == St::Pending
+                    && jobs[i].deps.iter().any(|d| {
+                        self.index
+                            .get(d.as_str())
+                            .is_some_and(|&k| matches!(st[k], St::Failed(_) | St::Blocked))
+                    })
+                {
+                    st[i] = St::Blocked;
+                    changed = true;
+                    self.bar
+                        .log(format!("job {} blocked: a dependency failed", jobs[i].id));
+                    self.bar.inc(1);
+                }
+            }
+        }
+    }
+
+    /// Runs job `i` as a child process and says how it ended.
+    fn run(&self, i: usize) -> St {
+        let (job, bar) = (&self.jobs[i], &self.bar);
+        let log = self
+            .log_dir
+            .join(format!("{}.log", job.id.replace('/', "__")));
+        bar.log(format!("job {} started (log {})", job.id, log.display()));
+        let started = Instant::now();
+        let result = run_child(
+            self.exe,
+            &job.command_with_threads_in(self.states[i], self.threads),
+            Some(&log),
+        );
+        let outcome = match result {
+            // Stopped by the forwarded signal, after its checkpoint.
+            Ok(s) if crate::run::signals::requested().is_some() && !s.success() => St::Interrupted,
+            Ok(s) if s.success() => {
+                if let Err(e) = record_done(self.log_dir, job) {
+                    bar.event(format!("job {}: recording it as done: {e}", job.id));
+                }
+                St::Ok
+            }
+            Ok(s) => St::Failed(format!("{s}; log {}", log.display())),
+            Err(e) => St::Failed(format!("could not start: {e}")),
+        };
+        let took = fmt_duration(started.elapsed().as_secs_f64());
+        match &outcome {
+            St::Failed(why) => bar.event(format!("job {} failed after {took}: {why}", job.id)),
+            St::Interrupted => bar.event(format!(
+                "job {} interrupted after {took} (it resumes on the next run)",
+                job.id
+            )),
+            _ => bar.log(format!("job {} done in {took}", job.id)),
+        }
+        outcome
+    }
+
+    fn running_msg(&self, st: &[St]) -> String {
+        let r: Vec<&str> = self
+            .jobs
             .iter()
             .zip(st)
             .filter(|(_, s)| **s == St::Running)
@@ -196,113 +353,10 @@ pub fn run_jobs(
         } else {
             format!("running: {}", r.join(", "))
         }
-    };
-    std::thread::scope(|scope| {
-        for _ in 0..workers.max(1) {
-            scope.spawn(|| {
-                loop {
-                    let pick = {
-                        let mut st = state.lock().unwrap();
-                        loop {
-                            // Block jobs whose dependencies failed.
-                            let mut changed = true;
-                            while changed {
-                                changed = false;
-                                for i in 0..jobs.len() {
-                                    if st[i] == St::Pending
-                                        && jobs[i].deps.iter().any(|d| {
-                                            index.get(d.as_str()).is_some_and(|&k| {
-                                                matches!(st[k], St::Failed(_) | St::Blocked)
-                                            })
-                                        })
-                                    {
-                                        st[i] = St::Blocked;
-                                        changed = true;
-                                        bar.log(format!(
-                                            "job {} blocked: a dependency failed",
-                                            jobs[i].id
-                                        ));
-                                        bar.inc(1);
-                                    }
-                                }
-                            }
-                            let ready = (0..jobs.len()).find(|&i| {
-                                st[i] == St::Pending
-                                    && jobs[i].deps.iter().all(|d| {
-                                        index.get(d.as_str()).is_none_or(|&k| {
-                                            matches!(st[k], St::Ok | St::Skipped | St::OtherStage)
-                                        })
-                                    })
-                            });
-                            // After a signal no job starts; the running ones checkpoint.
-                            if crate::run::signals::requested().is_some() {
-                                for s in st.iter_mut() {
-                                    if *s == St::Pending {
-                                        *s = St::Interrupted;
-                                    }
-                                }
-                                break None;
-                            }
-                            if let Some(i) = ready {
-                                st[i] = St::Running;
-                                bar.set_message(running_msg(&st));
-                                break Some(i);
-                            }
-                            if !st.contains(&St::Pending) {
-                                break None;
-                            }
-                            st = cv.wait(st).unwrap();
-                        }
-                    };
-                    let Some(i) = pick else {
-                        cv.notify_all();
-                        return;
-                    };
-                    let job = &jobs[i];
-                    let log = log_dir.join(format!("{}.log", job.id.replace('/', "__")));
-                    bar.log(format!("job {} started (log {})", job.id, log.display()));
-                    let started = Instant::now();
-                    let result = run_child(
-                        exe,
-                        &job.command_with_threads_in(states[i], threads),
-                        Some(&log),
-                    );
-                    let outcome = match result {
-                        // Stopped by the forwarded signal, after its checkpoint.
-                        Ok(s) if crate::run::signals::requested().is_some() && !s.success() => {
-                            St::Interrupted
-                        }
-                        Ok(s) if s.success() => {
-                            if let Err(e) = record_done(log_dir, job) {
-                                bar.event(format!("job {}: recording it as done: {e}", job.id));
-                            }
-                            St::Ok
-                        }
-                        Ok(s) => St::Failed(format!("{s}; log {}", log.display())),
-                        Err(e) => St::Failed(format!("could not start: {e}")),
-                    };
-                    let took = fmt_duration(started.elapsed().as_secs_f64());
-                    match &outcome {
-                        St::Failed(why) => {
-                            bar.event(format!("job {} failed after {took}: {why}", job.id))
-                        }
-                        St::Interrupted => bar.event(format!(
-                            "job {} interrupted after {took} (it resumes on the next run)",
-                            job.id
-                        )),
-                        _ => bar.log(format!("job {} done in {took}", job.id)),
-                    }
-                    let mut st = state.lock().unwrap();
-                    st[i] = outcome;
-                    bar.set_message(running_msg(&st));
-                    bar.inc(1);
-                    cv.notify_all();
-                }
-            });
-        }
-    });
-    bar.finish();
-    let st = state.into_inner().unwrap();
+    }
+}
+
+fn summary(jobs: &[Job], st: Vec<St>) -> RunSummary {
     let mut sum = RunSummary::default();
     for (j, s) in jobs.iter().zip(st) {
         match s {
