@@ -3,7 +3,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use super::config::{DatasetSpec, StudyConfig};
+use super::config::{DatasetSpec, PolicySpec, StudyConfig};
 use crate::run::{CHECKPOINT, RunInfo};
 
 #[derive(
@@ -800,17 +800,7 @@ fn policy_jobs(
         } else {
             pol.start_data.clone()
         };
-        let mut betas: Vec<f64> = group.iter().map(|m| m.beta).collect();
-        betas.dedup();
-        if !pol.betas.is_empty() {
-            if let Some(b) = pol.betas.iter().find(|b| !betas.contains(b)) {
-                return Err(ExpandError(format!(
-                    "{owner}: model group `{}` has no β = {b} (it has {betas:?})",
-                    pol.model
-                )));
-            }
-            betas.retain(|b| pol.betas.contains(b));
-        }
+        let betas = policy_betas(pol, group, &owner)?;
         for start in &starts {
             if missing.data.contains(start) {
                 missing.skip(
@@ -829,51 +819,16 @@ fn policy_jobs(
                             group.iter().filter(|m| m.beta == beta).collect();
                         for (k, &seed) in pol.seeds.iter().enumerate() {
                             let model = of_beta[k % of_beta.len()];
-                            let name = format!(
-                                "{}-{start}-l{lambda}-h{h}-b{beta}-ms{}-s{seed}",
-                                pol.name, model.seed
-                            );
-                            let dir = root.join(format!("policy-{name}"));
-                            let id = format!("policy/{name}");
-                            let args = with_sets(
-                                vec![
-                                    s("train-policy"),
-                                    s("--model"),
-                                    p(&model.made.path),
-                                    // One D_env (thesis Algorithm 1): the start set is
-                                    // also the real share of every SAC batch.
-                                    s("--data"),
-                                    p(&start_file.path),
-                                    s("--lambda"),
-                                    s(lambda),
-                                    s("--horizon"),
-                                    s(h),
-                                    s("--updates"),
-                                    s(pol.steps),
-                                    s("--seed"),
-                                    s(seed),
-                                    s("--out"),
-                                    p(&dir),
-                                ],
-                                &pol.set,
-                            );
-                            let resume = vec![
-                                s("train-policy"),
-                                s("--resume"),
-                                p(&dir),
-                                s("--updates"),
-                                s(pol.steps),
-                            ];
-                            let deps = vec![model.made.id.clone(), start_file.id.clone()];
-                            jobs.push(Job {
-                                id: id.clone(),
-                                stage: Stage::Policy,
-                                args,
-                                resume_args: Some(resume),
-                                deps,
-                                output: Output::RunDir(dir.clone()),
-                            });
-                            runs.push(Made { id, path: dir });
+                            let cell = PolicyCell {
+                                start,
+                                lambda,
+                                h,
+                                beta,
+                                seed,
+                            };
+                            let (job, made) = policy_job(pol, root, &start_file, model, &cell);
+                            jobs.push(job);
+                            runs.push(made);
                         }
                     }
                 }
@@ -881,6 +836,92 @@ fn policy_jobs(
         }
     }
     Ok((jobs, runs))
+}
+
+/// The β of `group` a policy entry trains with: all of them, or those it names (each of which
+/// the group must have).
+fn policy_betas(
+    pol: &PolicySpec,
+    group: &[ModelRun],
+    owner: &str,
+) -> Result<Vec<f64>, ExpandError> {
+    let mut betas: Vec<f64> = group.iter().map(|m| m.beta).collect();
+    betas.dedup();
+    if !pol.betas.is_empty() {
+        if let Some(b) = pol.betas.iter().find(|b| !betas.contains(b)) {
+            return Err(ExpandError(format!(
+                "{owner}: model group `{}` has no β = {b} (it has {betas:?})",
+                pol.model
+            )));
+        }
+        betas.retain(|b| pol.betas.contains(b));
+    }
+    Ok(betas)
+}
+
+/// One cell of a policy entry's grid.
+struct PolicyCell<'a> {
+    start: &'a str,
+    lambda: f32,
+    h: usize,
+    beta: f64,
+    seed: u64,
+}
+
+/// The `train-policy` job of one grid cell, on `model` and starting from `start_file`.
+fn policy_job(
+    pol: &PolicySpec,
+    root: &Path,
+    start_file: &Made,
+    model: &ModelRun,
+    c: &PolicyCell,
+) -> (Job, Made) {
+    let (start, lambda, h, beta, seed) = (c.start, c.lambda, c.h, c.beta, c.seed);
+    let name = format!(
+        "{}-{start}-l{lambda}-h{h}-b{beta}-ms{}-s{seed}",
+        pol.name, model.seed
+    );
+    let dir = root.join(format!("policy-{name}"));
+    let id = format!("policy/{name}");
+    let args = with_sets(
+        vec![
+            s("train-policy"),
+            s("--model"),
+            p(&model.made.path),
+            // One D_env (thesis Algorithm 1): the start set is also the real share of every
+            // SAC batch.
+            s("--data"),
+            p(&start_file.path),
+            s("--lambda"),
+            s(lambda),
+            s("--horizon"),
+            s(h),
+            s("--updates"),
+            s(pol.steps),
+            s("--seed"),
+            s(seed),
+            s("--out"),
+            p(&dir),
+        ],
+        &pol.set,
+    );
+    let resume = vec![
+        s("train-policy"),
+        s("--resume"),
+        p(&dir),
+        s("--updates"),
+        s(pol.steps),
+    ];
+    let deps = vec![model.made.id.clone(), start_file.id.clone()];
+    let job = Job {
+        id: id.clone(),
+        stage: Stage::Policy,
+        args,
+        resume_args: Some(resume),
+        deps,
+        output: Output::RunDir(dir.clone()),
+    };
+    (job, Made { id, path: dir })
 }
 
 /// `eval models` (when there are evaluation sets and models) and `eval policies` (when
