@@ -5,7 +5,7 @@
 //! a factor of about two, not a promise.
 use std::collections::BTreeMap;
 
-use super::config::StudyConfig;
+use super::config::{ModelSpec, PolicySpec, StudyConfig};
 use crate::config::apply_overrides;
 use crate::dynamics::ModelConfig;
 use crate::policy::mopo::PolicyConfig;
@@ -113,71 +113,74 @@ pub fn plan(cfg: &StudyConfig) -> Vec<PlanLine> {
         jobs: cfg.datasets.len() + cfg.mixes.len(),
         cpu_hours: collect / 3600.0,
     });
-    for m in &cfg.models {
-        let mc: ModelConfig = apply_overrides(&ModelConfig::default(), &m.set).unwrap_or_default();
-        let n: f64 = m.data.iter().filter_map(|d| rows.get(d)).sum();
-        let p1 = if mc.train.max_epochs > 0 {
-            (mc.train.max_epochs as f64).min(UNCAPPED_EPOCHS)
-        } else {
-            UNCAPPED_EPOCHS
-        };
-        let two_phase = m.objective != crate::dynamics::Objective::Erm;
-        let epochs = p1
-            * (1.0
-                + if two_phase {
-                    m.rex_epochs_multiplier
-                } else {
-                    0.0
-                });
-        let members = mc.ensemble.members as f64 / 7.0;
-        let jobs = m.betas.len() * m.seeds.len();
-        out.push(PlanLine {
-            stage: "model",
-            name: m.name.clone(),
-            feeds: m.feeds.clone(),
-            jobs,
-            cpu_hours: jobs as f64 * n * epochs * members * rate::MODEL_TRAIN_ROW_S / 3600.0,
-        });
-    }
-    for p in &cfg.policies {
-        let pc: PolicyConfig =
-            apply_overrides(&PolicyConfig::default(), &p.set).unwrap_or_default();
-        let betas = if p.betas.is_empty() {
-            cfg.models
-                .iter()
-                .find(|m| m.name == p.model)
-                .map_or(1, |m| m.betas.len())
-        } else {
-            p.betas.len()
-        };
-        let starts = p.start_data.len().max(1);
-        let jobs = starts * p.lambdas.len() * p.horizons.len() * betas * p.seeds.len();
-        let epochs = p.steps as f64 / pc.mopo.epoch_length.max(1) as f64;
-        let width = pc.sac.hidden.iter().map(|&h| h as f64).sum::<f64>() / 512.0;
-        let update = rate::SAC_UPDATE_S * (pc.sac.batch_size as f64 / 256.0) * width * width;
-        // Model rows per epoch (rollouts × h), averaged over the stage's horizons.
-        let mean_rows = p
-            .horizons
-            .iter()
-            .map(|&h| {
-                let mut m = pc.mopo.clone();
-                m.horizon = h;
-                (m.rollouts_per_epoch() * h) as f64
-            })
-            .sum::<f64>()
-            / p.horizons.len().max(1) as f64;
-        let per_epoch = pc.mopo.epoch_length as f64 * update
-            + mean_rows * rate::MODEL_ROW_S
-            + (pc.mopo.eval_episodes * pc.mopo.max_episode_steps) as f64 * rate::EVAL_STEP_S;
-        out.push(PlanLine {
-            stage: "policy",
-            name: p.name.clone(),
-            feeds: p.feeds.clone(),
-            jobs,
-            cpu_hours: jobs as f64 * epochs * per_epoch / 3600.0,
-        });
-    }
+    out.extend(cfg.models.iter().map(|m| model_line(m, &rows)));
+    out.extend(cfg.policies.iter().map(|p| policy_line(cfg, p)));
     out
+}
+
+fn model_line(m: &ModelSpec, rows: &BTreeMap<String, f64>) -> PlanLine {
+    let mc: ModelConfig = apply_overrides(&ModelConfig::default(), &m.set).unwrap_or_default();
+    let n: f64 = m.data.iter().filter_map(|d| rows.get(d)).sum();
+    let p1 = if mc.train.max_epochs > 0 {
+        (mc.train.max_epochs as f64).min(UNCAPPED_EPOCHS)
+    } else {
+        UNCAPPED_EPOCHS
+    };
+    let two_phase = m.objective != crate::dynamics::Objective::Erm;
+    let epochs = p1
+        * (1.0
+            + if two_phase {
+                m.rex_epochs_multiplier
+            } else {
+                0.0
+            });
+    let members = mc.ensemble.members as f64 / 7.0;
+    let jobs = m.betas.len() * m.seeds.len();
+    PlanLine {
+        stage: "model",
+        name: m.name.clone(),
+        feeds: m.feeds.clone(),
+        jobs,
+        cpu_hours: jobs as f64 * n * epochs * members * rate::MODEL_TRAIN_ROW_S / 3600.0,
+    }
+}
+
+fn policy_line(cfg: &StudyConfig, p: &PolicySpec) -> PlanLine {
+    let pc: PolicyConfig = apply_overrides(&PolicyConfig::default(), &p.set).unwrap_or_default();
+    let betas = if p.betas.is_empty() {
+        cfg.models
+            .iter()
+            .find(|m| m.name == p.model)
+            .map_or(1, |m| m.betas.len())
+    } else {
+        p.betas.len()
+    };
+    let starts = p.start_data.len().max(1);
+    let jobs = starts * p.lambdas.len() * p.horizons.len() * betas * p.seeds.len();
+    let epochs = p.steps as f64 / pc.mopo.epoch_length.max(1) as f64;
+    let width = pc.sac.hidden.iter().map(|&h| h as f64).sum::<f64>() / 512.0;
+    let update = rate::SAC_UPDATE_S * (pc.sac.batch_size as f64 / 256.0) * width * width;
+    // Model rows per epoch (rollouts × h), averaged over the stage's horizons.
+    let mean_rows = p
+        .horizons
+        .iter()
+        .map(|&h| {
+            let mut m = pc.mopo.clone();
+            m.horizon = h;
+            (m.rollouts_per_epoch() * h) as f64
+        })
+        .sum::<f64>()
+        / p.horizons.len().max(1) as f64;
+    let per_epoch = pc.mopo.epoch_length as f64 * update
+        + mean_rows * rate::MODEL_ROW_S
+        + (pc.mopo.eval_episodes * pc.mopo.max_episode_steps) as f64 * rate::EVAL_STEP_S;
+    PlanLine {
+        stage: "policy",
+        name: p.name.clone(),
+        feeds: p.feeds.clone(),
+        jobs,
+        cpu_hours: jobs as f64 * epochs * per_epoch / 3600.0,
+    }
 }
 
 #[cfg(test)]

@@ -71,52 +71,7 @@ pub fn emit(
         write_bytes(&out.join(format!("{name}.jobs")), ids.as_bytes())?;
         let lines: String = of.iter().map(|j| job_line(j) + "\n").collect();
         write_bytes(&out.join(format!("{name}.commands")), lines.as_bytes())?;
-        let sl = &cfg.slurm;
-        let mut sb = String::from("#!/bin/bash\n");
-        sb.push_str(&format!("#SBATCH --job-name={}-{name}\n", cfg.name));
-        sb.push_str(&format!("#SBATCH --array=0-{}\n", of.len() - 1));
-        sb.push_str(&format!("#SBATCH --cpus-per-task={}\n", sl.cpus_per_task));
-        sb.push_str(&format!("#SBATCH --mem={}\n", sl.mem));
-        if let Some(t) = sl.time.get(name) {
-            sb.push_str(&format!("#SBATCH --time={t}\n"));
-        }
-        if !sl.partition.is_empty() {
-            sb.push_str(&format!("#SBATCH --partition={}\n", sl.partition));
-        }
-        sb.push_str(&format!(
-            "#SBATCH --output={}\n",
-            out.join(format!("slurm-{name}-%a.out")).display()
-        ));
-        // Five minutes before the time limit Slurm sends USR1 to this script, which hands it to
-        // the job (it checkpoints) and requeues the task; a requeued task resumes.
-        sb.push_str("#SBATCH --signal=B:USR1@300\n#SBATCH --requeue\n");
-        for l in &sl.extra_lines {
-            sb.push_str(l);
-            sb.push('\n');
-        }
-        sb.push_str("set -euo pipefail\n");
-        sb.push_str(&format!("cd {}\n", quote(&workdir.display().to_string())));
-        sb.push_str(&format!(
-            "job=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
-            quote(&out.join(format!("{name}.jobs")).display().to_string())
-        ));
-        sb.push_str(&format!(
-            "\"${{MOPO_REX:-mopo-rex}}\" pipeline{config_arg} --job \"$job\" &\n"
-        ));
-        sb.push_str(concat!(
-            "pid=$!\n",
-            "requeue=0\n",
-            "trap 'kill -USR1 \"$pid\" 2>/dev/null || true; requeue=1' USR1\n",
-            "trap 'kill -TERM \"$pid\" 2>/dev/null || true' TERM\n",
-            "# A trapped signal ends `wait` early: wait again until the job has checkpointed and exited.\n",
-            "while kill -0 \"$pid\" 2>/dev/null; do wait \"$pid\" || true; done\n",
-            "status=0\n",
-            "wait \"$pid\" || status=$?\n",
-            "if [ \"$requeue\" = 1 ] && [ -n \"${SLURM_ARRAY_JOB_ID:-}\" ]; then\n",
-            "  scontrol requeue \"${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}\" || true\n",
-            "fi\n",
-            "exit \"$status\"\n",
-        ));
+        let sb = sbatch_script(cfg, name, of.len(), out, workdir, &config_arg);
         write_bytes(&out.join(format!("{name}.sbatch")), sb.as_bytes())?;
         submit.push_str(&format!(
             "jid=$(sbatch --parsable ${{prev:+--dependency=afterok:$prev}} {name}.sbatch)\necho \"{name}: $jid ({} tasks)\"\nprev=$jid\n",
@@ -126,4 +81,62 @@ pub fn emit(
     }
     write_bytes(&out.join("submit.sh"), submit.as_bytes())?;
     Ok(stages)
+}
+
+/// The sbatch script of stage `name`'s job array of `tasks` tasks.
+fn sbatch_script(
+    cfg: &StudyConfig,
+    name: &str,
+    tasks: usize,
+    out: &Path,
+    workdir: &Path,
+    config_arg: &str,
+) -> String {
+    let sl = &cfg.slurm;
+    let mut sb = String::from("#!/bin/bash\n");
+    sb.push_str(&format!("#SBATCH --job-name={}-{name}\n", cfg.name));
+    sb.push_str(&format!("#SBATCH --array=0-{}\n", tasks - 1));
+    sb.push_str(&format!("#SBATCH --cpus-per-task={}\n", sl.cpus_per_task));
+    sb.push_str(&format!("#SBATCH --mem={}\n", sl.mem));
+    if let Some(t) = sl.time.get(name) {
+        sb.push_str(&format!("#SBATCH --time={t}\n"));
+    }
+    if !sl.partition.is_empty() {
+        sb.push_str(&format!("#SBATCH --partition={}\n", sl.partition));
+    }
+    sb.push_str(&format!(
+        "#SBATCH --output={}\n",
+        out.join(format!("slurm-{name}-%a.out")).display()
+    ));
+    // Five minutes before the time limit Slurm sends USR1 to this script, which hands it to
+    // the job (it checkpoints) and requeues the task; a requeued task resumes.
+    sb.push_str("#SBATCH --signal=B:USR1@300\n#SBATCH --requeue\n");
+    for l in &sl.extra_lines {
+        sb.push_str(l);
+        sb.push('\n');
+    }
+    sb.push_str("set -euo pipefail\n");
+    sb.push_str(&format!("cd {}\n", quote(&workdir.display().to_string())));
+    sb.push_str(&format!(
+        "job=$(sed -n \"$((SLURM_ARRAY_TASK_ID + 1))p\" {})\n",
+        quote(&out.join(format!("{name}.jobs")).display().to_string())
+    ));
+    sb.push_str(&format!(
+        "\"${{MOPO_REX:-mopo-rex}}\" pipeline{config_arg} --job \"$job\" &\n"
+    ));
+    sb.push_str(concat!(
+        "pid=$!\n",
+        "requeue=0\n",
+        "trap 'kill -USR1 \"$pid\" 2>/dev/null || true; requeue=1' USR1\n",
+        "trap 'kill -TERM \"$pid\" 2>/dev/null || true' TERM\n",
+        "# A trapped signal ends `wait` early: wait again until the job has checkpointed and exited.\n",
+        "while kill -0 \"$pid\" 2>/dev/null; do wait \"$pid\" || true; done\n",
+        "status=0\n",
+        "wait \"$pid\" || status=$?\n",
+        "if [ \"$requeue\" = 1 ] && [ -n \"${SLURM_ARRAY_JOB_ID:-}\" ]; then\n",
+        "  scontrol requeue \"${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}\" || true\n",
+        "fi\n",
+        "exit \"$status\"\n",
+    ));
+    sb
 }
