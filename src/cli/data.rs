@@ -1,11 +1,11 @@
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use clap::Subcommand;
 
 use crate::data::combine::{CombineSpec, combine};
 use crate::data::verify::verify;
-use crate::data::{hdf5_io, minari};
+use crate::data::{Dataset, hdf5_io, minari};
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
@@ -76,168 +76,182 @@ pub enum DataCommand {
 
 pub fn run(c: DataCommand) -> anyhow::Result<()> {
     match c {
-        DataCommand::Info { file, json } => {
-            let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
-            if let Some(w) = ds.empty_warning(&file) {
-                eprintln!("{w}");
-            }
-            let stats = ds.domain_stats();
-            if json {
-                let v = serde_json::json!({
-                    "file": file, "rows": ds.len(), "episodes": ds.episodes().len(),
-                    "metadata": ds.metadata, "domains": stats,
-                });
-                println!("{}", serde_json::to_string_pretty(&v)?);
-                return Ok(());
-            }
-            let m = &ds.metadata;
-            println!("{}", file.display());
-            println!(
-                "  rows {}  episodes {}  domains {}",
-                ds.len(),
-                ds.episodes().len(),
-                stats.len()
-            );
-            println!(
-                "  demonstrator {:?}  algorithm {:?}  training steps {}  seed {}  tool {:?}",
-                m.demonstrator, m.algorithm, m.training_steps, m.seed, m.tool_version
-            );
-            println!(
-                "  state recorded (infos/qpos, infos/qvel): {}",
-                ds.qpos.is_some()
-            );
-            println!();
-            println!(
-                "| domain | name | rows | episodes | mean len | return mean | std | min | max |"
-            );
-            println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|");
-            for s in stats {
-                println!(
-                    "| {} | {} | {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} |",
-                    s.domain,
-                    s.name,
-                    s.rows,
-                    s.episodes,
-                    s.episode_length_mean,
-                    s.return_mean,
-                    s.return_std,
-                    s.return_min,
-                    s.return_max
-                );
-            }
-            Ok(())
-        }
-        DataCommand::Verify { file, tol, threads } => {
-            let ds = hdf5_io::read(&file).with_context(|| format!("reading {}", file.display()))?;
-            if let Some(w) = ds.empty_warning(&file) {
-                eprintln!("{w}");
-            }
-            let r = verify(&ds, &file, threads)
-                .with_context(|| format!("verifying {}", file.display()))?;
-            println!("{}: {} rows re-simulated", file.display(), r.rows);
-            println!(
-                "  next_observations  max deviation {:.3e} (row {})",
-                r.max_next_obs_dev, r.worst_next_obs_row
-            );
-            println!(
-                "  rewards            max deviation {:.3e} (row {})",
-                r.max_reward_dev, r.worst_reward_row
-            );
-            println!(
-                "  observations vs recorded state   {:.3e}",
-                r.max_obs_state_dev
-            );
-            println!(
-                "  next_obs[i] vs obs[i+1] in episodes {:.3e}",
-                r.max_chain_dev
-            );
-            if r.max_dev().is_nan() || r.max_dev() > tol {
-                bail!(
-                    "{}: deviation {:.3e} exceeds --tol {tol:e}",
-                    file.display(),
-                    r.max_dev()
-                );
-            }
-            println!("  ok (tolerance {tol:e})");
-            Ok(())
-        }
+        DataCommand::Info { file, json } => info(&file, json),
+        DataCommand::Verify { file, tol, threads } => verify_file(&file, tol, threads),
         DataCommand::Export {
             minari: dir,
             dataset_id,
             file,
-        } => {
-            let ds = hdf5_io::read_nonempty(&file)
-                .with_context(|| format!("reading {}", file.display()))?;
-            let s = minari::export(&dir, &ds, dataset_id.as_deref())
-                .with_context(|| format!("exporting to {}", dir.display()))?;
-            println!(
-                "wrote Minari dataset {} to {} ({} episodes, {} steps)",
-                s.dataset_id,
-                s.data_dir.display(),
-                s.episodes,
-                s.steps
-            );
-            Ok(())
-        }
+        } => export(&dir, dataset_id.as_deref(), &file),
         DataCommand::Import {
             minari: dir,
             out,
             overwrite,
-        } => {
-            super::check_out_file(&out, overwrite)?;
-            let ds =
-                minari::import(&dir).with_context(|| format!("importing {}", dir.display()))?;
-            if let Some(w) = ds.empty_warning(&out) {
-                eprintln!("{w}");
-            }
-            let replacing = super::claim_out_file(&out, overwrite)?;
-            hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
-            replacing.done(&out);
-            println!(
-                "wrote {} ({} rows, {} episodes) from {}",
-                out.display(),
-                ds.len(),
-                ds.episodes().len(),
-                dir.display()
-            );
-            Ok(())
-        }
+        } => import(&dir, &out, overwrite),
         DataCommand::Combine {
             out,
             overwrite,
             name,
             specs,
-        } => {
-            super::check_out_file(&out, overwrite)?;
-            let specs: Vec<CombineSpec> =
-                specs.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
-            let name = name.unwrap_or_else(|| {
-                out.file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_default()
-            });
-            let ds = combine(&specs, &name)?;
-            if let Some(w) = ds.empty_warning(&out) {
-                eprintln!("{w}");
-            }
-            let replacing = super::claim_out_file(&out, overwrite)?;
-            hdf5_io::write(&out, &ds).with_context(|| format!("writing {}", out.display()))?;
-            replacing.done(&out);
-            println!(
-                "wrote {} ({} rows, {} episodes)",
-                out.display(),
-                ds.len(),
-                ds.episodes().len()
-            );
-            for s in ds.domain_stats() {
-                println!(
-                    "  domain {} {:<28} {:>7} rows {:>4} episodes  return {:.1}",
-                    s.domain, s.name, s.rows, s.episodes, s.return_mean
-                );
-            }
-            Ok(())
-        }
+        } => combine_files(&out, overwrite, name, &specs),
     }
+}
+
+fn info(file: &Path, json: bool) -> anyhow::Result<()> {
+    let ds = read(file)?;
+    let stats = ds.domain_stats();
+    if json {
+        let v = serde_json::json!({
+            "file": file, "rows": ds.len(), "episodes": ds.episodes().len(),
+            "metadata": ds.metadata, "domains": stats,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let m = &ds.metadata;
+    println!("{}", file.display());
+    println!(
+        "  rows {}  episodes {}  domains {}",
+        ds.len(),
+        ds.episodes().len(),
+        stats.len()
+    );
+    println!(
+        "  demonstrator {:?}  algorithm {:?}  training steps {}  seed {}  tool {:?}",
+        m.demonstrator, m.algorithm, m.training_steps, m.seed, m.tool_version
+    );
+    println!(
+        "  state recorded (infos/qpos, infos/qvel): {}",
+        ds.qpos.is_some()
+    );
+    println!();
+    println!("| domain | name | rows | episodes | mean len | return mean | std | min | max |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|");
+    for s in stats {
+        println!(
+            "| {} | {} | {} | {} | {:.0} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            s.domain,
+            s.name,
+            s.rows,
+            s.episodes,
+            s.episode_length_mean,
+            s.return_mean,
+            s.return_std,
+            s.return_min,
+            s.return_max
+        );
+    }
+    Ok(())
+}
+
+fn verify_file(file: &Path, tol: f64, threads: usize) -> anyhow::Result<()> {
+    let ds = read(file)?;
+    let r = verify(&ds, file, threads).with_context(|| format!("verifying {}", file.display()))?;
+    println!("{}: {} rows re-simulated", file.display(), r.rows);
+    println!(
+        "  next_observations  max deviation {:.3e} (row {})",
+        r.max_next_obs_dev, r.worst_next_obs_row
+    );
+    println!(
+        "  rewards            max deviation {:.3e} (row {})",
+        r.max_reward_dev, r.worst_reward_row
+    );
+    println!(
+        "  observations vs recorded state   {:.3e}",
+        r.max_obs_state_dev
+    );
+    println!(
+        "  next_obs[i] vs obs[i+1] in episodes {:.3e}",
+        r.max_chain_dev
+    );
+    if r.max_dev().is_nan() || r.max_dev() > tol {
+        bail!(
+            "{}: deviation {:.3e} exceeds --tol {tol:e}",
+            file.display(),
+            r.max_dev()
+        );
+    }
+    println!("  ok (tolerance {tol:e})");
+    Ok(())
+}
+
+fn export(dir: &Path, dataset_id: Option<&str>, file: &Path) -> anyhow::Result<()> {
+    let ds = hdf5_io::read_nonempty(file).with_context(|| format!("reading {}", file.display()))?;
+    let s = minari::export(dir, &ds, dataset_id)
+        .with_context(|| format!("exporting to {}", dir.display()))?;
+    println!(
+        "wrote Minari dataset {} to {} ({} episodes, {} steps)",
+        s.dataset_id,
+        s.data_dir.display(),
+        s.episodes,
+        s.steps
+    );
+    Ok(())
+}
+
+fn import(dir: &Path, out: &Path, overwrite: bool) -> anyhow::Result<()> {
+    super::check_out_file(out, overwrite)?;
+    let ds = minari::import(dir).with_context(|| format!("importing {}", dir.display()))?;
+    write_out(out, overwrite, &ds)?;
+    println!(
+        "wrote {} ({} rows, {} episodes) from {}",
+        out.display(),
+        ds.len(),
+        ds.episodes().len(),
+        dir.display()
+    );
+    Ok(())
+}
+
+fn combine_files(
+    out: &Path,
+    overwrite: bool,
+    name: Option<String>,
+    specs: &[String],
+) -> anyhow::Result<()> {
+    super::check_out_file(out, overwrite)?;
+    let specs: Vec<CombineSpec> = specs.iter().map(|s| s.parse()).collect::<Result<_, _>>()?;
+    let name = name.unwrap_or_else(|| {
+        out.file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    });
+    let ds = combine(&specs, &name)?;
+    write_out(out, overwrite, &ds)?;
+    println!(
+        "wrote {} ({} rows, {} episodes)",
+        out.display(),
+        ds.len(),
+        ds.episodes().len()
+    );
+    for s in ds.domain_stats() {
+        println!(
+            "  domain {} {:<28} {:>7} rows {:>4} episodes  return {:.1}",
+            s.domain, s.name, s.rows, s.episodes, s.return_mean
+        );
+    }
+    Ok(())
+}
+
+/// Reads a dataset file, saying so when it has no rows.
+fn read(file: &Path) -> anyhow::Result<Dataset> {
+    let ds = hdf5_io::read(file).with_context(|| format!("reading {}", file.display()))?;
+    if let Some(w) = ds.empty_warning(file) {
+        eprintln!("{w}");
+    }
+    Ok(ds)
+}
+
+/// Writes `ds` to `out` (refused or moved aside as `--overwrite` says), saying so when it has
+/// no rows.
+fn write_out(out: &Path, overwrite: bool, ds: &Dataset) -> anyhow::Result<()> {
+    if let Some(w) = ds.empty_warning(out) {
+        eprintln!("{w}");
+    }
+    let replacing = super::claim_out_file(out, overwrite)?;
+    hdf5_io::write(out, ds).with_context(|| format!("writing {}", out.display()))?;
+    replacing.done(out);
+    Ok(())
 }
 
 /// `--tol`: a finite deviation ≥ 0 (NaN would pass every comparison's negation).
