@@ -251,24 +251,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             steps,
             repeats,
             json,
-        } => {
-            let r = bench_env(steps, repeats)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "raw mj_step:     {:>10.0} steps/s  (= {:.0} env-step equivalents/s)",
-                    r.raw_mj_steps_per_s,
-                    r.raw_mj_steps_per_s / 5.0
-                );
-                println!("HalfCheetah env: {:>10.0} env steps/s", r.env_steps_per_s);
-                println!(
-                    "env / raw:       {:>10.3}  (target >= 0.95)",
-                    r.env_over_raw
-                );
-            }
-            Ok(())
-        }
+        } => env(steps, repeats, json),
         BenchCommand::Ensemble {
             steps,
             warmup,
@@ -279,7 +262,6 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             backend,
             json,
         } => {
-            let mut m = Machine::measure(threads);
             let plan = EnsembleBenchPlan {
                 steps,
                 warmup,
@@ -287,45 +269,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 pass_warmup: warmup_reps,
                 rows,
             };
-            let r = bench_ensemble(plan, threads, backend)?;
-            m.measure_together();
-            let rates = [
-                (
-                    "train_step",
-                    r.train_step_flop,
-                    r.train_step_median_ms / 1e3,
-                ),
-                ("inference", r.inference_flop, r.inference_50k_median_s),
-            ];
-            if json {
-                println!("{}", m.json(&r, &rates)?);
-            } else {
-                m.print();
-                println!(
-                    "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} steps, {} thread(s)); {:.2} GFLOP, {}",
-                    r.backend,
-                    r.train_step_median_ms,
-                    r.train_step_mean_ms,
-                    r.train_step_p10_ms,
-                    r.train_step_p90_ms,
-                    r.steps,
-                    r.threads,
-                    r.train_step_flop / 1e9,
-                    m.rate(rates[0].1, rates[0].2)
-                );
-                println!(
-                    "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s  p10 {:.3}  p90 {:.3}  ({} passes, {} thread(s)); {:.1} GFLOP, {}",
-                    r.inference_rows,
-                    r.inference_50k_median_s,
-                    r.inference_50k_p10_s,
-                    r.inference_50k_p90_s,
-                    r.inference_passes,
-                    r.threads,
-                    r.inference_flop / 1e9,
-                    m.rate(rates[1].1, rates[1].2)
-                );
-            }
-            Ok(())
+            ensemble(plan, threads, backend, json)
         }
         BenchCommand::MopoEpoch {
             rollout_batch,
@@ -333,36 +277,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             updates,
             threads,
             json,
-        } => {
-            let mut m = Machine::measure(threads);
-            let r = bench_mopo_epoch(rollout_batch, horizon, updates, threads);
-            m.measure_together();
-            let rates = [
-                ("rollout", r.rollout_flop, r.rollout_s),
-                ("updates", r.updates_flop, r.updates_s),
-            ];
-            if json {
-                println!("{}", m.json(&r, &rates)?);
-            } else {
-                m.print();
-                println!(
-                    "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} thread(s))",
-                    r.rollout_batch,
-                    r.horizon,
-                    r.rollout_s,
-                    r.updates,
-                    r.updates_s,
-                    r.epoch_s,
-                    r.threads
-                );
-                println!(
-                    "  rollout {}; updates {}",
-                    m.rate(rates[0].1, rates[0].2),
-                    m.rate(rates[1].1, rates[1].2)
-                );
-            }
-            Ok(())
-        }
+        } => mopo_epoch(rollout_batch, horizon, updates, threads, json),
         BenchCommand::Fma { threads, json } => {
             let m = Machine::measure(threads);
             if json {
@@ -372,56 +287,193 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        BenchCommand::Memory { data, json } => {
-            // The error names the file.
-            let r = crate::bench::data::bench_memory(&data)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "{}: {} rows, arrays {:.1} MiB; resident after load {:.1} MiB ({:.2}×), peak during load {:.1} MiB ({:.2}×)",
-                    r.file,
-                    r.rows,
-                    r.array_mib,
-                    r.resident_mib,
-                    r.resident_over_arrays,
-                    r.peak_mib,
-                    r.peak_over_arrays
-                );
-            }
-            Ok(())
-        }
+        BenchCommand::Memory { data, json } => memory(&data, json),
         BenchCommand::Sac {
             updates,
             warmup,
             threads,
             backend,
             json,
-        } => {
-            let mut m = Machine::measure(threads);
-            let r = bench_sac_update(updates, warmup, threads, backend)?;
-            m.measure_together();
-            let rates = [("update", r.update_flop, r.median_ms / 1e3)];
-            if json {
-                println!("{}", m.json(&r, &rates)?);
-            } else {
-                m.print();
-                println!(
-                    "SAC update (batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s)); {:.2} GFLOP, {}",
-                    r.backend,
-                    r.median_ms,
-                    r.mean_ms,
-                    r.p10_ms,
-                    r.p90_ms,
-                    r.updates,
-                    r.threads,
-                    r.update_flop / 1e9,
-                    m.rate(rates[0].1, rates[0].2)
-                );
-            }
-            Ok(())
-        }
+        } => sac(updates, warmup, threads, backend, json),
     }
+}
+
+/// A rate's key in the JSON, its FLOP and its seconds.
+type Rate = (&'static str, f64, f64);
+
+/// Measures the machine around `bench` (the threads' ceiling before and after it), then
+/// prints the result as JSON with its `rates` added, or as the machine's lines and `text`.
+fn on_machine<T: serde::Serialize>(
+    threads: usize,
+    json: bool,
+    bench: impl FnOnce() -> anyhow::Result<T>,
+    rates: impl FnOnce(&T) -> Vec<Rate>,
+    text: impl FnOnce(&Machine, &T, &[Rate]),
+) -> anyhow::Result<()> {
+    let mut m = Machine::measure(threads);
+    let r = bench()?;
+    m.measure_together();
+    let rates = rates(&r);
+    if json {
+        println!("{}", m.json(&r, &rates)?);
+    } else {
+        m.print();
+        text(&m, &r, &rates);
+    }
+    Ok(())
+}
+
+fn env(steps: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+    let r = bench_env(steps, repeats)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "raw mj_step:     {:>10.0} steps/s  (= {:.0} env-step equivalents/s)",
+            r.raw_mj_steps_per_s,
+            r.raw_mj_steps_per_s / 5.0
+        );
+        println!("HalfCheetah env: {:>10.0} env steps/s", r.env_steps_per_s);
+        println!(
+            "env / raw:       {:>10.3}  (target >= 0.95)",
+            r.env_over_raw
+        );
+    }
+    Ok(())
+}
+
+fn ensemble(
+    plan: EnsembleBenchPlan,
+    threads: usize,
+    backend: Backend,
+    json: bool,
+) -> anyhow::Result<()> {
+    on_machine(
+        threads,
+        json,
+        || Ok(bench_ensemble(plan, threads, backend)?),
+        |r| {
+            vec![
+                (
+                    "train_step",
+                    r.train_step_flop,
+                    r.train_step_median_ms / 1e3,
+                ),
+                ("inference", r.inference_flop, r.inference_50k_median_s),
+            ]
+        },
+        |m, r, rates| {
+            println!(
+                "ensemble train step (7 × 23→200×4→36, batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} steps, {} thread(s)); {:.2} GFLOP, {}",
+                r.backend,
+                r.train_step_median_ms,
+                r.train_step_mean_ms,
+                r.train_step_p10_ms,
+                r.train_step_p90_ms,
+                r.steps,
+                r.threads,
+                r.train_step_flop / 1e9,
+                m.rate(rates[0].1, rates[0].2)
+            );
+            println!(
+                "ensemble inference + sampling + penalty, {} rows × 7: median {:.3} s  p10 {:.3}  p90 {:.3}  ({} passes, {} thread(s)); {:.1} GFLOP, {}",
+                r.inference_rows,
+                r.inference_50k_median_s,
+                r.inference_50k_p10_s,
+                r.inference_50k_p90_s,
+                r.inference_passes,
+                r.threads,
+                r.inference_flop / 1e9,
+                m.rate(rates[1].1, rates[1].2)
+            );
+        },
+    )
+}
+
+fn mopo_epoch(
+    rollout_batch: usize,
+    horizon: usize,
+    updates: usize,
+    threads: usize,
+    json: bool,
+) -> anyhow::Result<()> {
+    on_machine(
+        threads,
+        json,
+        || Ok(bench_mopo_epoch(rollout_batch, horizon, updates, threads)),
+        |r| {
+            vec![
+                ("rollout", r.rollout_flop, r.rollout_s),
+                ("updates", r.updates_flop, r.updates_s),
+            ]
+        },
+        |m, r, rates| {
+            println!(
+                "MOPO epoch: rollout {}×{} {:.2} s + {} SAC updates {:.2} s = {:.2} s ({} thread(s))",
+                r.rollout_batch,
+                r.horizon,
+                r.rollout_s,
+                r.updates,
+                r.updates_s,
+                r.epoch_s,
+                r.threads
+            );
+            println!(
+                "  rollout {}; updates {}",
+                m.rate(rates[0].1, rates[0].2),
+                m.rate(rates[1].1, rates[1].2)
+            );
+        },
+    )
+}
+
+fn memory(data: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    // The error names the file.
+    let r = crate::bench::data::bench_memory(data)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "{}: {} rows, arrays {:.1} MiB; resident after load {:.1} MiB ({:.2}×), peak during load {:.1} MiB ({:.2}×)",
+            r.file,
+            r.rows,
+            r.array_mib,
+            r.resident_mib,
+            r.resident_over_arrays,
+            r.peak_mib,
+            r.peak_over_arrays
+        );
+    }
+    Ok(())
+}
+
+fn sac(
+    updates: usize,
+    warmup: usize,
+    threads: usize,
+    backend: Backend,
+    json: bool,
+) -> anyhow::Result<()> {
+    on_machine(
+        threads,
+        json,
+        || Ok(bench_sac_update(updates, warmup, threads, backend)?),
+        |r| vec![("update", r.update_flop, r.median_ms / 1e3)],
+        |m, r, rates| {
+            println!(
+                "SAC update (batch 256, {}): median {:.2} ms  mean {:.2}  p10 {:.2}  p90 {:.2}  ({} updates, {} thread(s)); {:.2} GFLOP, {}",
+                r.backend,
+                r.median_ms,
+                r.mean_ms,
+                r.p10_ms,
+                r.p90_ms,
+                r.updates,
+                r.threads,
+                r.update_flop / 1e9,
+                m.rate(rates[0].1, rates[0].2)
+            );
+        },
+    )
 }
 
 #[cfg(test)]
