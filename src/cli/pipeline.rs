@@ -210,67 +210,11 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         !a.dry_run && a.emit.is_none() && a.job.is_none(),
     )?;
     if let Some(e) = &a.emit {
-        if e[0] != "slurm" {
-            bail!("--emit supports `slurm`, not `{}`", e[0]);
-        }
-        let out = PathBuf::from(&e[1]);
-        let cwd = std::env::current_dir()?;
-        // An earlier emission is kept whole, never written over: its scripts may be queued.
-        if out.join("submit.sh").exists() {
-            let aside = crate::run::aside_path(&out);
-            std::fs::rename(&out, &aside)
-                .with_context(|| format!("moving the earlier {} aside", out.display()))?;
-            eprintln!(
-                "note: {} held an earlier emission (submit.sh); it is now {}",
-                out.display(),
-                aside.display()
-            );
-        }
-        let stages = slurm::emit(&cfg, a.config.as_deref(), &a.set, &jobs, &out, &cwd)
-            .with_context(|| format!("writing {}", out.display()))?;
-        for (s, n) in stages {
-            println!(
-                "{:<7} {n:>5} array tasks  {}",
-                s.name(),
-                out.join(format!("{}.sbatch", s.name())).display()
-            );
-        }
-        println!("submit with: bash {}", out.join("submit.sh").display());
-        return Ok(());
+        return emit(&cfg, &a, &jobs, e);
     }
     let logs = PathBuf::from(&cfg.runs_dir).join("logs");
     if a.dry_run {
-        let states = study_states(&jobs, &logs, false);
-        for (j, state) in jobs.iter().zip(&states) {
-            if a.only.is_some_and(|s| s != j.stage) {
-                continue;
-            }
-            let live = match &j.output {
-                crate::pipeline::jobs::Output::RunDir(d) => {
-                    crate::run::RunInfo::read(d).is_ok_and(|i| {
-                        i.observed()
-                            == crate::run::Observed::Recorded(crate::run::RunStatus::Running)
-                    })
-                }
-                _ => false,
-            };
-            let st = match state {
-                _ if live => "running",
-                _ if j.stage == Stage::Report => "always",
-                JobState::Done => "done",
-                JobState::Resumable => "resume",
-                JobState::Fresh => "todo",
-                JobState::Stale => "stale",
-            };
-            println!("[{st:<7}] {:<48} {}", j.id, slurm::job_line(j));
-        }
-        for s in Stage::ALL {
-            let n = jobs.iter().filter(|j| j.stage == s).count();
-            if n > 0 {
-                println!("{:<7} {n} jobs", s.name());
-            }
-        }
-        print_plan(&cfg, &skips);
+        dry_run(&cfg, &jobs, &skips, &logs, a.only);
         return Ok(());
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
@@ -285,6 +229,82 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         });
         return run_one(&jobs, id, &exe, threads, &logs);
     }
+    run_all(&cfg, &jobs, &a, &exe, &logs)
+}
+
+/// `--emit slurm OUT_DIR`: the study's cluster scripts.
+fn emit(cfg: &StudyConfig, a: &PipelineArgs, jobs: &[Job], e: &[String]) -> anyhow::Result<()> {
+    if e[0] != "slurm" {
+        bail!("--emit supports `slurm`, not `{}`", e[0]);
+    }
+    let out = PathBuf::from(&e[1]);
+    let cwd = std::env::current_dir()?;
+    // An earlier emission is kept whole, never written over: its scripts may be queued.
+    if out.join("submit.sh").exists() {
+        let aside = crate::run::aside_path(&out);
+        std::fs::rename(&out, &aside)
+            .with_context(|| format!("moving the earlier {} aside", out.display()))?;
+        eprintln!(
+            "note: {} held an earlier emission (submit.sh); it is now {}",
+            out.display(),
+            aside.display()
+        );
+    }
+    let stages = slurm::emit(cfg, a.config.as_deref(), &a.set, jobs, &out, &cwd)
+        .with_context(|| format!("writing {}", out.display()))?;
+    for (s, n) in stages {
+        println!(
+            "{:<7} {n:>5} array tasks  {}",
+            s.name(),
+            out.join(format!("{}.sbatch", s.name())).display()
+        );
+    }
+    println!("submit with: bash {}", out.join("submit.sh").display());
+    Ok(())
+}
+
+/// `--dry-run`: each job with its state and command line, the jobs per stage, and the plan.
+fn dry_run(cfg: &StudyConfig, jobs: &[Job], skips: &[Skip], logs: &Path, only: Option<Stage>) {
+    let states = study_states(jobs, logs, false);
+    for (j, state) in jobs.iter().zip(&states) {
+        if only.is_some_and(|s| s != j.stage) {
+            continue;
+        }
+        let live = match &j.output {
+            crate::pipeline::jobs::Output::RunDir(d) => {
+                crate::run::RunInfo::read(d).is_ok_and(|i| {
+                    i.observed() == crate::run::Observed::Recorded(crate::run::RunStatus::Running)
+                })
+            }
+            _ => false,
+        };
+        let st = match state {
+            _ if live => "running",
+            _ if j.stage == Stage::Report => "always",
+            JobState::Done => "done",
+            JobState::Resumable => "resume",
+            JobState::Fresh => "todo",
+            JobState::Stale => "stale",
+        };
+        println!("[{st:<7}] {:<48} {}", j.id, slurm::job_line(j));
+    }
+    for s in Stage::ALL {
+        let n = jobs.iter().filter(|j| j.stage == s).count();
+        if n > 0 {
+            println!("{:<7} {n} jobs", s.name());
+        }
+    }
+    print_plan(cfg, skips);
+}
+
+/// Runs the study's jobs with the local runner (one runner per runs directory).
+fn run_all(
+    cfg: &StudyConfig,
+    jobs: &[Job],
+    a: &PipelineArgs,
+    exe: &Path,
+    logs: &Path,
+) -> anyhow::Result<()> {
     let _lock = RunnerLock::acquire(Path::new(&cfg.runs_dir))?;
     let threads = a
         .threads
@@ -299,7 +319,7 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     // SIGTERM/SIGINT/SIGUSR1 go on to the running jobs, which checkpoint; then the runner stops.
     crate::run::signals::install();
-    let sum = run_jobs(&jobs, a.jobs, threads, &exe, &logs, a.only);
+    let sum = run_jobs(jobs, a.jobs, threads, exe, logs, a.only);
     println!(
         "pipeline {}: {} ran, {} already complete, {} failed, {} blocked{}, in {:.0} s",
         cfg.name,
