@@ -72,21 +72,7 @@ pub struct CollectArgs {
 const MAX_ROWS: usize = 20_000_000;
 
 pub fn run(a: CollectArgs) -> anyhow::Result<()> {
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    // Every row is held in memory until the file is written.
-    if a.episodes.saturating_mul(a.steps_per_episode) > MAX_ROWS {
-        bail!(
-            "--episodes {} × --steps-per-episode {} is more than the {MAX_ROWS} rows one file \
-             may hold in memory; collect it in parts and `data combine` them",
-            a.episodes,
-            a.steps_per_episode
-        );
-    }
-    if a.steps_per_episode == 0 || a.steps_per_episode > 1000 {
-        bail!("--steps-per-episode must be in 1..=1000 (HalfCheetah truncates at 1000)");
-    }
+    check_size(&a)?;
     super::check_out_file(&a.out, a.overwrite)?;
     let snapshot = if a.policy == "random" {
         None
@@ -100,34 +86,7 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         }
         Some(PolicySnapshot::load(p).with_context(|| format!("loading policy {}", a.policy))?)
     };
-    let default_name = match &snapshot {
-        Some(s) => s.meta.name.clone(),
-        None => "random".to_string(),
-    };
-    let name = a.name.clone().unwrap_or(default_name);
-    let meta = Metadata {
-        demonstrator: name.clone(),
-        algorithm: snapshot
-            .as_ref()
-            .map(|s| s.meta.algorithm.clone())
-            .unwrap_or_else(|| "random".into()),
-        flavour: snapshot
-            .as_ref()
-            .map(|s| s.meta.flavour.clone())
-            .unwrap_or_default(),
-        training_steps: snapshot
-            .as_ref()
-            .map(|s| s.meta.training_steps)
-            .unwrap_or(0),
-        deterministic: a.deterministic && snapshot.is_some(),
-        seed: a.seed,
-        episodes: a.episodes as u64,
-        steps_per_episode: a.steps_per_episode as u64,
-        tool_version: env!("CARGO_PKG_VERSION").into(),
-        source: a.policy.clone(),
-        env_id: crate::data::dataset::HALF_CHEETAH_ENV_ID.into(),
-        domain_names: [(a.domain, name)].into_iter().collect(),
-    };
+    let meta = metadata(&a, snapshot.as_ref());
     let cfg = CollectConfig {
         episodes: a.episodes,
         steps_per_episode: a.steps_per_episode,
@@ -162,4 +121,49 @@ pub fn run(a: CollectArgs) -> anyhow::Result<()> {
         a.episodes
     );
     Ok(())
+}
+
+/// Episodes and steps that make a file this command can hold and HalfCheetah can run.
+fn check_size(a: &CollectArgs) -> anyhow::Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    // Every row is held in memory until the file is written.
+    if a.episodes.saturating_mul(a.steps_per_episode) > MAX_ROWS {
+        bail!(
+            "--episodes {} × --steps-per-episode {} is more than the {MAX_ROWS} rows one file \
+             may hold in memory; collect it in parts and `data combine` them",
+            a.episodes,
+            a.steps_per_episode
+        );
+    }
+    if a.steps_per_episode == 0 || a.steps_per_episode > 1000 {
+        bail!("--steps-per-episode must be in 1..=1000 (HalfCheetah truncates at 1000)");
+    }
+    Ok(())
+}
+
+/// The metadata of the file: what the behaviour policy is and how it was run.
+fn metadata(a: &CollectArgs, snapshot: Option<&PolicySnapshot>) -> Metadata {
+    let default_name = match snapshot {
+        Some(s) => s.meta.name.clone(),
+        None => "random".to_string(),
+    };
+    let name = a.name.clone().unwrap_or(default_name);
+    Metadata {
+        demonstrator: name.clone(),
+        algorithm: snapshot
+            .map(|s| s.meta.algorithm.clone())
+            .unwrap_or_else(|| "random".into()),
+        flavour: snapshot.map(|s| s.meta.flavour.clone()).unwrap_or_default(),
+        training_steps: snapshot.map(|s| s.meta.training_steps).unwrap_or(0),
+        deterministic: a.deterministic && snapshot.is_some(),
+        seed: a.seed,
+        episodes: a.episodes as u64,
+        steps_per_episode: a.steps_per_episode as u64,
+        tool_version: env!("CARGO_PKG_VERSION").into(),
+        source: a.policy.clone(),
+        env_id: crate::data::dataset::HALF_CHEETAH_ENV_ID.into(),
+        domain_names: [(a.domain, name)].into_iter().collect(),
+    }
 }
