@@ -146,6 +146,20 @@ impl Machine {
     }
 }
 
+/// The flags of a benchmark of the networks: threads (each command words their help), backend
+/// and output.
+#[derive(Debug, clap::Args)]
+pub struct NetBench {
+    #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
+    threads: usize,
+    /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
+    #[arg(long, value_enum, default_value_t = Backend::Native)]
+    backend: Backend,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// HalfCheetah env steps/s against the raw `mj_step` rate, in one process on one thread.
@@ -162,6 +176,7 @@ pub enum BenchCommand {
     },
     /// Dynamics ensemble: one training step (7 members, batch 256) and 50k-row inference with
     /// MOPO sampling and penalty.
+    #[command(mut_arg("threads", |a| a.help("Threads of the train step and of inference (the burn backend uses one)")))]
     Ensemble {
         /// Timed training steps (the PyTorch peer times 2000).
         #[arg(long, default_value_t = 2000, value_parser = super::count_in::<1, 100_000_000>)]
@@ -178,15 +193,8 @@ pub enum BenchCommand {
         /// Rows per inference pass.
         #[arg(long, default_value_t = 50_000, value_parser = super::count_in::<1, 10_000_000>)]
         rows: usize,
-        /// Threads of the train step and of inference (the burn backend uses one).
-        #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
-        threads: usize,
-        /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
-        #[arg(long, value_enum, default_value_t = Backend::Native)]
-        backend: Backend,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        net: NetBench,
     },
     /// One MOPO epoch: a 50,000 × 5 rollout through the ensemble plus 1000 SAC updates.
     MopoEpoch {
@@ -226,6 +234,7 @@ pub enum BenchCommand {
         json: bool,
     },
     /// One SAC update (critic + actor + α + Polyak, batch 256, 256×256 nets), median ms.
+    #[command(mut_arg("threads", |a| a.help("Threads of an update (the twin critics run concurrently; the burn backend uses one)")))]
     Sac {
         /// Timed updates.
         #[arg(long, default_value_t = 2000, value_parser = super::count_in::<1, 100_000_000>)]
@@ -233,15 +242,8 @@ pub enum BenchCommand {
         /// Untimed warm-up updates.
         #[arg(long, default_value_t = 200, value_parser = super::count_in::<0, 100_000_000>)]
         warmup: usize,
-        /// Threads of an update (the twin critics run concurrently; the burn backend uses one).
-        #[arg(long, default_value_t = 1, value_parser = super::thread_count)]
-        threads: usize,
-        /// Network backend: native (src/nn) or burn (needs a build with `--features burn`).
-        #[arg(long, value_enum, default_value_t = Backend::Native)]
-        backend: Backend,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
+        #[command(flatten)]
+        net: NetBench,
     },
 }
 
@@ -258,9 +260,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
             reps,
             warmup_reps,
             rows,
-            threads,
-            backend,
-            json,
+            net,
         } => {
             let plan = EnsembleBenchPlan {
                 steps,
@@ -269,7 +269,7 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
                 pass_warmup: warmup_reps,
                 rows,
             };
-            ensemble(plan, threads, backend, json)
+            ensemble(plan, &net)
         }
         BenchCommand::MopoEpoch {
             rollout_batch,
@@ -291,10 +291,8 @@ pub fn run(c: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Sac {
             updates,
             warmup,
-            threads,
-            backend,
-            json,
-        } => sac(updates, warmup, threads, backend, json),
+            net,
+        } => sac(updates, warmup, &net),
     }
 }
 
@@ -342,12 +340,8 @@ fn env(steps: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn ensemble(
-    plan: EnsembleBenchPlan,
-    threads: usize,
-    backend: Backend,
-    json: bool,
-) -> anyhow::Result<()> {
+fn ensemble(plan: EnsembleBenchPlan, net: &NetBench) -> anyhow::Result<()> {
+    let (threads, backend, json) = (net.threads, net.backend, net.json);
     on_machine(
         threads,
         json,
@@ -447,13 +441,8 @@ fn memory(data: &std::path::Path, json: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn sac(
-    updates: usize,
-    warmup: usize,
-    threads: usize,
-    backend: Backend,
-    json: bool,
-) -> anyhow::Result<()> {
+fn sac(updates: usize, warmup: usize, net: &NetBench) -> anyhow::Result<()> {
+    let (threads, backend, json) = (net.threads, net.backend, net.json);
     on_machine(
         threads,
         json,

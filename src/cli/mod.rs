@@ -6,6 +6,7 @@ mod data;
 mod eval;
 mod pipeline;
 mod report;
+mod run_flags;
 mod select_beta;
 mod train_demo;
 mod train_model;
@@ -98,9 +99,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 fn output_of(c: &Command) -> Option<std::path::PathBuf> {
     match c {
         Command::Collect(a) => Some(a.out.clone()),
-        Command::TrainDemo(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
+        Command::TrainDemo(a) if !a.run.print_config => a.out.clone().or_else(|| a.resume.clone()),
         Command::TrainModel(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
-        Command::TrainPolicy(a) if !a.print_config => a.out.clone().or_else(|| a.resume.clone()),
+        Command::TrainPolicy(a) if !a.run.print_config => {
+            a.out.clone().or_else(|| a.resume.clone())
+        }
         Command::Eval(eval::EvalCommand::Models { out, .. }) => Some(out.clone()),
         Command::Eval(eval::EvalCommand::Policies { out, .. }) => Some(out.clone()),
         Command::Eval(eval::EvalCommand::Penalty { out, policy_run }) => Some(

@@ -9,6 +9,9 @@ use crate::policy::online::DemoConfig;
 use crate::policy::sac::Flavour;
 
 #[derive(Debug, Args)]
+#[command(mut_arg("threads", |a| a.help("Worker threads of the SAC updates (the twin critics run concurrently); env steps and evaluation episodes run on one thread. Results never depend on it")))]
+#[command(mut_arg("tensorboard", |a| a.help("Also write TensorBoard scalars (episodic and eval return, losses, α, Q, SPS) to an event file in DIR (`tensorboard --logdir DIR`)")))]
+#[command(mut_arg("set", |a| a.help("Override any config field, e.g. --set sac.actor_lr=1e-3 --set train.eval_every=5000")))]
 pub struct TrainDemoArgs {
     /// Run directory to create (config.toml, run.json, metrics.csv, snapshots/STEP/policy.h5,
     /// checkpoint.h5).
@@ -46,20 +49,8 @@ pub struct TrainDemoArgs {
     /// Seed (train.seed) [default: 0].
     #[arg(long, value_parser = super::seed)]
     pub seed: Option<u64>,
-    /// Worker threads of the SAC updates (the twin critics run concurrently); env steps and
-    /// evaluation episodes run on one thread. Results never depend on it.
-    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
-    pub threads: usize,
-    /// Also write TensorBoard scalars (episodic and eval return, losses, α, Q, SPS) to an event
-    /// file in DIR (`tensorboard --logdir DIR`).
-    #[arg(long, value_name = "DIR")]
-    pub tensorboard: Option<PathBuf>,
-    /// Print the resolved config as TOML and exit without training.
-    #[arg(long)]
-    pub print_config: bool,
-    /// Override any config field, e.g. --set sac.actor_lr=1e-3 --set train.eval_every=5000.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub run: super::run_flags::RunFlags,
 }
 
 impl TrainDemoArgs {
@@ -97,7 +88,7 @@ pub(super) fn resolve(a: &TrainDemoArgs) -> anyhow::Result<DemoConfig> {
     if let Some(s) = a.seed {
         cfg.train.seed = s;
     }
-    let cfg = config::apply_overrides(&cfg, &a.set)?;
+    let cfg = config::apply_overrides(&cfg, &a.run.set)?;
     cfg.validate()?;
     Ok(cfg)
 }
@@ -106,7 +97,7 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
     for n in a.notices() {
         eprintln!("note: {n}");
     }
-    if a.print_config {
+    if a.run.print_config {
         print!("{}", config::to_toml(&resolve(&a)?));
         return Ok(());
     }
@@ -124,5 +115,5 @@ pub fn run(a: TrainDemoArgs) -> anyhow::Result<()> {
             overwrite: a.overwrite,
         },
     };
-    train_demo_run(start, a.threads, a.tensorboard.as_deref())
+    train_demo_run(start, a.run.threads, a.run.tensorboard.as_deref())
 }

@@ -9,6 +9,9 @@ use crate::policy::train_run::{PolicyStart, train_policy_run};
 use crate::run::PolicyInputs;
 
 #[derive(Debug, Args)]
+#[command(mut_arg("threads", |a| a.help("Worker threads of the model rollouts and the SAC updates (ensemble members, rows and the twin critics are split across them; results do not depend on it)")))]
+#[command(mut_arg("tensorboard", |a| a.help("Also write TensorBoard scalars (eval return, losses, α, Q, penalty, model reward, SPS) to an event file in DIR (`tensorboard --logdir DIR`)")))]
+#[command(mut_arg("set", |a| a.help("Override any config field, e.g. --set mopo.rollout_batch=10000 --set sac.actor_lr=1e-4")))]
 pub struct TrainPolicyArgs {
     /// Trained dynamics model (a train-model run directory or its model.h5).
     #[arg(long, required_unless_present_any = ["resume", "print_config"])]
@@ -56,20 +59,8 @@ pub struct TrainPolicyArgs {
     /// [default: native].
     #[arg(long, value_enum)]
     pub backend: Option<crate::nn::backend::Backend>,
-    /// Worker threads of the model rollouts and the SAC updates (ensemble members, rows and the
-    /// twin critics are split across them; results do not depend on it).
-    #[arg(long, default_value_t = crate::config::default_threads(), value_parser = super::thread_count)]
-    pub threads: usize,
-    /// Also write TensorBoard scalars (eval return, losses, α, Q, penalty, model reward, SPS)
-    /// to an event file in DIR (`tensorboard --logdir DIR`).
-    #[arg(long, value_name = "DIR")]
-    pub tensorboard: Option<PathBuf>,
-    /// Print the resolved config as TOML and exit without training.
-    #[arg(long)]
-    pub print_config: bool,
-    /// Override any config field, e.g. --set mopo.rollout_batch=10000 --set sac.actor_lr=1e-4.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    #[command(flatten)]
+    pub run: super::run_flags::RunFlags,
 }
 
 impl TrainPolicyArgs {
@@ -109,7 +100,7 @@ pub(super) fn resolve(a: &TrainPolicyArgs) -> anyhow::Result<(PolicyConfig, Opti
         v.require()?;
         cfg.sac.backend = v;
     }
-    let cfg = config::apply_overrides(&cfg, &a.set)?;
+    let cfg = config::apply_overrides(&cfg, &a.run.set)?;
     Ok(cfg.resolved()?)
 }
 
@@ -117,7 +108,7 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
     for n in a.notices() {
         eprintln!("note: {n}");
     }
-    if a.print_config {
+    if a.run.print_config {
         let (cfg, note) = resolve(&a)?;
         if let Some(n) = note {
             eprintln!("note: {n}");
@@ -159,5 +150,5 @@ pub fn run(a: TrainPolicyArgs) -> anyhow::Result<()> {
             }
         }
     };
-    train_policy_run(start, a.threads, a.tensorboard.as_deref())
+    train_policy_run(start, a.run.threads, a.run.tensorboard.as_deref())
 }
