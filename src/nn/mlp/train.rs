@@ -82,47 +82,16 @@ impl EnsembleMlp {
         states: &mut [S],
         step: Option<TakenStep<'_, S>>,
     ) -> Vec<f64> {
-        if let Some(taken) = &step {
-            assert!(
-                self.params.is_empty(),
-                "train_members_taken: the parameters are still in the network"
-            );
-            let n = param_count(self.members, &self.sizes);
-            assert_eq!(
-                Some(taken.params.len()),
-                n,
-                "train_members_taken: parameters of the wrong size"
-            );
-        }
-        let &TrainPass { input, batch, .. } = pass;
+        self.check_pass(pass, grads, states, step.as_ref());
+        let &TrainPass { batch, .. } = pass;
         let (e_n, nl) = (self.members, self.n_layers());
-        let n_params = step.as_ref().map_or(self.params.len(), |t| t.params.len());
-        assert_eq!(
-            input.len(),
-            e_n * batch * self.in_dim(),
-            "EnsembleMlp::train_members: input is not {e_n}×{batch}×{}",
-            self.in_dim()
-        );
-        assert!(
-            states.len() == e_n || batch == 0,
-            "train_members: a state per member"
-        );
-        assert_eq!(grads.len(), n_params, "grads has the wrong size");
         let threads = self.threads_for(batch, cache.threads);
         let split_from = e_n - e_n % threads;
         self.train_cache(cache, batch, e_n - split_from);
         if batch == 0 {
             grads.fill(0.0);
             // No rows: no gradient, so no step either (Adam would still move the weights).
-            return step.map_or_else(Vec::new, |t| {
-                (0..nl)
-                    .map(|l| {
-                        (0..e_n)
-                            .map(|e| simd::sum_squares_f64(&t.params[self.w_member(l, e)]))
-                            .sum()
-                    })
-                    .collect()
-            });
+            return step.map_or_else(Vec::new, |t| self.weight_norms(t.params));
         }
         let mut views = self.member_views(cache, grads, batch, split_from);
         let mut parts = self.step_parts(step);
@@ -183,6 +152,53 @@ impl EnsembleMlp {
         }
         (0..nl)
             .map(|l| sums.iter().fold(0.0, |acc, s| acc + s[l]))
+            .collect()
+    }
+
+    /// The shapes a train pass needs, checked before any job starts.
+    fn check_pass<S>(
+        &self,
+        pass: &TrainPass<S>,
+        grads: &[f32],
+        states: &[S],
+        step: Option<&TakenStep<'_, S>>,
+    ) {
+        if let Some(taken) = step {
+            assert!(
+                self.params.is_empty(),
+                "train_members_taken: the parameters are still in the network"
+            );
+            let n = param_count(self.members, &self.sizes);
+            assert_eq!(
+                Some(taken.params.len()),
+                n,
+                "train_members_taken: parameters of the wrong size"
+            );
+        }
+        let &TrainPass { input, batch, .. } = pass;
+        let e_n = self.members;
+        let n_params = step.map_or(self.params.len(), |t| t.params.len());
+        assert_eq!(
+            input.len(),
+            e_n * batch * self.in_dim(),
+            "EnsembleMlp::train_members: input is not {e_n}×{batch}×{}",
+            self.in_dim()
+        );
+        assert!(
+            states.len() == e_n || batch == 0,
+            "train_members: a state per member"
+        );
+        assert_eq!(grads.len(), n_params, "grads has the wrong size");
+    }
+
+    /// Each layer's Σ W² over the members of `params`, added in member order.
+    fn weight_norms(&self, params: &[f32]) -> Vec<f64> {
+        (0..self.n_layers())
+            .map(|l| {
+                (0..self.members)
+                    .map(|e| simd::sum_squares_f64(&params[self.w_member(l, e)]))
+                    .sum()
+            })
             .collect()
     }
 
