@@ -58,20 +58,10 @@ pub fn bench_ensemble(
     backend: Backend,
 ) -> Result<EnsembleBench, Unavailable> {
     backend.require()?;
-    let (od, ad, bs) = (17, 6, 256);
     let mut rng = Rng::new(0);
-    let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
+    let mut model = GaussianEnsemble::new(EnsembleConfig::default(), OD, AD, &mut rng);
     model.threads = threads;
     let e_n = model.cfg.members;
-    let (din, dout) = (od + ad, od + 1);
-    let mut opt = Adam::new(model.net.params.len(), 1e-3);
-    let mut grads = EnsembleGrads::default();
-    let mut cache = Cache::with_threads(threads);
-    let mut keep = RowCache::default();
-    let x: Vec<f32> = (0..e_n * bs * din).map(|_| rng.normal() as f32).collect();
-    let t: Vec<f32> = (0..e_n * bs * dout).map(|_| rng.normal() as f32).collect();
-    let w = vec![1.0 / bs as f32; bs];
-    let mut times = Vec::new();
     let EnsembleBenchPlan {
         steps,
         warmup,
@@ -79,67 +69,11 @@ pub fn bench_ensemble(
         pass_warmup,
         rows,
     } = plan;
-    for i in 0..steps + warmup {
-        let t0 = Instant::now();
-        match backend {
-            Backend::Native => {
-                // The path of train-model's steps, with ERM's weights: the Adam step (with the
-                // decay term's gradient and value) in the same pass.
-                model.zero_grads(&mut grads);
-                let mut states = vec![(); e_n];
-                let weights = |_: usize, _: &[f32], _: &mut ()| w.clone();
-                let (c, k) = (&mut cache, &mut keep);
-                let pass = RowsPass {
-                    x: &x,
-                    t: &t,
-                    batch: bs,
-                    weights,
-                };
-                let step = RowsStep {
-                    opt: &mut opt,
-                    decay_scale: 1.0,
-                    step_if: &|_| true,
-                };
-                let (ell, decay) = model.train_rows_step(pass, c, k, &mut grads, &mut states, step);
-                std::hint::black_box((&ell, decay));
-            }
-            #[cfg(feature = "burn")]
-            Backend::Burn => {
-                grads = burn_train_step(&model, &x, &t, bs);
-                opt.update_threads(&mut model.net.params, &grads.net, threads);
-            }
-            #[cfg(not(feature = "burn"))]
-            Backend::Burn => unreachable!("required above"),
-        }
-        if i >= warmup {
-            times.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-    }
-    let obs: Vec<f32> = (0..rows * od).map(|_| rng.normal() as f32).collect();
-    let act: Vec<f32> = (0..rows * ad)
-        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
-        .collect();
-    let mut inf = Vec::new();
+    let times = time_train_steps(&mut model, backend, steps + warmup, threads, &mut rng);
+    let times = times[warmup..].to_vec();
     let passes = passes.max(1);
-    for i in 0..passes + pass_warmup {
-        let t0 = Instant::now();
-        let s = match backend {
-            Backend::Native => model.step(&obs, &act, rows, &mut rng),
-            #[cfg(feature = "burn")]
-            Backend::Burn => {
-                use crate::dynamics::burn_ensemble::{BurnEnsemble, infer_device};
-                let be = BurnEnsemble::from_native(&model, &infer_device());
-                let (mean, logvar) = be.predict(&model, &obs, &act, rows, BURN_CHUNK);
-                model.step_from(&obs, &mean, &logvar, rows, &mut rng)
-            }
-            #[cfg(not(feature = "burn"))]
-            Backend::Burn => unreachable!("required above"),
-        };
-        std::hint::black_box(&s);
-        if i >= pass_warmup {
-            inf.push(t0.elapsed().as_secs_f64());
-        }
-    }
+    let inf = time_inference(&model, backend, rows, passes + pass_warmup, &mut rng);
+    let inf = inf[pass_warmup..].to_vec();
     let (st, si) = (Spread::of(&times), Spread::of(&inf));
     Ok(EnsembleBench {
         backend,
@@ -159,9 +93,102 @@ pub fn bench_ensemble(
             Backend::Native => threads,
             Backend::Burn => 1,
         },
-        train_step_flop: mlp_flops(&model.net.sizes, e_n, bs, true, Some((true, false))),
+        train_step_flop: mlp_flops(&model.net.sizes, e_n, BS, true, Some((true, false))),
         inference_flop: mlp_flops(&model.net.sizes, e_n, rows, true, None),
     })
+}
+
+/// The bench's observation and action sizes (HalfCheetah's) and its training batch.
+const OD: usize = 17;
+const AD: usize = 6;
+const BS: usize = 256;
+
+/// The wall time (ms) of each of `n` training steps of `model` on random rows.
+fn time_train_steps(
+    model: &mut GaussianEnsemble,
+    backend: Backend,
+    n: usize,
+    threads: usize,
+    rng: &mut Rng,
+) -> Vec<f64> {
+    let e_n = model.cfg.members;
+    let (din, dout) = (OD + AD, OD + 1);
+    let mut opt = Adam::new(model.net.params.len(), 1e-3);
+    let mut grads = EnsembleGrads::default();
+    let mut cache = Cache::with_threads(threads);
+    let mut keep = RowCache::default();
+    let x: Vec<f32> = (0..e_n * BS * din).map(|_| rng.normal() as f32).collect();
+    let t: Vec<f32> = (0..e_n * BS * dout).map(|_| rng.normal() as f32).collect();
+    let w = vec![1.0 / BS as f32; BS];
+    let mut times = Vec::new();
+    for _ in 0..n {
+        let t0 = Instant::now();
+        match backend {
+            Backend::Native => {
+                // The path of train-model's steps, with ERM's weights: the Adam step (with the
+                // decay term's gradient and value) in the same pass.
+                model.zero_grads(&mut grads);
+                let mut states = vec![(); e_n];
+                let weights = |_: usize, _: &[f32], _: &mut ()| w.clone();
+                let (c, k) = (&mut cache, &mut keep);
+                let pass = RowsPass {
+                    x: &x,
+                    t: &t,
+                    batch: BS,
+                    weights,
+                };
+                let step = RowsStep {
+                    opt: &mut opt,
+                    decay_scale: 1.0,
+                    step_if: &|_| true,
+                };
+                let (ell, decay) = model.train_rows_step(pass, c, k, &mut grads, &mut states, step);
+                std::hint::black_box((&ell, decay));
+            }
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                grads = burn_train_step(model, &x, &t, BS);
+                opt.update_threads(&mut model.net.params, &grads.net, threads);
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("required above"),
+        }
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    times
+}
+
+/// The wall time (s) of each of `n` model steps of `model` on `rows` random rows.
+fn time_inference(
+    model: &GaussianEnsemble,
+    backend: Backend,
+    rows: usize,
+    n: usize,
+    rng: &mut Rng,
+) -> Vec<f64> {
+    let obs: Vec<f32> = (0..rows * OD).map(|_| rng.normal() as f32).collect();
+    let act: Vec<f32> = (0..rows * AD)
+        .map(|_| rng.uniform_range(-1.0, 1.0) as f32)
+        .collect();
+    let mut inf = Vec::new();
+    for _ in 0..n {
+        let t0 = Instant::now();
+        let s = match backend {
+            Backend::Native => model.step(&obs, &act, rows, rng),
+            #[cfg(feature = "burn")]
+            Backend::Burn => {
+                use crate::dynamics::burn_ensemble::{BurnEnsemble, infer_device};
+                let be = BurnEnsemble::from_native(model, &infer_device());
+                let (mean, logvar) = be.predict(model, &obs, &act, rows, BURN_CHUNK);
+                model.step_from(&obs, &mean, &logvar, rows, rng)
+            }
+            #[cfg(not(feature = "burn"))]
+            Backend::Burn => unreachable!("required above"),
+        };
+        std::hint::black_box(&s);
+        inf.push(t0.elapsed().as_secs_f64());
+    }
+    inf
 }
 
 /// Rows per burn inference call: large, because each burn op has a fixed cost that small

@@ -97,7 +97,7 @@ pub fn bench_mopo_epoch(
     threads: usize,
 ) -> MopoEpochBench {
     use crate::dynamics::{EnsembleConfig, GaussianEnsemble};
-    use crate::policy::mopo::{mixed_batch, mopo_sac, rollout};
+    use crate::policy::mopo::{RolloutPlan, mixed_batch, mopo_sac, rollout};
     let (od, ad) = (17, 6);
     let mut rng = Rng::new(0);
     let mut model = GaussianEnsemble::new(EnsembleConfig::default(), od, ad, &mut rng);
@@ -121,11 +121,9 @@ pub fn bench_mopo_epoch(
         &mut sac,
         &crate::dynamics::ModelEnv::half_cheetah(&model),
         starts,
-        horizon,
-        1.0,
+        RolloutPlan::new(horizon, 1.0, 0),
         &mut buf,
         &mut rng,
-        0,
     );
     let rollout_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();

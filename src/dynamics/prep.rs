@@ -9,6 +9,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::ensemble::{GaussianEnsemble, select_elites};
+use super::normalizer::Normalizer;
 use super::objective::RexConfig;
 use super::trainer::{
     DynTrainConfig, ModelConfig, TrainData, TrainError, Trainer, selection_metric,
@@ -176,27 +177,7 @@ pub fn prepare(
     };
     let mut t = Trainer::for_loaded(data, &mcfg, model, cfg.refit_normaliser)?;
     t.set_threads(threads);
-    let mut stale = 0;
-    for _ in 0..cfg.retrain_epochs {
-        let plan = t.plan();
-        let mut m = t.train_epoch(plan)?;
-        t.evaluate(&mut m)?;
-        record.retrain.push(RetrainEpoch {
-            epoch: t.epoch,
-            loss: m.loss,
-            holdout_metric: m.holdout_metric.clone(),
-        });
-        // The early-stop rule of training; the weights stay the last epoch's.
-        stale = if t.keep_best(&m.holdout_metric) {
-            0
-        } else {
-            stale + 1
-        };
-        t.epoch += 1;
-        if stale > mcfg.train.patience {
-            break;
-        }
-    }
+    record.retrain = retrain(&mut t, cfg.retrain_epochs, mcfg.train.patience)?;
     let (per, pooled): (Vec<BTreeMap<i32, f64>>, Vec<f64>) = t.holdout_errors();
     (record.train_rows, record.holdout_rows) = t.split_rows();
     let mut model = t.into_model();
@@ -217,13 +198,7 @@ pub fn prepare(
     };
     if cfg.refit_normaliser {
         record.normaliser = "D_env".into();
-        record.normaliser_max_shift = old_norm
-            .mean
-            .iter()
-            .zip(&old_norm.std)
-            .zip(&model.norm.mean)
-            .map(|((m0, s0), m1)| ((m1 - m0) / s0).abs() as f64)
-            .fold(0.0, f64::max);
+        record.normaliser_max_shift = max_shift(&old_norm, &model.norm);
     }
     // Without holdout rows every member scores 0: the trained elites stay.
     if cfg.reselect_elites && record.holdout_rows > 0 {
@@ -231,6 +206,47 @@ pub fn prepare(
     }
     record.elites_after = model.elites.clone();
     Ok((model, record))
+}
+
+/// Up to `epochs` epochs of training on D_env, stopped early by training's rule after
+/// `patience` epochs without a better holdout metric (the weights stay the last epoch's).
+fn retrain(
+    t: &mut Trainer,
+    epochs: usize,
+    patience: usize,
+) -> Result<Vec<RetrainEpoch>, TrainError> {
+    let mut done = Vec::new();
+    let mut stale = 0;
+    for _ in 0..epochs {
+        let plan = t.plan();
+        let mut m = t.train_epoch(plan)?;
+        t.evaluate(&mut m)?;
+        done.push(RetrainEpoch {
+            epoch: t.epoch,
+            loss: m.loss,
+            holdout_metric: m.holdout_metric.clone(),
+        });
+        stale = if t.keep_best(&m.holdout_metric) {
+            0
+        } else {
+            stale + 1
+        };
+        t.epoch += 1;
+        if stale > patience {
+            break;
+        }
+    }
+    Ok(done)
+}
+
+/// The largest shift of an input's mean from `old` to `new`, in `old`'s standard deviations.
+fn max_shift(old: &Normalizer, new: &Normalizer) -> f64 {
+    old.mean
+        .iter()
+        .zip(&old.std)
+        .zip(&new.mean)
+        .map(|((m0, s0), m1)| ((m1 - m0) / s0).abs() as f64)
+        .fold(0.0, f64::max)
 }
 
 #[cfg(test)]

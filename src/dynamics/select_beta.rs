@@ -1,6 +1,7 @@
 //! Choosing β without out-of-distribution data: leave-one-domain-out cross-validation. For each
 //! β and each training domain, train on the other domains and score the held-out one
 //! (log-likelihood); pick the β with the best mean, then retrain on all domains with it.
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -78,54 +79,18 @@ pub fn select_beta(
     }
     claim_selection_dir(out, overwrite)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut hdr: Vec<String> = vec!["β".into()];
-    hdr.extend(domains.iter().map(|d| {
-        format!(
-            "held-out {}",
-            names.get(d).cloned().unwrap_or_else(|| d.to_string())
-        )
-    }));
-    hdr.push("mean log-lik".into());
-    hdr.push("mean MSE".into());
     let mut table = Table {
-        headers: hdr,
+        headers: selection_header(&domains, &names),
         rows: Vec::new(),
     };
     let mut best = (f64::NEG_INFINITY, f64::NAN);
     for &beta in betas {
         let mut c = cfg.clone();
         c.rex.beta = beta;
-        let mut row = vec![beta.to_string()];
-        let (mut ll_sum, mut mse_sum) = (0.0, 0.0);
-        for &held in &domains {
-            let train = all.filter_domains(|d| d != held);
-            let test = all.filter_domains(|d| d == held);
-            let td = TrainData::from_datasets(&[&train]);
-            let (model, _) = train_ensemble_resumable(
-                &td,
-                &c,
-                train.metadata.domain_names.clone(),
-                None,
-                threads,
-                &mut |_| {},
-                &mut |_| Ok(()),
-            )
-            .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
-            let acc = score(&model, &test);
-            let (mse, ll) = (acc.mse, acc.log_likelihood);
-            println!(
-                "select-beta: β = {beta}, held-out domain {held}: log-lik {ll:.2}, MSE {mse:.4}"
-            );
-            row.push(num(ll));
-            ll_sum += ll;
-            mse_sum += mse;
-        }
-        let n = domains.len() as f64;
-        row.push(num(ll_sum / n));
-        row.push(num(mse_sum / n));
+        let (row, mean_ll) = cross_validate(&all, &domains, &c, threads)?;
         table.push(row);
-        if ll_sum / n > best.0 {
-            best = (ll_sum / n, beta);
+        if mean_ll > best.0 {
+            best = (mean_ll, beta);
         }
     }
     table.write_csv(&out.join("selection.csv"))?;
@@ -139,4 +104,55 @@ pub fn select_beta(
     let mut final_cfg = cfg;
     final_cfg.rex.beta = best.1;
     super::train_run::train_model_run(data, &out.join("final"), &final_cfg, threads)
+}
+
+/// The selection table's columns: β, the log-likelihood on each held-out domain, the means.
+fn selection_header(domains: &[i32], names: &BTreeMap<i32, String>) -> Vec<String> {
+    let mut hdr: Vec<String> = vec!["β".into()];
+    hdr.extend(domains.iter().map(|d| {
+        format!(
+            "held-out {}",
+            names.get(d).cloned().unwrap_or_else(|| d.to_string())
+        )
+    }));
+    hdr.push("mean log-lik".into());
+    hdr.push("mean MSE".into());
+    hdr
+}
+
+/// Trains a model with `c` on every domain of `all` but one and scores it on the one left out,
+/// for each of `domains`: the table row of `c`'s β and its mean held-out log-likelihood.
+fn cross_validate(
+    all: &Dataset,
+    domains: &[i32],
+    c: &ModelConfig,
+    threads: usize,
+) -> anyhow::Result<(Vec<String>, f64)> {
+    let beta = c.rex.beta;
+    let mut row = vec![beta.to_string()];
+    let (mut ll_sum, mut mse_sum) = (0.0, 0.0);
+    for &held in domains {
+        let train = all.filter_domains(|d| d != held);
+        let test = all.filter_domains(|d| d == held);
+        let td = TrainData::from_datasets(&[&train]);
+        let (model, _) = train_ensemble_resumable(
+            &td,
+            c,
+            train.metadata.domain_names.clone(),
+            None,
+            threads,
+            &mut (),
+        )
+        .with_context(|| format!("β = {beta}, held-out domain {held}"))?;
+        let acc = score(&model, &test);
+        let (mse, ll) = (acc.mse, acc.log_likelihood);
+        println!("select-beta: β = {beta}, held-out domain {held}: log-lik {ll:.2}, MSE {mse:.4}");
+        row.push(num(ll));
+        ll_sum += ll;
+        mse_sum += mse;
+    }
+    let n = domains.len() as f64;
+    row.push(num(ll_sum / n));
+    row.push(num(mse_sum / n));
+    Ok((row, ll_sum / n))
 }

@@ -5,17 +5,18 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use super::ensemble::select_elites;
-use super::trainer::{EpochMetrics, TrainError, Trainer, train_ensemble_resumable};
+use super::ensemble::{GaussianEnsemble, select_elites};
+use super::trainer::{
+    Counters, EpochMetrics, EpochSink, TrainError, TrainSummary, Trainer, train_ensemble_resumable,
+};
 use super::{ModelConfig, Objective, TrainData};
 use crate::data::{Dataset, load_training_sets};
-use crate::io::progress::{Progress, ProgressSpec};
+use crate::io::progress::ProgressSpec;
 use crate::io::store::{StoreReader, StoreWriter};
-use crate::io::tensorboard::Scalars;
-use crate::io::write_text;
+use crate::run::driver::{self, Claim, Cut, Logs, Opening, Run};
 use crate::run::{
-    CHECKPOINT, CONFIG_TOML, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, RunInfo, absolute,
-    check_resumable, claim_run_dir, file_fingerprint, refuse_if_live,
+    CHECKPOINT, Ending, METRICS_CSV, MODEL_FILE, ModelRunSummary, absolute, check_resumable,
+    file_fingerprint,
 };
 
 /// One `metrics.csv` row: fixed columns, one risk column per domain, one holdout-MSE column per
@@ -69,12 +70,15 @@ fn csv_row(
             .join(" "),
     );
     h.push("elite_holdout_mse".into());
-    v.push(
-        (el.iter().map(|&e| m.holdout_mse[e]).sum::<f64>() / el.len().max(1) as f64).to_string(),
-    );
+    v.push(elite_mse(m, &el).to_string());
     h.push("epoch_s".into());
     v.push(m.epoch_s.to_string());
     (h, v)
+}
+
+/// The mean holdout MSE of the members `elites`.
+fn elite_mse(m: &EpochMetrics, elites: &[usize]) -> f64 {
+    elites.iter().map(|&e| m.holdout_mse[e]).sum::<f64>() / elites.len().max(1) as f64
 }
 
 /// Resolves `rex.objective = "auto"` for `domains` training domains, and warns where the
@@ -114,12 +118,6 @@ pub enum ModelStart {
     },
 }
 
-/// Keeps the metrics rows of epochs before `epoch` (the second column): a resumed run logs the
-/// rest again.
-fn truncate_metrics(path: &Path, epoch: usize) -> std::io::Result<()> {
-    crate::io::CsvLog::new(path.to_path_buf()).keep_rows(1, |e| e < epoch as u64)
-}
-
 /// Trains a model on `data` with `cfg` into the run directory `out` on `threads` workers.
 pub fn train_model_run(
     data: &[PathBuf],
@@ -139,6 +137,75 @@ pub fn train_model_run(
     )
 }
 
+/// A model run as `start` asks for it, read and checked before its directory is touched.
+struct Begun {
+    data: Vec<PathBuf>,
+    out: PathBuf,
+    cfg: ModelConfig,
+    /// A resume's checkpoint and the epoch it continues from.
+    resume: Option<(StoreReader, usize)>,
+    /// The data's fingerprints, where a resume has just checked them against its checkpoint's.
+    checked: Option<Vec<String>>,
+}
+
+/// Claims the run directory; a resume reads its checkpoint and checks that the data are the
+/// files the run started with.
+fn begin(start: ModelStart) -> anyhow::Result<Begun> {
+    let (data, out, cfg, overwrite) = match start {
+        ModelStart::Fresh {
+            data,
+            out,
+            cfg,
+            overwrite,
+        } => (data, out, cfg, overwrite),
+        ModelStart::Resume { dir } => return resume(dir),
+    };
+    driver::claim(&out, KIND, Claim::Fresh { overwrite })?;
+    Ok(Begun {
+        data,
+        out,
+        cfg: *cfg,
+        resume: None,
+        checked: None,
+    })
+}
+
+fn resume(dir: PathBuf) -> anyhow::Result<Begun> {
+    driver::claim(&dir, KIND, Claim::Resume { extends: false })?;
+    let r = StoreReader::open(&dir.join(CHECKPOINT)).with_context(|| {
+        format!(
+            "resuming {}: no usable checkpoint (a model run checkpoints every \
+             train.checkpoint_every epochs)",
+            dir.display()
+        )
+    })?;
+    let data: Vec<PathBuf> = r.json("run/data")?;
+    let cfg: ModelConfig = r.json("run/config")?;
+    // Checkpoints of older versions hold no fingerprints (and the paths as typed).
+    let checked = if r.has("run/data_fingerprints") {
+        let was: Vec<String> = r.json("run/data_fingerprints")?;
+        let recorded: Vec<(String, PathBuf, String)> = data
+            .iter()
+            .zip(was.iter().cloned())
+            .map(|(p, f)| ("training data".to_string(), p.clone(), f))
+            .collect();
+        check_resumable(&dir, &recorded).map_err(anyhow::Error::msg)?;
+        Some(was)
+    } else {
+        None
+    };
+    let epoch = r.json::<Counters>("trainer/counters")?.2;
+    Ok(Begun {
+        data,
+        out: dir,
+        cfg,
+        resume: Some((r, epoch)),
+        checked,
+    })
+}
+
+const KIND: &str = "train-model";
+
 /// Trains (or continues) a model in its run directory; checkpoints every
 /// `train.checkpoint_every` epochs and at the phase switch, on `threads` workers (the model is
 /// the same for any count). With `tensorboard`, scalars also go to an event file in that
@@ -149,49 +216,13 @@ pub fn train_model(
     tensorboard: Option<&Path>,
 ) -> anyhow::Result<()> {
     // Everything is read and checked before the run directory is created or touched.
-    let (data, out, cfg, resume) = match start {
-        ModelStart::Fresh {
-            data,
-            out,
-            cfg,
-            overwrite,
-        } => {
-            claim_run_dir(&out, "train-model", overwrite)?;
-            (data, out, *cfg, None)
-        }
-        ModelStart::Resume { dir } => {
-            crate::run::check_resume(&dir, "train-model", false).map_err(anyhow::Error::msg)?;
-            refuse_if_live(&dir)?;
-            let ck = dir.join(CHECKPOINT);
-            let r = StoreReader::open(&ck).with_context(|| {
-                format!(
-                    "resuming {}: no usable checkpoint (a model run checkpoints every \
-                     train.checkpoint_every epochs)",
-                    dir.display()
-                )
-            })?;
-            let data: Vec<PathBuf> = r.json("run/data")?;
-            let cfg: ModelConfig = r.json("run/config")?;
-            // Checkpoints of older versions hold no fingerprints (and the paths as typed).
-            let checked = if r.has("run/data_fingerprints") {
-                let was: Vec<String> = r.json("run/data_fingerprints")?;
-                let recorded: Vec<(String, PathBuf, String)> = data
-                    .iter()
-                    .zip(was.iter().cloned())
-                    .map(|(p, f)| ("training data".to_string(), p.clone(), f))
-                    .collect();
-                check_resumable(&dir, &recorded).map_err(anyhow::Error::msg)?;
-                Some(was)
-            } else {
-                None
-            };
-            (data, dir, cfg, Some((r, checked)))
-        }
-    };
-    let (resume, checked) = match resume {
-        Some((r, c)) => (Some(r), c),
-        None => (None, None),
-    };
+    let Begun {
+        data,
+        out,
+        cfg,
+        resume,
+        checked,
+    } = begin(start)?;
     let (sets, names) = load_training_sets(&data)?;
     // Absolute paths and the files' fingerprints, taken once they have been read: a resume
     // from any directory finds them and checks that they are the files the run started with.
@@ -199,11 +230,65 @@ pub fn train_model(
     // A resume has just checked them against the checkpoint's: not read twice.
     let fingerprints = match checked {
         Some(f) => f,
-        None => data
-            .iter()
-            .map(|p| file_fingerprint(p).with_context(|| format!("fingerprinting {}", p.display())))
-            .collect::<anyhow::Result<Vec<String>>>()?,
+        None => fingerprint_all(&data)?,
     };
+    let rows = training_rows(&sets, &data)?;
+    let cfg = &resolve_objective(&cfg, names.len());
+    let resume_epoch = resume.as_ref().map_or(0, |(_, e)| *e);
+    let mut run = Run::open(Opening {
+        kind: KIND,
+        dir: &out,
+        seed: cfg.train.seed,
+        threads,
+        step: 0,
+        config: crate::config::to_toml(cfg),
+        resumed: resume.as_ref().map(|_| Cut {
+            column: 1,
+            below: resume_epoch as u64,
+        }),
+        logs: &[METRICS_CSV],
+        stale: &[],
+    })?;
+    let logs = run.logs(tensorboard, PROGRESS, resume_epoch as u64)?;
+    logs.create_metrics()?;
+    announce(&rows, &names, cfg);
+    if let Some(p) = logs.scalars.path() {
+        logs.progress
+            .log(format!("train-model: TensorBoard {}", p.display()));
+    }
+    let mut sink = FileSink {
+        run,
+        logs,
+        cfg,
+        names: &names,
+        data: &data,
+        fingerprints: &fingerprints,
+        last_phase: None,
+        io_err: None,
+    };
+    let resume = resume.as_ref().map(|(r, _)| r);
+    let result = train_ensemble_resumable(&rows, cfg, names.clone(), resume, threads, &mut sink);
+    let FileSink {
+        run, logs, io_err, ..
+    } = sink;
+    logs.progress.finish();
+    if let Some(e) = io_err {
+        return Err(e.context(format!("writing {}", logs.metrics_path().display())));
+    }
+    conclude(run, result, cfg, names, &data)
+}
+
+const PROGRESS: ProgressSpec = ProgressSpec {
+    label: "train-model",
+    noun: "epoch",
+    total: None,
+    rate: Some("epochs/s"),
+    every_n: 10,
+    template: "train-model {spinner} epoch {pos}  {msg}  {elapsed}",
+};
+
+/// The rows of `sets` (read from `data`) to train on.
+fn training_rows(sets: &[Dataset], data: &[PathBuf]) -> anyhow::Result<TrainData> {
     let refs: Vec<&Dataset> = sets.iter().collect();
     let rows = TrainData::from_datasets(&refs);
     // The holdout and the training split need a row each; said before the folder exists.
@@ -217,57 +302,10 @@ pub fn train_model(
             rows.len()
         );
     }
-    let cfg = &resolve_objective(&cfg, names.len());
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let out = out.as_path();
-    write_text(&out.join(CONFIG_TOML), &crate::config::to_toml(cfg))?;
-    let mut info = if resume.is_some() {
-        RunInfo::resumed(out, "train-model", cfg.train.seed, threads)
-    } else {
-        RunInfo::new("train-model", cfg.train.seed, threads)
-    };
-    info.write(out)?;
-    crate::run::start_heartbeat(out);
+    Ok(rows)
+}
 
-    let metrics_path = out.join(METRICS_CSV);
-    let resume_epoch = match &resume {
-        Some(r) => {
-            r.json::<(usize, u8, usize, usize, usize, usize)>("trainer/counters")?
-                .2
-        }
-        None => 0,
-    };
-    if resume.is_some() {
-        truncate_metrics(&metrics_path, resume_epoch)?;
-    } else {
-        let _ = std::fs::remove_file(&metrics_path);
-    }
-    // Streamed row by row (flushed), so a long run can be watched and a crash keeps its epochs.
-    let metrics_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("writing {}", metrics_path.display()))?;
-    let mut wrote_header = metrics_file
-        .metadata()
-        .map(|m| m.len() > 0)
-        .unwrap_or(false);
-    let mut w = csv::WriterBuilder::new()
-        .has_headers(false)
-        .from_writer(metrics_file);
-    let mut scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;
-    let progress = Progress::new(
-        ProgressSpec {
-            label: "train-model",
-            noun: "epoch",
-            total: None,
-            rate: Some("epochs/s"),
-            every_n: 10,
-            template: "train-model {spinner} epoch {pos}  {msg}  {elapsed}",
-        },
-        resume_epoch as u64,
-    );
-    let mut last_phase: Option<u8> = None;
+fn announce(rows: &TrainData, names: &BTreeMap<i32, String>, cfg: &ModelConfig) {
     crate::io::progress::say(format_args!(
         "train-model: {} rows, {} domain{} ({}), objective {:?}, β = {}",
         rows.len(),
@@ -277,151 +315,169 @@ pub fn train_model(
         cfg.rex.objective,
         cfg.rex.beta
     ));
-    if let Some(p) = scalars.path() {
-        progress.log(format!("train-model: TensorBoard {}", p.display()));
-    }
-    let t0 = std::time::Instant::now();
-    let mut io_err: Option<anyhow::Error> = None;
-    let ck_path = out.join(CHECKPOINT);
-    let info_cell = std::cell::RefCell::new(&mut info);
-    let mut save = |t: &Trainer| -> Result<(), String> {
-        let mut w = StoreWriter::new();
-        w.json("run/config", cfg)
-            .json("run/data", &data)
-            .json("run/data_fingerprints", &fingerprints);
-        t.save_state(&mut w);
-        w.write(&ck_path).map_err(|e| e.to_string())?;
-        info_cell
-            .borrow_mut()
-            .checkpointed(out, t.epoch as u64, t0)
-            .map_err(|e| e.to_string())?;
-        progress.log(format!(
-            "train-model checkpoint at epoch {} (phase {})",
-            t.epoch, t.phase
-        ));
-        Ok(())
-    };
-    let result = train_ensemble_resumable(
-        &rows,
-        cfg,
-        names.clone(),
-        resume.as_ref(),
-        threads,
-        &mut |m| {
-            let (h, v) = csv_row(m, &names, cfg.ensemble.elites);
-            if !wrote_header {
-                if let Err(e) = w.write_record(&h) {
-                    io_err.get_or_insert(e.into());
-                }
-                wrote_header = true;
-            }
-            if let Err(e) = w
-                .write_record(&v)
-                .and_then(|_| w.flush().map_err(csv::Error::from))
-            {
-                io_err.get_or_insert(e.into());
-            }
-            let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
-            let el = select_elites(&m.holdout_metric, cfg.ensemble.elites);
-            let elite_mse =
-                el.iter().map(|&e| m.holdout_mse[e]).sum::<f64>() / el.len().max(1) as f64;
-            if last_phase != Some(m.phase) {
-                let what = if m.phase == 1 {
-                    "phase 1 (maximum likelihood, early stopping)".to_string()
-                } else {
-                    format!(
-                        "phase 2 ({}, β = {}, {} × the phase-1 epochs)",
-                        cfg.rex.objective.name(),
-                        cfg.rex.beta,
-                        cfg.rex.rex_epochs_multiplier
-                    )
-                };
-                progress.event(format!("train-model: {what} from epoch {}", m.epoch));
-                last_phase = Some(m.phase);
-            }
-            let mut tags: Vec<(String, Option<f64>)> = vec![
-                ("losses/train_loss".into(), Some(m.loss)),
-                ("losses/sum_risks".into(), Some(m.sum_risks)),
-                ("losses/var_risks".into(), Some(m.var_risks)),
-                ("charts/holdout_mse".into(), Some(elite_mse)),
-                ("charts/best_holdout_mse".into(), Some(best)),
-                ("charts/strength".into(), Some(m.strength)),
-                ("charts/phase".into(), Some(m.phase as f64)),
-            ];
-            for (id, name) in &names {
-                tags.push((format!("losses/risk_{name}"), m.risks.get(id).copied()));
-            }
-            let refs: Vec<(&str, Option<f64>)> =
-                tags.iter().map(|(t, v)| (t.as_str(), *v)).collect();
-            scalars.write(m.epoch as u64, &refs);
-            progress.set_message(format!(
-                "phase {} loss {:.3} sum risks {:.3} var risks {:.4} holdout MSE elites {elite_mse:.4} best {best:.4}",
-                m.phase, m.loss, m.sum_risks, m.var_risks
-            ));
-            progress.set_position(m.epoch as u64 + 1);
-        },
-        &mut save,
-    );
-    progress.finish();
-    drop(w);
-    if let Some(e) = io_err {
-        return Err(e.context(format!("writing {}", metrics_path.display())));
-    }
-    match result {
-        Ok((model, summary)) => {
-            let cfg_json = serde_json::to_value(cfg)?;
-            model.save(&out.join(MODEL_FILE), &cfg_json)?;
-            ModelRunSummary {
-                summary: summary.clone(),
-                domains: names,
-                data: data.iter().map(|p| p.display().to_string()).collect(),
-            }
-            .write(out)?;
-            let epochs = (summary.phase1_epochs + summary.phase2_epochs) as u64;
-            info.finish(out, &Ending::Completed, epochs, t0)?;
-            // model.h5 holds the result; a finished model cannot be continued.
-            let _ = std::fs::remove_file(&ck_path);
-            let kept_phase1 = summary
-                .weight_source
-                .iter()
-                .filter(|s| s.phase == 1)
-                .count();
-            crate::io::progress::say(format_args!(
-                "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5}; \
-                 {kept_phase1} of {} members end on phase-1 weights → {}",
-                summary.phase1_epochs,
-                summary.phase2_epochs,
-                info.wall_s,
-                summary.elites,
-                summary.elite_holdout_mse,
-                summary.weight_source.len(),
-                out.display()
-            ));
-            Ok(())
-        }
+}
+
+/// The fingerprint of each data file ([`file_fingerprint`]).
+fn fingerprint_all(data: &[PathBuf]) -> anyhow::Result<Vec<String>> {
+    data.iter()
+        .map(|p| file_fingerprint(p).with_context(|| format!("fingerprinting {}", p.display())))
+        .collect()
+}
+
+/// Ends the run: a trained model is saved with its summary, a divergence or an interruption
+/// recorded, an error recorded and returned.
+fn conclude(
+    run: Run,
+    result: Result<(GaussianEnsemble, TrainSummary), TrainError>,
+    cfg: &ModelConfig,
+    names: BTreeMap<i32, String>,
+    data: &[PathBuf],
+) -> anyhow::Result<()> {
+    let out = run.dir.clone();
+    let (outcome, done) = match result {
+        Ok(done) => (Ok(Ending::Completed), Some(done)),
         Err(TrainError::Diverged {
             phase,
             epoch,
             reason,
         }) => {
-            let ending = Ending::Diverged {
-                step: epoch as u64,
-                reason: format!("phase {phase}: {reason}"),
-            };
-            info.finish(out, &ending, epoch as u64, t0)?;
-            Ok(())
+            let reason = format!("phase {phase}: {reason}");
+            let step = epoch as u64;
+            (Ok(Ending::Diverged { step, reason }), None)
         }
         Err(TrainError::Interrupted { epoch, signal }) => {
-            let ending = Ending::Interrupted {
-                step: epoch as u64,
-                signal,
-            };
-            info.finish(out, &ending, epoch as u64, t0)?;
-            Ok(())
+            let step = epoch as u64;
+            (Ok(Ending::Interrupted { step, signal }), None)
         }
-        Err(e) => {
-            info.record_failed(out, &e.to_string())?;
-            Err(e.into())
+        Err(e) => (Err(e), None),
+    };
+    let epochs = done
+        .as_ref()
+        .map_or(0, |(_, s)| (s.phase1_epochs + s.phase2_epochs) as u64);
+    let complete = || -> anyhow::Result<()> {
+        if let Some((model, summary)) = &done {
+            model.save(&out.join(MODEL_FILE), &serde_json::to_value(cfg)?)?;
+            ModelRunSummary {
+                summary: summary.clone(),
+                domains: names,
+                data: data.iter().map(|p| p.display().to_string()).collect(),
+            }
+            .write(&out)?;
         }
+        Ok(())
+    };
+    let info = run.conclude(outcome, epochs, complete, anyhow::Error::from)?;
+    let (Some(info), Some((_, summary))) = (info, &done) else {
+        return Ok(());
+    };
+    // model.h5 holds the result; a finished model cannot be continued.
+    let _ = std::fs::remove_file(out.join(CHECKPOINT));
+    let kept_phase1 = summary
+        .weight_source
+        .iter()
+        .filter(|s| s.phase == 1)
+        .count();
+    crate::io::progress::say(format_args!(
+        "train-model: {} + {} epochs in {:.0} s; elites {:?}, elite holdout MSE {:.5}; \
+         {kept_phase1} of {} members end on phase-1 weights → {}",
+        summary.phase1_epochs,
+        summary.phase2_epochs,
+        info.wall_s,
+        summary.elites,
+        summary.elite_holdout_mse,
+        summary.weight_source.len(),
+        out.display()
+    ));
+    Ok(())
+}
+
+/// The run directory a model trains into: metrics.csv, the TensorBoard scalars, the progress
+/// line and the checkpoints.
+struct FileSink<'a> {
+    run: Run,
+    logs: Logs,
+    cfg: &'a ModelConfig,
+    names: &'a BTreeMap<i32, String>,
+    /// What a checkpoint keeps beside the trainer, for a resume.
+    data: &'a Vec<PathBuf>,
+    fingerprints: &'a Vec<String>,
+    last_phase: Option<u8>,
+    /// The first failure to write metrics.csv: the training goes on, and fails at its end.
+    io_err: Option<anyhow::Error>,
+}
+
+impl EpochSink for FileSink<'_> {
+    fn epoch(&mut self, m: &EpochMetrics) {
+        let (h, v) = csv_row(m, self.names, self.cfg.ensemble.elites);
+        if let Err(e) = self.logs.append_record(&h, &v) {
+            self.io_err.get_or_insert(e.into());
+        }
+        let best = m.holdout_mse.iter().cloned().fold(f64::INFINITY, f64::min);
+        let elite_mse = elite_mse(
+            m,
+            &select_elites(&m.holdout_metric, self.cfg.ensemble.elites),
+        );
+        self.announce_phase(m);
+        let mut tags: Vec<(String, Option<f64>)> = vec![
+            ("losses/train_loss".into(), Some(m.loss)),
+            ("losses/sum_risks".into(), Some(m.sum_risks)),
+            ("losses/var_risks".into(), Some(m.var_risks)),
+            ("charts/holdout_mse".into(), Some(elite_mse)),
+            ("charts/best_holdout_mse".into(), Some(best)),
+            ("charts/strength".into(), Some(m.strength)),
+            ("charts/phase".into(), Some(m.phase as f64)),
+        ];
+        for (id, name) in self.names {
+            tags.push((format!("losses/risk_{name}"), m.risks.get(id).copied()));
+        }
+        let refs: Vec<(&str, Option<f64>)> = tags.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        self.logs.scalars.write(m.epoch as u64, &refs);
+        self.logs.progress.set_message(format!(
+            "phase {} loss {:.3} sum risks {:.3} var risks {:.4} holdout MSE elites {elite_mse:.4} best {best:.4}",
+            m.phase, m.loss, m.sum_risks, m.var_risks
+        ));
+        self.logs.progress.set_position(m.epoch as u64 + 1);
+    }
+
+    fn checkpoint(&mut self, t: &Trainer) -> Result<(), String> {
+        let mut w = StoreWriter::new();
+        w.json("run/config", self.cfg)
+            .json("run/data", self.data)
+            .json("run/data_fingerprints", self.fingerprints);
+        t.save_state(&mut w);
+        w.write(&self.run.dir.join(CHECKPOINT))
+            .map_err(|e| e.to_string())?;
+        self.run
+            .checkpointed(t.epoch as u64)
+            .map_err(|e| e.to_string())?;
+        self.logs.progress.log(format!(
+            "train-model checkpoint at epoch {} (phase {})",
+            t.epoch, t.phase
+        ));
+        Ok(())
+    }
+}
+
+impl FileSink<'_> {
+    /// Says which phase begins, at the first epoch of each.
+    fn announce_phase(&mut self, m: &EpochMetrics) {
+        if self.last_phase == Some(m.phase) {
+            return;
+        }
+        let rex = &self.cfg.rex;
+        let what = if m.phase == 1 {
+            "phase 1 (maximum likelihood, early stopping)".to_string()
+        } else {
+            format!(
+                "phase 2 ({}, β = {}, {} × the phase-1 epochs)",
+                rex.objective.name(),
+                rex.beta,
+                rex.rex_epochs_multiplier
+            )
+        };
+        self.logs
+            .progress
+            .event(format!("train-model: {what} from epoch {}", m.epoch));
+        self.last_phase = Some(m.phase);
     }
 }

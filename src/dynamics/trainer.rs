@@ -395,32 +395,52 @@ impl<'a> Trainer<'a> {
         }
     }
 
+    /// Each member's bootstrap rows by domain, where the minibatches are stratified (and there
+    /// is more than one domain).
+    fn strata(&self) -> Option<Vec<BTreeMap<i32, Vec<usize>>>> {
+        if !(self.cfg.rex.stratified && self.domain_ids.len() > 1) {
+            return None;
+        }
+        let domains = &self.data.domains;
+        Some(
+            self.boot
+                .iter()
+                .map(|rows| {
+                    let mut m: BTreeMap<i32, Vec<usize>> = BTreeMap::new();
+                    for &r in rows {
+                        m.entry(domains[r]).or_default().push(r);
+                    }
+                    m
+                })
+                .collect(),
+        )
+    }
+
+    /// The inputs and targets of each member's minibatch `rows`, member after member.
+    fn gather(&self, rows: &[Vec<usize>]) -> (Vec<f32>, Vec<f32>) {
+        let (din, dout) = (self.data.in_dim(), self.data.out_dim());
+        let b = rows[0].len();
+        let mut x = Vec::with_capacity(rows.len() * b * din);
+        let mut t = Vec::with_capacity(rows.len() * b * dout);
+        for r in rows {
+            debug_assert_eq!(r.len(), b);
+            for &i in r {
+                x.extend_from_slice(&self.x_all[i * din..(i + 1) * din]);
+                t.extend_from_slice(&self.data.targets[i * dout..(i + 1) * dout]);
+            }
+        }
+        (x, t)
+    }
+
     /// One pass over every member's bootstrap in minibatches.
     pub fn train_epoch(&mut self, plan: EpochPlan) -> Result<EpochMetrics, TrainError> {
         let data = self.data;
-        let (din, dout) = (data.in_dim(), data.out_dim());
         let e_n = self.cfg.ensemble.members;
         let n_batches = self.n_train.div_ceil(self.cfg.train.batch_size);
         for b in self.boot.iter_mut() {
             self.rng.shuffle(b);
         }
-        let strata: Option<Vec<BTreeMap<i32, Vec<usize>>>> =
-            if self.cfg.rex.stratified && self.domain_ids.len() > 1 {
-                Some(
-                    self.boot
-                        .iter()
-                        .map(|rows| {
-                            let mut m: BTreeMap<i32, Vec<usize>> = BTreeMap::new();
-                            for &r in rows {
-                                m.entry(data.domains[r]).or_default().push(r);
-                            }
-                            m
-                        })
-                        .collect(),
-                )
-            } else {
-                None
-            };
+        let strata = self.strata();
         let mut m = EpochMetrics {
             phase: plan.phase,
             epoch: self.epoch,
@@ -432,15 +452,7 @@ impl<'a> Trainer<'a> {
         for bi in 0..n_batches {
             let rows = self.minibatch_rows(bi, &strata);
             let b = rows[0].len();
-            let mut x = Vec::with_capacity(e_n * b * din);
-            let mut t = Vec::with_capacity(e_n * b * dout);
-            for r in &rows {
-                debug_assert_eq!(r.len(), b);
-                for &i in r {
-                    x.extend_from_slice(&self.x_all[i * din..(i + 1) * din]);
-                    t.extend_from_slice(&data.targets[i * dout..(i + 1) * dout]);
-                }
-            }
+            let (x, t) = self.gather(&rows);
             let row_domains: Vec<Vec<i32>> = rows
                 .iter()
                 .map(|r| r.iter().map(|&i| data.domains[i]).collect())
@@ -691,7 +703,7 @@ impl<'a> Trainer<'a> {
     /// split, the normaliser and the data are not saved: [`Trainer::new`] rebuilds them from
     /// the same data and seed.
     pub fn save_state(&self, w: &mut StoreWriter) {
-        let counters = (
+        let counters: Counters = (
             self.stale,
             self.phase,
             self.epoch,
@@ -730,14 +742,13 @@ impl<'a> Trainer<'a> {
         self.best.forget_transposes();
         self.model.max_logvar = r.f32("trainer/max_logvar", Some(d))?;
         self.model.min_logvar = r.f32("trainer/min_logvar", Some(d))?;
-        (
-            self.stale,
-            self.phase,
-            self.epoch,
-            self.phase1_epochs,
-            self.phase2_target,
-            self.phase2_done,
-        ) = r.json("trainer/counters")?;
+        let c: Counters = r.json("trainer/counters")?;
+        self.stale = c.0;
+        self.phase = c.1;
+        self.epoch = c.2;
+        self.phase1_epochs = c.3;
+        self.phase2_target = c.4;
+        self.phase2_done = c.5;
         self.best_metric = r.json("trainer/best_metric")?;
         self.source = r.json("trainer/source")?;
         self.q_dro = r.json("trainer/q_dro")?;
@@ -827,20 +838,48 @@ pub fn train_ensemble(
     domain_names: BTreeMap<i32, String>,
     on_epoch: &mut dyn FnMut(&EpochMetrics),
 ) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
-    train_ensemble_resumable(data, cfg, domain_names, None, 1, on_epoch, &mut |_| Ok(()))
+    struct Epochs<'a>(&'a mut dyn FnMut(&EpochMetrics));
+    impl EpochSink for Epochs<'_> {
+        fn epoch(&mut self, m: &EpochMetrics) {
+            (self.0)(m)
+        }
+        fn checkpoint(&mut self, _: &Trainer) -> Result<(), String> {
+            Ok(())
+        }
+    }
+    train_ensemble_resumable(data, cfg, domain_names, None, 1, &mut Epochs(on_epoch))
 }
 
-/// As [`train_ensemble`], continuing from `resume` when given, and handing the trainer to
-/// `checkpoint` every `train.checkpoint_every` epochs and at the phase switch, on `threads`
-/// workers (see [`Trainer::set_threads`]).
+/// A checkpoint's `trainer/counters`: stale epochs, phase, epoch, phase-1 epochs, phase-2
+/// target and phase-2 epochs done.
+pub type Counters = (usize, u8, usize, usize, usize, usize);
+
+/// Where a resumable training writes as it goes.
+pub trait EpochSink {
+    /// Each epoch's metrics, once the epoch is evaluated.
+    fn epoch(&mut self, m: &EpochMetrics);
+    /// The trainer to checkpoint.
+    fn checkpoint(&mut self, t: &Trainer) -> Result<(), String>;
+}
+
+/// A training that keeps nothing as it goes.
+impl EpochSink for () {
+    fn epoch(&mut self, _: &EpochMetrics) {}
+    fn checkpoint(&mut self, _: &Trainer) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// As [`train_ensemble`], continuing from `resume` when given, handing each epoch's metrics to
+/// `sink` and the trainer to its checkpoint every `train.checkpoint_every` epochs and at the
+/// phase switch, on `threads` workers (see [`Trainer::set_threads`]).
 pub fn train_ensemble_resumable(
     data: &TrainData,
     cfg: &ModelConfig,
     domain_names: BTreeMap<i32, String>,
     resume: Option<&StoreReader>,
     threads: usize,
-    on_epoch: &mut dyn FnMut(&EpochMetrics),
-    checkpoint: &mut dyn FnMut(&Trainer) -> Result<(), String>,
+    sink: &mut dyn EpochSink,
 ) -> Result<(GaussianEnsemble, TrainSummary), TrainError> {
     let mut t = Trainer::new(data, cfg, domain_names)?;
     t.set_threads(threads);
@@ -855,14 +894,14 @@ pub fn train_ensemble_resumable(
         let mut m = t.train_epoch(plan)?;
         t.evaluate(&mut m)?;
         m.epoch_s = t0.elapsed().as_secs_f64();
-        on_epoch(&m);
+        sink.epoch(&m);
         let phase = t.phase;
         if !t.after_epoch(&m) {
             break;
         }
         let signal = crate::run::signals::requested();
         if signal.is_some() || every > 0 && (t.epoch.is_multiple_of(every) || t.phase != phase) {
-            checkpoint(&t).map_err(TrainError::Checkpoint)?;
+            sink.checkpoint(&t).map_err(TrainError::Checkpoint)?;
         }
         if let Some(signal) = signal {
             return Err(TrainError::Interrupted {

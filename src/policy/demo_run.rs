@@ -5,15 +5,12 @@ use std::sync::Arc;
 
 use anyhow::Context;
 
-use super::online::{
-    DemoConfig, OnlineMetrics, OnlineSink, OnlineState, Outcome, SinkError, train,
-};
+use super::online::{DemoConfig, OnlineMetrics, OnlineSink, OnlineState, SinkError, train};
 use super::snapshot::PolicySnapshot;
 use crate::env::HalfCheetah;
-use crate::io::progress::{Progress, ProgressSpec};
-use crate::io::tensorboard::Scalars;
-use crate::io::{CsvLog, write_text};
-use crate::run::{CHECKPOINT, CONFIG_TOML, METRICS_CSV, RunInfo, claim_run_dir, refuse_if_live};
+use crate::io::progress::ProgressSpec;
+use crate::run::driver::{self, Claim, Cut, Logs, Opening, Run};
+use crate::run::{CHECKPOINT, METRICS_CSV};
 
 /// A new run or the continuation of an interrupted one.
 pub enum DemoStart {
@@ -28,19 +25,15 @@ pub enum DemoStart {
 }
 
 struct FileSink {
-    dir: PathBuf,
-    metrics: CsvLog,
-    progress: Progress,
-    scalars: Scalars,
-    info: RunInfo,
-    started: std::time::Instant,
+    run: Run,
+    logs: Logs,
     last_eval: Option<f64>,
 }
 
 impl OnlineSink for FileSink {
     fn metrics(&mut self, m: &OnlineMetrics) -> Result<(), SinkError> {
-        self.metrics.append(m)?;
-        self.scalars.write(
+        self.logs.append(m)?;
+        self.logs.scalars.write(
             m.step,
             &[
                 ("charts/episodic_return", m.episode_return_mean),
@@ -69,24 +62,23 @@ impl OnlineSink for FileSink {
             msg += &format!(" q {q:.2}");
         }
         msg += &format!(" alpha {:.3}", m.alpha);
-        self.progress.set_message(msg);
+        self.logs.progress.set_message(msg);
         Ok(())
     }
     fn snapshot(&mut self, step: u64, s: &PolicySnapshot) -> Result<(), SinkError> {
-        let dir = self.dir.join("snapshots").join(step.to_string());
+        let dir = self.run.dir.join("snapshots").join(step.to_string());
         std::fs::create_dir_all(&dir)?;
         s.save(&dir)?;
-        self.progress.event(format!(
+        self.logs.progress.event(format!(
             "snapshot {step}: eval return {:.1} ± {:.1}",
             s.meta.eval_return_mean, s.meta.eval_return_std
         ));
         Ok(())
     }
     fn checkpoint(&mut self, state: &OnlineState) -> Result<(), SinkError> {
-        state.save(&self.dir.join(CHECKPOINT))?;
-        self.info
-            .checkpointed(&self.dir, state.step, self.started)?;
-        self.progress.log(format!(
+        state.save(&self.run.dir.join(CHECKPOINT))?;
+        self.run.checkpointed(state.step)?;
+        self.logs.progress.log(format!(
             "train-demo checkpoint at step {} ({} episodes)",
             state.step, state.episodes
         ));
@@ -97,10 +89,12 @@ impl OnlineSink for FileSink {
             self.last_eval = last_eval;
         }
         if step.is_multiple_of(100) {
-            self.progress.set_position(step);
+            self.logs.progress.set_position(step);
         }
     }
 }
+
+const KIND: &str = "train-demo";
 
 /// Trains a demonstrator into its run directory, its SAC updates on `threads` workers (results
 /// do not depend on it); with `tensorboard`, scalars also go to an event file in that
@@ -110,108 +104,92 @@ pub fn train_demo_run(
     threads: usize,
     tensorboard: Option<&Path>,
 ) -> anyhow::Result<()> {
-    let resuming = matches!(start, DemoStart::Resume { .. });
-    let (dir, mut state) = match start {
+    let (dir, mut state, resumed) = match start {
         DemoStart::Resume { dir, steps } => {
-            crate::run::check_resume(&dir, "train-demo", true).map_err(anyhow::Error::msg)?;
-            refuse_if_live(&dir)?;
-            let ck = dir.join(CHECKPOINT);
-            let mut state = OnlineState::load(&ck)
-                .with_context(|| format!("resuming from {}", ck.display()))?;
-            if let Some(s) = steps {
-                state.cfg.train.steps = s;
-                // A buffer of the whole run holds the extension's steps too.
-                if state.cfg.train.replay_whole_run {
-                    state.replay.grow(state.cfg.train.replay_capacity());
-                }
-            }
-            crate::config::Validate::validate(&state.cfg)?;
-            CsvLog::new(dir.join(METRICS_CSV)).truncate_after(state.step)?;
-            (dir, state)
+            let state = resume(&dir, steps)?;
+            let cut = Cut::after(state.step);
+            (dir, state, Some(cut))
         }
         DemoStart::Fresh {
             out: dir,
             cfg,
             overwrite,
         } => {
-            claim_run_dir(&dir, "train-demo", overwrite)?;
-            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            let _ = std::fs::remove_file(dir.join(METRICS_CSV));
-            (dir, OnlineState::new(cfg))
+            driver::claim(&dir, KIND, Claim::Fresh { overwrite })?;
+            (dir, OnlineState::new(cfg), None)
         }
     };
     state.sac.threads = threads;
-    write_text(&dir.join(CONFIG_TOML), &crate::config::to_toml(&state.cfg))?;
-    let mut info = if resuming {
-        RunInfo::resumed(&dir, "train-demo", state.cfg.train.seed, threads)
-    } else {
-        RunInfo::new("train-demo", state.cfg.train.seed, threads)
-    };
-    info.step = state.step;
-    info.write(&dir)?;
-    crate::run::start_heartbeat(&dir);
-
+    let mut run = Run::open(Opening {
+        kind: KIND,
+        dir: &dir,
+        seed: state.cfg.train.seed,
+        threads,
+        step: state.step,
+        config: crate::config::to_toml(&state.cfg),
+        resumed,
+        logs: &[METRICS_CSV],
+        stale: &[],
+    })?;
     let model = Arc::new(HalfCheetah::load_model()?);
-    let scalars = Scalars::open(tensorboard).context("creating the TensorBoard event file")?;
     let total = state.cfg.train.steps;
-    let progress = Progress::new(
-        ProgressSpec {
-            label: "train-demo",
-            noun: "step",
-            total: Some(total),
-            rate: Some("steps/s"),
-            every_n: ProgressSpec::twentieths(total),
-            template: "train-demo {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
-        },
-        state.step,
-    );
-    progress.log(format!(
+    let spec = ProgressSpec {
+        label: "train-demo",
+        noun: "step",
+        total: Some(total),
+        rate: Some("steps/s"),
+        every_n: ProgressSpec::twentieths(total),
+        template: "train-demo {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+    };
+    let logs = run.logs(tensorboard, spec, state.step)?;
+    logs.progress.log(format!(
         "train-demo: {} → {}, steps {}..{total}, seed {}{}",
         state.cfg.train.flavour.name(),
         dir.display(),
         state.step,
         state.cfg.train.seed,
-        scalars
+        logs.scalars
             .path()
             .map(|p| format!(", TensorBoard {}", p.display()))
             .unwrap_or_default()
     ));
-    let t0 = std::time::Instant::now();
     let mut sink = FileSink {
-        dir: dir.clone(),
-        metrics: CsvLog::new(dir.join(METRICS_CSV)),
-        progress,
-        scalars,
-        info,
-        started: t0,
+        run,
+        logs,
         last_eval: None,
     };
     let outcome = train(&mut state, &model, &mut sink);
-    sink.progress.set_position(state.step);
-    sink.progress.finish();
-    let mut info = sink.info;
-    match outcome {
-        Ok(ending) => {
-            if ending == Outcome::Completed {
-                final_policy(&dir, &state)?;
-            }
-            info.finish(&dir, &ending, state.step, t0)?;
-            if ending != Outcome::Completed {
-                return Ok(());
-            }
-            crate::io::progress::say(format_args!(
-                "train-demo: completed {} steps in {:.0} s → {}",
-                state.step,
-                info.wall_s,
-                dir.display()
-            ));
-            Ok(())
-        }
-        Err(e) => {
-            info.record_failed(&dir, &e.to_string())?;
-            Err(anyhow::anyhow!(e)).context(format!("train-demo in {}", dir.display()))
+    sink.logs.progress.set_position(state.step);
+    sink.logs.progress.finish();
+    let complete = || final_policy(&dir, &state);
+    let fail =
+        |e: SinkError| anyhow::anyhow!(e).context(format!("train-demo in {}", dir.display()));
+    if let Some(info) = sink.run.conclude(outcome, state.step, complete, fail)? {
+        crate::io::progress::say(format_args!(
+            "train-demo: completed {} steps in {:.0} s → {}",
+            state.step,
+            info.wall_s,
+            dir.display()
+        ));
+    }
+    Ok(())
+}
+
+/// Reads and checks the run in `dir` to resume, `steps` extending it.
+fn resume(dir: &Path, steps: Option<u64>) -> anyhow::Result<OnlineState> {
+    driver::claim(dir, KIND, Claim::Resume { extends: true })?;
+    let ck = dir.join(CHECKPOINT);
+    let mut state =
+        OnlineState::load(&ck).with_context(|| format!("resuming from {}", ck.display()))?;
+    if let Some(s) = steps {
+        state.cfg.train.steps = s;
+        // A buffer of the whole run holds the extension's steps too.
+        if state.cfg.train.replay_whole_run {
+            state.replay.grow(state.cfg.train.replay_capacity());
         }
     }
+    crate::config::Validate::validate(&state.cfg)?;
+    Ok(state)
 }
 
 /// The final actor, as `DIR/policy.h5`.

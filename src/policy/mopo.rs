@@ -395,20 +395,41 @@ pub struct ModelSample {
     pub penalty: f32,
 }
 
-/// Rolls `starts` (`[B, obs]`) `horizon` steps through the model env with the policy; pushes
-/// penalised transitions into `buffer`. Returns the statistics and, for error analysis, `keep`
-/// transitions drawn uniformly from all of the rollout's steps.
-#[allow(clippy::too_many_arguments)] // one rollout phase's inputs; a struct would only rename them
+/// How a rollout phase goes: `horizon` model steps, the penalty's weight `lambda`, and how many
+/// transitions it keeps for the error analysis.
+#[derive(Clone, Copy, Debug)]
+pub struct RolloutPlan {
+    pub horizon: usize,
+    pub lambda: f32,
+    pub keep: usize,
+}
+
+impl RolloutPlan {
+    pub fn new(horizon: usize, lambda: f32, keep: usize) -> RolloutPlan {
+        RolloutPlan {
+            horizon,
+            lambda,
+            keep,
+        }
+    }
+}
+
+/// Rolls `starts` (`[B, obs]`) `plan.horizon` steps through the model env with the policy;
+/// pushes penalised transitions into `buffer`. Returns the statistics and, for error analysis,
+/// `plan.keep` transitions drawn uniformly from all of the rollout's steps.
 pub fn rollout(
     sac: &mut Sac,
     env: &ModelEnv,
     starts: Vec<f32>,
-    horizon: usize,
-    lambda: f32,
+    plan: RolloutPlan,
     buffer: &mut Replay,
     rng: &mut Rng,
-    keep: usize,
 ) -> (RolloutStats, Vec<ModelSample>) {
+    let RolloutPlan {
+        horizon,
+        lambda,
+        keep,
+    } = plan;
     let mut obs = starts;
     let n = obs.len() / OBS_DIM;
     let mut st = RolloutStats::default();
@@ -499,6 +520,16 @@ pub fn true_errors(env: &mut HalfCheetah, rows: &[ModelSample], epoch: u64) -> V
     out
 }
 
+/// What an epoch's SAC updates add up.
+#[derive(Default)]
+struct UpdateSums {
+    q: f64,
+    critic_loss: f64,
+    actor_loss: f64,
+    actor_updates: u64,
+    q_abs_max: f64,
+}
+
 /// Runs MOPO from `state.epoch` to `cfg.steps / epoch_length` epochs.
 pub fn train_mopo(
     state: &mut MopoState,
@@ -510,59 +541,20 @@ pub fn train_mopo(
 ) -> Result<MopoOutcome, SinkError> {
     let mc = state.cfg.mopo.clone();
     let epochs = mc.steps / mc.epoch_length.max(1);
-    let n_starts = start_obs.len() / OBS_DIM;
-    assert!(n_starts > 0, "no start states");
-    let bs = state.cfg.sac.batch_size;
+    assert!(start_obs.len() / OBS_DIM > 0, "no start states");
     let mut env = HalfCheetah::from_model(sim.clone());
     let mut batch = Batch::default();
     let started = Instant::now();
     while state.epoch < epochs {
         let t0 = Instant::now();
-        let rollouts = mc.rollouts_per_epoch();
-        let mut starts = Vec::with_capacity(rollouts * OBS_DIM);
-        for _ in 0..rollouts {
-            let i = state.rng.below(n_starts);
-            starts.extend_from_slice(&start_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
-        }
-        let (rs, kept) = rollout(
-            &mut state.sac,
-            &ModelEnv::half_cheetah(model),
-            starts,
-            mc.horizon,
-            mc.lambda,
-            &mut state.model_buffer,
-            &mut state.rng,
-            mc.error_samples,
-        );
+        let (rs, kept) = rollout_epoch(state, &mc, model, start_obs);
         let rollout_s = t0.elapsed().as_secs_f64();
 
         let t1 = Instant::now();
-        let (mut q, mut cl, mut al, mut aln) = (0.0f64, 0.0f64, 0.0f64, 0u64);
-        let mut q_abs_max = 0.0f64;
-        for k in 0..mc.epoch_length {
-            mixed_batch(
-                real,
-                &state.model_buffer,
-                bs,
-                mc.real_ratio,
-                &mut state.rng,
-                &mut batch,
-            );
-            let st = state.sac.update(&batch, &mut state.rng);
-            let step = state.epoch * mc.epoch_length + k + 1;
-            QBlowup::record(&mut state.q_blowup, step, st.q_mean, mc.max_abs_q);
-            q_abs_max = q_abs_max.max(st.q_mean.abs() as f64);
-            // Only a policy that can no longer act ends the run (f32::INFINITY: no Q bound).
-            if let Some(reason) = st.divergence(f32::INFINITY) {
-                return Ok(MopoOutcome::Diverged { step, reason });
-            }
-            q += st.q_mean as f64;
-            cl += st.critic_loss as f64;
-            if st.actor_loss.is_finite() {
-                al += st.actor_loss as f64;
-                aln += 1;
-            }
-        }
+        let sums = match update_epoch(state, &mc, real, &mut batch) {
+            Ok(sums) => sums,
+            Err(diverged) => return Ok(diverged),
+        };
         let upd_s = t1.elapsed().as_secs_f64();
         state.epoch += 1;
         let eval: EvalResult = evaluate(
@@ -580,14 +572,18 @@ pub fn train_mopo(
             eval_return_mean: eval.mean,
             eval_return_std: eval.std,
             d4rl_score: crate::env::half_cheetah::d4rl_score(eval.mean),
-            q_mean: q / n,
-            q_abs_max,
+            q_mean: sums.q / n,
+            q_abs_max: sums.q_abs_max,
             q_blowup: state.q_blowup.is_some() as u8,
             model_reward_mean: rs.reward_mean,
             penalty_mean: rs.penalty_mean,
             penalised_reward_mean: rs.penalised_mean,
-            critic_loss: cl / n,
-            actor_loss: if aln > 0 { al / aln as f64 } else { f64::NAN },
+            critic_loss: sums.critic_loss / n,
+            actor_loss: if sums.actor_updates > 0 {
+                sums.actor_loss / sums.actor_updates as f64
+            } else {
+                f64::NAN
+            },
             alpha: state.sac.alpha() as f64,
             model_buffer: state.model_buffer.len,
             rollout_s,
@@ -614,35 +610,95 @@ pub fn train_mopo(
     Ok(MopoOutcome::Completed)
 }
 
+/// An epoch's rollouts of the policy in `model`, from start states drawn from `start_obs`, into
+/// the model buffer.
+fn rollout_epoch(
+    state: &mut MopoState,
+    mc: &MopoConfig,
+    model: &GaussianEnsemble,
+    start_obs: &[f32],
+) -> (RolloutStats, Vec<ModelSample>) {
+    let starts = draw_starts(start_obs, mc.rollouts_per_epoch(), &mut state.rng);
+    rollout(
+        &mut state.sac,
+        &ModelEnv::half_cheetah(model),
+        starts,
+        RolloutPlan::new(mc.horizon, mc.lambda, mc.error_samples),
+        &mut state.model_buffer,
+        &mut state.rng,
+    )
+}
+
+/// `rollouts` start states drawn from `start_obs`, with replacement.
+fn draw_starts(start_obs: &[f32], rollouts: usize, rng: &mut Rng) -> Vec<f32> {
+    let n_starts = start_obs.len() / OBS_DIM;
+    let mut starts = Vec::with_capacity(rollouts * OBS_DIM);
+    for _ in 0..rollouts {
+        let i = rng.below(n_starts);
+        starts.extend_from_slice(&start_obs[i * OBS_DIM..(i + 1) * OBS_DIM]);
+    }
+    starts
+}
+
+/// An epoch's SAC updates on batches mixed from `real` and the model buffer, recording a Q
+/// blow-up; the divergence that ends the run, where one does.
+fn update_epoch(
+    state: &mut MopoState,
+    mc: &MopoConfig,
+    real: &Replay,
+    batch: &mut Batch,
+) -> Result<UpdateSums, MopoOutcome> {
+    let bs = state.cfg.sac.batch_size;
+    let mut sums = UpdateSums::default();
+    for k in 0..mc.epoch_length {
+        mixed_batch(
+            real,
+            &state.model_buffer,
+            bs,
+            mc.real_ratio,
+            &mut state.rng,
+            batch,
+        );
+        let st = state.sac.update(batch, &mut state.rng);
+        let step = state.epoch * mc.epoch_length + k + 1;
+        QBlowup::record(&mut state.q_blowup, step, st.q_mean, mc.max_abs_q);
+        sums.q_abs_max = sums.q_abs_max.max(st.q_mean.abs() as f64);
+        // Only a policy that can no longer act ends the run (f32::INFINITY: no Q bound).
+        if let Some(reason) = st.divergence(f32::INFINITY) {
+            return Err(MopoOutcome::Diverged { step, reason });
+        }
+        sums.q += st.q_mean as f64;
+        sums.critic_loss += st.critic_loss as f64;
+        if st.actor_loss.is_finite() {
+            sums.actor_loss += st.actor_loss as f64;
+            sums.actor_updates += 1;
+        }
+    }
+    Ok(sums)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// A small SAC with MOPO's settings.
+    fn tiny_sac() -> Sac {
+        let cfg = SacConfig {
+            hidden: vec![16],
+            ..mopo_sac()
+        };
+        Sac::new(cfg, OBS_DIM, ACT_DIM, &mut Rng::new(2))
+    }
+
     #[test]
     fn rollout_uses_the_penalised_reward_and_never_terminates() {
         let model = crate::dynamics::ensemble::tiny_for_tests(3, 2);
-        let mut sac = Sac::new(
-            SacConfig {
-                hidden: vec![16],
-                ..mopo_sac()
-            },
-            OBS_DIM,
-            ACT_DIM,
-            &mut Rng::new(2),
-        );
+        let (mut sac, env) = (tiny_sac(), ModelEnv::half_cheetah(&model));
         let mut buf = Replay::new(OBS_DIM, ACT_DIM, 1000);
         let starts = vec![0.1f32; 10 * OBS_DIM];
         let mut rng = Rng::new(3);
-        let (st, kept) = rollout(
-            &mut sac,
-            &ModelEnv::half_cheetah(&model),
-            starts.clone(),
-            3,
-            2.0,
-            &mut buf,
-            &mut rng,
-            4,
-        );
+        let plan = RolloutPlan::new(3, 2.0, 4);
+        let (st, kept) = rollout(&mut sac, &env, starts.clone(), plan, &mut buf, &mut rng);
         assert_eq!(buf.len, 30);
         assert_eq!(st.transitions, 30);
         assert_eq!(kept.len(), 4);
@@ -650,16 +706,8 @@ mod tests {
         assert!((st.penalised_mean - (st.reward_mean - 2.0 * st.penalty_mean)).abs() < 1e-4);
         // λ = 0 stores the raw model reward (MBPO).
         let mut buf0 = Replay::new(OBS_DIM, ACT_DIM, 1000);
-        let (st0, _) = rollout(
-            &mut sac,
-            &ModelEnv::half_cheetah(&model),
-            starts,
-            1,
-            0.0,
-            &mut buf0,
-            &mut Rng::new(3),
-            0,
-        );
+        let plan = RolloutPlan::new(1, 0.0, 0);
+        let (st0, _) = rollout(&mut sac, &env, starts, plan, &mut buf0, &mut Rng::new(3));
         assert!((st0.penalised_mean - st0.reward_mean).abs() < 1e-9);
     }
 
@@ -783,27 +831,11 @@ mod tests {
     #[test]
     fn error_samples_come_from_every_rollout_step() {
         let model = crate::dynamics::ensemble::tiny_for_tests(3, 2);
-        let mut sac = Sac::new(
-            SacConfig {
-                hidden: vec![16],
-                ..mopo_sac()
-            },
-            OBS_DIM,
-            ACT_DIM,
-            &mut Rng::new(2),
-        );
+        let (mut sac, env) = (tiny_sac(), ModelEnv::half_cheetah(&model));
         let starts = vec![0.1f32; 50 * OBS_DIM];
         let mut buf = Replay::new(OBS_DIM, ACT_DIM, 1000);
-        let (_, kept) = rollout(
-            &mut sac,
-            &ModelEnv::half_cheetah(&model),
-            starts,
-            4,
-            1.0,
-            &mut buf,
-            &mut Rng::new(3),
-            40,
-        );
+        let plan = RolloutPlan::new(4, 1.0, 40);
+        let (_, kept) = rollout(&mut sac, &env, starts, plan, &mut buf, &mut Rng::new(3));
         assert_eq!(kept.len(), 40);
         let from_starts = kept
             .iter()

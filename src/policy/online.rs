@@ -325,6 +325,31 @@ fn mean_or_none(sum: f64, n: u64) -> Option<f64> {
     if n == 0 { None } else { Some(sum / n as f64) }
 }
 
+/// The environment a demonstrator trains on, and the observation it is in.
+struct Episode {
+    env: HalfCheetah,
+    obs: Vec<f32>,
+}
+
+impl Episode {
+    /// A fresh episode, its start drawn from the seed and the count of earlier episodes.
+    fn reset(&mut self, tc: &OnlineConfig, episodes: u64) {
+        self.obs = self
+            .env
+            .reset_with(&mut Rng::derive(tc.seed, RESET_STREAM, episodes))
+            .iter()
+            .map(|&x| x as f32)
+            .collect();
+    }
+}
+
+/// The wall clocks of a run and of its current metrics window.
+struct Clocks {
+    started: Instant,
+    window_start: Instant,
+    window_steps: u64,
+}
+
 /// Runs from `state.step` to `state.cfg.train.steps`.
 pub fn train(
     state: &mut OnlineState,
@@ -332,81 +357,31 @@ pub fn train(
     sink: &mut dyn OnlineSink,
 ) -> Result<Outcome, SinkError> {
     let tc = state.cfg.train.clone();
-    let mut env =
-        HalfCheetah::from_model(model.clone()).with_max_episode_steps(tc.max_episode_steps);
-    let mut obs: Vec<f32> = env
-        .reset_with(&mut Rng::derive(tc.seed, RESET_STREAM, state.episodes))
-        .iter()
-        .map(|&x| x as f32)
-        .collect();
+    let env = HalfCheetah::from_model(model.clone()).with_max_episode_steps(tc.max_episode_steps);
+    let mut ep = Episode {
+        env,
+        obs: Vec::new(),
+    };
+    ep.reset(&tc, state.episodes);
     let mut batch = Batch::default();
-    let mut action = [0.0f64; ACT_DIM];
-    let mut act32 = [0.0f32; ACT_DIM];
-    let started = Instant::now();
-    let mut window_start = Instant::now();
-    let mut window_steps = 0u64;
+    let mut clocks = Clocks {
+        started: Instant::now(),
+        window_start: Instant::now(),
+        window_steps: 0,
+    };
     let mut last_eval: Option<f64> = None;
     while state.step < tc.steps {
-        if state.step < tc.warmup_steps && tc.warmup_policy == WarmupPolicy::Uniform {
-            for a in act32.iter_mut() {
-                *a = state.rng.uniform_range(-1.0, 1.0) as f32;
-            }
-        } else {
-            let a = state.sac.sample_actions(&obs, 1, &mut state.rng);
-            act32.copy_from_slice(&a);
-        }
-        for j in 0..ACT_DIM {
-            action[j] = act32[j] as f64;
-        }
-        let s = env.step(&action);
-        let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
-        if tc.store_timeout_transition || s.terminated || !s.truncated {
-            state
-                .replay
-                .push(&obs, &act32, s.reward as f32, &next, s.terminated);
-        }
-        state.episode_return += s.reward;
-        state.episode_step += 1;
-        if s.terminated || s.truncated {
-            state.window.episode_returns.push(state.episode_return);
-            state.last_episode_return = Some(state.episode_return);
-            state.episodes += 1;
-            state.episode_return = 0.0;
-            state.episode_step = 0;
-            obs = env
-                .reset_with(&mut Rng::derive(tc.seed, RESET_STREAM, state.episodes))
-                .iter()
-                .map(|&x| x as f32)
-                .collect();
-        } else {
-            obs = next;
-        }
-
-        if state.step >= tc.warmup_steps {
-            batch.clear();
-            state
-                .replay
-                .sample_into(state.cfg.sac.batch_size, &mut state.rng, &mut batch);
-            let st: SacStats = state.sac.update(&batch, &mut state.rng);
-            if let Some(reason) = st.divergence(tc.max_abs_q) {
-                return Ok(Outcome::Diverged {
-                    step: state.step + 1,
-                    reason,
-                });
-            }
-            let w = &mut state.window;
-            w.updates += 1;
-            w.critic_loss += st.critic_loss as f64;
-            w.q_mean += st.q_mean as f64;
-            if st.actor_loss.is_finite() {
-                w.actor_updates += 1;
-                w.actor_loss += st.actor_loss as f64;
-                w.alpha_loss += st.alpha_loss as f64;
-                w.log_prob += st.log_prob_mean as f64;
-            }
+        act_in_env(state, &tc, &mut ep);
+        if state.step >= tc.warmup_steps
+            && let Some(reason) = learn(state, &tc, &mut batch)
+        {
+            return Ok(Outcome::Diverged {
+                step: state.step + 1,
+                reason,
+            });
         }
         state.step += 1;
-        window_steps += 1;
+        clocks.window_steps += 1;
         let t = state.step;
 
         let snapshot_now = tc.snapshots.contains(&t);
@@ -427,31 +402,9 @@ pub fn train(
             sink.snapshot(t, &state.policy_snapshot(r))?;
         }
         if t.is_multiple_of(tc.log_every) || t == tc.steps {
-            let secs = window_start.elapsed().as_secs_f64().max(1e-9);
-            let w = std::mem::take(&mut state.window);
-            let m = OnlineMetrics {
-                step: t,
-                episodes: state.episodes,
-                episode_return_mean: mean_or_none(
-                    w.episode_returns.iter().sum(),
-                    w.episode_returns.len() as u64,
-                ),
-                episode_return_last: state.last_episode_return,
-                eval_return_mean: eval.as_ref().map(|e| e.mean),
-                eval_return_std: eval.as_ref().map(|e| e.std),
-                critic_loss: mean_or_none(w.critic_loss, w.updates),
-                actor_loss: mean_or_none(w.actor_loss, w.actor_updates),
-                alpha_loss: mean_or_none(w.alpha_loss, w.actor_updates),
-                alpha: state.sac.alpha() as f64,
-                q_mean: mean_or_none(w.q_mean, w.updates),
-                log_prob_mean: mean_or_none(w.log_prob, w.actor_updates),
-                updates_per_s: w.updates as f64 / secs,
-                env_steps_per_s: window_steps as f64 / secs,
-                wall_s: started.elapsed().as_secs_f64(),
-            };
-            sink.metrics(&m)?;
-            window_start = Instant::now();
-            window_steps = 0;
+            sink.metrics(&window_metrics(state, eval.as_ref(), &clocks))?;
+            clocks.window_start = Instant::now();
+            clocks.window_steps = 0;
         }
         // A signal waits for the episode's end: checkpoints are taken at episode boundaries.
         let signal = crate::run::signals::requested().filter(|_| state.episode_step == 0);
@@ -472,6 +425,98 @@ pub fn train(
         }
     }
     Ok(Outcome::Completed)
+}
+
+/// One step in the environment: an action (uniform in a uniform warm-up, else the policy's),
+/// its transition into the replay buffer, and the episode's bookkeeping.
+fn act_in_env(state: &mut OnlineState, tc: &OnlineConfig, ep: &mut Episode) {
+    let mut act32 = [0.0f32; ACT_DIM];
+    if state.step < tc.warmup_steps && tc.warmup_policy == WarmupPolicy::Uniform {
+        for a in act32.iter_mut() {
+            *a = state.rng.uniform_range(-1.0, 1.0) as f32;
+        }
+    } else {
+        let a = state.sac.sample_actions(&ep.obs, 1, &mut state.rng);
+        act32.copy_from_slice(&a);
+    }
+    let mut action = [0.0f64; ACT_DIM];
+    for j in 0..ACT_DIM {
+        action[j] = act32[j] as f64;
+    }
+    let s = ep.env.step(&action);
+    let next: Vec<f32> = s.obs.iter().map(|&x| x as f32).collect();
+    if tc.store_timeout_transition || s.terminated || !s.truncated {
+        state
+            .replay
+            .push(&ep.obs, &act32, s.reward as f32, &next, s.terminated);
+    }
+    state.episode_return += s.reward;
+    state.episode_step += 1;
+    if s.terminated || s.truncated {
+        state.window.episode_returns.push(state.episode_return);
+        state.last_episode_return = Some(state.episode_return);
+        state.episodes += 1;
+        state.episode_return = 0.0;
+        state.episode_step = 0;
+        ep.reset(tc, state.episodes);
+    } else {
+        ep.obs = next;
+    }
+}
+
+/// One SAC update on a batch from the replay buffer, added to the metrics window; the reason
+/// where it diverged.
+fn learn(state: &mut OnlineState, tc: &OnlineConfig, batch: &mut Batch) -> Option<String> {
+    batch.clear();
+    state
+        .replay
+        .sample_into(state.cfg.sac.batch_size, &mut state.rng, batch);
+    let st: SacStats = state.sac.update(batch, &mut state.rng);
+    if let Some(reason) = st.divergence(tc.max_abs_q) {
+        return Some(reason);
+    }
+    let w = &mut state.window;
+    w.updates += 1;
+    w.critic_loss += st.critic_loss as f64;
+    w.q_mean += st.q_mean as f64;
+    if st.actor_loss.is_finite() {
+        w.actor_updates += 1;
+        w.actor_loss += st.actor_loss as f64;
+        w.alpha_loss += st.alpha_loss as f64;
+        w.log_prob += st.log_prob_mean as f64;
+    }
+    None
+}
+
+/// The metrics of the window that ends at `state.step` (with its evaluation, where one ran);
+/// the window starts again empty.
+fn window_metrics(
+    state: &mut OnlineState,
+    eval: Option<&EvalResult>,
+    clocks: &Clocks,
+) -> OnlineMetrics {
+    let secs = clocks.window_start.elapsed().as_secs_f64().max(1e-9);
+    let w = std::mem::take(&mut state.window);
+    OnlineMetrics {
+        step: state.step,
+        episodes: state.episodes,
+        episode_return_mean: mean_or_none(
+            w.episode_returns.iter().sum(),
+            w.episode_returns.len() as u64,
+        ),
+        episode_return_last: state.last_episode_return,
+        eval_return_mean: eval.map(|e| e.mean),
+        eval_return_std: eval.map(|e| e.std),
+        critic_loss: mean_or_none(w.critic_loss, w.updates),
+        actor_loss: mean_or_none(w.actor_loss, w.actor_updates),
+        alpha_loss: mean_or_none(w.alpha_loss, w.actor_updates),
+        alpha: state.sac.alpha() as f64,
+        q_mean: mean_or_none(w.q_mean, w.updates),
+        log_prob_mean: mean_or_none(w.log_prob, w.actor_updates),
+        updates_per_s: w.updates as f64 / secs,
+        env_steps_per_s: clocks.window_steps as f64 / secs,
+        wall_s: clocks.started.elapsed().as_secs_f64(),
+    }
 }
 
 #[cfg(test)]

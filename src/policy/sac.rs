@@ -235,9 +235,7 @@ impl Sac {
         let first_alpha_loss = if self.cfg.temperature == TemperatureRule::FirstScaled {
             let eps = self.actor.noise(n, rng);
             let (loss, g) = self.first_temperature_grad(backend, b, &eps);
-            let mut la = [self.log_alpha];
-            self.alpha_opt.update(&mut la, &[g]);
-            self.log_alpha = la[0];
+            self.step_temperature(g);
             Some(loss)
         } else {
             None
@@ -275,30 +273,7 @@ impl Sac {
 
         // 3–4. Actor and temperature.
         if actor_turn {
-            for _ in 0..delay {
-                let (al, lp) = match pending_actor.take() {
-                    Some(done) => done,
-                    None => {
-                        let eps = self.actor.noise(n, rng);
-                        self.actor_grads(backend, b, &eps)
-                    }
-                };
-                self.actor_opt.update_threads(
-                    &mut self.actor.net.params,
-                    &self.scratch.actor.grads,
-                    threads,
-                );
-                stats.actor_loss = al;
-                stats.log_prob_mean = lp;
-                if first_alpha_loss.is_some() {
-                    continue;
-                }
-                let (loss, g) = self.temperature_grad(backend, lp);
-                stats.alpha_loss = loss;
-                let mut la = [self.log_alpha];
-                self.alpha_opt.update(&mut la, &[g]);
-                self.log_alpha = la[0];
-            }
+            self.actor_steps(b, rng, pending_actor, &mut stats);
         }
 
         // 5. Targets.
@@ -309,6 +284,48 @@ impl Sac {
         );
         self.updates += 1;
         stats
+    }
+
+    /// The policy delay's actor steps on `b` (the first from `pending`, where the critics' pass
+    /// computed it), each followed by a temperature step unless the temperature stepped first.
+    fn actor_steps(
+        &mut self,
+        b: &Batch,
+        rng: &mut Rng,
+        mut pending: Option<(f32, f32)>,
+        stats: &mut SacStats,
+    ) {
+        let backend = self.cfg.backend;
+        let after = self.cfg.temperature != TemperatureRule::FirstScaled;
+        for _ in 0..self.cfg.policy_delay.max(1) as u64 {
+            let (al, lp) = match pending.take() {
+                Some(done) => done,
+                None => {
+                    let eps = self.actor.noise(b.len, rng);
+                    self.actor_grads(backend, b, &eps)
+                }
+            };
+            self.actor_opt.update_threads(
+                &mut self.actor.net.params,
+                &self.scratch.actor.grads,
+                self.threads,
+            );
+            stats.actor_loss = al;
+            stats.log_prob_mean = lp;
+            if !after {
+                continue;
+            }
+            let (loss, g) = self.temperature_grad(backend, lp);
+            stats.alpha_loss = loss;
+            self.step_temperature(g);
+        }
+    }
+
+    /// One Adam step of log α along `g`.
+    fn step_temperature(&mut self, g: f32) {
+        let mut la = [self.log_alpha];
+        self.alpha_opt.update(&mut la, &[g]);
+        self.log_alpha = la[0];
     }
 
     /// Every loss of one update and its gradient from the current state, none applied: the

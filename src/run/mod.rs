@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::io::atomic::write_text;
 pub use crate::io::host::{host_name, now_unix};
 
+pub mod driver;
 pub mod records;
 pub mod signals;
 
