@@ -613,7 +613,7 @@ impl Sac {
 }
 
 /// Steps 1–2 natively: critic loss and mean Q, the critics' gradient into `s.grads`.
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments)] // the nets are borrowed apart from the scratch they write
 fn critic_grads_native(
     actor: &Actor,
     critic: &TwinCritic,
