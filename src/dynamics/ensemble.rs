@@ -609,37 +609,11 @@ impl GaussianEnsemble {
             .meta_json("elites", &self.elites)
             .meta_json("sizes", &net.sizes)
             .meta_json("obs_dim", &self.obs_dim)
-            .meta_json("act_dim", &self.act_dim)
-            .meta(
-                "activation",
-                "swish: x * sigmoid(x), after every layer but the last",
-            )
-            .meta(
-                "weight_layout",
-                "ensemble.layers.{l}.weight is [members, in, out], .bias [members, out]: \
-                 h = x @ W[e] + b[e] for member e",
-            )
-            .meta(
-                "input",
-                "x = (concat(obs, act) - normalizer.mean) / normalizer.std, the same x for \
-                 every member",
-            )
-            .meta(
-                "target",
-                "delta_obs ++ reward (obs_dim + 1 values): next_obs = obs + t[..., :obs_dim], \
-                 reward = t[..., obs_dim]",
-            )
-            .meta(
-                "output",
-                "y = net(x), [members, B, 2 * d] with d = obs_dim + 1: mean = y[..., :d], \
-                 raw = y[..., d:]",
-            )
-            .meta(
-                "logvar",
-                "logvar = min_logvar + softplus((max_logvar - softplus(max_logvar - raw)) - \
-                 min_logvar)",
-            )
-            .meta_json("domain_names", &self.domain_names)
+            .meta_json("act_dim", &self.act_dim);
+        for (key, text) in LAYOUT_DOC {
+            t.meta(key, text);
+        }
+        t.meta_json("domain_names", &self.domain_names)
             .meta_json("holdout_mse", &self.holdout_mse)
             .meta_json("ensemble_config", &self.cfg)
             .meta_json("config", config_json);
@@ -782,6 +756,40 @@ pub fn load_model(dir_or_file: &std::path::Path) -> Result<GaussianEnsemble, Sto
 }
 
 /// A small untrained HalfCheetah ensemble (one hidden layer of 8) for other modules' tests.
+/// How to read `model.safetensors` without this crate: its metadata entries beside the
+/// tensors, in the order written.
+const LAYOUT_DOC: [(&str, &str); 6] = [
+    (
+        "activation",
+        "swish: x * sigmoid(x), after every layer but the last",
+    ),
+    (
+        "weight_layout",
+        "ensemble.layers.{l}.weight is [members, in, out], .bias [members, out]: \
+        h = x @ W[e] + b[e] for member e",
+    ),
+    (
+        "input",
+        "x = (concat(obs, act) - normalizer.mean) / normalizer.std, the same x for \
+        every member",
+    ),
+    (
+        "target",
+        "delta_obs ++ reward (obs_dim + 1 values): next_obs = obs + t[..., :obs_dim], \
+        reward = t[..., obs_dim]",
+    ),
+    (
+        "output",
+        "y = net(x), [members, B, 2 * d] with d = obs_dim + 1: mean = y[..., :d], \
+        raw = y[..., d:]",
+    ),
+    (
+        "logvar",
+        "logvar = min_logvar + softplus((max_logvar - softplus(max_logvar - raw)) - \
+        min_logvar)",
+    ),
+];
+
 #[cfg(test)]
 pub(crate) fn tiny_for_tests(members: usize, elites: usize) -> GaussianEnsemble {
     let cfg = EnsembleConfig {

@@ -88,27 +88,40 @@ macro_rules! by_isa {
         $(#[$m])*
         #[allow(unsafe_code)]
         $vis fn $name($($arg: $ty),*) $(-> $ret)? {
-            #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
-            #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
-            unsafe fn v4($($arg: $ty),*) $(-> $ret)? {
-                $body($($arg),*)
-            }
-            #[cfg(target_arch = "x86_64")]
-            #[target_feature(enable = "avx2,fma")]
-            unsafe fn v3($($arg: $ty),*) $(-> $ret)? {
-                $body($($arg),*)
-            }
-            match isa() {
-                #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
-                // SAFETY: isa() is AVX-512 only where pulp found F/BW/CD/DQ/VL (and FMA).
-                Isa::Avx512 => unsafe { v4($($arg),*) },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: isa() is AVX2 only where pulp found AVX2 and FMA.
-                Isa::Avx2 => unsafe { v3($($arg),*) },
-                _ => $body($($arg),*),
-            }
+            by_isa!(@dispatch $body, ($($arg: $ty),*), ($($ret)?))
         }
     };
+    // The body written in place: `fn $name(args) -> ret { … }`.
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $block:block) => {
+        $(#[$m])*
+        #[allow(unsafe_code)]
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $(-> $ret)? $block
+            by_isa!(@dispatch body, ($($arg: $ty),*), ($($ret)?))
+        }
+    };
+    (@dispatch $body:ident, ($($arg:ident: $ty:ty),*), ($($ret:ty)?)) => {{
+        #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+        #[target_feature(enable = "avx512f,avx512bw,avx512cd,avx512dq,avx512vl,avx2,fma")]
+        unsafe fn v4($($arg: $ty),*) $(-> $ret)? {
+            $body($($arg),*)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn v3($($arg: $ty),*) $(-> $ret)? {
+            $body($($arg),*)
+        }
+        match isa() {
+            #[cfg(all(target_arch = "x86_64", feature = "avx512"))]
+            // SAFETY: isa() is AVX-512 only where pulp found F/BW/CD/DQ/VL (and FMA).
+            Isa::Avx512 => unsafe { v4($($arg),*) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: isa() is AVX2 only where pulp found AVX2 and FMA.
+            Isa::Avx2 => unsafe { v3($($arg),*) },
+            _ => $body($($arg),*),
+        }
+    }};
 }
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
@@ -791,38 +804,28 @@ by_isa!(
         d_lv: &[f32],
         g_max: &[f32],
         g_min: &[f32],
-    ) => bound_grads_body
-);
-
-#[inline(always)]
-fn bound_grads_body(
-    gx: &mut [f32],
-    gn: &mut [f32],
-    w: &[f32],
-    d_lv: &[f32],
-    g_max: &[f32],
-    g_min: &[f32],
-) {
-    let d = gx.len();
-    assert_eq!(gn.len(), d, "bound_grads: gx and gn differ in length");
-    let n = w.len() * d;
-    assert!(
-        d_lv.len() == n && g_max.len() == n && g_min.len() == n,
-        "bound_grads: the kept terms are not rows × d"
-    );
-    for (i, &w) in w.iter().enumerate() {
-        if w == 0.0 {
-            continue;
-        }
-        let r = i * d..(i + 1) * d;
-        let rows = d_lv[r.clone()].iter().zip(&g_max[r.clone()]).zip(&g_min[r]);
-        for ((gx, gn), ((&dlv, &x), &m)) in gx.iter_mut().zip(gn.iter_mut()).zip(rows) {
-            let dlv = w * dlv;
-            *gx += dlv * x;
-            *gn += dlv * m;
+    ) {
+        let d = gx.len();
+        assert_eq!(gn.len(), d, "bound_grads: gx and gn differ in length");
+        let n = w.len() * d;
+        assert!(
+            d_lv.len() == n && g_max.len() == n && g_min.len() == n,
+            "bound_grads: the kept terms are not rows × d"
+        );
+        for (i, &w) in w.iter().enumerate() {
+            if w == 0.0 {
+                continue;
+            }
+            let r = i * d..(i + 1) * d;
+            let rows = d_lv[r.clone()].iter().zip(&g_max[r.clone()]).zip(&g_min[r]);
+            for ((gx, gn), ((&dlv, &x), &m)) in gx.iter_mut().zip(gn.iter_mut()).zip(rows) {
+                let dlv = w * dlv;
+                *gx += dlv * x;
+                *gn += dlv * m;
+            }
         }
     }
-}
+);
 
 /// The scalars of one Adam step (see [`adam_step`]).
 #[derive(Clone, Copy, Debug)]

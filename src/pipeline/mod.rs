@@ -3,6 +3,7 @@
 //! finished jobs, resuming interrupted ones, going on past failures) or emitted as Slurm arrays.
 //! Jobs are `mopo-rex` command lines, so both ways run identical commands.
 pub mod config;
+pub mod job_state;
 pub mod jobs;
 pub mod lock;
 pub mod plan;

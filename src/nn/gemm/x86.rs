@@ -146,39 +146,31 @@ struct Tile<'a> {
     bias: *const f32,
 }
 
-/// Picks the const-generic tile for a runtime row count (1..=MAX rows).
-macro_rules! by_rows {
-    ($rows:expr, $f:ident, [$($g:tt),*], $($arg:expr),*) => {
+/// Picks the const-generic tile `$f::<rows, $g…>` for a runtime row count, from the row
+/// counts listed (any other count runs the 1-row tile).
+macro_rules! by_rows_of {
+    ($rows:expr, $f:ident, $g:tt, $args:tt, [$($n:literal)*]) => {
         match $rows {
-            14 => $f::<14, $($g),*>($($arg),*),
-            13 => $f::<13, $($g),*>($($arg),*),
-            12 => $f::<12, $($g),*>($($arg),*),
-            11 => $f::<11, $($g),*>($($arg),*),
-            10 => $f::<10, $($g),*>($($arg),*),
-            9 => $f::<9, $($g),*>($($arg),*),
-            8 => $f::<8, $($g),*>($($arg),*),
-            7 => $f::<7, $($g),*>($($arg),*),
-            6 => $f::<6, $($g),*>($($arg),*),
-            5 => $f::<5, $($g),*>($($arg),*),
-            4 => $f::<4, $($g),*>($($arg),*),
-            3 => $f::<3, $($g),*>($($arg),*),
-            2 => $f::<2, $($g),*>($($arg),*),
-            _ => $f::<1, $($g),*>($($arg),*),
+            $($n => by_rows_of!(@call $f, $n, $g, $args),)*
+            _ => by_rows_of!(@call $f, 1, $g, $args),
         }
+    };
+    (@call $f:ident, $n:literal, [$($g:tt),*], ($($arg:expr),*)) => {
+        $f::<$n, $($g),*>($($arg),*)
     };
 }
 
-/// [`by_rows`] for AVX2's tiles of at most 6 rows.
+/// [`by_rows_of`] for AVX-512's tiles of 1..=14 rows.
+macro_rules! by_rows {
+    ($rows:expr, $f:ident, $g:tt, $($arg:expr),*) => {
+        by_rows_of!($rows, $f, $g, ($($arg),*), [14 13 12 11 10 9 8 7 6 5 4 3 2])
+    };
+}
+
+/// [`by_rows_of`] for AVX2's tiles of at most 6 rows.
 macro_rules! by_rows6 {
-    ($rows:expr, $f:ident, [$($g:tt),*], $($arg:expr),*) => {
-        match $rows {
-            6 => $f::<6, $($g),*>($($arg),*),
-            5 => $f::<5, $($g),*>($($arg),*),
-            4 => $f::<4, $($g),*>($($arg),*),
-            3 => $f::<3, $($g),*>($($arg),*),
-            2 => $f::<2, $($g),*>($($arg),*),
-            _ => $f::<1, $($g),*>($($arg),*),
-        }
+    ($rows:expr, $f:ident, $g:tt, $($arg:expr),*) => {
+        by_rows_of!($rows, $f, $g, ($($arg),*), [6 5 4 3 2])
     };
 }
 
