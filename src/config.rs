@@ -23,7 +23,7 @@ pub enum ConfigError {
 }
 
 /// A config whose every value can be checked before it is used.
-pub trait Validate {
+pub(crate) trait Validate {
     fn validate(&self) -> Result<(), ConfigError>;
 }
 
@@ -45,12 +45,21 @@ pub fn check(
     }
 }
 
-pub fn at_least<T: PartialOrd + Display>(key: &str, v: T, min: T) -> Result<(), ConfigError> {
+pub(crate) fn at_least<T: PartialOrd + Display>(
+    key: &str,
+    v: T,
+    min: T,
+) -> Result<(), ConfigError> {
     check(v >= min, key, &v, format!("≥ {min}"))
 }
 
 /// `lo ≤ v ≤ hi` (NaN fails).
-pub fn in_range<T: PartialOrd + Display>(key: &str, v: T, lo: T, hi: T) -> Result<(), ConfigError> {
+pub(crate) fn in_range<T: PartialOrd + Display>(
+    key: &str,
+    v: T,
+    lo: T,
+    hi: T,
+) -> Result<(), ConfigError> {
     check(v >= lo && v <= hi, key, &v, format!("in [{lo}, {hi}]"))
 }
 
@@ -59,19 +68,22 @@ pub fn finite<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), Conf
 }
 
 /// Finite and ≥ 0.
-pub fn non_negative<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
+pub(crate) fn non_negative<T: Into<f64> + Copy + Display>(
+    key: &str,
+    v: T,
+) -> Result<(), ConfigError> {
     finite(key, v)?;
     check(v.into() >= 0.0, key, v, "≥ 0")
 }
 
 /// Finite and > 0.
-pub fn positive<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
+pub(crate) fn positive<T: Into<f64> + Copy + Display>(key: &str, v: T) -> Result<(), ConfigError> {
     finite(key, v)?;
     check(v.into() > 0.0, key, v, "> 0")
 }
 
 /// A non-empty list of hidden-layer widths, each ≥ 1.
-pub fn widths(key: &str, hidden: &[usize]) -> Result<(), ConfigError> {
+pub(crate) fn widths(key: &str, hidden: &[usize]) -> Result<(), ConfigError> {
     check(
         !hidden.is_empty(),
         key,
@@ -101,7 +113,7 @@ pub fn parse<T: DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigErr
 }
 
 /// Default worker count of every command that takes `--threads`: the machine's cores.
-pub fn default_threads() -> usize {
+pub(crate) fn default_threads() -> usize {
     std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
@@ -113,7 +125,7 @@ pub fn to_toml<T: Serialize>(cfg: &T) -> String {
 
 /// Applies `section.key=value` overrides; values are TOML literals (`1e-3`, `true`, `"x"`,
 /// `[1, 2]`); a bare word is taken as a string.
-pub fn apply_overrides<T: Serialize + DeserializeOwned>(
+pub(crate) fn apply_overrides<T: Serialize + DeserializeOwned>(
     cfg: &T,
     sets: &[String],
 ) -> Result<T, ConfigError> {

@@ -5,7 +5,7 @@ use crate::data::{DataError, hdf5_io};
 use crate::io::memory::{mib, peak_rss_bytes, rss_bytes};
 
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct MemoryBench {
+pub(crate) struct MemoryBench {
     pub file: String,
     pub rows: usize,
     pub file_mib: f64,
@@ -20,7 +20,7 @@ pub struct MemoryBench {
 }
 
 /// Reads `path` once and measures the process's memory around it (Linux `/proc`).
-pub fn bench_memory(path: &Path) -> Result<MemoryBench, DataError> {
+pub(crate) fn bench_memory(path: &Path) -> Result<MemoryBench, DataError> {
     let before = rss_bytes().unwrap_or(0);
     let ds = hdf5_io::read(path)?;
     let held = rss_bytes().unwrap_or(0).saturating_sub(before);

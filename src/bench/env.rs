@@ -8,7 +8,7 @@ use crate::env::mujoco::{Data, MujocoError};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct EnvBench {
+pub(crate) struct EnvBench {
     /// Raw `mj_step` calls per second on the same model (random controls, same resets).
     pub raw_mj_steps_per_s: f64,
     /// Env steps per second (5 `mj_step`s + `mj_rnePostConstraint` + obs + reward each).
@@ -19,7 +19,7 @@ pub struct EnvBench {
 
 /// Runs `env_steps` env steps and `env_steps × 5` raw `mj_step`s, `repeats` times, and keeps
 /// the best rate of each (the least disturbed by other work on the machine).
-pub fn bench_env(env_steps: usize, repeats: usize) -> Result<EnvBench, MujocoError> {
+pub(crate) fn bench_env(env_steps: usize, repeats: usize) -> Result<EnvBench, MujocoError> {
     let model = Arc::new(HalfCheetah::load_model()?);
     let mut best_raw: f64 = 0.0;
     let mut best_env: f64 = 0.0;

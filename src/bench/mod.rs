@@ -12,7 +12,7 @@ pub mod policy;
 /// Median, mean and 10th/90th percentiles of a set of timings (in the caller's unit); NaN
 /// throughout when nothing was timed.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Spread {
+pub(crate) struct Spread {
     pub median: f64,
     pub mean: f64,
     pub p10: f64,

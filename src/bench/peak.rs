@@ -10,7 +10,7 @@ use crate::nn::simd::Isa;
 
 /// The core's practical single-thread FMA rate: the best of `reps` n×n×n SGEMMs through the
 /// `gemm` crate (packed panels, its widest kernels), in GFLOP/s (2·n³ FLOP each).
-pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
+pub(crate) fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
     let a: Vec<f32> = (0..n * n)
         .map(|i| ((i % 97) as f32 - 48.0) / 97.0)
         .collect();
@@ -31,7 +31,7 @@ pub fn sgemm_peak_gflops(n: usize, reps: usize) -> f64 {
 /// The core's FMA ceiling on the GEMM's kernel level: sixteen independent chains of vector
 /// fused multiply-adds in registers, no memory traffic, the best of six runs, in GFLOP/s.
 /// No product can beat it; the SGEMM peak is what a tuned product reaches of it.
-pub fn fma_peak_gflops() -> f64 {
+pub(crate) fn fma_peak_gflops() -> f64 {
     fma_peak_gflops_on(1)
 }
 
@@ -40,7 +40,7 @@ pub fn fma_peak_gflops() -> f64 {
 /// threads of one physical core, two threads read about one core's ceiling then, and twice
 /// it when the host puts them on separate cores.
 #[allow(unsafe_code)]
-pub fn fma_peak_gflops_on(threads: usize) -> f64 {
+pub(crate) fn fma_peak_gflops_on(threads: usize) -> f64 {
     const ITERS: usize = 4_000_000;
     let threads = threads.max(1);
     let (lanes, run): (usize, fn(usize) -> f32) = match isa() {

@@ -9,7 +9,7 @@ use crate::policy::sac::{Sac, SacConfig};
 use crate::rng::Rng;
 
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct SacBench {
+pub(crate) struct SacBench {
     pub median_ms: f64,
     pub mean_ms: f64,
     pub p10_ms: f64,
@@ -23,7 +23,7 @@ pub struct SacBench {
 
 /// On `Backend::Burn` the gradients are burn's forward and autodiff, with the native noise,
 /// Adam and Polyak (as `train-policy --backend burn` trains).
-pub fn bench_sac_update(
+pub(crate) fn bench_sac_update(
     updates: usize,
     warmup: usize,
     threads: usize,
@@ -74,7 +74,7 @@ pub fn bench_sac_update(
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct MopoEpochBench {
+pub(crate) struct MopoEpochBench {
     pub rollout_s: f64,
     pub updates_s: f64,
     pub epoch_s: f64,
@@ -90,7 +90,7 @@ pub struct MopoEpochBench {
 
 /// One MOPO epoch at the paper's sizes: a `rollout_batch` × `horizon` rollout through a
 /// default-sized 7-member ensemble, then `updates` SAC updates on 5 % real / 95 % model rows.
-pub fn bench_mopo_epoch(
+pub(crate) fn bench_mopo_epoch(
     rollout_batch: usize,
     horizon: usize,
     updates: usize,

@@ -167,7 +167,7 @@ fn seed(s: &str) -> Result<u64, String> {
 
 /// The most worker threads a command takes: far above any machine's cores, and below what
 /// would exhaust memory just for their stacks.
-pub const MAX_THREADS: usize = 1024;
+pub(crate) const MAX_THREADS: usize = 1024;
 
 /// `--threads N`: a whole number of at least one (0 would silently mean one thread), at most
 /// [`MAX_THREADS`].

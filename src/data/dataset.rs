@@ -65,7 +65,7 @@ pub struct Metadata {
 
 /// The Gymnasium id of the environment this tool simulates: HalfCheetah with v5's observation,
 /// reward, reset and truncation (the same as v4's; docs/METHOD.md §1) and v5's info keys.
-pub const HALF_CHEETAH_ENV_ID: &str = "HalfCheetah-v5";
+pub(crate) const HALF_CHEETAH_ENV_ID: &str = "HalfCheetah-v5";
 
 /// Columns are row-major: `observations[i * OBS_DIM + j]`.
 #[derive(Clone, Debug, PartialEq)]

@@ -35,7 +35,7 @@ use crate::env::half_cheetah::{D4RL_EXPERT_SCORE, D4RL_RANDOM_SCORE, MAX_EPISODE
 use crate::env::{ACT_DIM, NQ, NV, OBS_DIM};
 
 /// The Minari version whose format is written (and which reads it).
-pub const MINARI_VERSION: &str = "0.5.4";
+pub(crate) const MINARI_VERSION: &str = "0.5.4";
 const MAIN_FILE: &str = "main_data.hdf5";
 const METADATA_FILE: &str = "metadata.json";
 
@@ -50,7 +50,7 @@ pub struct ExportSummary {
 
 /// Minari's dataset id of `ds`, when none is given: `mopo-rex/<demonstrator>-v0`, with every
 /// character Minari's id pattern does not allow replaced by `-`.
-pub fn default_dataset_id(ds: &Dataset) -> String {
+pub(crate) fn default_dataset_id(ds: &Dataset) -> String {
     let name: String = ds
         .metadata
         .demonstrator

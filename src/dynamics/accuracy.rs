@@ -8,7 +8,7 @@
 use super::GaussianEnsemble;
 use crate::data::Dataset;
 
-pub const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
+pub(crate) const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// One model on one dataset.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -25,7 +25,7 @@ use super::objective::{EpochPlan, Objective, RexConfig, batch_objective};
 
 /// The CPU device training uses: Flex with autodiff (burn 0.22's recommended CPU backend,
 /// single-threaded without rayon).
-pub fn train_device() -> Device {
+pub(crate) fn train_device() -> Device {
     base_device().autodiff()
 }
 

@@ -77,7 +77,7 @@ impl Validate for EnsembleConfig {
 }
 
 /// Rows per inference chunk (activations of one chunk stay in cache).
-pub const PREDICT_CHUNK: usize = 512;
+pub(crate) const PREDICT_CHUNK: usize = 512;
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {

@@ -7,9 +7,9 @@ use super::GaussianEnsemble;
 use crate::rng::Rng;
 
 /// Whether a transition (obs, action, next obs) ends the episode.
-pub type TerminationFn = fn(&[f32], &[f32], &[f32]) -> bool;
+pub(crate) type TerminationFn = fn(&[f32], &[f32], &[f32]) -> bool;
 /// The task's reward of a transition, computed from the predicted next observation and action.
-pub type RewardFn = fn(&[f32], &[f32]) -> f64;
+pub(crate) type RewardFn = fn(&[f32], &[f32]) -> f64;
 
 /// One batch of model transitions, row-major.
 #[derive(Clone, Debug, Default)]

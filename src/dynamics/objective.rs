@@ -114,7 +114,7 @@ impl Validate for RexConfig {
 }
 
 /// Population mean and variance of the risks.
-pub fn mean_var(risks: &BTreeMap<i32, f64>) -> (f64, f64) {
+pub(crate) fn mean_var(risks: &BTreeMap<i32, f64>) -> (f64, f64) {
     let m = risks.len().max(1) as f64;
     let mean = risks.values().sum::<f64>() / m;
     let var = risks.values().map(|r| (r - mean).powi(2)).sum::<f64>() / m;
@@ -134,7 +134,7 @@ pub fn vrex(risks: &BTreeMap<i32, f64>, beta: f64) -> (f64, BTreeMap<i32, f64>) 
 }
 
 /// MM-REx: (1 − Mλ)·max R + λ·Σ R.
-pub fn mmrex(risks: &BTreeMap<i32, f64>, lambda_min: f64) -> (f64, BTreeMap<i32, f64>) {
+pub(crate) fn mmrex(risks: &BTreeMap<i32, f64>, lambda_min: f64) -> (f64, BTreeMap<i32, f64>) {
     let m = risks.len() as f64;
     let (&arg, &max) = risks
         .iter()
@@ -154,7 +154,7 @@ pub fn mmrex(risks: &BTreeMap<i32, f64>, lambda_min: f64) -> (f64, BTreeMap<i32,
 }
 
 /// Group DRO: q_e ← q_e·exp(η R_e), normalised; loss Σ q_e R_e with q held constant.
-pub fn group_dro(
+pub(crate) fn group_dro(
     risks: &BTreeMap<i32, f64>,
     q: &mut BTreeMap<i32, f64>,
     eta: f64,

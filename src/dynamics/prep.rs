@@ -86,7 +86,7 @@ impl Validate for ModelPrepConfig {
 
 /// One retraining epoch on D_env.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct RetrainEpoch {
+pub(crate) struct RetrainEpoch {
     pub epoch: usize,
     pub loss: f64,
     /// Every member's Σ_e MSE_e on the D_env holdout after the epoch.
@@ -95,7 +95,7 @@ pub struct RetrainEpoch {
 
 /// What was done to the model (the policy run's `model_prep.json` and run.json).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct ModelPrepRecord {
+pub(crate) struct ModelPrepRecord {
     pub config: ModelPrepConfig,
     /// "D_env" (refit to the training split of the policy's data) or "model" (the normaliser
     /// train-model fitted to the model's own training data).
@@ -146,7 +146,7 @@ const PREP_STREAM: u64 = 0x6d6f_6465_6c70_7265;
 
 /// Prepares `model` for a policy run on `data` (D_env), seeded by the policy's `seed`, on
 /// `threads` workers (results do not depend on it).
-pub fn prepare(
+pub(crate) fn prepare(
     model: GaussianEnsemble,
     data: &TrainData,
     cfg: &ModelPrepConfig,

@@ -49,7 +49,7 @@ fn claim_selection_dir(out: &Path, overwrite: bool) -> anyhow::Result<()> {
 /// `out/final`. A config without a REx objective is run as V-REx. Every model trains on
 /// `threads` workers (the results do not depend on it). An `out` that holds anything (an
 /// earlier selection) is refused, unless `overwrite`, which moves it aside first.
-pub fn select_beta(
+pub(crate) fn select_beta(
     data: &[PathBuf],
     betas: &[f64],
     cfg: &ModelConfig,

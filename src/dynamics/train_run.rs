@@ -83,7 +83,7 @@ fn elite_mse(m: &EpochMetrics, elites: &[usize]) -> f64 {
 
 /// Resolves `rex.objective = "auto"` for `domains` training domains, and warns where the
 /// objective cannot do what it says.
-pub fn resolve_objective(cfg: &ModelConfig, domains: usize) -> ModelConfig {
+pub(crate) fn resolve_objective(cfg: &ModelConfig, domains: usize) -> ModelConfig {
     let mut cfg = cfg.clone();
     let asked = cfg.rex.objective;
     cfg.rex.objective = asked.resolve(domains);
@@ -119,7 +119,7 @@ pub enum ModelStart {
 }
 
 /// Trains a model on `data` with `cfg` into the run directory `out` on `threads` workers.
-pub fn train_model_run(
+pub(crate) fn train_model_run(
     data: &[PathBuf],
     out: &Path,
     cfg: &ModelConfig,

@@ -127,7 +127,7 @@ fn gather(src: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
 
 /// Per member and domain, the holdout MSE (mean over the domain's rows and the outputs), and
 /// per member the pooled MSE over all rows.
-pub fn holdout_errors(
+pub(crate) fn holdout_errors(
     model: &GaussianEnsemble,
     x_norm: &[f32],
     t: &[f32],
@@ -171,7 +171,7 @@ pub fn holdout_mse(model: &GaussianEnsemble, x_norm: &[f32], t: &[f32], rows: us
 
 /// The selection metric of one member from its per-domain holdout MSEs: Σ_e MSE_e, plus
 /// β·Var_e(MSE_e) when `beta` > 0 (phase 2 of V-REx).
-pub fn selection_metric(per_domain: &BTreeMap<i32, f64>, beta: f64) -> f64 {
+pub(crate) fn selection_metric(per_domain: &BTreeMap<i32, f64>, beta: f64) -> f64 {
     let sum: f64 = per_domain.values().sum();
     if beta > 0.0 {
         sum + beta * mean_var(per_domain).1
@@ -181,7 +181,7 @@ pub fn selection_metric(per_domain: &BTreeMap<i32, f64>, beta: f64) -> f64 {
 }
 
 /// The state of one ensemble training, between epochs.
-pub struct Trainer<'a> {
+pub(crate) struct Trainer<'a> {
     data: &'a TrainData,
     cfg: ModelConfig,
     objective: Objective,
@@ -852,10 +852,10 @@ pub fn train_ensemble(
 
 /// A checkpoint's `trainer/counters`: stale epochs, phase, epoch, phase-1 epochs, phase-2
 /// target and phase-2 epochs done.
-pub type Counters = (usize, u8, usize, usize, usize, usize);
+pub(crate) type Counters = (usize, u8, usize, usize, usize, usize);
 
 /// Where a resumable training writes as it goes.
-pub trait EpochSink {
+pub(crate) trait EpochSink {
     /// Each epoch's metrics, once the epoch is evaluated.
     fn epoch(&mut self, m: &EpochMetrics);
     /// The trainer to checkpoint.
@@ -873,7 +873,7 @@ impl EpochSink for () {
 /// As [`train_ensemble`], continuing from `resume` when given, handing each epoch's metrics to
 /// `sink` and the trainer to its checkpoint every `train.checkpoint_every` epochs and at the
 /// phase switch, on `threads` workers (see [`Trainer::set_threads`]).
-pub fn train_ensemble_resumable(
+pub(crate) fn train_ensemble_resumable(
     data: &TrainData,
     cfg: &ModelConfig,
     domain_names: BTreeMap<i32, String>,

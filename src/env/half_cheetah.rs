@@ -13,39 +13,39 @@ pub const OBS_DIM: usize = 17;
 pub const ACT_DIM: usize = 6;
 pub const NQ: usize = 9;
 pub const NV: usize = 9;
-pub const FRAME_SKIP: usize = 5;
-pub const MAX_EPISODE_STEPS: usize = 1000;
-pub const FORWARD_REWARD_WEIGHT: f64 = 1.0;
-pub const CTRL_COST_WEIGHT: f64 = 0.1;
-pub const RESET_NOISE_SCALE: f64 = 0.1;
+pub(crate) const FRAME_SKIP: usize = 5;
+pub(crate) const MAX_EPISODE_STEPS: usize = 1000;
+pub(crate) const FORWARD_REWARD_WEIGHT: f64 = 1.0;
+pub(crate) const CTRL_COST_WEIGHT: f64 = 0.1;
+pub(crate) const RESET_NOISE_SCALE: f64 = 0.1;
 
 /// The model file, compiled into the binary so that no asset path has to be found at run time.
-pub const HALF_CHEETAH_XML: &str = include_str!("../../assets/half_cheetah.xml");
+pub(crate) const HALF_CHEETAH_XML: &str = include_str!("../../assets/half_cheetah.xml");
 
 /// D4RL's reference returns for HalfCheetah (random and expert), for normalised scores.
-pub const D4RL_RANDOM_SCORE: f64 = -280.178953;
-pub const D4RL_EXPERT_SCORE: f64 = 12135.0;
+pub(crate) const D4RL_RANDOM_SCORE: f64 = -280.178953;
+pub(crate) const D4RL_EXPERT_SCORE: f64 = 12135.0;
 
 /// D4RL-normalised score ×100: 0 = random policy, 100 = expert.
-pub fn d4rl_score(ret: f64) -> f64 {
+pub(crate) fn d4rl_score(ret: f64) -> f64 {
     100.0 * (ret - D4RL_RANDOM_SCORE) / (D4RL_EXPERT_SCORE - D4RL_RANDOM_SCORE)
 }
 
 /// Stream of the initial states of evaluation episodes: episode i of seed s starts from
 /// `Rng::derive(s, RESET_STREAM, i)`, in the real env and in learned models alike, so real and
 /// model returns of one policy start from the same states.
-pub const RESET_STREAM: u64 = 0xE7A1;
+pub(crate) const RESET_STREAM: u64 = 0xE7A1;
 
 /// HalfCheetah's reward of a transition given only observations: forward velocity of the next
 /// state (obs[8] is rootx's velocity) − 0.1·Σa². How a learned model's transitions are scored
 /// with the true reward.
-pub fn reward_from_obs(next_obs: &[f32], act: &[f32]) -> f64 {
+pub(crate) fn reward_from_obs(next_obs: &[f32], act: &[f32]) -> f64 {
     let ctrl: f64 = act.iter().map(|&a| (a as f64).powi(2)).sum();
     next_obs[8] as f64 - CTRL_COST_WEIGHT * ctrl
 }
 
 /// HalfCheetah never terminates (MOPO's static termination function for it).
-pub fn never_terminates(_obs: &[f32], _act: &[f32], _next_obs: &[f32]) -> bool {
+pub(crate) fn never_terminates(_obs: &[f32], _act: &[f32], _next_obs: &[f32]) -> bool {
     false
 }
 

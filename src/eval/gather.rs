@@ -21,7 +21,7 @@ pub fn scan(root: &Path) -> Vec<RunEntry> {
 }
 
 /// As [`scan`], plus the run.json files that could not be read (path: problem).
-pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
+pub(crate) fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
     let mut out = Vec::new();
     let mut problems = Vec::new();
     let mut stack = vec![(root.to_path_buf(), 0usize)];
@@ -64,7 +64,7 @@ pub fn scan_with_problems(root: &Path) -> (Vec<RunEntry>, Vec<String>) {
 /// What is wrong with the files of a run that says it completed: its weights file that does not
 /// open, a summary that does not parse, a metrics file cut short or malformed. `None` when they
 /// all read (or the run does not claim to be complete).
-pub fn output_problem(r: &RunEntry) -> Option<String> {
+pub(crate) fn output_problem(r: &RunEntry) -> Option<String> {
     use crate::run::{METRICS_CSV, MODEL_FILE, POLICY_FILE, RunStatus};
     if r.info.status != RunStatus::Completed {
         return None;
@@ -174,7 +174,7 @@ fn data_and_starts(inputs: &PolicyInputs, model_dir: &Path) -> (String, String) 
     (model_data, start)
 }
 
-pub fn policy_runs(runs: &[RunEntry]) -> Result<Vec<PolicyRun>, RecordError> {
+pub(crate) fn policy_runs(runs: &[RunEntry]) -> Result<Vec<PolicyRun>, RecordError> {
     let mut out = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "train-policy") {
         let Some(cfg) = read_toml::<PolicyConfig>(&r.dir) else {
@@ -219,7 +219,7 @@ pub fn policy_runs(runs: &[RunEntry]) -> Result<Vec<PolicyRun>, RecordError> {
 
 /// What the model sections know of each train-model run, by run name.
 #[derive(Default)]
-pub struct ModelIndex {
+pub(crate) struct ModelIndex {
     /// (objective, β)
     pub beta: BTreeMap<String, (String, f64)>,
     /// Training data (file stems joined by "+").
@@ -227,7 +227,7 @@ pub struct ModelIndex {
 }
 
 /// One model run as the training table sees it.
-pub struct ModelRow {
+pub(crate) struct ModelRow {
     pub status: RunStatus,
     pub seed: u64,
     pub epochs: f64,
@@ -266,10 +266,10 @@ fn summary_numbers(summary: Option<&ModelRunSummary>) -> (f64, f64, f64) {
     })
 }
 
-pub type ModelGroups = BTreeMap<(String, String, String, String), Vec<ModelRow>>;
+pub(crate) type ModelGroups = BTreeMap<(String, String, String, String), Vec<ModelRow>>;
 
 /// Model runs grouped by (data, objective, β, k), and the index the accuracy section uses.
-pub fn model_groups(runs: &[RunEntry]) -> Result<(ModelGroups, ModelIndex), RecordError> {
+pub(crate) fn model_groups(runs: &[RunEntry]) -> Result<(ModelGroups, ModelIndex), RecordError> {
     let mut groups = ModelGroups::new();
     let mut index = ModelIndex::default();
     for r in runs.iter().filter(|r| r.info.kind == "train-model") {
@@ -312,7 +312,7 @@ pub fn model_groups(runs: &[RunEntry]) -> Result<(ModelGroups, ModelIndex), Reco
 }
 
 /// A `scores.csv` row as the accuracy summary takes it: a missing score is NaN.
-pub fn set_score(row: &ScoreRecord) -> SetScore {
+pub(crate) fn set_score(row: &ScoreRecord) -> SetScore {
     SetScore {
         model: row.model.clone(),
         set: row.set.clone(),
@@ -326,7 +326,7 @@ pub fn set_score(row: &ScoreRecord) -> SetScore {
 }
 
 /// Every `eval models` output's scores.
-pub fn eval_scores(runs: &[RunEntry]) -> Result<Vec<ScoreRecord>, RecordError> {
+pub(crate) fn eval_scores(runs: &[RunEntry]) -> Result<Vec<ScoreRecord>, RecordError> {
     let mut scores = Vec::new();
     for r in runs.iter().filter(|r| r.info.kind == "eval-models") {
         scores.extend(records::read::<ScoreRecord>(&r.dir.join("scores.csv"))?);

@@ -21,7 +21,7 @@ use crate::io::write_text;
 use crate::run::{RunInfo, run_name};
 
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct SetScore {
+pub(crate) struct SetScore {
     pub model: String,
     pub set: String,
     pub in_distribution: bool,
@@ -37,7 +37,7 @@ pub struct SetScore {
 
 /// One model's row of the study's tables 5.1/5.2.
 #[derive(Clone, Debug, PartialEq)]
-pub struct ModelSummary {
+pub(crate) struct ModelSummary {
     pub model: String,
     pub id_mse: f64,
     pub ood_mse_avg: f64,
@@ -80,7 +80,7 @@ impl ModelSummary {
 
 /// Per model (in first-seen order): ID average, OOD average and OOD worst (max MSE, min
 /// log-likelihood) over its evaluation sets; NaN where a split has no set.
-pub fn summarize(scores: &[SetScore]) -> Vec<ModelSummary> {
+pub(crate) fn summarize(scores: &[SetScore]) -> Vec<ModelSummary> {
     let mut names: Vec<&str> = Vec::new();
     for s in scores {
         if !names.contains(&s.model.as_str()) {
@@ -120,7 +120,7 @@ pub fn summarize(scores: &[SetScore]) -> Vec<ModelSummary> {
 }
 
 /// Whether all of `ds`'s demonstrators are among the model's training domains.
-pub fn is_in_distribution(model: &GaussianEnsemble, ds: &Dataset) -> bool {
+pub(crate) fn is_in_distribution(model: &GaussianEnsemble, ds: &Dataset) -> bool {
     ds.domain_ids().iter().all(|&id| {
         model
             .domain_names

@@ -80,7 +80,7 @@ struct ErrRow {
 
 /// `eval penalty`: the fit of a train-policy run's penalty-vs-error samples, as fit.json and
 /// a scatter plot in `out`.
-pub fn eval_penalty(run: &Path, out: &Path) -> anyhow::Result<()> {
+pub(crate) fn eval_penalty(run: &Path, out: &Path) -> anyhow::Result<()> {
     let p = run.join(ERRORS_CSV);
     let mut r = csv::Reader::from_path(&p).with_context(|| format!("reading {}", p.display()))?;
     let rows: Vec<ErrRow> = r

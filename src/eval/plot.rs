@@ -20,7 +20,7 @@ fn fonts() {
     });
 }
 
-pub type PlotResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
+pub(crate) type PlotResult = Result<(), Box<dyn std::error::Error + Send + Sync>>;
 
 const SIZE: (u32, u32) = (900, 560);
 
@@ -223,7 +223,7 @@ pub fn lines(
 /// One marker per series and category (x = 0, 1, … labelled with `categories`; the series
 /// side by side within a category), no line across them (the categories are not ordered);
 /// written as `stem.png` and `stem.svg`.
-pub fn category_points(
+pub(crate) fn category_points(
     stem: &Path,
     title: &str,
     categories: &[String],
@@ -419,7 +419,7 @@ impl Lines<'_> {
 
 /// Scatter of points with a fitted line y = a·x + b over [0, 1], written as `stem.png` and
 /// `stem.svg`.
-pub fn scatter_fit(
+pub(crate) fn scatter_fit(
     stem: &Path,
     title: &str,
     x_label: &str,
@@ -485,7 +485,7 @@ impl Figure for ScatterFit<'_> {
 
 /// Viridis (matplotlib's perceptually uniform, colour-blind-safe sequential map) at t ∈ [0, 1],
 /// interpolated between nine of its colours.
-pub fn viridis(t: f64) -> RGBColor {
+pub(crate) fn viridis(t: f64) -> RGBColor {
     const V: [(f64, f64, f64); 9] = [
         (68.0, 1.0, 84.0),
         (72.0, 40.0, 120.0),
@@ -542,7 +542,7 @@ fn cell_label(v: f64) -> String {
 
 /// Heat map of `values[row][col]` (viridis, with a colour bar naming `value_label`) with the
 /// numbers written in the cells, written as `stem.png` and `stem.svg`.
-pub fn heatmap(
+pub(crate) fn heatmap(
     stem: &Path,
     title: &str,
     rows: &[String],

@@ -35,11 +35,11 @@ use crate::env::half_cheetah::RESET_STREAM as START_STREAM;
 const MODEL_STEP_STREAM: u64 = 0x40DE1;
 
 /// Bound on every state component of a model rollout.
-pub const STATE_BOUND: f32 = 100.0;
+pub(crate) const STATE_BOUND: f32 = 100.0;
 
 /// Returns of `episodes` model episodes.
 #[derive(Clone, Debug)]
-pub struct ModelReturns {
+pub(crate) struct ModelReturns {
     /// With the model's learned reward.
     pub learned: EvalResult,
     /// With the true reward of the predicted transitions.
@@ -50,7 +50,7 @@ pub struct ModelReturns {
     pub mean_steps: f64,
 }
 
-pub fn model_returns(
+pub(crate) fn model_returns(
     actor: &Actor,
     model: &GaussianEnsemble,
     sim: &Arc<Model>,

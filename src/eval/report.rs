@@ -175,7 +175,7 @@ const SHORT_EPISODES_MARK: &str = "†";
 
 /// The D4RL score of mean return `m` over `steps`-step episodes, marked (and the table given a
 /// footnote) when the episodes are not 1000 steps long.
-pub fn d4rl_cell(t: &mut TypedTable, m: f64, steps: usize) -> Cell {
+pub(crate) fn d4rl_cell(t: &mut TypedTable, m: f64, steps: usize) -> Cell {
     if !m.is_finite() {
         return Cell::missing();
     }
@@ -759,7 +759,7 @@ fn policy_evaluations(runs: &[RunEntry], rep: &mut Report) {
 }
 
 /// The list of files the last report wrote into its folder, one relative path a line.
-pub const MANIFEST: &str = "manifest.txt";
+pub(crate) const MANIFEST: &str = "manifest.txt";
 
 /// Builds the report in a temporary sibling directory, then moves each of its files into
 /// `out` (one rename each) and lists them in [`MANIFEST`]. A file an earlier report wrote

@@ -11,7 +11,7 @@ use crate::run::CONFIG_TOML;
 use crate::run::records::{self, PolicyEpochRecord, RecordError, ScoreRecord};
 
 /// The transcription, embedded so a report needs no file beside the binary.
-pub const TABLES_TOML: &str = include_str!("../../assets/thesis_tables.toml");
+pub(crate) const TABLES_TOML: &str = include_str!("../../assets/thesis_tables.toml");
 
 /// A published value: mean, and std where printed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -48,7 +48,7 @@ impl RunCell {
 }
 
 /// A key value as the comparison sees it: numbers by value, text lowercased.
-pub fn key_text(v: &toml::Value) -> String {
+pub(crate) fn key_text(v: &toml::Value) -> String {
     match v {
         toml::Value::Integer(i) => format!("{}", *i as f64),
         toml::Value::Float(f) => format!("{f}"),
@@ -58,7 +58,7 @@ pub fn key_text(v: &toml::Value) -> String {
 }
 
 /// A number as [`key_text`] renders it, for run-side keys.
-pub fn num_key(x: f64) -> String {
+pub(crate) fn num_key(x: f64) -> String {
     format!("{x}")
 }
 
@@ -106,7 +106,7 @@ fn published(v: &toml::Value) -> Option<Published> {
 }
 
 /// (table id, sorted (key, value) pairs, column): where a published value sits.
-pub type CellId = (String, Vec<(String, String)>, String);
+pub(crate) type CellId = (String, Vec<(String, String)>, String);
 
 /// Published rows by their cell id.
 pub fn load() -> BTreeMap<CellId, Published> {
@@ -190,7 +190,7 @@ fn is_d4rl_row(table: &str, keys: &[(String, String)]) -> bool {
 }
 
 /// The table ids (`3.1`, `B.1`, …) a stage's `feeds` text names.
-pub fn table_ids(feeds: &str) -> BTreeSet<String> {
+pub(crate) fn table_ids(feeds: &str) -> BTreeSet<String> {
     feeds
         .split(|c: char| !(c.is_ascii_alphanumeric() || c == '.'))
         .map(|t| t.trim_end_matches('.'))
@@ -208,7 +208,7 @@ pub fn table_ids(feeds: &str) -> BTreeSet<String> {
 
 /// [`beside`], plus a "needs D4RL files" row for each published D4RL row of `skipped` tables
 /// that this run could not fill, and a note when the OOD evaluation left D4RL's sets out.
-pub fn beside_with_skips(
+pub(crate) fn beside_with_skips(
     cells: &[RunCell],
     skipped: &BTreeSet<String>,
     ood_without_d4rl: bool,
@@ -559,7 +559,7 @@ fn policy_cells(r: &RunEntry, models: &Models, cells: &mut Cells) -> Result<(), 
 
 /// Every cell of Tables 3.1, 4.1, 5.1, 5.2, 6.1–6.4 and B.1 that the runs under a report's
 /// root fill.
-pub fn cells_from_runs(runs: &[RunEntry]) -> Result<Vec<RunCell>, RecordError> {
+pub(crate) fn cells_from_runs(runs: &[RunEntry]) -> Result<Vec<RunCell>, RecordError> {
     let mut cells = Cells::default();
     let mut models = Models::default();
     for r in runs {

@@ -11,7 +11,7 @@ static COUNTER: AtomicU64 = AtomicU64::new(0);
 /// when the whole fits the file system's 255-byte limit, else a prefix and a 64-bit hash of the
 /// whole name (FNV-1a, so every build and every process derives the same one), which keeps
 /// siblings of two long names apart.
-pub fn sibling_stem(name: &str, room: usize) -> std::borrow::Cow<'_, str> {
+pub(crate) fn sibling_stem(name: &str, room: usize) -> std::borrow::Cow<'_, str> {
     const MAX: usize = 255;
     if name.len() + room <= MAX {
         return name.into();
@@ -34,7 +34,7 @@ fn temp_stem(name: &str) -> std::borrow::Cow<'_, str> {
 }
 
 /// A temporary path beside `path` (same directory, so the rename stays on one file system).
-pub fn temp_path_for(path: &Path) -> PathBuf {
+pub(crate) fn temp_path_for(path: &Path) -> PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -48,7 +48,7 @@ pub fn temp_path_for(path: &Path) -> PathBuf {
 }
 
 /// Whether process `pid` of this machine is alive.
-pub fn pid_alive(pid: u32) -> bool {
+pub(crate) fn pid_alive(pid: u32) -> bool {
     pid != 0 && Path::new(&format!("/proc/{pid}")).exists()
 }
 
@@ -63,7 +63,7 @@ fn temp_owner(file_name: &str) -> Option<(String, u32)> {
 
 /// Removes the temporaries that killed processes left in `dir` (only for the file `only`, when
 /// given). What a live process is writing is left alone.
-pub fn remove_stale_temps(dir: &Path, only: Option<&str>) {
+pub(crate) fn remove_stale_temps(dir: &Path, only: Option<&str>) {
     let Ok(rd) = std::fs::read_dir(dir) else {
         return;
     };
@@ -87,7 +87,7 @@ pub fn remove_stale_temps(dir: &Path, only: Option<&str>) {
 /// Runs `write` on a temporary path, then renames it to `path`. On error the temporary file is
 /// removed and `path` is left as it was; temporaries of the same file left by killed processes
 /// are removed first.
-pub fn write_atomically<E, F>(path: &Path, write: F) -> Result<(), E>
+pub(crate) fn write_atomically<E, F>(path: &Path, write: F) -> Result<(), E>
 where
     E: From<io::Error>,
     F: FnOnce(&Path) -> Result<(), E>,

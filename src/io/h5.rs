@@ -23,7 +23,7 @@ pub fn open_rw(path: &Path) -> hdf5::Result<hdf5::File> {
 }
 
 /// Opens a file that must exist and be HDF5; the error says which of the two it is not.
-pub fn open_existing(path: &Path) -> Result<hdf5::File, String> {
+pub(crate) fn open_existing(path: &Path) -> Result<hdf5::File, String> {
     match std::fs::metadata(path) {
         Err(_) => return Err("no such file".into()),
         // A FIFO or a device would block HDF5's read, or feed it bytes that are not a file.
@@ -46,7 +46,7 @@ const MAX_COMPRESSION: u64 = 1100;
 /// The number of elements of `d`, after checking that its claimed shape could be backed by
 /// what the file stores. A corrupt or hostile header can claim any shape; reading it would
 /// allocate shape × element size bytes before HDF5 notices that the data is not there.
-pub fn checked_len(d: &hdf5::Dataset, file_size: u64) -> Result<usize, String> {
+pub(crate) fn checked_len(d: &hdf5::Dataset, file_size: u64) -> Result<usize, String> {
     let shape = d.shape();
     let elems = shape
         .iter()
@@ -76,12 +76,12 @@ pub fn checked_len(d: &hdf5::Dataset, file_size: u64) -> Result<usize, String> {
 
 /// HDF5 strings are not checked for valid UTF-8 by the `hdf5` crate (its `as_str` assumes it),
 /// so a corrupt byte must be caught here before the string is used.
-pub fn utf8(bytes: &[u8]) -> Result<String, String> {
+pub(crate) fn utf8(bytes: &[u8]) -> Result<String, String> {
     String::from_utf8(bytes.to_vec()).map_err(|e| format!("invalid UTF-8 ({e})"))
 }
 
 /// Size of the file on disk, the upper bound of what any dataset in it can store.
-pub fn file_size(path: &Path) -> u64 {
+pub(crate) fn file_size(path: &Path) -> u64 {
     std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
 }
 
@@ -90,7 +90,11 @@ pub fn file_size(path: &Path) -> u64 {
 /// byte in a heap collection makes `H5Dread` read out of bounds and crash the process; no
 /// error can be caught after that. Assumes the default 8-byte offsets and lengths, little
 /// endian (what HDF5 and h5py write); anything else is refused rather than risked.
-pub fn check_vlen_refs(path: &Path, d: &hdf5::Dataset, file_size: u64) -> Result<(), String> {
+pub(crate) fn check_vlen_refs(
+    path: &Path,
+    d: &hdf5::Dataset,
+    file_size: u64,
+) -> Result<(), String> {
     use std::collections::HashMap;
     use std::collections::hash_map::Entry;
     use std::io::{Read, Seek, SeekFrom};

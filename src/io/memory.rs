@@ -17,17 +17,17 @@ fn status_bytes(field: &str) -> Option<u64> {
 }
 
 /// Resident set size now.
-pub fn rss_bytes() -> Option<u64> {
+pub(crate) fn rss_bytes() -> Option<u64> {
     status_bytes("VmRSS")
 }
 
 /// Peak resident set size of the process so far.
-pub fn peak_rss_bytes() -> Option<u64> {
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
     status_bytes("VmHWM")
 }
 
 /// Bytes as MiB, for reports.
-pub fn mib(b: u64) -> f64 {
+pub(crate) fn mib(b: u64) -> f64 {
     b as f64 / (1024.0 * 1024.0)
 }
 

@@ -7,7 +7,7 @@ use std::os::unix::io::AsRawFd;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
-pub enum OutLockError {
+pub(crate) enum OutLockError {
     #[error(
         "{out} is being written by another mopo-rex ({holder}); wait for it to finish, or choose \
          another --out"
@@ -19,12 +19,12 @@ pub enum OutLockError {
 
 /// Held for as long as the output is being written; released when dropped (or at exit).
 #[derive(Debug)]
-pub struct OutLock {
+pub(crate) struct OutLock {
     _file: std::fs::File,
 }
 
 /// The lock file of `out`: `.NAME.lock` in its folder.
-pub fn lock_path(out: &Path) -> Option<PathBuf> {
+pub(crate) fn lock_path(out: &Path) -> Option<PathBuf> {
     let name = out.file_name()?.to_string_lossy().into_owned();
     let dir = match out.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -38,7 +38,7 @@ pub fn lock_path(out: &Path) -> Option<PathBuf> {
 
 /// Takes the lock of `out`. `Ok(None)` where there is nothing to lock beside (no file name, or
 /// a folder that does not exist yet: the command reports that itself).
-pub fn lock_output(out: &Path) -> Result<Option<OutLock>, OutLockError> {
+pub(crate) fn lock_output(out: &Path) -> Result<Option<OutLock>, OutLockError> {
     let Some(path) = lock_path(out) else {
         return Ok(None);
     };

@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Most wall time between two plain progress lines.
-pub const PLAIN_EVERY: Duration = Duration::from_secs(30);
+pub(crate) const PLAIN_EVERY: Duration = Duration::from_secs(30);
 
 /// What a [`Progress`] shows.
 #[derive(Clone, Debug)]
@@ -79,7 +79,7 @@ pub fn say(line: std::fmt::Arguments<'_>) {
 
 /// Whether progress is drawn as a bar: stdout and stderr are both terminals (indicatif draws on
 /// stderr, the plain lines go to stdout).
-pub fn interactive() -> bool {
+pub(crate) fn interactive() -> bool {
     std::io::stdout().is_terminal() && std::io::stderr().is_terminal()
 }
 
@@ -257,7 +257,7 @@ fn fmt_rate(r: f64) -> String {
 }
 
 /// `42s`, `12m05s`, `1h35m`, `3d04h`.
-pub fn fmt_duration(secs: f64) -> String {
+pub(crate) fn fmt_duration(secs: f64) -> String {
     let s = if secs.is_finite() && secs > 0.0 {
         secs.round() as u64
     } else {

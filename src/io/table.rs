@@ -320,7 +320,7 @@ pub fn pm(mean: f64, std: f64) -> String {
 }
 
 /// A number with 4 significant-looking decimals, or a dash.
-pub fn num(x: f64) -> String {
+pub(crate) fn num(x: f64) -> String {
     if !x.is_finite() {
         "—".into()
     } else if x.abs() >= 100.0 {
@@ -330,7 +330,7 @@ pub fn num(x: f64) -> String {
     }
 }
 
-pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_std(xs: &[f64]) -> (f64, f64) {
     if xs.is_empty() {
         return (f64::NAN, f64::NAN);
     }

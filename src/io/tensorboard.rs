@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 /// The `file_version` of the first record.
-pub const FILE_VERSION: &str = "brain.Event:2";
+pub(crate) const FILE_VERSION: &str = "brain.Event:2";
 
 const CRC32C_TABLE: [u32; 256] = {
     let mut t = [0u32; 256];
@@ -36,7 +36,7 @@ const CRC32C_TABLE: [u32; 256] = {
 };
 
 /// CRC-32C (Castagnoli), as TFRecord uses.
-pub fn crc32c(data: &[u8]) -> u32 {
+pub(crate) fn crc32c(data: &[u8]) -> u32 {
     let mut c = !0u32;
     for &b in data {
         c = CRC32C_TABLE[((c ^ b as u32) & 0xff) as usize] ^ (c >> 8);
@@ -45,7 +45,7 @@ pub fn crc32c(data: &[u8]) -> u32 {
 }
 
 /// TFRecord's masked CRC.
-pub fn masked_crc(data: &[u8]) -> u32 {
+pub(crate) fn masked_crc(data: &[u8]) -> u32 {
     let c = crc32c(data);
     (c.rotate_right(15)).wrapping_add(0xa282_ead8)
 }
@@ -251,7 +251,7 @@ fn now_s() -> f64 {
 }
 
 /// Appends scalar events to a new event file in a log directory.
-pub struct EventWriter {
+pub(crate) struct EventWriter {
     out: BufWriter<File>,
     path: PathBuf,
 }
@@ -325,7 +325,7 @@ impl EventWriter {
 /// An optional [`EventWriter`] whose write errors become one warning on stderr and then
 /// silence: a full disk under the log directory should not end a training run.
 #[derive(Default)]
-pub struct Scalars {
+pub(crate) struct Scalars {
     w: Option<EventWriter>,
 }
 

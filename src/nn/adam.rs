@@ -176,7 +176,7 @@ struct Segment<'a> {
 
 /// Elements per block of a blocked sum of squares: blocks are summed on their own (on any
 /// thread) and added in order, so the value does not depend on the thread count.
-pub const SUMSQ_BLOCK: usize = 1 << 16;
+pub(crate) const SUMSQ_BLOCK: usize = 1 << 16;
 
 /// Σ x² in blocks of [`SUMSQ_BLOCK`] on `threads` threads, added in block order: what
 /// [`Adam::update_decayed`] returns for a decay range, without a step.

@@ -88,7 +88,7 @@ impl BurnDevice {
 
 /// A burn device asked for that this binary was built without.
 #[derive(Debug)]
-pub struct DeviceUnavailable(pub BurnDevice);
+pub(crate) struct DeviceUnavailable(pub BurnDevice);
 
 impl std::fmt::Display for DeviceUnavailable {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -130,7 +130,7 @@ pub fn burn_device() -> BurnDevice {
 
 /// Checks `MOPO_REX_BURN_DEVICE` before any work starts: an unknown name or a device this binary
 /// lacks is an error that says what to do.
-pub fn check_burn_device() -> Result<(), String> {
+pub(crate) fn check_burn_device() -> Result<(), String> {
     let d = requested_burn_device()?;
     if d.available() || d == BurnDevice::Flex {
         Ok(())

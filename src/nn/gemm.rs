@@ -18,7 +18,7 @@ use super::simd::Isa;
 /// The kernel level of [`gemm_into`]: AVX-512 when built with the `avx512` feature and the CPU
 /// has AVX-512F, else AVX2 + FMA where present, else scalar — capped by `MOPO_REX_ISA` like the
 /// element-wise kernels.
-pub fn isa() -> Isa {
+pub(crate) fn isa() -> Isa {
     static ISA: OnceLock<Isa> = OnceLock::new();
     *ISA.get_or_init(|| {
         let cap = super::simd::requested_isa()
@@ -50,7 +50,7 @@ pub fn isa() -> Isa {
 /// forward (2·B·in·out per layer and member), plus in the backward the weight gradients when
 /// `weight_grads` and the input gradients of every layer but the first, and of the first too
 /// when `input_grad`.
-pub fn mlp_flops(
+pub(crate) fn mlp_flops(
     sizes: &[usize],
     members: usize,
     batch: usize,
@@ -322,7 +322,7 @@ pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) 
 /// The operands of [`matmul_epi`]: `op(a)` is m×k, `a` stored m×k, or k×m when `a_t`;
 /// `op(b)` is k×n, `b` stored k×n, or n×k when `b_t`; `accumulate` adds to dst.
 #[derive(Clone, Copy, Debug)]
-pub struct MatMul<'a> {
+pub(crate) struct MatMul<'a> {
     pub a: &'a [f32],
     pub a_t: bool,
     pub b: &'a [f32],
@@ -362,7 +362,7 @@ pub fn matmul(
 }
 
 /// [`matmul`] with an epilogue on each finished block of rows (see [`gemm_into`]).
-pub fn matmul_epi(dst: &mut [f32], op: &MatMul, epi: &mut dyn FnMut(usize, &mut [f32])) {
+pub(crate) fn matmul_epi(dst: &mut [f32], op: &MatMul, epi: &mut dyn FnMut(usize, &mut [f32])) {
     let MatMul {
         a,
         a_t,

@@ -14,7 +14,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 
 /// Allocations from this size up get huge pages (smaller ones would waste most of a page).
-pub const THRESHOLD: usize = 1 << 20;
+pub(crate) const THRESHOLD: usize = 1 << 20;
 const HUGE_PAGE: usize = 2 << 20;
 
 /// The allocator: [`System`] for small blocks, huge-page mappings for large ones.

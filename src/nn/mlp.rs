@@ -121,7 +121,7 @@ impl Cache {
 
 /// What [`EnsembleMlp::train_members`] runs between a member's forward and backward:
 /// `head(e, its outputs [B, out], its dLoss/dOutput [B, out] to set, its state)`.
-pub type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
+pub(crate) type MemberHead<'h, S> = dyn Fn(usize, &[f32], &mut [f32], &mut S) + Sync + 'h;
 
 /// The input of a forward: `[B, in]` fed to every member when `shared`, else `[E, B, in]`.
 #[derive(Clone, Copy)]
@@ -321,7 +321,7 @@ struct MemberView<'a> {
 /// Length of the flat parameter vector of `members` MLPs with layer widths `sizes`; `None` when
 /// it is no architecture (no members, fewer than two layers, a zero width) or overflows. Loaders
 /// compare it with the stored length before building a network from a file's config.
-pub fn param_count(members: usize, sizes: &[usize]) -> Option<usize> {
+pub(crate) fn param_count(members: usize, sizes: &[usize]) -> Option<usize> {
     if members == 0 || sizes.len() < 2 || sizes.contains(&0) {
         return None;
     }

@@ -27,7 +27,7 @@ pub fn softplus(x: f32) -> f32 {
 }
 
 /// Polyak averaging: target ← τ·online + (1 − τ)·target.
-pub fn polyak(target: &mut [f32], online: &[f32], tau: f32) {
+pub(crate) fn polyak(target: &mut [f32], online: &[f32], tau: f32) {
     assert_eq!(target.len(), online.len());
     for (t, &o) in target.iter_mut().zip(online) {
         *t = tau * o + (1.0 - tau) * *t;

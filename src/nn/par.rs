@@ -12,7 +12,7 @@ pub fn run<J: Send>(jobs: Vec<J>, f: impl Fn(J) + Sync) {
 }
 
 /// [`run`] on at most `threads` threads, however many jobs there are.
-pub fn run_on<J: Send>(jobs: Vec<J>, threads: usize, f: impl Fn(J) + Sync) {
+pub(crate) fn run_on<J: Send>(jobs: Vec<J>, threads: usize, f: impl Fn(J) + Sync) {
     if jobs.len() <= 1 || threads <= 1 {
         jobs.into_iter().for_each(f);
         return;
@@ -32,7 +32,7 @@ pub fn run_on<J: Send>(jobs: Vec<J>, threads: usize, f: impl Fn(J) + Sync) {
 /// Runs `f(0..n)` over at most `threads` threads (this one and pool workers) and returns when
 /// every unit is done. Which thread runs a unit is left to chance, so `f` must compute each
 /// unit the same way wherever it runs; then the result does not depend on `threads`.
-pub fn units(n: usize, threads: usize, f: &(dyn Fn(usize) + Sync)) {
+pub(crate) fn units(n: usize, threads: usize, f: &(dyn Fn(usize) + Sync)) {
     let helpers = threads.min(n).saturating_sub(1);
     if helpers == 0 {
         (0..n).for_each(f);
@@ -210,7 +210,7 @@ mod pool {
 
 /// Below this much work per call a second thread costs more than it saves: one core gets
 /// through it in little more time than a worker takes to wake and join.
-pub const MIN_FLOPS: usize = 4 << 20;
+pub(crate) const MIN_FLOPS: usize = 4 << 20;
 
 /// Element-wise work over `len` items in at most `threads` contiguous blocks (one block when
 /// `len < 2·min_len`): the ranges, in order.

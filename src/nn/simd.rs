@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 
 /// An instruction-set level of the x86 kernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Isa {
+pub(crate) enum Isa {
     Scalar,
     /// AVX2 + FMA (x86-64-v3).
     Avx2,
@@ -32,10 +32,10 @@ impl Isa {
 }
 
 /// The variable that caps the instruction set.
-pub const ISA_ENV: &str = "MOPO_REX_ISA";
+pub(crate) const ISA_ENV: &str = "MOPO_REX_ISA";
 
 /// The cap `MOPO_REX_ISA` asks for (`None`: unset, use the best); an error names a bad value.
-pub fn requested_isa() -> Result<Option<Isa>, String> {
+pub(crate) fn requested_isa() -> Result<Option<Isa>, String> {
     match std::env::var(ISA_ENV) {
         Err(_) => Ok(None),
         Ok(v) => match v.trim().to_ascii_lowercase().as_str() {
@@ -70,7 +70,7 @@ fn arch() -> pulp::Arch {
 }
 
 /// The level the element-wise kernels run at.
-pub fn isa() -> Isa {
+pub(crate) fn isa() -> Isa {
     match arch() {
         pulp::Arch::Scalar => Isa::Scalar,
         pulp::Arch::V3(_) => Isa::Avx2,
@@ -151,7 +151,7 @@ pub fn exp(x: f32) -> f32 {
 /// Natural logarithm for x > 0 (Cephes `logf`: mantissa in [√½, √2), degree-8 polynomial),
 /// branch-free so that it vectorises.
 #[inline(always)]
-pub fn ln(x: f32) -> f32 {
+pub(crate) fn ln(x: f32) -> f32 {
     let bits = x.to_bits();
     let mut e = ((bits >> 23) & 0xff) as i32 as f32 - 127.0;
     let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000);
@@ -380,13 +380,13 @@ pub fn sigmoid(x: f32) -> f32 {
 }
 
 /// y ← swish(y) = y·σ(y).
-pub fn swish_forward(y: &mut [f32]) {
+pub(crate) fn swish_forward(y: &mut [f32]) {
     swish(y, None)
 }
 
 /// y ← swish(y) = y·σ(y), keeping σ(y) in `sig` for [`swish_backward_kept`] (one pass; the
 /// same bits as [`swish_forward`]).
-pub fn swish_forward_keep(y: &mut [f32], sig: &mut [f32]) {
+pub(crate) fn swish_forward_keep(y: &mut [f32], sig: &mut [f32]) {
     assert_eq!(y.len(), sig.len(), "swish_forward_keep: lengths differ");
     swish(y, Some(sig))
 }
@@ -645,7 +645,7 @@ mod x86 {
 
 /// g ← g·swish′(z) from the output y = z·σ(z) and the σ(z) kept by [`swish_forward_keep`]:
 /// swish′(z) = σ + zσ(1 − σ) = σ + y(1 − σ), so z itself need not be kept.
-pub fn swish_backward_kept(g: &mut [f32], y: &[f32], sig: &[f32]) {
+pub(crate) fn swish_backward_kept(g: &mut [f32], y: &[f32], sig: &[f32]) {
     arch().dispatch(
         #[inline(always)]
         || {
@@ -669,7 +669,7 @@ pub fn swish_backward(g: &mut [f32], pre: &[f32]) {
     );
 }
 
-pub fn relu_forward(y: &mut [f32]) {
+pub(crate) fn relu_forward(y: &mut [f32]) {
     arch().dispatch(
         #[inline(always)]
         || {
@@ -683,7 +683,7 @@ pub fn relu_forward(y: &mut [f32]) {
 }
 
 /// g ← g where the ReLU output y > 0 (or NaN), else 0.
-pub fn relu_backward(g: &mut [f32], y: &[f32]) {
+pub(crate) fn relu_backward(g: &mut [f32], y: &[f32]) {
     arch().dispatch(
         #[inline(always)]
         || {
@@ -695,7 +695,7 @@ pub fn relu_backward(g: &mut [f32], y: &[f32]) {
 }
 
 /// g ← g + c·w.
-pub fn add_scaled(g: &mut [f32], w: &[f32], c: f32) {
+pub(crate) fn add_scaled(g: &mut [f32], w: &[f32], c: f32) {
     arch().dispatch(
         #[inline(always)]
         || {
@@ -735,7 +735,7 @@ fn fold8(acc: [f64; 8]) -> f64 {
 
 /// a ← a + each row of `rows` (row-major, rows of a's length), row by row in order: a bias
 /// gradient's column sums in one dispatch rather than one per row.
-pub fn add_rows(a: &mut [f32], rows: &[f32]) {
+pub(crate) fn add_rows(a: &mut [f32], rows: &[f32]) {
     let n = a.len();
     if n == 0 {
         return;
@@ -840,7 +840,7 @@ pub struct AdamCoef {
 
 /// One Adam step over slices (PyTorch semantics), on the gradient g + decay·p (L2 weight
 /// decay added here rather than in a pass of its own; decay = 0 leaves g as it is).
-pub fn adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) {
+pub(crate) fn adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamCoef) {
     arch().dispatch(
         #[inline(always)]
         || adam_body(p, g, m, v, c),

@@ -72,13 +72,13 @@ pub struct ExpandError(pub String);
 
 /// A job's id and the file or run directory it makes, which later jobs name as an input.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Made {
+pub(crate) struct Made {
     pub id: String,
     pub path: PathBuf,
 }
 
 /// D4RL's HalfCheetah sets a study may name as `d4rl-<set>`.
-pub const D4RL_SETS: [&str; 5] = [
+pub(crate) const D4RL_SETS: [&str; 5] = [
     "random",
     "medium",
     "expert",
@@ -89,11 +89,11 @@ pub const D4RL_SETS: [&str; 5] = [
 pub use crate::run::{NEEDS_D4RL, SKIPPED_CSV};
 
 /// What to do about [`NEEDS_D4RL`].
-pub const D4RL_HINT: &str = "set `[d4rl] dir` in the study config (or pass `--set d4rl.dir=DIR`) \
+pub(crate) const D4RL_HINT: &str = "set `[d4rl] dir` in the study config (or pass `--set d4rl.dir=DIR`) \
      to a folder holding D4RL's halfcheetah-<set>-v2.hdf5 files to run them";
 
 /// The file D4RL names its HalfCheetah `set` with.
-pub fn d4rl_file_name(set: &str) -> String {
+pub(crate) fn d4rl_file_name(set: &str) -> String {
     format!("halfcheetah-{set}-v2.hdf5")
 }
 
@@ -193,18 +193,18 @@ fn d4rl_jobs(
 
 /// One trained dynamics model of a `models` group.
 #[derive(Clone, Debug, PartialEq)]
-pub struct ModelRun {
+pub(crate) struct ModelRun {
     pub beta: f64,
     pub seed: u64,
     pub made: Made,
 }
 
 /// Demonstrator runs by (demonstrator name, seed).
-pub type DemoRuns = BTreeMap<(String, u64), Made>;
+pub(crate) type DemoRuns = BTreeMap<(String, u64), Made>;
 /// Datasets and mixes by name.
-pub type DataFiles = BTreeMap<String, Made>;
+pub(crate) type DataFiles = BTreeMap<String, Made>;
 /// Model runs by group name, in β-major, seed-minor order.
-pub type ModelRuns = BTreeMap<String, Vec<ModelRun>>;
+pub(crate) type ModelRuns = BTreeMap<String, Vec<ModelRun>>;
 
 fn s<T: ToString>(v: T) -> String {
     v.to_string()
@@ -286,7 +286,7 @@ fn unique_outputs(jobs: &[Job]) -> Result<(), ExpandError> {
 }
 
 /// One `train-demo` run per demonstrator × seed.
-pub fn demo_jobs(cfg: &StudyConfig, root: &Path) -> (Vec<Job>, DemoRuns) {
+pub(crate) fn demo_jobs(cfg: &StudyConfig, root: &Path) -> (Vec<Job>, DemoRuns) {
     let mut jobs = Vec::new();
     let mut runs = DemoRuns::new();
     for d in &cfg.demonstrators {
@@ -380,7 +380,7 @@ fn collect_policy(
 }
 
 /// One `collect` per dataset.
-pub fn dataset_jobs(
+pub(crate) fn dataset_jobs(
     cfg: &StudyConfig,
     root: &Path,
     demos: &DemoRuns,
@@ -796,7 +796,7 @@ fn eval_jobs(
 
 /// The report over everything under `root`; `deps` are the evaluation jobs, or every job when
 /// nothing is evaluated.
-pub fn report_job(root: &Path, deps: Vec<String>) -> Job {
+pub(crate) fn report_job(root: &Path, deps: Vec<String>) -> Job {
     let dir = root.join("report");
     Job {
         id: "report".into(),

@@ -8,17 +8,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::run::{host_name, now_unix, process_alive};
 
-pub const LOCK_FILE: &str = ".pipeline.lock";
+pub(crate) const LOCK_FILE: &str = ".pipeline.lock";
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LockInfo {
+pub(crate) struct LockInfo {
     pub pid: u32,
     pub host: String,
     pub started_unix: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
-pub enum LockError {
+pub(crate) enum LockError {
     #[error(
         "{path}: another pipeline runner (pid {pid} on {host}) is using this runs directory; \
          wait for it or stop it"
@@ -34,7 +34,7 @@ pub enum LockError {
 
 /// Held while a runner works; removed when dropped.
 #[derive(Debug)]
-pub struct RunnerLock {
+pub(crate) struct RunnerLock {
     path: PathBuf,
 }
 

@@ -32,7 +32,7 @@ pub mod rate {
 
 /// Phase-1 epochs a model is planned with when it has no `train.max_epochs` cap (the thesis's
 /// early-stopped models ran ≈ 220 epochs on 0.1M rows).
-pub const UNCAPPED_EPOCHS: f64 = 220.0;
+pub(crate) const UNCAPPED_EPOCHS: f64 = 220.0;
 
 /// One line of the plan.
 #[derive(Clone, Debug, PartialEq)]

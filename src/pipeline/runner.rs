@@ -27,7 +27,7 @@ enum St {
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]
-pub struct RunSummary {
+pub(crate) struct RunSummary {
     /// Jobs whose outputs were already complete.
     pub skipped: Vec<String>,
     /// Jobs of other stages than `--only`'s.
@@ -45,7 +45,7 @@ pub struct RunSummary {
 /// this process's own stdout and stderr), forwarding a signal the pipeline receives to it and
 /// waiting for it to checkpoint and exit. The child also gets SIGTERM when the pipeline dies
 /// (kill -9 included), so no job outlives its runner.
-pub fn run_child(
+pub(crate) fn run_child(
     exe: &Path,
     args: &[String],
     log: Option<&Path>,
@@ -104,7 +104,7 @@ fn bar_note(msg: &str) {
 /// Runs `jobs` (in dependency order) with `workers` parallel children of `exe`, training jobs
 /// with `--threads threads`. With `only`,
 /// jobs of other stages are taken as done.
-pub fn run_jobs(
+pub(crate) fn run_jobs(
     jobs: &[Job],
     workers: usize,
     threads: usize,

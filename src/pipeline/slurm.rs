@@ -22,7 +22,7 @@ fn quote(a: &str) -> String {
 }
 
 /// The shell line of a job (binary from $MOPO_REX, default `mopo-rex`).
-pub fn job_line(j: &Job) -> String {
+pub(crate) fn job_line(j: &Job) -> String {
     let mut s = String::from("\"${MOPO_REX:-mopo-rex}\"");
     for a in &j.args {
         s.push(' ');

@@ -46,7 +46,7 @@ pub struct ActorSample {
 
 /// log(1 − tanh²(u)), stable for large |u|.
 #[inline]
-pub fn log1m_tanh2(u: f32) -> f32 {
+pub(crate) fn log1m_tanh2(u: f32) -> f32 {
     2.0 * (LN_2 - u - crate::nn::softplus(-2.0 * u))
 }
 

@@ -11,7 +11,7 @@ use crate::rng::Rng;
 use crate::env::half_cheetah::RESET_STREAM as EVAL_STREAM;
 
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct EvalResult {
+pub(crate) struct EvalResult {
     pub returns: Vec<f64>,
     pub mean: f64,
     pub std: f64,
@@ -27,7 +27,7 @@ impl EvalResult {
 }
 
 /// Runs `episodes` deterministic (tanh of the mean) episodes of `max_steps` steps.
-pub fn evaluate(
+pub(crate) fn evaluate(
     actor: &Actor,
     model: &Arc<Model>,
     episodes: usize,

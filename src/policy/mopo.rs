@@ -120,7 +120,7 @@ pub struct PolicyConfig {
 }
 
 /// MOPO's SAC: as softlearning but target entropy −3 (every task in the official configs).
-pub fn mopo_sac() -> SacConfig {
+pub(crate) fn mopo_sac() -> SacConfig {
     SacConfig {
         target_entropy: -3.0,
         ..SacConfig::default()
@@ -137,7 +137,7 @@ impl Default for PolicyConfig {
 }
 
 /// The most rows the model buffer may be sized for: 100M rows of ≈ 165 bytes, ≈ 15 GiB.
-pub const MAX_MODEL_BUFFER_ROWS: u64 = 100_000_000;
+pub(crate) const MAX_MODEL_BUFFER_ROWS: u64 = 100_000_000;
 
 /// Bytes of one model-buffer row: obs, action, reward and next obs as f32, and a done flag.
 const MODEL_ROW_BYTES: u64 = (2 * OBS_DIM as u64 + ACT_DIM as u64 + 1) * 4 + 1;
@@ -233,7 +233,7 @@ impl PolicyConfig {
 
 /// One row of `metrics.csv` (one epoch).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct MopoMetrics {
+pub(crate) struct MopoMetrics {
     pub epoch: u64,
     pub step: u64,
     pub eval_return_mean: f64,
@@ -260,7 +260,7 @@ pub struct MopoMetrics {
 
 /// A model transition with its penalty and its true one-step error.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ErrorSample {
+pub(crate) struct ErrorSample {
     pub epoch: u64,
     pub penalty: f32,
     /// RMSE over the 17 observation dims between the model's next state and the simulator's.
@@ -268,7 +268,7 @@ pub struct ErrorSample {
     pub reward_error: f64,
 }
 
-pub struct MopoState {
+pub(crate) struct MopoState {
     pub cfg: PolicyConfig,
     pub epoch: u64,
     pub sac: Sac,
@@ -285,7 +285,7 @@ pub use crate::run::Ending as MopoOutcome;
 
 pub use super::SinkError;
 
-pub trait MopoSink {
+pub(crate) trait MopoSink {
     fn epoch(&mut self, m: &MopoMetrics, errors: &[ErrorSample]) -> Result<(), SinkError>;
     fn checkpoint(&mut self, s: &MopoState) -> Result<(), SinkError>;
     fn progress(&mut self, _step: u64, _last_eval: f64) {}
@@ -344,7 +344,7 @@ impl MopoState {
 }
 
 /// The offline dataset as a replay buffer of real transitions.
-pub fn real_buffer(ds: &Dataset) -> Replay {
+pub(crate) fn real_buffer(ds: &Dataset) -> Replay {
     let mut r = Replay::new(OBS_DIM, ACT_DIM, ds.len().max(1));
     for i in 0..ds.len() {
         r.push(
@@ -359,7 +359,7 @@ pub fn real_buffer(ds: &Dataset) -> Replay {
 }
 
 /// A SAC batch of ⌊ratio·size⌋ real rows (12 of 256 at 0.05, as MOPO) and model rows after.
-pub fn mixed_batch(
+pub(crate) fn mixed_batch(
     real: &Replay,
     model: &Replay,
     size: usize,
@@ -498,7 +498,11 @@ fn sample_indices(n: usize, k: usize, rng: &mut Rng) -> Vec<usize> {
 
 /// True one-step error of model transitions: put the simulator in the transition's state,
 /// step the action, compare.
-pub fn true_errors(env: &mut HalfCheetah, rows: &[ModelSample], epoch: u64) -> Vec<ErrorSample> {
+pub(crate) fn true_errors(
+    env: &mut HalfCheetah,
+    rows: &[ModelSample],
+    epoch: u64,
+) -> Vec<ErrorSample> {
     let mut out = Vec::with_capacity(rows.len());
     for row in rows {
         env.set_state_from_obs(&row.obs);
@@ -531,7 +535,7 @@ struct UpdateSums {
 }
 
 /// Runs MOPO from `state.epoch` to `cfg.steps / epoch_length` epochs.
-pub fn train_mopo(
+pub(crate) fn train_mopo(
     state: &mut MopoState,
     model: &GaussianEnsemble,
     real: &Replay,

@@ -13,7 +13,7 @@ use crate::io::tensors::NamedTensors;
 pub use crate::run::POLICY_FILE;
 
 /// The safetensors file beside `policy.h5`.
-pub const POLICY_TENSORS_FILE: &str = "policy.safetensors";
+pub(crate) const POLICY_TENSORS_FILE: &str = "policy.safetensors";
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PolicyMeta {

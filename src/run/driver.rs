@@ -18,7 +18,7 @@ use crate::io::{CsvLog, write_text};
 
 /// How a command asks for its run directory.
 #[derive(Clone, Copy, Debug)]
-pub enum Claim {
+pub(crate) enum Claim {
     /// A new run; `overwrite` moves a finished or foreign run aside instead of refusing.
     Fresh { overwrite: bool },
     /// A resume; `extends` lets a completed run go on with more steps.
@@ -27,7 +27,7 @@ pub enum Claim {
 
 /// Checks, before anything else is read, that `dir` can take the run of `kind` that `how` asks
 /// for ([`claim_run_dir`], or [`check_resume`] and [`refuse_if_live`]).
-pub fn claim(dir: &Path, kind: &str, how: Claim) -> anyhow::Result<()> {
+pub(crate) fn claim(dir: &Path, kind: &str, how: Claim) -> anyhow::Result<()> {
     match how {
         Claim::Fresh { overwrite } => claim_run_dir(dir, kind, overwrite)?,
         Claim::Resume { extends } => {
@@ -41,7 +41,7 @@ pub fn claim(dir: &Path, kind: &str, how: Claim) -> anyhow::Result<()> {
 /// Where a resumed run cuts its logs: the rows whose integer in `column` is below `below` stay
 /// (the header always does), the rest are logged again.
 #[derive(Clone, Copy, Debug)]
-pub struct Cut {
+pub(crate) struct Cut {
     pub column: usize,
     pub below: u64,
 }
@@ -57,7 +57,7 @@ impl Cut {
 }
 
 /// What a run directory is opened with.
-pub struct Opening<'a> {
+pub(crate) struct Opening<'a> {
     pub kind: &'static str,
     pub dir: &'a Path,
     pub seed: u64,
@@ -75,14 +75,14 @@ pub struct Opening<'a> {
 }
 
 /// A run directory being written: its run.json record and the clock of this attempt.
-pub struct Run {
+pub(crate) struct Run {
     pub dir: PathBuf,
     pub info: RunInfo,
     started: Instant,
 }
 
 /// What a run streams while it trains.
-pub struct Logs {
+pub(crate) struct Logs {
     metrics: PathBuf,
     pub progress: Progress,
     pub scalars: Scalars,

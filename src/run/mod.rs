@@ -14,24 +14,24 @@ pub mod driver;
 pub mod records;
 pub mod signals;
 
-pub const RUN_JSON: &str = "run.json";
-pub const CONFIG_TOML: &str = "config.toml";
-pub const METRICS_CSV: &str = "metrics.csv";
-pub const CHECKPOINT: &str = "checkpoint.h5";
+pub(crate) const RUN_JSON: &str = "run.json";
+pub(crate) const CONFIG_TOML: &str = "config.toml";
+pub(crate) const METRICS_CSV: &str = "metrics.csv";
+pub(crate) const CHECKPOINT: &str = "checkpoint.h5";
 /// A train-model run's ensemble.
-pub const MODEL_FILE: &str = "model.h5";
+pub(crate) const MODEL_FILE: &str = "model.h5";
 /// A train-model run's training summary ([`ModelRunSummary`]).
-pub const SUMMARY_JSON: &str = "summary.json";
+pub(crate) const SUMMARY_JSON: &str = "summary.json";
 /// A train-policy run's inputs ([`PolicyInputs`]), needed again on resume.
-pub const INPUTS_JSON: &str = "inputs.json";
+pub(crate) const INPUTS_JSON: &str = "inputs.json";
 /// A train-policy run's penalty-vs-true-error samples.
-pub const ERRORS_CSV: &str = "penalty_error.csv";
+pub(crate) const ERRORS_CSV: &str = "penalty_error.csv";
 /// A policy snapshot's actor (train-demo and train-policy).
 pub const POLICY_FILE: &str = "policy.h5";
 /// A train-policy run's model as prepared on its D_env (the model the policy was trained on).
-pub const PREPARED_MODEL_FILE: &str = "model.prepared.h5";
+pub(crate) const PREPARED_MODEL_FILE: &str = "model.prepared.h5";
 /// What a train-policy run did to its model before the first rollout.
-pub const MODEL_PREP_JSON: &str = "model_prep.json";
+pub(crate) const MODEL_PREP_JSON: &str = "model_prep.json";
 
 /// Where a run stands. Serialised lowercase in run.json.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -167,13 +167,13 @@ pub struct Resumed {
 
 /// A training run's heartbeat: rewritten every [`HEARTBEAT_EVERY_S`] seconds while its process
 /// lives, so that a host that cannot see the process (a cluster node) can tell it is gone.
-pub const HEARTBEAT_FILE: &str = "heartbeat";
-pub const HEARTBEAT_EVERY_S: u64 = 30;
+pub(crate) const HEARTBEAT_FILE: &str = "heartbeat";
+pub(crate) const HEARTBEAT_EVERY_S: u64 = 30;
 /// A `running` run on another host whose heartbeat is older than this is taken as interrupted.
-pub const HEARTBEAT_STALE_S: u64 = 120;
+pub(crate) const HEARTBEAT_STALE_S: u64 = 120;
 
 /// Starts the thread that keeps `dir`'s heartbeat fresh for as long as this process lives.
-pub fn start_heartbeat(dir: &Path) {
+pub(crate) fn start_heartbeat(dir: &Path) {
     let file = dir.join(HEARTBEAT_FILE);
     let beat = move || write_text(&file, &format!("{}\n", now_unix()));
     let _ = beat();
@@ -195,7 +195,7 @@ fn heartbeat_of(dir: &Path) -> Option<u64> {
 }
 
 /// Process `pid`'s start time in clock ticks after boot (`/proc/PID/stat`, field 22).
-pub fn process_start(pid: u32) -> Option<u64> {
+pub(crate) fn process_start(pid: u32) -> Option<u64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // Field 2, the command name, may hold spaces and parentheses: count after the last ')'.
     let rest = stat.get(stat.rfind(')')? + 1..)?;
@@ -204,7 +204,7 @@ pub fn process_start(pid: u32) -> Option<u64> {
 
 /// Whether process `pid` on `host` is alive, as far as this machine can tell: on another host
 /// it is assumed alive (a cluster job may be running there).
-pub fn process_alive(pid: u32, host: &str) -> bool {
+pub(crate) fn process_alive(pid: u32, host: &str) -> bool {
     if pid == 0 {
         return false;
     }
@@ -502,7 +502,7 @@ pub struct Skip {
 /// What a train-model run writes beside its model: the trainer's summary, the domain names
 /// of its training data and the data files.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct ModelRunSummary {
+pub(crate) struct ModelRunSummary {
     pub summary: TrainSummary,
     pub domains: BTreeMap<i32, String>,
     pub data: Vec<String>,
@@ -535,7 +535,7 @@ pub struct PolicyInputs {
 
 /// The size and a 64-bit hash of a file's bytes, `"<bytes> bytes, <hash>"`: what a resumed run
 /// or an evaluation compares to tell whether an input was replaced since a run started.
-pub fn file_fingerprint(path: &Path) -> std::io::Result<String> {
+pub(crate) fn file_fingerprint(path: &Path) -> std::io::Result<String> {
     use std::io::Read;
     let mut f = std::fs::File::open(path)?;
     let mut buf = vec![0u8; 1 << 20];
@@ -573,7 +573,7 @@ pub fn absolute(p: &Path) -> PathBuf {
 }
 
 /// The model file a model path names (a train-model run directory or its model.h5).
-pub fn model_file(p: &Path) -> PathBuf {
+pub(crate) fn model_file(p: &Path) -> PathBuf {
     if p.is_dir() {
         p.join(MODEL_FILE)
     } else {
@@ -584,7 +584,10 @@ pub fn model_file(p: &Path) -> PathBuf {
 /// Checks that each input of a run is the file it was when the run started: `recorded` holds
 /// `(what, path, fingerprint)`; a missing or different file is an error that names the run,
 /// the input and what differs (the caller says what follows).
-pub fn check_unchanged(run: &Path, recorded: &[(String, PathBuf, String)]) -> Result<(), String> {
+pub(crate) fn check_unchanged(
+    run: &Path,
+    recorded: &[(String, PathBuf, String)],
+) -> Result<(), String> {
     // A file named twice (the data as the start set too) is read once.
     let mut seen: Vec<(&Path, String)> = Vec::new();
     for (what, path, was) in recorded {
@@ -611,7 +614,10 @@ pub fn check_unchanged(run: &Path, recorded: &[(String, PathBuf, String)]) -> Re
 }
 
 /// [`check_unchanged`] for a resume, whose error says what to do.
-pub fn check_resumable(run: &Path, recorded: &[(String, PathBuf, String)]) -> Result<(), String> {
+pub(crate) fn check_resumable(
+    run: &Path,
+    recorded: &[(String, PathBuf, String)],
+) -> Result<(), String> {
     check_unchanged(run, recorded).map_err(|e| {
         format!(
             "resuming {e}: a resumed run continues on the files it started with (restore the \
@@ -673,7 +679,7 @@ fn read_json<T: serde::de::DeserializeOwned>(p: &Path) -> Result<T, String> {
 
 /// Why a directory cannot take a new run.
 #[derive(Debug, thiserror::Error)]
-pub enum ClaimError {
+pub(crate) enum ClaimError {
     #[error(
         "{dir} holds a finished {kind} run (status {status}); choose another --out, or pass \
          --overwrite to move it aside{more}"
@@ -725,7 +731,7 @@ pub enum ClaimError {
 /// when an earlier move in the same second took that name, so nothing moved aside is replaced.
 /// A name near the file system's limit keeps a prefix and a hash of itself
 /// ([`crate::io::atomic::sibling_stem`]).
-pub fn aside_path(path: &Path) -> PathBuf {
+pub(crate) fn aside_path(path: &Path) -> PathBuf {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -746,7 +752,7 @@ pub fn aside_path(path: &Path) -> PathBuf {
 /// continue: a folder with no run, a run of another kind and a diverged run (a resume would
 /// diverge the same way) are refused with what to do instead; so is a finished run unless
 /// `extends` (train-demo and train-policy can be resumed with more steps; a model cannot).
-pub fn check_resume(dir: &Path, kind: &str, extends: bool) -> Result<(), String> {
+pub(crate) fn check_resume(dir: &Path, kind: &str, extends: bool) -> Result<(), String> {
     let d = dir.display();
     let info = match RunInfo::read(dir) {
         Ok(i) => i,
@@ -780,7 +786,7 @@ pub fn check_resume(dir: &Path, kind: &str, extends: bool) -> Result<(), String>
 }
 
 /// Refuses to continue a run in `dir` while its process is alive (a resume would race it).
-pub fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
+pub(crate) fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
     match RunInfo::read(dir) {
         Ok(info) if info.observed() == Observed::Recorded(RunStatus::Running) => {
             Err(ClaimError::Live {
@@ -798,7 +804,7 @@ pub fn refuse_if_live(dir: &Path) -> Result<(), ClaimError> {
 /// directory, or one whose earlier run of the same kind failed, may. A finished run, a foreign
 /// run or folder, or an interrupted run is refused — unless `overwrite`, which moves it aside to
 /// `DIR.replaced-<unix time>` (never deletes it) and says so. A live run is always refused.
-pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), ClaimError> {
+pub(crate) fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), ClaimError> {
     let io = |e: std::io::Error| ClaimError::Io {
         dir: dir.to_path_buf(),
         problem: e.to_string(),
@@ -880,7 +886,7 @@ pub fn claim_run_dir(dir: &Path, kind: &str, overwrite: bool) -> Result<(), Clai
 }
 
 /// A run's display name: its directory name (for a file, its parent's).
-pub fn run_name(p: &Path) -> String {
+pub(crate) fn run_name(p: &Path) -> String {
     let dir = if p.is_dir() {
         p
     } else {

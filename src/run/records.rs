@@ -17,7 +17,7 @@ pub struct RecordError {
 
 /// One epoch of a train-model run's `metrics.csv`.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-pub struct ModelEpochRecord {
+pub(crate) struct ModelEpochRecord {
     pub epoch: u64,
     pub sum_risks: f64,
     pub var_risks: f64,
@@ -27,7 +27,7 @@ pub struct ModelEpochRecord {
 }
 
 /// The prefix of a train-model run's per-member holdout-MSE columns.
-pub const HOLDOUT_MSE_PREFIX: &str = "holdout_mse_";
+pub(crate) const HOLDOUT_MSE_PREFIX: &str = "holdout_mse_";
 
 /// One epoch of a train-policy run's `metrics.csv` (the columns the report reads).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
@@ -41,7 +41,7 @@ pub struct PolicyEpochRecord {
 
 /// One row of a train-demo run's `metrics.csv`; rows between evaluations have no return.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-pub struct DemoStepRecord {
+pub(crate) struct DemoStepRecord {
     pub step: u64,
     pub eval_return_mean: Option<f64>,
 }
@@ -49,7 +49,7 @@ pub struct DemoStepRecord {
 /// One (model, set) row of `eval models`' `scores.csv`; a non-finite score is written empty,
 /// and outputs older than `mse_of_elite_mean` lack that column.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
-pub struct ScoreRecord {
+pub(crate) struct ScoreRecord {
     pub model: String,
     pub set: String,
     /// `ID` or `OOD`.
@@ -69,7 +69,7 @@ pub fn read<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, RecordError> {
 }
 
 /// As [`read`], for a train-model run's `metrics.csv` with its per-member columns.
-pub fn read_model_epochs(path: &Path) -> Result<Vec<ModelEpochRecord>, RecordError> {
+pub(crate) fn read_model_epochs(path: &Path) -> Result<Vec<ModelEpochRecord>, RecordError> {
     read_with(path, |header, row| {
         let mut rec: ModelEpochRecord = row.deserialize(Some(header))?;
         let mut members: Vec<(&str, &str)> = header

@@ -41,7 +41,7 @@ extern "C" fn on_signal(sig: libc::c_int) {
 /// Installs the handlers (for the training commands; other commands keep the default of
 /// dying on the signal).
 #[allow(unsafe_code)]
-pub fn install() {
+pub(crate) fn install() {
     for sig in [libc::SIGTERM, libc::SIGINT, libc::SIGUSR1] {
         // SAFETY: a plain C handler that only touches an atomic (and `_exit`); the sigaction
         // struct is zeroed and then filled as sigaction(2) describes.
@@ -60,17 +60,17 @@ pub fn install() {
 static STOPPED: AtomicBool = AtomicBool::new(false);
 
 /// Records that the command stopped because of the signal: it exits with 128 + the signal.
-pub fn mark_stopped() {
+pub(crate) fn mark_stopped() {
     STOPPED.store(true, Ordering::SeqCst);
 }
 
 /// The signal the command stopped for, if it did.
-pub fn stopped() -> Option<i32> {
+pub(crate) fn stopped() -> Option<i32> {
     requested().filter(|_| STOPPED.load(Ordering::SeqCst))
 }
 
 /// The signal that asked the run to stop, if one did.
-pub fn requested() -> Option<i32> {
+pub(crate) fn requested() -> Option<i32> {
     match RECEIVED.load(Ordering::SeqCst) {
         0 => None,
         s => Some(s),
@@ -78,7 +78,7 @@ pub fn requested() -> Option<i32> {
 }
 
 /// The conventional exit status after `sig` (143 for SIGTERM, 130 for SIGINT).
-pub fn exit_code(sig: i32) -> u8 {
+pub(crate) fn exit_code(sig: i32) -> u8 {
     (128 + sig).clamp(0, 255) as u8
 }
 
