@@ -254,7 +254,7 @@ for o in dirs:
 if not rounds:
     print("no peer figures" + (" (PEERS=0)" if peers == "0" else "") + "; mopo-rex figures only")
     sys.exit(0)
-print(f"\nratios (each round's figures from one sitting; {len(rounds)} round(s), the median of their ratios):")
+print(f"\nratios (each round's figures measured together; {len(rounds)} round(s), the median of their ratios):")
 for i, (what, ours, peer, unit, target, better) in enumerate(rounds[0]):
     if i == 6:
         print("against PyTorch on 2 threads (no target):")
