@@ -309,7 +309,15 @@ fn report_has_every_table_with_the_right_counts() {
         "trace_penalty",
         "trace_penalised_reward",
     ] {
-        assert!(d.join(format!("report/plots/{p}.png")).exists(), "{p}.png");
+        for ext in ["png", "svg", "pdf"] {
+            let f = d.join(format!("report/plots/{p}.{ext}"));
+            assert!(f.exists(), "{p}.{ext}");
+        }
+        let pdf = std::fs::read(d.join(format!("report/plots/{p}.pdf"))).unwrap();
+        assert!(
+            pdf.starts_with(b"%PDF-") && pdf.ends_with(b"%%EOF\n"),
+            "{p}.pdf"
+        );
         assert!(md.contains(&format!("plots/{p}.png")));
     }
 }

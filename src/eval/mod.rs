@@ -3,6 +3,7 @@
 //! tables and plots. Uses every stage above; reads run directories, writes tables and plots.
 pub mod gather;
 pub mod model_eval;
+pub mod pdf;
 pub mod penalty;
 pub mod plot;
 pub mod policy_eval;

@@ -1,4 +1,4 @@
-//! Plots (PNG and SVG) with plotters. Text is drawn with the DejaVu Sans font compiled into the
+//! Plots (PNG, SVG and PDF) with plotters. Text is drawn with the DejaVu Sans font compiled into the
 //! binary, so PNG labels render on a machine without any system fonts.
 use std::path::Path;
 use std::sync::Once;
@@ -228,15 +228,24 @@ trait Figure {
         DB::ErrorType: 'static;
 }
 
-/// Writes `fig` as `stem.png` and `stem.svg`.
+/// Writes `fig` as `stem.png`, `stem.svg` and `stem.pdf`.
 fn png_and_svg(stem: &Path, fig: &impl Figure) -> PlotResult {
+    figure_files(stem, SIZE, fig)
+}
+
+/// Writes `fig` at `size` pixels as `stem.png`, `stem.svg` and `stem.pdf` (vector, for a paper).
+fn figure_files(stem: &Path, size: (u32, u32), fig: &impl Figure) -> PlotResult {
     fonts();
     on(
-        BitMapBackend::new(&stem.with_extension("png"), SIZE).into_drawing_area(),
+        BitMapBackend::new(&stem.with_extension("png"), size).into_drawing_area(),
         fig,
     )?;
     on(
-        SVGBackend::new(&stem.with_extension("svg"), SIZE).into_drawing_area(),
+        SVGBackend::new(&stem.with_extension("svg"), size).into_drawing_area(),
+        fig,
+    )?;
+    on(
+        super::pdf::PdfBackend::new(&stem.with_extension("pdf"), size, FONT)?.into_drawing_area(),
         fig,
     )
 }
@@ -546,15 +555,7 @@ pub(crate) fn panels(
     };
     let rows = panels.len().div_ceil(2).max(1) as u32;
     let size = (SIZE.0, 120 + 360 * rows);
-    fonts();
-    on(
-        BitMapBackend::new(&stem.with_extension("png"), size).into_drawing_area(),
-        &fig,
-    )?;
-    on(
-        SVGBackend::new(&stem.with_extension("svg"), size).into_drawing_area(),
-        &fig,
-    )
+    figure_files(stem, size, &fig)
 }
 
 struct Panels<'a> {
@@ -1009,7 +1010,8 @@ mod tests {
         )
         .unwrap();
         for f in [
-            "l.png", "l.svg", "c.png", "c.svg", "s.png", "s.svg", "h.png", "h.svg",
+            "l.png", "l.svg", "l.pdf", "c.png", "c.svg", "c.pdf", "s.png", "s.svg", "s.pdf",
+            "h.png", "h.svg", "h.pdf",
         ] {
             assert!(
                 std::fs::metadata(dir.path().join(f)).unwrap().len() > 1000,

@@ -623,14 +623,6 @@ fn push_policy_row(t: &mut TypedTable, t_ood: &mut TypedTable, key: &PolicyKey, 
     }
 }
 
-/// Per step, the mean of `value` over the epochs of `runs`.
-fn step_curve(runs: &[&PolicyRun], value: fn(&PolicyEpochRecord) -> f64) -> Vec<(f64, f64)> {
-    step_band(runs, value)
-        .into_iter()
-        .map(|(x, m, _)| (x, m))
-        .collect()
-}
-
 /// The traces plotted per policy group: (value, title, file, y label).
 type Trace = (
     fn(&PolicyEpochRecord) -> f64,
@@ -642,32 +634,32 @@ type Trace = (
 const TRACES: [Trace; 3] = [
     (
         |m| m.q_mean,
-        "Mean Q-value during training (mean over seeds)",
+        "Mean Q-value during training",
         "trace_q",
         "mean Q-value",
     ),
     (
         |m| m.penalty_mean,
-        "Mean MOPO penalty (unscaled) of the rollouts (mean over seeds)",
+        "Mean MOPO penalty (unscaled) of the rollouts",
         "trace_penalty",
         "mean penalty u(s, a) (unscaled)",
     ),
     (
         |m| m.penalised_reward_mean,
-        "Mean penalised reward of the rollouts (mean over seeds)",
+        "Mean penalised reward of the rollouts",
         "trace_penalised_reward",
         "mean penalised reward r − λu",
     ),
 ];
 
-/// The learning curves and the Q, penalty and penalised-reward traces of the groups.
+/// The learning curves and the Q, penalty and penalised-reward traces of the groups, each as
+/// small multiples (see [`curve_panels`]).
 fn policy_plots(
-    panels: &[plot::Panel],
-    traces: &BTreeMap<String, Vec<&PolicyRun>>,
+    groups: &BTreeMap<PolicyKey, Vec<&PolicyRun>>,
     out: &Path,
     md: &mut String,
 ) -> Result<(), ReportError> {
-    let steps = traces
+    let steps = groups
         .values()
         .flatten()
         .map(|p| p.episode_steps)
@@ -678,21 +670,17 @@ fn policy_plots(
         "MOPO learning curves (mean ± std over seeds; dashed: λ = 0, MBPO)",
         "SAC updates",
         &format!("return ({steps}-step episodes)"),
-        panels,
+        &curve_panels(groups, |m| m.eval_return_mean),
     )
     .map_err(plot_err("policy curves"))?;
     md.push_str("\n![policy learning curves](plots/policy_learning_curves.png)\n");
     for (value, title, file, y_label) in TRACES {
-        let series: Vec<(String, Vec<(f64, f64)>)> = traces
-            .iter()
-            .map(|(b, runs)| (b.clone(), step_curve(runs, value)))
-            .collect();
-        plot::lines(
+        plot::panels(
             &out.join(format!("plots/{file}")),
-            title,
+            &format!("{title} (mean ± std over seeds; dashed: λ = 0)"),
             "SAC updates",
             y_label,
-            &series,
+            &curve_panels(groups, value),
         )
         .map_err(plot_err(file))?;
         md.push_str(&format!("\n![{title}](plots/{file}.png)\n"));
@@ -717,21 +705,8 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
             .push(p);
     }
     let (mut t, mut t_ood) = (policies_table(), policies_ood_table());
-    let mut curves = 0;
-    let mut traces: BTreeMap<String, Vec<&PolicyRun>> = BTreeMap::new();
     for (key, v) in &groups {
         push_policy_row(&mut t, &mut t_ood, key, v);
-        let (data, start, lambda, h, beta) = key;
-        let label = format!(
-            "{data} λ={lambda} h={h} β={beta}{}",
-            if data == start {
-                String::new()
-            } else {
-                format!(" starts={start}")
-            }
-        );
-        traces.entry(label).or_default().extend(v);
-        curves += 1;
     }
     let md = &mut rep.markdown;
     md.push_str("\n## Policies (MOPO; λ = 0 is MBPO)\n\nFinal-epoch return in the real env (deterministic evaluation episodes of the run), mean ± std over the completed runs; seeds counts the distinct seeds among the attempted runs; completed/attempted counts as not completed the runs whose policy can no longer act (non-finite parameters, actions or losses: the thesis's rule); a run whose Q values ran away but still acted completed and is counted under Q blow-ups.\n\n");
@@ -744,15 +719,18 @@ fn policies(runs: &[RunEntry], out: &Path, rep: &mut Report) -> Result<(), Repor
     md.push_str(&t_ood.to_markdown());
     rep.tables.insert("policies".to_string(), t);
     rep.tables.insert("policies_ood_starts".to_string(), t_ood);
-    if curves > 0 {
-        policy_plots(&learning_curve_panels(&groups), &traces, out, md)?;
+    if !groups.is_empty() {
+        policy_plots(&groups, out, md)?;
     }
     Ok(())
 }
 
-/// The learning curves as small multiples: a panel per data set (and rollout starts), a colour
-/// per β, dashed for λ = 0 (MBPO), each arm's mean over seeds with a ±std band.
-fn learning_curve_panels(groups: &BTreeMap<PolicyKey, Vec<&PolicyRun>>) -> Vec<plot::Panel> {
+/// Curves of an epoch metric as small multiples: a panel per data set (and rollout starts), a
+/// colour per β, dashed for λ = 0 (MBPO), each arm's mean over seeds with a ±std band.
+fn curve_panels(
+    groups: &BTreeMap<PolicyKey, Vec<&PolicyRun>>,
+    value: fn(&PolicyEpochRecord) -> f64,
+) -> Vec<plot::Panel> {
     let mut betas: Vec<f64> = groups.keys().filter_map(|k| k.4.parse().ok()).collect();
     betas.sort_by(f64::total_cmp);
     betas.dedup();
@@ -771,7 +749,7 @@ fn learning_curve_panels(groups: &BTreeMap<PolicyKey, Vec<&PolicyRun>>) -> Vec<p
                 name: format!("β = {beta}, λ = {lambda}, h = {h} (n = {n})"),
                 color,
                 dashed: lambda == "0",
-                pts: step_band(v, |m| m.eval_return_mean),
+                pts: step_band(v, value),
                 n,
             });
     }
