@@ -114,7 +114,9 @@ pub fn verify_on(
                     let mut r = VerifyReport::default();
                     for i in start..(start + chunk).min(n) {
                         let (q, v) = (&qpos[i * nq..(i + 1) * nq], &qvel[i * nv..(i + 1) * nv]);
-                        env.set_state(q, v);
+                        // From a fresh simulator: each row's check is the same whichever
+                        // worker, after whichever rows, runs it.
+                        env.restart_at(q, v);
                         let o = env.obs();
                         for (j, &x) in ds.obs(i).iter().enumerate() {
                             r.max_obs_state_dev = r.max_obs_state_dev.max(dev(x, o[j]));

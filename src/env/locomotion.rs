@@ -200,6 +200,15 @@ impl Env {
         self.data.forward();
     }
 
+    /// [`Env::set_state`] from a fresh simulator: everything a step reads from the steps before
+    /// it (the constraint solver's warm start, time, actuator state) is reset first, so the
+    /// step that follows is a function of (qpos, qvel, action) alone — the same on any worker,
+    /// after any history, and after a resume.
+    pub fn restart_at(&mut self, qpos: &[f64], qvel: &[f64]) {
+        self.data.reset();
+        self.set_state(qpos, qvel);
+    }
+
     pub fn qpos(&self) -> &[f64] {
         self.data.qpos()
     }
@@ -211,7 +220,7 @@ impl Env {
     /// Puts the simulator in the state an observation describes. No task's dynamics depend on
     /// rootx, which the observation leaves out, so it is set to 0: qpos = [0, obs[..nq−1]],
     /// qvel = obs[nq−1..]. Where the observation clips velocities (Hopper, Walker2d) a clipped
-    /// velocity is taken as it is.
+    /// velocity is taken as it is. Starts from a fresh simulator ([`Env::restart_at`]).
     pub fn set_state_from_obs(&mut self, obs: &[f32]) {
         let nq = self.task.nq();
         let mut qpos = vec![0.0f64; nq];
@@ -219,7 +228,7 @@ impl Env {
             qpos[j + 1] = obs[j] as f64;
         }
         let qvel: Vec<f64> = obs[nq - 1..].iter().map(|&x| x as f64).collect();
-        self.set_state(&qpos, &qvel);
+        self.restart_at(&qpos, &qvel);
     }
 
     pub fn obs(&self) -> Vec<f64> {
@@ -366,6 +375,27 @@ mod tests {
         let sb = b.step(&[1.0, -1.0, 1.0, -1.0, 1.0, -1.0]);
         assert_eq!(sa, sb);
         assert!((sa.info.reward_ctrl + 0.6).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_step_after_restart_at_does_not_depend_on_the_steps_before() {
+        for task in [Task::HalfCheetah, Task::Hopper, Task::Walker2d] {
+            let mut rng = Rng::new(4);
+            let mut used = Env::new(task).unwrap();
+            used.reset(3);
+            for _ in 0..200 {
+                if used.step(&random_action(&mut rng, task)).terminated {
+                    used.reset(5);
+                }
+            }
+            let (qpos, qvel) = (used.qpos().to_vec(), used.qvel().to_vec());
+            let act = random_action(&mut rng, task);
+            used.restart_at(&qpos, &qvel);
+            let a = used.step(&act);
+            let mut fresh = Env::new(task).unwrap();
+            fresh.restart_at(&qpos, &qvel);
+            assert_eq!(a, fresh.step(&act), "{task:?}");
+        }
     }
 
     #[test]
