@@ -6,9 +6,10 @@
 #      (`scontrol requeue`: the preemption path) and its train-policy task gets the time-limit
 #      warning (`scancel --batch --signal=USR1`: its script checkpoints the job and requeues it);
 #      both must resume from their checkpoints and end with the files an uninterrupted run writes.
-# Installs Debian's slurm-wlm and munge when missing (needs root, as slurmd runs the jobs as the
-# user who started it). Stops only the daemons it started; leaves nothing outside its temp
-# folder (kept with KEEP=1). Binary: $MOPO_REX, else target/release/mopo-rex (built if missing).
+# Installs Debian's slurm-wlm and munge when missing. Runs as root (through sudo when started
+# as another user): slurmd runs the jobs as the user who started it, root here. Stops only the
+# daemons it started; leaves nothing outside its temp folder (kept with KEEP=1).
+# Binary: $MOPO_REX, else target/release/mopo-rex (built if missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -18,18 +19,20 @@ die() {
     exit 1
 }
 
-if ! command -v slurmctld >/dev/null || ! command -v slurmd >/dev/null || ! command -v munged >/dev/null; then
-    [ "$(id -u)" = 0 ] || die "slurm-wlm and munge are missing and installing them needs root"
-    export DEBIAN_FRONTEND=noninteractive
-    apt-get update -q >/dev/null
-    apt-get install -y -q --no-install-recommends slurm-wlm munge >/dev/null
-fi
-[ "$(id -u)" = 0 ] || die "slurmd must run as root here (SlurmUser=root); run as root"
 if [ -z "${MOPO_REX:-}" ]; then
     [ -x target/release/mopo-rex ] || cargo build --release --locked
     MOPO_REX=$ROOT/target/release/mopo-rex
 fi
 export MOPO_REX
+if [ "$(id -u)" != 0 ]; then
+    command -v sudo >/dev/null || die "slurmd runs the jobs as root here: run as root"
+    exec sudo MOPO_REX="$MOPO_REX" KEEP="${KEEP:-0}" bash "$0"
+fi
+if ! command -v slurmctld >/dev/null || ! command -v slurmd >/dev/null || ! command -v munged >/dev/null; then
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -q >/dev/null
+    apt-get install -y -q --no-install-recommends slurm-wlm munge >/dev/null
+fi
 
 T=$(mktemp -d /tmp/mopo-rex-slurm.XXXXXX)
 export SLURM_CONF=$T/slurm.conf

@@ -10,3 +10,5 @@ cargo test --release --locked "$@"
 cargo test --release --locked --features burn -- burn backend::
 # The GPU path (burn on wgpu) must compile; no CI machine has a GPU to run it.
 cargo check --release --locked --features burn-wgpu
+# The Slurm path on a real one-node cluster: submit, requeue, resume (about 1.5 minutes).
+bash scripts/slurm-check.sh

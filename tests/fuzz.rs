@@ -516,6 +516,7 @@ fn closed_stdout_ends_quietly() {
     let exe = assert_cmd::cargo::cargo_bin("mopo-rex");
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
     let mut child = std::process::Command::new(exe)
+        .env("MOPO_REX_RATES", "reference")
         .args(["pipeline", "--dry-run", "--config", config])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -671,7 +672,9 @@ fn no_subcommand_panics_on_generated_arguments() {
             for v in tries {
                 cases += 1;
                 let mut c = std::process::Command::new(assert_cmd::cargo::cargo_bin("mopo-rex"));
-                c.current_dir(d).args(path);
+                c.current_dir(d)
+                    .args(path)
+                    .env("MOPO_REX_RATES", "reference");
                 // Long-running forms are kept to their checks: a plan, a printed config.
                 match path[0].as_str() {
                     "pipeline" => {

@@ -449,3 +449,70 @@ fn training_jobs_get_the_thread_count() {
     }
     assert!(jobs.iter().any(|j| j.args[0] == "train-model"));
 }
+
+#[test]
+fn the_plan_measures_this_machine_once_and_sizes_the_slurm_tasks() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cache = d.join("cache");
+    let plan = |extra: &[&str]| {
+        let mut c = bin();
+        c.current_dir(d)
+            .env_remove("MOPO_REX_RATES")
+            .env("MOPO_REX_CACHE_DIR", &cache)
+            .args(["pipeline", "--dry-run"])
+            .args(extra);
+        c.assert().success()
+    };
+    // No cached rates: the dry run measures them and caches them per CPU.
+    let first = plan(&[]);
+    let err = String::from_utf8_lossy(&first.get_output().stderr).into_owned();
+    assert!(err.contains("measuring this machine's rates"), "{err}");
+    let files: Vec<_> = std::fs::read_dir(&cache).unwrap().flatten().collect();
+    assert_eq!(files.len(), 1);
+    let name = files[0].file_name().to_string_lossy().into_owned();
+    assert!(
+        name.starts_with("rates-") && name.ends_with(".json"),
+        "{name}"
+    );
+    let rates: mopo_rex::pipeline::plan::Rates =
+        serde_json::from_str(&std::fs::read_to_string(files[0].path()).unwrap()).unwrap();
+    for r in [
+        rates.demo_step_s,
+        rates.sac_update_s,
+        rates.model_row_s,
+        rates.model_train_row_s,
+        rates.collect_row_s,
+        rates.eval_step_s,
+    ] {
+        assert!(r.is_finite() && r > 0.0 && r < 1.0, "{rates:?}");
+    }
+    assert!(rates.two_thread_factor > 0.0 && rates.two_thread_factor <= 1.0);
+    let out = String::from_utf8_lossy(&first.get_output().stdout).into_owned();
+    assert!(
+        out.contains("rates measured on this machine's CPU"),
+        "{out}"
+    );
+    assert!(out.contains("wall time here: ≈"), "{out}");
+    // The second uses the cache; --calibrate measures again.
+    let second = plan(&[]);
+    assert!(!String::from_utf8_lossy(&second.get_output().stderr).contains("measuring"));
+    let again = plan(&["--calibrate"]);
+    assert!(String::from_utf8_lossy(&again.get_output().stderr).contains("measuring"));
+    // Without `[slurm] mem` or a stage's time, the sbatch scripts take them from the plan.
+    let study = CI.replace("mem = \"4G\"\n", "");
+    std::fs::write(d.join("ci.toml"), study).unwrap();
+    bin()
+        .current_dir(d)
+        .args([
+            "pipeline", "--config", "ci.toml", "--emit", "slurm", "slurm",
+        ])
+        .assert()
+        .success();
+    let model = std::fs::read_to_string(d.join("slurm/model.sbatch")).unwrap();
+    assert!(model.contains("#SBATCH --mem=1024M"), "{model}");
+    assert!(model.contains("#SBATCH --time=0-00:30:00"), "{model}");
+    // A stage's time the config sets wins.
+    let demo = std::fs::read_to_string(d.join("slurm/demo.sbatch")).unwrap();
+    assert!(demo.contains("#SBATCH --time=0:10:00"), "{demo}");
+}

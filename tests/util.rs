@@ -2,8 +2,11 @@ use std::path::{Path, PathBuf};
 
 use assert_cmd::Command;
 
+/// The binary, planning with the reference rates (a `--dry-run` measures none, caches none).
 pub fn bin() -> Command {
-    Command::cargo_bin("mopo-rex").expect("binary built")
+    let mut c = Command::cargo_bin("mopo-rex").expect("binary built");
+    c.env("MOPO_REX_RATES", "reference");
+    c
 }
 
 /// Collects a small random dataset with the binary and returns its path.

@@ -3,11 +3,25 @@
 //! the stages' public API so that no stage carries benchmark code, and [`Spread`], the summary
 //! of timed loops: the median the ratios use, with the spread beside it, as the peer scripts
 //! (benches/peers/) report theirs.
+pub mod calibrate;
 pub mod data;
 pub mod dynamics;
 pub mod env;
 pub mod peak;
 pub mod policy;
+
+/// The CPU's model name from /proc/cpuinfo.
+pub(crate) fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
 
 /// Median, mean and 10th/90th percentiles of a set of timings (in the caller's unit); NaN
 /// throughout when nothing was timed.

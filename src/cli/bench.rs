@@ -31,24 +31,11 @@ struct Machine {
     shared_cores: Option<bool>,
 }
 
-/// The CPU's model name from /proc/cpuinfo.
-fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into())
-}
-
 impl Machine {
     fn measure(threads: usize) -> Machine {
         let n = 1024;
         let mut m = Machine {
-            cpu: cpu_model(),
+            cpu: crate::bench::cpu_model(),
             cores: crate::config::default_threads(),
             elementwise_isa: crate::nn::simd::isa().name(),
             gemm_isa: crate::nn::gemm::isa().name(),

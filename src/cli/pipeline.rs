@@ -1,3 +1,4 @@
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -6,6 +7,7 @@ use clap::Args;
 use crate::config::{self, Validate};
 use crate::pipeline::jobs::{Job, JobState, SKIPPED_CSV, Skip, record_done, study_states};
 use crate::pipeline::lock::RunnerLock;
+use crate::pipeline::plan::{PlanLine, Rates, TaskResources};
 use crate::pipeline::runner::{Threads, run_jobs};
 use crate::pipeline::{Stage, StudyConfig, config::QUICKSTART, jobs::expand_with_skips, slurm};
 
@@ -37,6 +39,11 @@ pub struct PipelineArgs {
     /// Write cluster scripts instead of running: `--emit slurm OUT_DIR`.
     #[arg(long, num_args = 2, value_names = ["FORMAT", "OUT_DIR"])]
     pub emit: Option<Vec<String>>,
+    /// Measure this machine's rates for the plan again (a few seconds) instead of using the
+    /// ones cached for its CPU. `--dry-run` measures them when none are cached; `--emit` uses
+    /// the cached ones, else the project's reference rates.
+    #[arg(long, conflicts_with = "job")]
+    pub calibrate: bool,
     /// Override a study key, e.g. `--set d4rl.dir=/data/d4rl` or `--set runs_dir=runs/x`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
@@ -120,8 +127,35 @@ fn check_jobs(jobs: &[Job]) -> anyhow::Result<()> {
 }
 
 /// The plan: jobs, what each stage feeds, and estimated CPU-hours (see `pipeline::plan`).
-fn print_plan(cfg: &StudyConfig, skips: &[Skip]) {
-    let mut lines = crate::pipeline::plan::plan(cfg);
+/// The plan's rates: this machine's, measured now with `--calibrate` (or, when `measure`, if
+/// none are cached for its CPU), else cached, else the reference rates — which
+/// `MOPO_REX_RATES=reference` asks for outright.
+fn plan_rates(a: &PipelineArgs, measure: bool) -> Rates {
+    use crate::bench::calibrate;
+    if !a.calibrate && std::env::var("MOPO_REX_RATES").is_ok_and(|v| v == "reference") {
+        return Rates::reference();
+    }
+    let cached = if a.calibrate {
+        None
+    } else {
+        calibrate::cached()
+    };
+    match cached {
+        Some(r) => r,
+        None if a.calibrate || measure => {
+            eprintln!(
+                "measuring this machine's rates for the plan (a few seconds; cached in {})",
+                calibrate::cache_file().map_or("nowhere".into(), |f| f.display().to_string())
+            );
+            calibrate::calibrate()
+        }
+        None => Rates::reference(),
+    }
+}
+
+/// The plan at `rates`, with the stage specs that do not run here zeroed.
+fn plan_lines(cfg: &StudyConfig, skips: &[Skip], rates: &Rates) -> Vec<PlanLine> {
+    let mut lines = crate::pipeline::plan::plan(cfg, rates);
     // A stage spec that does not run here still shows, so the plan lists every table.
     let need = crate::pipeline::jobs::NEEDS_D4RL;
     for l in &mut lines {
@@ -130,6 +164,7 @@ fn print_plan(cfg: &StudyConfig, skips: &[Skip]) {
             l.feeds = format!("{} — skipped here: {need}", l.feeds);
             l.jobs = 0;
             l.cpu_hours = 0.0;
+            l.job_hours = 0.0;
         } else if skips
             .iter()
             .filter(of_spec)
@@ -138,24 +173,38 @@ fn print_plan(cfg: &StudyConfig, skips: &[Skip]) {
             l.feeds = format!("{} — in part skipped here: {need}", l.feeds);
         }
     }
-    println!("\nplan (CPU-hours estimated from this project's benchmark rates, ± about 2×):");
+    lines
+}
+
+fn print_plan(lines: &[PlanLine], rates: &Rates, workers: usize) {
+    let from = if rates.source == "reference" {
+        "this project's reference rates (one Intel Xeon core), ± about 2×".to_string()
+    } else {
+        format!("rates measured on this machine's CPU ({})", rates.source)
+    };
+    println!("\nplan (one thread per job; {from}):");
     println!(
-        "{:<7} {:<28} {:>5} {:>10}  feeds",
-        "stage", "spec", "jobs", "CPU-h"
+        "{:<7} {:<28} {:>5} {:>10} {:>9} {:>9}  feeds",
+        "stage", "spec", "jobs", "CPU-h", "job h", "job MiB"
     );
-    for l in &lines {
+    for l in lines {
         println!(
-            "{:<7} {:<28} {:>5} {:>10.2}  {}",
-            l.stage, l.name, l.jobs, l.cpu_hours, l.feeds
+            "{:<7} {:<28} {:>5} {:>10.2} {:>9.3} {:>9.0}  {}",
+            l.stage, l.name, l.jobs, l.cpu_hours, l.job_hours, l.job_mem_mib, l.feeds
         );
     }
     let total: f64 = lines.iter().map(|l| l.cpu_hours).sum();
+    let cores = crate::config::default_threads();
+    let wall = crate::pipeline::plan::wall_hours(lines, workers, cores, rates);
     println!(
-        "total   {:<28} {:>5} {:>10.2}  (≈ {:.1} h of wall time on 2 cores)",
+        "total   {:<28} {:>5} {:>10.2}",
         "",
         lines.iter().map(|l| l.jobs).sum::<usize>(),
         total,
-        total / 2.0
+    );
+    println!(
+        "wall time here: ≈ {} ({cores} cores, --jobs {workers}; training and data stages)",
+        crate::io::progress::fmt_duration(wall * 3600.0)
     );
 }
 
@@ -211,11 +260,19 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
         !a.dry_run && a.emit.is_none() && a.job.is_none(),
     )?;
     if let Some(e) = &a.emit {
-        return emit(&cfg, &a, &jobs, e);
+        let rates = plan_rates(&a, false);
+        let planned = crate::pipeline::plan::stage_resources(
+            &plan_lines(&cfg, &skips, &rates),
+            cfg.slurm.cpus_per_task,
+            &rates,
+        );
+        return emit(&cfg, &a, &jobs, e, &planned);
     }
     let logs = PathBuf::from(&cfg.runs_dir).join("logs");
     if a.dry_run {
-        dry_run(&cfg, &jobs, &skips, &logs, a.only);
+        dry_run(&jobs, &logs, a.only);
+        let rates = plan_rates(&a, true);
+        print_plan(&plan_lines(&cfg, &skips, &rates), &rates, a.jobs);
         return Ok(());
     }
     let exe = std::env::current_exe().context("locating the mopo-rex binary")?;
@@ -234,7 +291,13 @@ pub fn run(a: PipelineArgs) -> anyhow::Result<()> {
 }
 
 /// `--emit slurm OUT_DIR`: the study's cluster scripts.
-fn emit(cfg: &StudyConfig, a: &PipelineArgs, jobs: &[Job], e: &[String]) -> anyhow::Result<()> {
+fn emit(
+    cfg: &StudyConfig,
+    a: &PipelineArgs,
+    jobs: &[Job],
+    e: &[String],
+    planned: &BTreeMap<&'static str, TaskResources>,
+) -> anyhow::Result<()> {
     if e[0] != "slurm" {
         bail!("--emit supports `slurm`, not `{}`", e[0]);
     }
@@ -251,7 +314,7 @@ fn emit(cfg: &StudyConfig, a: &PipelineArgs, jobs: &[Job], e: &[String]) -> anyh
             aside.display()
         );
     }
-    let stages = slurm::emit(cfg, a.config.as_deref(), &a.set, jobs, &out, &cwd)
+    let stages = slurm::emit(cfg, a.config.as_deref(), &a.set, jobs, &out, &cwd, planned)
         .with_context(|| format!("writing {}", out.display()))?;
     for (s, n) in stages {
         println!(
@@ -265,7 +328,7 @@ fn emit(cfg: &StudyConfig, a: &PipelineArgs, jobs: &[Job], e: &[String]) -> anyh
 }
 
 /// `--dry-run`: each job with its state and command line, the jobs per stage, and the plan.
-fn dry_run(cfg: &StudyConfig, jobs: &[Job], skips: &[Skip], logs: &Path, only: Option<Stage>) {
+fn dry_run(jobs: &[Job], logs: &Path, only: Option<Stage>) {
     let states = study_states(jobs, logs, false);
     for (j, state) in jobs.iter().zip(&states) {
         if only.is_some_and(|s| s != j.stage) {
@@ -295,7 +358,6 @@ fn dry_run(cfg: &StudyConfig, jobs: &[Job], skips: &[Skip], logs: &Path, only: O
             println!("{:<7} {n} jobs", s.name());
         }
     }
-    print_plan(cfg, skips);
 }
 
 /// Runs the study's jobs with the local runner (one runner per runs directory).

@@ -234,12 +234,14 @@ pub struct EvalSpec {
     pub policy_episodes: usize,
 }
 
-/// Resources per stage for `--emit slurm`.
+/// Resources per stage for `--emit slurm`. Memory and a stage's wall time the config leaves
+/// out come from the plan (`plan::stage_resources`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SlurmSpec {
     pub partition: String,
     pub cpus_per_task: usize,
+    /// Memory of every task, e.g. "8G"; empty: each stage's from the plan.
     pub mem: String,
     /// Wall-time per stage, e.g. { demo = "3-00:00:00" }.
     pub time: std::collections::BTreeMap<String, String>,
@@ -251,7 +253,7 @@ impl Default for SlurmSpec {
         SlurmSpec {
             partition: String::new(),
             cpus_per_task: 1,
-            mem: "8G".into(),
+            mem: String::new(),
             time: Default::default(),
             extra_lines: Vec::new(),
         }

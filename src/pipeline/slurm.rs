@@ -6,8 +6,11 @@
 //! command lines themselves.
 use std::path::Path;
 
+use std::collections::BTreeMap;
+
 use super::config::StudyConfig;
 use super::jobs::{Job, Stage};
+use super::plan::TaskResources;
 use crate::io::atomic::write_bytes;
 
 fn quote(a: &str) -> String {
@@ -31,8 +34,9 @@ pub(crate) fn job_line(j: &Job) -> String {
     s
 }
 
-/// Writes `STAGE.jobs`, `STAGE.sbatch` for each stage with jobs, and `submit.sh`. Returns the
-/// stages written, in order, with their job counts.
+/// Writes `STAGE.jobs`, `STAGE.sbatch` for each stage with jobs, and `submit.sh`, each stage's
+/// tasks asking for the config's `[slurm]` resources, else `planned`'s. Returns the stages
+/// written, in order, with their job counts.
 pub fn emit(
     cfg: &StudyConfig,
     config_path: Option<&Path>,
@@ -40,6 +44,7 @@ pub fn emit(
     jobs: &[Job],
     out: &Path,
     workdir: &Path,
+    planned: &BTreeMap<&'static str, TaskResources>,
 ) -> std::io::Result<Vec<(Stage, usize)>> {
     let mut config_arg = match config_path {
         Some(p) => format!(" --config {}", quote(&p.display().to_string())),
@@ -71,7 +76,15 @@ pub fn emit(
         write_bytes(&out.join(format!("{name}.jobs")), ids.as_bytes())?;
         let lines: String = of.iter().map(|j| job_line(j) + "\n").collect();
         write_bytes(&out.join(format!("{name}.commands")), lines.as_bytes())?;
-        let sb = sbatch_script(cfg, name, of.len(), out, workdir, &config_arg);
+        let sb = sbatch_script(
+            cfg,
+            name,
+            of.len(),
+            out,
+            workdir,
+            &config_arg,
+            planned.get(name),
+        );
         write_bytes(&out.join(format!("{name}.sbatch")), sb.as_bytes())?;
         submit.push_str(&format!(
             "jid=$(sbatch --parsable ${{prev:+--dependency=afterok:$prev}} {name}.sbatch)\necho \"{name}: $jid ({} tasks)\"\nprev=$jid\n",
@@ -91,15 +104,22 @@ fn sbatch_script(
     out: &Path,
     workdir: &Path,
     config_arg: &str,
+    planned: Option<&TaskResources>,
 ) -> String {
     let sl = &cfg.slurm;
     let mut sb = String::from("#!/bin/bash\n");
     sb.push_str(&format!("#SBATCH --job-name={}-{name}\n", cfg.name));
     sb.push_str(&format!("#SBATCH --array=0-{}\n", tasks - 1));
     sb.push_str(&format!("#SBATCH --cpus-per-task={}\n", sl.cpus_per_task));
-    sb.push_str(&format!("#SBATCH --mem={}\n", sl.mem));
-    if let Some(t) = sl.time.get(name) {
-        sb.push_str(&format!("#SBATCH --time={t}\n"));
+    match (sl.mem.as_str(), planned) {
+        ("", Some(p)) => sb.push_str(&format!("#SBATCH --mem={}M\n", p.mem_mib)),
+        ("", None) => {}
+        (m, _) => sb.push_str(&format!("#SBATCH --mem={m}\n")),
+    }
+    match (sl.time.get(name), planned) {
+        (Some(t), _) => sb.push_str(&format!("#SBATCH --time={t}\n")),
+        (None, Some(p)) => sb.push_str(&format!("#SBATCH --time={}\n", p.time)),
+        (None, None) => {}
     }
     if !sl.partition.is_empty() {
         sb.push_str(&format!("#SBATCH --partition={}\n", sl.partition));
