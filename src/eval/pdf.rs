@@ -95,6 +95,14 @@ impl PdfBackend {
         }
     }
 
+    /// Moves to the first point and draws lines through the rest (the caller paints it).
+    fn polyline(&mut self, pts: &[BackendCoord]) {
+        for (i, p) in pts.iter().enumerate() {
+            let op = if i == 0 { "m" } else { "l" };
+            let _ = write!(self.ops, "{} {} {op} ", p.0, p.1);
+        }
+    }
+
     fn finish(&mut self) -> Result<(), PdfError> {
         let content = deflate(self.ops.as_bytes());
         let (w, h) = self.size;
@@ -244,15 +252,7 @@ impl DrawingBackend for PdfBackend {
             return Ok(());
         }
         self.paint(style.color(), Some(style.stroke_width()));
-        for (i, p) in pts.iter().enumerate() {
-            let _ = write!(
-                self.ops,
-                "{} {} {} ",
-                p.0,
-                p.1,
-                if i == 0 { "m" } else { "l" }
-            );
-        }
+        self.polyline(&pts);
         self.ops.push_str("S Q\n");
         Ok(())
     }
@@ -307,15 +307,7 @@ impl DrawingBackend for PdfBackend {
             return Ok(());
         }
         self.paint(style.color(), None);
-        for (i, p) in pts.iter().enumerate() {
-            let _ = write!(
-                self.ops,
-                "{} {} {} ",
-                p.0,
-                p.1,
-                if i == 0 { "m" } else { "l" }
-            );
-        }
+        self.polyline(&pts);
         self.ops.push_str("h f Q\n");
         Ok(())
     }
